@@ -1,0 +1,37 @@
+# HILQ: `make study` runs the default study, `make test` the test suite. Both set up .venv first.
+PYTHON ?= python3
+VENV := .venv
+PY := $(VENV)/bin/python
+STAMP := $(VENV)/.installed-stamp
+
+.PHONY: study demo test test-slow lint bench lock
+
+$(STAMP): pyproject.toml requirements.lock
+	test -x $(PY) || $(PYTHON) -m venv $(VENV)
+	$(PY) -m pip install -q --upgrade "pip>=24"
+	# Exact versions from the lock; torch==2.13.0 resolves to the CPU build on this machine kind.
+	$(PY) -m pip install -q -c requirements.lock -e ".[test,dev,plots]"
+	touch $(STAMP)
+
+study: $(STAMP)
+	$(VENV)/bin/hilq demo --episodes 1000
+
+demo: $(STAMP)
+	$(VENV)/bin/hilq demo
+
+lint: $(STAMP)
+	$(VENV)/bin/ruff check .
+	$(VENV)/bin/ruff format --check .
+
+test: lint
+	$(PY) -m pytest
+
+test-slow: $(STAMP)
+	$(PY) -m pytest -m slow
+
+bench: $(STAMP)
+	$(PY) benchmarks/bench_env.py
+
+lock: $(STAMP)
+	{ sed -n '1,3p' requirements.lock; $(VENV)/bin/pip freeze --exclude-editable | sed 's/+cpu$$//'; } > requirements.lock.new
+	mv requirements.lock.new requirements.lock

@@ -1,0 +1,1 @@
+"""The PPO-GRU agent: its RLlib module and a plain batched inference wrapper."""

@@ -1,0 +1,455 @@
+"""HazardGrid: a small MiniGrid room with random lava and a moving ball (paper section 3.1)."""
+
+from __future__ import annotations
+
+import operator
+from collections.abc import Callable, Iterable
+from dataclasses import dataclass
+from typing import Any, ClassVar
+
+import numpy as np
+from gymnasium import spaces
+from minigrid.core.grid import Grid
+from minigrid.core.mission import MissionSpace
+from minigrid.core.world_object import Ball, Goal, Lava, Wall
+from minigrid.minigrid_env import MiniGridEnv
+
+Cell = tuple[int, int]
+
+LEFT, RIGHT, FORWARD = 0, 1, 2
+ACTION_NAMES = ("left", "right", "forward")
+# MiniGrid's direction convention: 0 east, 1 south, 2 west, 3 north (y grows downwards).
+DIR_TO_VEC: tuple[Cell, ...] = ((1, 0), (0, 1), (-1, 0), (0, -1))
+TERMINATIONS = ("goal", "lava", "ball", "timeout")
+HAZARDS = frozenset({"lava", "ball"})
+
+_EMPTY_CODE = np.array([1, 0, 0], dtype=np.uint8)  # what MiniGrid encodes for the agent's own cell
+
+
+@dataclass(frozen=True, slots=True)
+class HazardState:
+    """Everything that determines the future of an episode, apart from the RNG."""
+
+    width: int
+    height: int
+    goal: Cell
+    lava: frozenset[Cell]
+    agent_pos: Cell
+    agent_dir: int
+    ball_pos: Cell | None
+    ball_dir: int
+    step_count: int
+    max_steps: int
+
+    def is_interior(self, cell: Cell) -> bool:
+        """Whether `cell` is inside the outer wall."""
+        return 0 < cell[0] < self.width - 1 and 0 < cell[1] < self.height - 1
+
+    def ball_can_enter(self, cell: Cell) -> bool:
+        """Whether the ball may move into `cell` (not a wall, lava or the goal; the agent's is)."""
+        return self.is_interior(cell) and cell not in self.lava and cell != self.goal
+
+
+def ball_successors(
+    can_enter: Callable[[Cell], bool], pos: Cell, direction: int
+) -> list[tuple[Cell, int]]:
+    """The ball's possible next (cell, direction) pairs, each equally likely.
+
+    It advances one cell along `direction`; if that cell is blocked it picks uniformly among the
+    directions (in index order) whose next cell is free; with none free it stays put.
+    `can_enter` is `HazardState.ball_can_enter` (or the env's own).
+    """
+    dx, dy = DIR_TO_VEC[direction]
+    ahead = (pos[0] + dx, pos[1] + dy)
+    if can_enter(ahead):
+        return [(ahead, direction)]
+    options = []
+    for k, (kx, ky) in enumerate(DIR_TO_VEC):
+        cell = (pos[0] + kx, pos[1] + ky)
+        if can_enter(cell):
+            options.append((cell, k))
+    return options or [(pos, direction)]
+
+
+class HazardGridEnv(MiniGridEnv):
+    """
+    ## Description
+
+    A 7x7 room (5x5 interior inside the outer wall) with a fixed goal, two lava tiles drawn each
+    episode in the central 3x3, and a ball that rolls around and can hit the agent. The agent
+    starts in the top-middle interior cell (3, 1) facing down, the goal is the bottom-middle
+    interior cell (3, 5), so the straight path crosses the centre and the random lava forces
+    the agent to adapt (a corner start and corner goal would leave a lava-free border route).
+
+    ## Mission Space
+
+    "get to the green goal square, avoiding the lava and the ball" (not part of the observation).
+
+    ## Action Space
+
+    `Discrete(3)`:
+
+    | Num | Name    | Action       |
+    |-----|---------|--------------|
+    | 0   | left    | Turn left    |
+    | 1   | right   | Turn right   |
+    | 2   | forward | Move forward |
+
+    Anything else raises `ValueError` (a non-integer raises `TypeError`); actions are never
+    silently remapped.
+
+    ## Observation
+
+    The agent's 5x5 egocentric view as MiniGrid encodes it (`agent_view_size=5`, the agent at
+    the bottom-middle of its view looking up, walls not occluding), `Box(0, 255, (5, 5, 3),
+    uint8)`: per cell (OBJECT_IDX, COLOR_IDX, STATE). There is no mission string, so RLlib can
+    consume it directly. The ball's direction is not observed.
+
+    ## Dynamics
+
+    Each step, first the agent's action: a turn changes only the direction; `forward` into a
+    wall does nothing, into lava or the goal moves the agent there. Then, unless the episode
+    already ended, the ball moves: it advances one cell in its direction; if that cell is a
+    wall, lava or the goal it draws a new direction uniformly (with `self.np_random`) among
+    those whose next cell is free and moves there, staying put if none is free. The ball never
+    enters lava or the goal; it can roll into the agent.
+
+    ## Rewards
+
+    The returned reward is the paper's potential-shaped reward (equation 1)
+    `r + Phi(s) - shaping_gamma * Phi(s')`, with `Phi` the Manhattan distance from the agent to
+    the goal and `shaping_gamma = 0.99`. The raw reward `r` is +1 on reaching the goal, -1 on
+    hitting a hazard or timing out, 0 otherwise; it is also returned as `info["raw_reward"]`.
+
+    ## Termination
+
+    - `"lava"`: the agent moves forward into lava (terminated, r = -1);
+    - `"ball"`: the agent moves forward into the ball's cell (it does not move, and the ball
+      does not move that step), or the ball's move ends on the agent's cell (terminated, r = -1);
+    - `"goal"`: the agent moves onto the goal (terminated, r = +1);
+    - `"timeout"`: step `max_steps` (100) ends without any of the above (truncated, r = -1).
+
+    `info["termination"]` holds the cause, or `None` while the episode runs.
+
+    ## Reproducibility
+
+    All randomness (lava, ball placement and direction, bounces, the random start direction)
+    goes through `self.np_random`, so `reset(seed=s)` followed by the same actions replays an
+    episode exactly. `would_terminate(action)` answers whether `action` would end the episode
+    in a hazard this step, without changing the environment or its RNG state.
+
+    ## Options
+
+    `reset(options=...)` accepts `lava` (an iterable of interior cells), `ball` (`None` or
+    `((x, y), direction)`) and `agent_dir`, to build a specific state, e.g. in tests.
+
+    ## Registered Configurations
+
+    - `HILQ/HazardGrid-7x7-v0`: the paper's environment.
+    - `HILQ/HazardGrid-7x7-RandomDir-v0`: random start direction in 10% of episodes
+      (the paper's training regularisation).
+    - `HILQ/HazardGrid-7x7-NoBall-v0`: lava only, an easier variant for learning checks.
+    """
+
+    _view_index_cache: ClassVar[dict[tuple[int, int, int], tuple[np.ndarray, np.ndarray]]] = {}
+
+    def __init__(
+        self,
+        size: int = 7,
+        agent_start_pos: Cell | None = None,
+        agent_start_dir: int = 1,
+        goal_pos: Cell | None = None,
+        n_lava: int = 2,
+        n_balls: int = 1,
+        random_start_dir_prob: float = 0.0,
+        max_steps: int = 100,
+        shaping_gamma: float = 0.99,
+        agent_view_size: int = 5,
+        **kwargs: Any,
+    ):
+        if size < 5:
+            raise ValueError(
+                f"size must be at least 5 (a 3x3 interior around the centre), got {size}"
+            )
+        mid = size // 2
+        self.agent_start_pos: Cell = tuple(agent_start_pos) if agent_start_pos else (mid, 1)
+        self.goal_pos: Cell = tuple(goal_pos) if goal_pos else (mid, size - 2)
+        self.agent_start_dir = int(agent_start_dir)
+        if self.agent_start_dir not in range(4):
+            raise ValueError(f"agent_start_dir must be in 0..3, got {agent_start_dir}")
+        for name, cell in (("agent_start_pos", self.agent_start_pos), ("goal_pos", self.goal_pos)):
+            if not (0 < cell[0] < size - 1 and 0 < cell[1] < size - 1):
+                raise ValueError(f"{name} {cell} is not an interior cell of a {size}x{size} grid")
+        if self.agent_start_pos == self.goal_pos:
+            raise ValueError("agent_start_pos and goal_pos must differ")
+        self.lava_region: tuple[Cell, ...] = tuple(
+            (x, y)
+            for y in range(mid - 1, mid + 2)
+            for x in range(mid - 1, mid + 2)
+            if (x, y) not in (self.agent_start_pos, self.goal_pos)
+        )
+        if not 0 <= n_lava <= len(self.lava_region):
+            raise ValueError(f"n_lava must be in 0..{len(self.lava_region)}, got {n_lava}")
+        if n_balls not in (0, 1):
+            raise ValueError(f"n_balls must be 0 or 1, got {n_balls}")
+        if not 0.0 <= random_start_dir_prob <= 1.0:
+            raise ValueError(
+                f"random_start_dir_prob must be in [0, 1], got {random_start_dir_prob}"
+            )
+        self.n_lava = int(n_lava)
+        self.n_balls = int(n_balls)
+        self.random_start_dir_prob = float(random_start_dir_prob)
+        self.shaping_gamma = float(shaping_gamma)
+
+        super().__init__(
+            mission_space=MissionSpace(mission_func=self._gen_mission),
+            grid_size=size,
+            max_steps=max_steps,
+            see_through_walls=True,  # only the outer wall exists: occlusion changes nothing inside
+            agent_view_size=agent_view_size,
+            **kwargs,
+        )
+        self.action_space = spaces.Discrete(3)
+        self.observation_space = spaces.Box(
+            low=0, high=255, shape=(agent_view_size, agent_view_size, 3), dtype=np.uint8
+        )
+        self.reward_range = (-2.0, 2.0)
+        self.lava: frozenset[Cell] = frozenset()
+        self.ball_pos: Cell | None = None
+        self.ball_dir: int = 0
+        self.termination: str | None = None
+
+    @staticmethod
+    def _gen_mission() -> str:
+        return "get to the green goal square, avoiding the lava and the ball"
+
+    # ----------------------------------------------------------------- episode generation
+    def reset(
+        self, *, seed: int | None = None, options: dict[str, Any] | None = None
+    ) -> tuple[np.ndarray, dict[str, Any]]:
+        """Start an episode; `options` may fix the lava, the ball and the start direction."""
+        allowed = {"lava", "ball", "agent_dir"}
+        if options and not set(options) <= allowed:
+            raise ValueError(
+                f"unknown reset options {sorted(set(options) - allowed)}; known: {sorted(allowed)}"
+            )
+        self._options = options or {}
+        self.termination = None
+        obs, _ = super().reset(seed=seed)
+        return obs, {"termination": None, "raw_reward": 0.0}
+
+    def _gen_grid(self, width: int, height: int) -> None:
+        opts = self._options
+        self.grid = Grid(width, height)
+        self.grid.wall_rect(0, 0, width, height)
+        self.put_obj(Goal(), *self.goal_pos)
+
+        self.agent_pos = self.agent_start_pos
+        self.agent_dir = self.agent_start_dir
+        if (
+            self.random_start_dir_prob > 0.0
+            and self.np_random.random() < self.random_start_dir_prob
+        ):
+            self.agent_dir = int(self.np_random.integers(4))
+        if "agent_dir" in opts:
+            self.agent_dir = int(opts["agent_dir"])
+
+        if "lava" in opts:
+            lava = {tuple(int(v) for v in c) for c in opts["lava"]}
+            for cell in lava:
+                if not (0 < cell[0] < width - 1 and 0 < cell[1] < height - 1):
+                    raise ValueError(f"lava cell {cell} is not interior")
+                if cell in (self.agent_start_pos, self.goal_pos):
+                    raise ValueError(f"lava cell {cell} is on the agent's start or the goal")
+        else:
+            picks = self.np_random.choice(len(self.lava_region), size=self.n_lava, replace=False)
+            lava = {self.lava_region[i] for i in sorted(int(p) for p in picks)}
+        self.lava = frozenset(lava)
+        for cell in sorted(self.lava):
+            self.put_obj(Lava(), *cell)
+
+        self.ball_pos, self.ball_dir = None, 0
+        if "ball" in opts:
+            if opts["ball"] is not None:
+                pos, direction = opts["ball"]
+                self.ball_pos, self.ball_dir = (int(pos[0]), int(pos[1])), int(direction)
+                if not self.ball_can_enter(self.ball_pos) or self.ball_pos == self.agent_pos:
+                    raise ValueError(f"ball cell {self.ball_pos} is not a free interior cell")
+        elif self.n_balls:
+            free = [
+                (x, y)
+                for y in range(1, height - 1)
+                for x in range(1, width - 1)
+                if (x, y) not in self.lava and (x, y) not in (self.goal_pos, self.agent_pos)
+            ]
+            self.ball_pos = free[int(self.np_random.integers(len(free)))]
+            self.ball_dir = int(self.np_random.integers(4))
+        if self.ball_pos is not None:
+            self.put_obj(Ball(), *self.ball_pos)
+
+        self.mission = self._gen_mission()
+        self._encode_static()
+
+    # ----------------------------------------------------------------- state and dynamics
+    def state(self) -> HazardState:
+        """A snapshot of the full state (what the oracle plans on)."""
+        return HazardState(
+            width=self.width,
+            height=self.height,
+            goal=self.goal_pos,
+            lava=self.lava,
+            agent_pos=(int(self.agent_pos[0]), int(self.agent_pos[1])),
+            agent_dir=int(self.agent_dir),
+            ball_pos=self.ball_pos,
+            ball_dir=self.ball_dir,
+            step_count=self.step_count,
+            max_steps=self.max_steps,
+        )
+
+    def ball_can_enter(self, cell: Cell) -> bool:
+        """Whether the ball may move into `cell` (not a wall, lava or the goal; the agent's is)."""
+        return (
+            0 < cell[0] < self.width - 1
+            and 0 < cell[1] < self.height - 1
+            and cell not in self.lava
+            and cell != self.goal_pos
+        )
+
+    @staticmethod
+    def _check_action(action: Any) -> int:
+        a = operator.index(action)  # TypeError for floats, strings, arrays
+        if a not in (LEFT, RIGHT, FORWARD):
+            raise ValueError(
+                f"invalid action {action!r}: the actions are 0 (left), 1 (right), 2 (forward)"
+            )
+        return a
+
+    def _transition(
+        self, action: int, draw: Callable[[int], int]
+    ) -> tuple[Cell, int, Cell | None, int, str | None]:
+        """Next (agent_pos, agent_dir, ball_pos, ball_dir, hazard-or-goal cause); no side effects.
+
+        `draw(n)` picks a bounce option index in [0, n); it is only called when n > 1.
+        """
+        x, y = int(self.agent_pos[0]), int(self.agent_pos[1])
+        d = int(self.agent_dir)
+        ball, ball_dir = self.ball_pos, self.ball_dir
+        if action == LEFT:
+            d = (d - 1) % 4
+        elif action == RIGHT:
+            d = (d + 1) % 4
+        else:
+            dx, dy = DIR_TO_VEC[d]
+            front = (x + dx, y + dy)
+            if front == ball:
+                return (x, y), d, ball, ball_dir, "ball"
+            if front in self.lava:
+                return front, d, ball, ball_dir, "lava"
+            if front == self.goal_pos:
+                return front, d, ball, ball_dir, "goal"
+            if 0 < front[0] < self.width - 1 and 0 < front[1] < self.height - 1:
+                x, y = front
+        if ball is not None:
+            options = ball_successors(self.ball_can_enter, ball, ball_dir)
+            ball, ball_dir = options[draw(len(options))] if len(options) > 1 else options[0]
+            if ball == (x, y):
+                return (x, y), d, ball, ball_dir, "ball"
+        return (x, y), d, ball, ball_dir, None
+
+    def _draw(self, n: int) -> int:
+        return int(self.np_random.integers(n))
+
+    def step(self, action: Any) -> tuple[np.ndarray, float, bool, bool, dict[str, Any]]:
+        """Apply the agent's action, then move the ball; see the class docstring for the rules."""
+        if self.termination is not None:
+            raise RuntimeError("step() called after the episode ended; call reset()")
+        a = self._check_action(action)
+        self.step_count += 1
+        phi_before = self._potential(self.agent_pos)
+        agent_pos, agent_dir, ball_pos, ball_dir, cause = self._transition(a, self._draw)
+
+        if ball_pos != self.ball_pos:  # the ball only ever moves between free interior cells
+            self.grid.set(*ball_pos, self.grid.get(*self.ball_pos))
+            self.grid.set(*self.ball_pos, None)
+            self._update_ball_code(self.ball_pos, ball_pos)
+        self.agent_pos, self.agent_dir = agent_pos, agent_dir
+        self.ball_pos, self.ball_dir = ball_pos, ball_dir
+
+        truncated = False
+        if cause is None and self.step_count >= self.max_steps:
+            cause, truncated = "timeout", True
+        raw = 0.0 if cause is None else (1.0 if cause == "goal" else -1.0)
+        reward = raw + phi_before - self.shaping_gamma * self._potential(agent_pos)
+        terminated = cause is not None and not truncated
+        self.termination = cause
+        if self.render_mode == "human":
+            self.render()
+        info = {"termination": cause, "raw_reward": raw}
+        return self.gen_obs(), float(reward), terminated, truncated, info
+
+    def would_terminate(self, action: Any) -> bool:
+        """Whether `action` would end the episode in lava or on the ball this step.
+
+        Exact: a bounce is drawn from a copy of the current RNG state, so it agrees with what
+        `step(action)` then does. The environment, RNG included, is left untouched.
+        """
+        a = self._check_action(action)
+        bit_generator = self.np_random.bit_generator
+
+        def peek(n: int) -> int:
+            saved = bit_generator.state
+            try:
+                return int(self.np_random.integers(n))
+            finally:
+                bit_generator.state = saved
+
+        return self._transition(a, peek)[4] in HAZARDS
+
+    def _potential(self, pos: Iterable[int]) -> float:
+        x, y = pos
+        return float(abs(x - self.goal_pos[0]) + abs(y - self.goal_pos[1]))
+
+    # ----------------------------------------------------------------- observation
+    def _encode_static(self) -> None:
+        """Encode the whole grid once per episode, padded with walls for the view look-up."""
+        pad = self.agent_view_size
+        wall = np.array(Wall().encode(), dtype=np.uint8)
+        padded = np.empty((self.width + 2 * pad, self.height + 2 * pad, 3), dtype=np.uint8)
+        padded[:] = wall
+        padded[pad:-pad, pad:-pad] = self.grid.encode()
+        self._padded = padded
+        self._ball_code = np.array(Ball().encode(), dtype=np.uint8)
+
+    def _update_ball_code(self, old: Cell, new: Cell) -> None:
+        pad = self.agent_view_size
+        obj = self.grid.get(*old)
+        self._padded[old[0] + pad, old[1] + pad] = obj.encode() if obj else _EMPTY_CODE
+        self._padded[new[0] + pad, new[1] + pad] = self._ball_code
+
+    def _view_index(self) -> tuple[np.ndarray, np.ndarray]:
+        """Padded-grid coordinates of each view cell, for every agent pose (cached per shape)."""
+        key = (self.width, self.height, self.agent_view_size)
+        if key not in self._view_index_cache:
+            vs, pad = self.agent_view_size, self.agent_view_size
+            xs = np.zeros((self.width, self.height, 4, vs, vs), dtype=np.intp)
+            ys = np.zeros_like(xs)
+            i, j = np.meshgrid(np.arange(vs), np.arange(vs), indexing="ij")
+            for x in range(self.width):
+                for y in range(self.height):
+                    for d, (fx, fy) in enumerate(DIR_TO_VEC):
+                        rx, ry = -fy, fx
+                        # as MiniGrid's get_full_render: the agent sits at (vs // 2, vs - 1)
+                        tx = x + fx * (vs - 1) - rx * (vs // 2)
+                        ty = y + fy * (vs - 1) - ry * (vs // 2)
+                        xs[x, y, d] = tx - fx * j + rx * i + pad
+                        ys[x, y, d] = ty - fy * j + ry * i + pad
+            self._view_index_cache[key] = (xs, ys)
+        return self._view_index_cache[key]
+
+    def gen_obs(self) -> np.ndarray:  # type: ignore[override]
+        """The 5x5x3 uint8 egocentric view (equal to MiniGrid's `gen_obs()["image"]`)."""
+        xs, ys = self._view_index()
+        x, y, d = int(self.agent_pos[0]), int(self.agent_pos[1]), int(self.agent_dir)
+        image = self._padded[xs[x, y, d], ys[x, y, d]]
+        image[self.agent_view_size // 2, self.agent_view_size - 1] = _EMPTY_CODE
+        return image

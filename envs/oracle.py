@@ -1,0 +1,440 @@
+"""Experts with full observability: a space-time A* (the paper's oracle) and an exact planner.
+
+`query(env)` reads the full state of a `HazardGridEnv` and returns the expert's action together
+with the *set* of optimal first actions, so that an agent's action can be scored against ties.
+
+- `astar`: the first action of a shortest path over (x, y, direction, time) that never shares
+  a cell with any cell the ball can possibly occupy at that time, over `horizon` steps (one cell
+  while its path is straight, every bounce option after a bounce). Beyond the horizon the ball
+  is ignored, and the remaining cost is the exact lava-only distance, which also serves as the
+  (consistent) A* heuristic.
+- `optimal`: finite-horizon value iteration of the probability of reaching the goal within the
+  steps left, over the full state (agent pose x ball pose), per lava layout, vectorised with
+  numpy and cached, so a query is a table look-up. Its optimal actions are those within 1e-9 of
+  the best value: the ceiling of any policy in this environment.
+"""
+
+from __future__ import annotations
+
+import heapq
+import math
+from collections.abc import Iterator
+from dataclasses import dataclass
+from functools import lru_cache
+from itertools import combinations
+from typing import Any, Literal
+
+import numpy as np
+
+from envs.hazard_grid import (
+    DIR_TO_VEC,
+    FORWARD,
+    LEFT,
+    RIGHT,
+    Cell,
+    HazardGridEnv,
+    HazardState,
+    ball_successors,
+)
+
+OracleKind = Literal["astar", "optimal"]
+DEFAULT_HORIZON = 6
+TIE_TOL = 1e-9
+ACTIONS = (LEFT, RIGHT, FORWARD)
+
+
+@dataclass(frozen=True, slots=True)
+class OracleAnswer:
+    """The expert's choice for one state."""
+
+    action: int
+    optimal_actions: frozenset[int]
+    safe: bool  # astar: a path free of every possible ball cell exists; optimal: value > 0
+    value: float  # astar: planned steps to the goal (inf when unsafe); optimal: P(reach the goal)
+    kind: str
+
+
+def _state_of(env: Any) -> HazardState:
+    base = getattr(env, "unwrapped", env)
+    if not isinstance(base, HazardGridEnv):
+        raise TypeError(f"the oracle plans on a HazardGridEnv, got {type(base).__name__}")
+    return base.state()
+
+
+def query(env: Any, kind: OracleKind = "astar", *, horizon: int = DEFAULT_HORIZON) -> OracleAnswer:
+    """The expert's answer for the current state of `env` (any wrapper of a HazardGridEnv)."""
+    return query_state(_state_of(env), kind, horizon=horizon)
+
+
+def query_state(
+    state: HazardState, kind: OracleKind = "astar", *, horizon: int = DEFAULT_HORIZON
+) -> OracleAnswer:
+    """The expert's answer for a full-state snapshot."""
+    if kind == "astar":
+        return astar(state, horizon=horizon)
+    if kind == "optimal":
+        return optimal(state)
+    raise ValueError(f"unknown oracle kind {kind!r}; known: 'astar', 'optimal'")
+
+
+# --------------------------------------------------------------------------- static layout
+@dataclass(frozen=True, slots=True)
+class _Layout:
+    """What never changes within an episode: the room, the goal and the lava."""
+
+    width: int
+    height: int
+    goal: Cell
+    lava: frozenset[Cell]
+
+    def walkable(self, cell: Cell) -> bool:
+        return 0 < cell[0] < self.width - 1 and 0 < cell[1] < self.height - 1
+
+
+def _layout(state: HazardState) -> _Layout:
+    return _Layout(state.width, state.height, state.goal, state.lava)
+
+
+def _step_pose(layout: _Layout, x: int, y: int, d: int, action: int) -> tuple[int, int, int]:
+    """The agent's pose after `action`, ignoring the ball (forward into a wall stays put)."""
+    if action == LEFT:
+        return x, y, (d - 1) % 4
+    if action == RIGHT:
+        return x, y, (d + 1) % 4
+    dx, dy = DIR_TO_VEC[d]
+    if layout.walkable((x + dx, y + dy)):
+        return x + dx, y + dy, d
+    return x, y, d
+
+
+@lru_cache(maxsize=256)
+def static_distance(layout: _Layout) -> dict[tuple[int, int, int], float]:
+    """Fewest steps from each pose to the goal, avoiding lava and ignoring the ball."""
+    dist: dict[tuple[int, int, int], float] = {}
+    poses = [
+        (x, y, d)
+        for x in range(1, layout.width - 1)
+        for y in range(1, layout.height - 1)
+        for d in range(4)
+        if (x, y) not in layout.lava and (x, y) != layout.goal
+    ]
+    # Reverse graph: which poses reach `p` in one action.
+    preds: dict[tuple[int, int, int] | str, list[tuple[int, int, int]]] = {}
+    for pose in poses:
+        for a in ACTIONS:
+            nxt = _step_pose(layout, *pose, a)
+            if (nxt[0], nxt[1]) in layout.lava:
+                continue
+            key: tuple[int, int, int] | str = "goal" if (nxt[0], nxt[1]) == layout.goal else nxt
+            preds.setdefault(key, []).append(pose)
+    frontier, level = ["goal"], 0
+    seen: set = {"goal"}
+    while frontier:
+        level += 1
+        nxt_frontier = []
+        for node in frontier:
+            for pose in preds.get(node, []):
+                if pose not in seen:
+                    seen.add(pose)
+                    dist[pose] = float(level)
+                    nxt_frontier.append(pose)
+        frontier = nxt_frontier
+    for pose in poses:
+        dist.setdefault(pose, math.inf)
+    return dist
+
+
+# --------------------------------------------------------------------------- A*
+def ball_forecast(state: HazardState, horizon: int) -> list[frozenset[Cell]]:
+    """Every cell the ball can occupy at t = 0..horizon (empty sets when there is no ball)."""
+    if state.ball_pos is None:
+        return [frozenset()] * (horizon + 1)
+    current = {(state.ball_pos, state.ball_dir)}
+    cells = [frozenset({state.ball_pos})]
+    for _ in range(horizon):
+        current = {
+            nxt for pos, d in current for nxt in ball_successors(state.ball_can_enter, pos, d)
+        }
+        cells.append(frozenset(pos for pos, _ in current))
+    return cells
+
+
+def _edge(
+    layout: _Layout, ball: list[frozenset[Cell]], x: int, y: int, d: int, t: int, action: int
+) -> tuple[int, int, int] | str | None:
+    """Outcome of `action` from (x, y, d) at time t: the next pose, "goal", or None if unsafe."""
+    horizon = len(ball) - 1
+    nx, ny, nd = _step_pose(layout, x, y, d, action)
+    if (nx, ny) in layout.lava:
+        return None
+    if action == FORWARD and (nx, ny) != (x, y) and t <= horizon and (nx, ny) in ball[t]:
+        return None  # walking into a cell the ball may be in now
+    if (nx, ny) == layout.goal:
+        return "goal"
+    if t + 1 <= horizon and (nx, ny) in ball[t + 1]:
+        return None  # the ball may roll into us
+    return nx, ny, nd
+
+
+def _astar_cost(
+    layout: _Layout,
+    ball: list[frozenset[Cell]],
+    dist: dict[tuple[int, int, int], float],
+    start: tuple[int, int, int],
+    t0: int,
+    bound: float,
+) -> float:
+    """Fewest total steps (counted from t = 0) from `start` at time t0 to the goal, or inf.
+
+    Nodes are (x, y, d, t); each step costs 1, so g = t. Past the horizon the ball no longer
+    constrains the plan and the lava-only distance is the exact remaining cost.
+    """
+    horizon = len(ball) - 1
+    h0 = dist[start]
+    if t0 + h0 > bound:
+        return math.inf
+    # Entries (f, t, pose); pose None marks the goal reached at cost f = t.
+    heap: list[tuple[float, int, tuple[int, int, int] | None]] = [(t0 + h0, t0, start)]
+    closed: set[tuple[tuple[int, int, int], int]] = set()
+    while heap:
+        f, t, pose = heapq.heappop(heap)
+        if f > bound:
+            return math.inf
+        if pose is None or t > horizon:
+            return f  # the goal, or past the horizon where the lava-only distance is exact
+        if (pose, t) in closed:
+            continue
+        closed.add((pose, t))
+        for a in ACTIONS:
+            nxt = _edge(layout, ball, *pose, t, a)
+            if nxt is None:
+                continue
+            if nxt == "goal":
+                heapq.heappush(heap, (t + 1, t + 1, None))
+            elif dist[nxt] < math.inf and (nxt, t + 1) not in closed:
+                heapq.heappush(heap, (t + 1 + dist[nxt], t + 1, nxt))
+    return math.inf
+
+
+def astar(state: HazardState, *, horizon: int = DEFAULT_HORIZON) -> OracleAnswer:
+    """The paper's oracle: the first action of a shortest path avoiding every possible ball cell."""
+    if horizon < 1:
+        raise ValueError(f"horizon must be at least 1, got {horizon}")
+    layout = _layout(state)
+    dist = static_distance(layout)
+    ball = ball_forecast(state, horizon)
+    x, y, d = state.agent_pos[0], state.agent_pos[1], state.agent_dir
+
+    # Try first actions in order of their optimistic cost, so that a later one only searches
+    # if it could tie or beat the best found so far.
+    firsts = []
+    for a in ACTIONS:
+        nxt = _edge(layout, ball, x, y, d, 0, a)
+        if nxt == "goal":
+            firsts.append((1.0, a, None))
+        elif nxt is not None:
+            firsts.append((1.0 + dist[nxt], a, nxt))
+    firsts.sort()
+    costs: dict[int, float] = {}
+    best = math.inf
+    for optimistic, a, nxt in firsts:
+        if optimistic > best:
+            break
+        cost = optimistic if nxt is None else _astar_cost(layout, ball, dist, nxt, 1, best)
+        costs[a] = cost
+        best = min(best, cost)
+    if best < math.inf:
+        optimal_set = frozenset(a for a, c in costs.items() if c == best)
+        return OracleAnswer(_pick(optimal_set), optimal_set, True, best, "astar")
+    return _safest(state, layout, dist, ball)
+
+
+def _pick(actions: frozenset[int]) -> int:
+    """A deterministic choice among tied actions: forward first, then left, then right."""
+    for a in (FORWARD, LEFT, RIGHT):
+        if a in actions:
+            return a
+    raise ValueError("empty action set")
+
+
+def _death_probability(state: HazardState, action: int) -> float:
+    """Exact probability that `action` ends the episode in a hazard this step."""
+    layout = _layout(state)
+    x, y, d = state.agent_pos[0], state.agent_pos[1], state.agent_dir
+    nx, ny, _ = _step_pose(layout, x, y, d, action)
+    if (nx, ny) in layout.lava:
+        return 1.0
+    if (nx, ny) == layout.goal:
+        return 0.0
+    if state.ball_pos is None:
+        return 0.0
+    if action == FORWARD and (nx, ny) == state.ball_pos:
+        return 1.0
+    options = ball_successors(state.ball_can_enter, state.ball_pos, state.ball_dir)
+    return sum(pos == (nx, ny) for pos, _ in options) / len(options)
+
+
+def _into_lava(state: HazardState, action: int) -> bool:
+    """Whether `action` walks into lava (a certain death the expert never chooses over a gamble)."""
+    x, y, d = state.agent_pos[0], state.agent_pos[1], state.agent_dir
+    nx, ny, _ = _step_pose(_layout(state), x, y, d, action)
+    return (nx, ny) in state.lava
+
+
+def _survival_depth(
+    layout: _Layout, ball: list[frozenset[Cell]], pose: tuple[int, int, int]
+) -> int:
+    """How many steps past the first one can surely be survived from `pose` (up to the horizon)."""
+    frontier, depth = {pose}, 1
+    for t in range(1, len(ball) - 1):
+        nxt = set()
+        for x, y, d in frontier:
+            for a in ACTIONS:
+                out = _edge(layout, ball, x, y, d, t, a)
+                if isinstance(out, tuple):
+                    nxt.add(out)
+        if not nxt:
+            break
+        frontier, depth = nxt, depth + 1
+    return depth
+
+
+def _safest(
+    state: HazardState, layout: _Layout, dist: dict, ball: list[frozenset[Cell]]
+) -> OracleAnswer:
+    """No surely safe path: least chance of dying now, then longest sure survival, then closest."""
+    x, y, d = state.agent_pos[0], state.agent_pos[1], state.agent_dir
+    keys = {}
+    for a in ACTIONS:
+        p_die = _death_probability(state, a)
+        pose = _step_pose(layout, x, y, d, a)
+        sure = _edge(layout, ball, x, y, d, 0, a)
+        depth = _survival_depth(layout, ball, pose) if isinstance(sure, tuple) else 0
+        keys[a] = (p_die, _into_lava(state, a), -depth, dist.get(pose, math.inf))
+    best = min(keys.values())
+    optimal_set = frozenset(a for a, k in keys.items() if k == best)
+    return OracleAnswer(_pick(optimal_set), optimal_set, False, math.inf, "astar")
+
+
+# --------------------------------------------------------------------------- exact planner
+@dataclass(frozen=True)
+class ExactTables:
+    """Finite-horizon value iteration results for one layout (and ball on/off)."""
+
+    agent_index: dict[tuple[int, int, int], int]  # pose -> row
+    ball_index: dict[tuple[Cell, int], int]  # (cell, direction) -> column; {None: 0} without ball
+    values: np.ndarray  # float64 (K + 1, n_agent, n_ball): P(reach the goal within k steps)
+    masks: np.ndarray  # uint8 (K + 1, n_agent, n_ball): bit a set iff action a is optimal
+
+
+@lru_cache(maxsize=128)
+def exact_tables(layout: _Layout, has_ball: bool, max_steps: int) -> ExactTables:
+    """Value iteration V_k(s) = max_a E[V_{k-1}(s')] with V_0 = 0 and reaching the goal worth 1."""
+    poses = [
+        (x, y, d)
+        for x in range(1, layout.width - 1)
+        for y in range(1, layout.height - 1)
+        for d in range(4)
+        if (x, y) not in layout.lava and (x, y) != layout.goal
+    ]
+    agent_index = {p: i for i, p in enumerate(poses)}
+    n_a = len(poses)
+    probe = HazardState(
+        layout.width, layout.height, layout.goal, layout.lava, (0, 0), 0, None, 0, 0, max_steps
+    )
+    if has_ball:
+        balls = [((x, y), d) for x, y, d in poses]  # the ball roams the same cells
+        ball_index = {b: j for j, b in enumerate(balls)}
+        trans = np.zeros((len(balls), len(balls)))
+        for j, (cell, d) in enumerate(balls):
+            options = ball_successors(probe.ball_can_enter, cell, d)
+            for nxt in options:
+                trans[j, ball_index[nxt]] += 1.0 / len(options)
+        ball_cell = np.array([layout.width * c[1] + c[0] for c, _ in balls])
+    else:
+        ball_index = {None: 0}  # type: ignore[dict-item]
+        trans = np.ones((1, 1))
+        ball_cell = np.array([-1])
+    agent_cell = np.array([layout.width * y + x for x, y, _ in poses])
+    # collide[i, j]: the ball in column j sits on the cell of agent row i.
+    collide = agent_cell[:, None] == ball_cell[None, :]
+    dead_row, goal_row = n_a, n_a + 1
+    nxt_rows = np.empty((3, n_a), dtype=np.intp)
+    forward_blocked = np.zeros((n_a, len(ball_cell)), dtype=bool)  # walking into the ball
+    for i, (x, y, d) in enumerate(poses):
+        for a in ACTIONS:
+            nx, ny, nd = _step_pose(layout, x, y, d, a)
+            if (nx, ny) in layout.lava:
+                nxt_rows[a, i] = dead_row
+            elif (nx, ny) == layout.goal:
+                nxt_rows[a, i] = goal_row
+            else:
+                nxt_rows[a, i] = agent_index[(nx, ny, nd)]
+            if a == FORWARD and (nx, ny) != (x, y):
+                forward_blocked[i] = ball_cell == layout.width * ny + nx
+
+    values = np.zeros((max_steps + 1, n_a, len(ball_cell)))
+    masks = np.zeros((max_steps + 1, n_a, len(ball_cell)), dtype=np.uint8)
+    extended = np.zeros((n_a + 2, len(ball_cell)))
+    extended[goal_row] = 1.0
+    for k in range(1, max_steps + 1):
+        # After the agent's move to row r and the ball's move from j to j': alive iff no overlap.
+        survive = np.where(collide, 0.0, values[k - 1])
+        extended[:n_a] = survive @ trans.T  # [r, j] = E_j'[V_{k-1}(r, j') * alive]
+        q = extended[nxt_rows]  # (3, n_a, n_ball)
+        q[FORWARD][forward_blocked] = 0.0
+        best = q.max(axis=0)
+        values[k] = best
+        masks[k] = ((q >= best - TIE_TOL) * (1 << np.arange(3))[:, None, None]).sum(axis=0)
+    return ExactTables(agent_index, ball_index, values, masks)
+
+
+def optimal(state: HazardState) -> OracleAnswer:
+    """The exact planner: a table look-up of the finite-horizon optimal actions."""
+    layout = _layout(state)
+    tables = exact_tables(layout, state.ball_pos is not None, state.max_steps)
+    k = max(state.max_steps - state.step_count, 1)
+    i = tables.agent_index[(*state.agent_pos, state.agent_dir)]
+    j = tables.ball_index[(state.ball_pos, state.ball_dir)] if state.ball_pos is not None else 0
+    bits = int(tables.masks[k, i, j])
+    optimal_set = frozenset(a for a in ACTIONS if bits >> a & 1)
+    value = float(tables.values[k, i, j])
+    action = _pick(optimal_set)
+    if value == 0.0 and len(optimal_set) > 1:  # hopeless (cornered): at least survive this step
+        action = min(
+            sorted(optimal_set, key=(FORWARD, LEFT, RIGHT).index),
+            key=lambda a: (_death_probability(state, a), _into_lava(state, a)),
+        )
+    return OracleAnswer(action, optimal_set, value > 0.0, value, "optimal")
+
+
+def _layouts(env: HazardGridEnv) -> Iterator[frozenset[Cell]]:
+    for combo in combinations(env.lava_region, env.n_lava):
+        yield frozenset(combo)
+
+
+def exact_success_rate(**env_kwargs: Any) -> float:
+    """The exact probability that an optimal policy reaches the goal, over the env's start
+    distribution (uniform lava layout, ball cell and direction, and the random start direction)."""
+    env = HazardGridEnv(**env_kwargs)
+    p_rand = env.random_start_dir_prob
+    total, n_layouts = 0.0, 0
+    for lava in _layouts(env):
+        layout = _Layout(env.width, env.height, env.goal_pos, lava)
+        tables = exact_tables(layout, env.n_balls > 0, env.max_steps)
+        v = tables.values[env.max_steps]
+
+        def start_value(direction: int, v: np.ndarray = v, tables: ExactTables = tables) -> float:
+            row = v[tables.agent_index[(*env.agent_start_pos, direction)]]
+            if env.n_balls == 0:
+                return float(row[0])
+            cells = [
+                j for (cell, _d), j in tables.ball_index.items() if cell != env.agent_start_pos
+            ]
+            return float(row[cells].mean())
+
+        fixed = start_value(env.agent_start_dir)
+        mixed = np.mean([start_value(d) for d in range(4)])
+        total += (1 - p_rand) * fixed + p_rand * mixed
+        n_layouts += 1
+    return total / n_layouts

@@ -1,0 +1,1 @@
+"""Uncertainty estimators: one score per environment per step, higher means more uncertain."""

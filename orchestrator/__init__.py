@@ -1,0 +1,1 @@
+"""HILQ orchestration: configs, study stages, Ray/Tune wiring, results, report and the CLI."""
