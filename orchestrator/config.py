@@ -1,0 +1,258 @@
+"""Study configuration: validated data (pydantic, extra="forbid"), checked before Ray starts."""
+
+from __future__ import annotations
+
+import math
+from typing import Any
+
+from pydantic import BaseModel, ConfigDict, Field, field_validator, model_validator
+
+
+class _Strict(BaseModel):
+    """Base for every config section: unknown keys are errors, values are immutable."""
+
+    model_config = ConfigDict(extra="forbid", frozen=True)
+
+
+class PPOSettings(_Strict):
+    """RLlib PPO hyperparameters (new API stack) shared by every trained agent."""
+
+    lr: float = Field(3e-4, gt=0, description="initial learning rate")
+    lr_final: float = Field(
+        1e-4, ge=0, description="learning rate reached linearly at the end of training"
+    )
+    entropy_coeff: float = Field(0.05, ge=0, description="initial entropy bonus coefficient")
+    entropy_coeff_final: float = Field(
+        0.01, ge=0, description="entropy coefficient reached linearly at the end of training"
+    )
+    num_epochs: int = Field(4, ge=1, description="SGD passes over each train batch")
+    train_batch_size: int = Field(2048, ge=64, description="env steps per training iteration")
+    minibatch_size: int = Field(512, ge=16, description="env steps per SGD minibatch")
+    gamma: float = Field(0.99, gt=0, le=1, description="discount factor (the paper's 0.99)")
+    lambda_: float = Field(0.95, ge=0, le=1, description="GAE lambda")
+    clip_param: float = Field(0.2, gt=0, description="PPO surrogate clip")
+    vf_clip_param: float = Field(10.0, gt=0, description="value-loss clip")
+    vf_loss_coeff: float = Field(0.5, ge=0, description="value-loss weight")
+    use_kl_loss: bool = Field(False, description="add RLlib's adaptive KL penalty")
+    grad_clip: float | None = Field(0.5, gt=0, description="global gradient-norm clip")
+
+    @model_validator(mode="after")
+    def _minibatch_fits(self) -> PPOSettings:
+        if self.minibatch_size > self.train_batch_size:
+            raise ValueError("minibatch_size must not exceed train_batch_size")
+        return self
+
+
+class TrainConfig(_Strict):
+    """The train stage: the base agent, K ensemble members and the unregularised ablation."""
+
+    members: int = Field(5, ge=0, description="deep-ensemble members K (the paper's 5)")
+    env_steps: int = Field(300_000, ge=1, description="env steps per trained agent")
+    seed: int = Field(0, ge=0, description="base seed; each trial gets its own seed from it")
+    train_unregularized: bool = Field(
+        True, description="also train the unregularised base (the paper's Table 2 ablation)"
+    )
+    gru_reset_prob: float = Field(
+        0.05, ge=0, lt=1, description="share of rollout steps with a GRU reset (regularised)"
+    )
+    random_start_dir_prob: float = Field(
+        0.1, ge=0, le=1, description="share of episodes with a random start direction"
+    )
+    max_seq_len: int = Field(8, ge=1, description="BPTT chunk length in the learner")
+    num_envs_per_env_runner: int = Field(32, ge=1, description="vectorised envs per runner")
+    num_env_runners: int = Field(0, ge=0, description="remote env runners per trial (0: local)")
+    cpus_per_trial: float = Field(1.0, gt=0, description="CPUs Tune reserves per trial")
+    checkpoint_every: int = Field(10, ge=1, description="checkpoint every N iterations")
+    max_failures: int = Field(1, ge=0, description="Tune retries of a crashed trial")
+    compute_dtype: str = Field(
+        "float32", pattern="^(float32|bfloat16)$", description="matmul precision of CNN and GRU"
+    )
+    env_kwargs: dict[str, Any] = Field(
+        default_factory=dict, description="extra HazardGridEnv kwargs (e.g. n_balls: 0)"
+    )
+    ppo: PPOSettings = Field(default_factory=PPOSettings, description="PPO hyperparameters")
+
+    @field_validator("env_kwargs")
+    @classmethod
+    def _env_kwargs_build(cls, value: dict[str, Any]) -> dict[str, Any]:
+        from envs import HazardGridEnv
+
+        if "random_start_dir_prob" in value:
+            raise ValueError("set random_start_dir_prob as train.random_start_dir_prob")
+        try:
+            HazardGridEnv(**value)
+        except (TypeError, ValueError) as err:
+            raise ValueError(f"HazardGridEnv rejects {value}: {err}") from err
+        return value
+
+
+class SeedRanges(_Strict):
+    """Disjoint episode-seed ranges, fixed by the config (validation and test never overlap)."""
+
+    epinet_data: int = Field(100_000, ge=0, description="first seed of the epinet's rollouts")
+    validation: int = Field(500_000, ge=0, description="first seed of validation episodes")
+    test: int = Field(1_000_000, ge=0, description="first seed of test episodes")
+
+
+class EpinetStage(_Strict):
+    """The epinet stage: rollouts of the frozen base policy, then the Haiku/Optax fit."""
+
+    data_steps: int = Field(50_000, ge=256, description="env steps of rollout data (paper: 50k)")
+    epochs: int = Field(100, ge=1, description="training epochs (paper: 100)")
+    batch_size: int = Field(256, ge=1, description="minibatch size (paper: 256)")
+    learning_rate: float = Field(1e-3, gt=0, description="Adam learning rate (paper: 1e-3)")
+    seed: int = Field(0, ge=0, description="seed of the fit and of the rollout's actions")
+    index_samples: int = Field(
+        1, ge=1, description="index draws per example per SGD step (the loss averages them)"
+    )
+    network: dict[str, Any] = Field(
+        default_factory=dict, description="EpinetNetworkConfig fields (default: the paper's)"
+    )
+
+
+class ThresholdStage(_Strict):
+    """The thresholds stage: a Tune grid over tau per method on validation episodes."""
+
+    episodes: int = Field(300, ge=1, description="validation episodes per (method, tau)")
+    grids: dict[str, list[float]] = Field(
+        default_factory=dict, description="tau grid per method (random is calibrated instead)"
+    )
+    rule: str = Field(
+        "paper", pattern="^(paper|budget)$", description="paper: best accuracy in the band"
+    )
+    query_band: tuple[float, float] = Field(
+        (0.2, 0.4), description="paper rule: allowed queries per episode (paper 3.3)"
+    )
+    target_queries: float = Field(0.3, gt=0, description="budget rule: target queries per episode")
+    random_matches: str = Field(
+        "epinet", description="random gets the query rate of this method's chosen tau"
+    )
+
+    @field_validator("grids")
+    @classmethod
+    def _grids_are_finite(cls, grids: dict[str, list[float]]) -> dict[str, list[float]]:
+        for method, taus in grids.items():
+            if not taus:
+                raise ValueError(f"the tau grid of {method!r} is empty")
+            if any(not math.isfinite(t) for t in taus):
+                raise ValueError(f"the tau grid of {method!r} has a non-finite value")
+            if len(set(taus)) != len(taus):
+                raise ValueError(f"the tau grid of {method!r} repeats a value")
+        return grids
+
+    @field_validator("query_band")
+    @classmethod
+    def _band_ordered(cls, band: tuple[float, float]) -> tuple[float, float]:
+        if not 0 <= band[0] < band[1]:
+            raise ValueError("query_band must be (low, high) with 0 <= low < high")
+        return band
+
+
+class EvaluationStage(_Strict):
+    """The evaluate stage and the HIL loop settings shared with the thresholds stage."""
+
+    episodes: int = Field(1000, ge=1, description="test episodes per method (paper: 1000)")
+    oracle: str = Field("astar", pattern="^(astar|optimal)$", description="the expert")
+    oracle_horizon: int = Field(6, ge=1, description="A* ball-forecast horizon (steps)")
+    handover_reset: bool = Field(True, description="reset the agent's GRU after the expert acts")
+    handover_steps: int = Field(1, ge=1, description="expert steps per query (paper: 1)")
+    batch_size: int = Field(64, ge=1, description="envs stepped in lock step per actor")
+    shard_episodes: int = Field(100, ge=1, description="episodes per result shard")
+    num_actors: int = Field(2, ge=1, description="Ray evaluation actors")
+    sample_seed: int = Field(0, ge=0, description="seeds the agent's action sampling")
+
+
+class ReportStage(_Strict):
+    """The report stage."""
+
+    bootstrap: int = Field(2000, ge=0, description="bootstrap resamples for 95% CIs")
+    seed: int = Field(0, ge=0, description="bootstrap seed")
+
+
+KNOWN_METHODS = ("random", "ensemble", "ensemble_logprob", "epinet", "entropy")
+
+
+class StudyConfig(_Strict):
+    """One whole study: train -> epinet -> thresholds -> evaluate -> report."""
+
+    study: str = Field(pattern=r"^[A-Za-z0-9][A-Za-z0-9_.-]*$", description="study name")
+    storage: str = Field("results", description="folder (or shared path) holding studies")
+    num_cpus: int | None = Field(None, ge=1, description="CPUs of the local Ray (default: all)")
+    methods: list[str] = Field(
+        default_factory=lambda: ["random", "ensemble", "epinet", "entropy"],
+        description="estimators compared (also: ensemble_logprob)",
+    )
+    seeds: SeedRanges = Field(default_factory=SeedRanges, description="episode seed ranges")
+    train: TrainConfig = Field(default_factory=TrainConfig, description="the train stage")
+    epinet: EpinetStage = Field(default_factory=EpinetStage, description="the epinet stage")
+    thresholds: ThresholdStage = Field(
+        default_factory=ThresholdStage, description="the thresholds stage"
+    )
+    evaluation: EvaluationStage = Field(
+        default_factory=EvaluationStage, description="the evaluate stage"
+    )
+    report: ReportStage = Field(default_factory=ReportStage, description="the report stage")
+    estimators: dict[str, dict[str, Any]] = Field(
+        default_factory=dict, description="per-method estimator configs (e.g. epinet: {...})"
+    )
+
+    @field_validator("methods")
+    @classmethod
+    def _methods_known(cls, methods: list[str]) -> list[str]:
+        if not methods:
+            raise ValueError("methods is empty")
+        unknown = [m for m in methods if m not in KNOWN_METHODS]
+        if unknown:
+            raise ValueError(f"unknown methods {unknown}; known: {list(KNOWN_METHODS)}")
+        if len(set(methods)) != len(methods):
+            raise ValueError("methods lists a method twice")
+        return methods
+
+    @model_validator(mode="after")
+    def _consistent(self) -> StudyConfig:
+        tuned = [m for m in self.methods if m != "random"]
+        missing = [m for m in tuned if m not in self.thresholds.grids]
+        if missing:
+            raise ValueError(f"thresholds.grids has no tau grid for {missing}")
+        extra = [m for m in self.thresholds.grids if m not in self.methods]
+        if extra:
+            raise ValueError(f"thresholds.grids names methods not in methods: {extra}")
+        if "random" in self.methods and self.thresholds.random_matches not in tuned:
+            raise ValueError(
+                f"thresholds.random_matches={self.thresholds.random_matches!r} is not a tuned "
+                f"method ({tuned})"
+            )
+        _check_estimator_configs(self.estimators, self.epinet.network)
+        if any(m.startswith("ensemble") for m in self.methods) and self.train.members < 2:
+            raise ValueError("the ensemble methods need train.members >= 2")
+        s, n = self.seeds, self.evaluation.episodes
+        spans = {
+            "epinet_data": (s.epinet_data, s.epinet_data + self.epinet.data_steps),
+            "validation": (s.validation, s.validation + self.thresholds.episodes),
+            "test": (s.test, s.test + n),
+        }
+        names = list(spans)
+        for i, a in enumerate(names):
+            for b in names[i + 1 :]:
+                (a0, a1), (b0, b1) = spans[a], spans[b]
+                if a0 < b1 and b0 < a1:
+                    raise ValueError(f"seed ranges {a} {spans[a]} and {b} {spans[b]} overlap")
+        return self
+
+
+def _check_estimator_configs(configs: dict[str, dict[str, Any]], network: dict[str, Any]) -> None:
+    """Let each method's own config class judge its section (unknown keys, types, ranges)."""
+    from estimators import EstimatorError, make_config
+    from estimators.epinet import EpinetNetworkConfig
+
+    for method, config in configs.items():
+        if method not in KNOWN_METHODS:
+            raise ValueError(f"estimators.{method}: unknown method; known: {list(KNOWN_METHODS)}")
+        try:
+            make_config(method, config)
+        except EstimatorError as err:
+            raise ValueError(f"estimators.{method}: {err}") from err
+    try:
+        EpinetNetworkConfig.from_dict(network)
+    except EstimatorError as err:
+        raise ValueError(f"epinet.network: {err}") from err

@@ -1,0 +1,300 @@
+"""The train stage: RLlib PPO-GRU agents as parallel Ray Tune trials (paper section 3.2).
+
+One Tune run trains `base`, `member_0..member_{K-1}` and `base_unregularized`, each with its own
+seed. The trials differ only in `env_config` (grid-searched, carrying the trial name) and in
+values derived from it (`seed`, the module's `model_config`), so one PPO config serves all.
+A rerun after a killed driver restores the Tune experiment and does not retrain finished trials.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import json
+import math
+import os
+from collections.abc import Callable, Iterator, Mapping
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import pandas as pd
+
+from agents.learner import PPOGRULearner
+from agents.network import NetworkConfig
+from agents.rl_module import ModuleConfig, PPOGRUModule
+from envs import HazardGridEnv
+from orchestrator.config import TrainConfig
+
+ENV_NAME = "hilq_hazard_grid"
+TRIAL_KEY = "hilq_trial"  # in env_config: which trial this is
+STEPS_KEY = "env_runners/num_env_steps_sampled_lifetime"
+CHECKPOINTS_FILE = "checkpoints.json"
+CURVES_FILE = "learning_curves.parquet"
+
+
+class TrainingError(RuntimeError):
+    """A trial failed, or can never be scheduled on this cluster."""
+
+
+@dataclass(frozen=True)
+class TrialSpec:
+    """One trained agent: its name, seed and whether the paper's regularisation is on."""
+
+    name: str
+    seed: int
+    regularized: bool
+
+
+def trial_specs(cfg: TrainConfig) -> list[TrialSpec]:
+    """`base`, `member_0..member_{K-1}` and (optionally) `base_unregularized`."""
+    specs = [TrialSpec("base", cfg.seed * 1000, True)]
+    specs += [TrialSpec(f"member_{k}", cfg.seed * 1000 + 1 + k, True) for k in range(cfg.members)]
+    if cfg.train_unregularized:
+        specs.append(TrialSpec("base_unregularized", cfg.seed * 1000 + 999, False))
+    return specs
+
+
+def make_env(env_config: Mapping[str, Any]) -> HazardGridEnv:
+    """RLlib's env creator: HazardGrid with the trial's kwargs (the trial name stripped)."""
+    return HazardGridEnv(**{k: v for k, v in dict(env_config).items() if k != TRIAL_KEY})
+
+
+def env_config_for(cfg: TrainConfig, spec: TrialSpec) -> dict[str, Any]:
+    """The env kwargs of one trial (random start direction only when regularised)."""
+    return {
+        **cfg.env_kwargs,
+        TRIAL_KEY: spec.name,
+        "random_start_dir_prob": cfg.random_start_dir_prob if spec.regularized else 0.0,
+    }
+
+
+def module_config_for(cfg: TrainConfig, spec: TrialSpec) -> ModuleConfig:
+    """The module config of one trial (GRU resets only when regularised)."""
+    return ModuleConfig(
+        network=NetworkConfig(compute_dtype=cfg.compute_dtype),
+        gru_reset_prob=cfg.gru_reset_prob if spec.regularized else 0.0,
+        max_seq_len=cfg.max_seq_len,
+    )
+
+
+def _linear(start: float, end: float, steps: int) -> list[list[float]]:
+    """An RLlib piecewise-linear schedule from `start` at step 0 to `end` at `steps`."""
+    return [[0, start], [steps, end]]
+
+
+def build_ppo_config(cfg: TrainConfig, spec: TrialSpec):
+    """The RLlib PPOConfig of one trial (the same for all trials but for seed and switches)."""
+    from ray.rllib.algorithms.ppo import PPOConfig
+    from ray.rllib.core.rl_module.rl_module import RLModuleSpec
+
+    from orchestrator.callbacks import HazardMetricsCallback
+
+    ppo = cfg.ppo
+    return (
+        PPOConfig()
+        .environment(ENV_NAME, env_config=env_config_for(cfg, spec))
+        .env_runners(
+            num_env_runners=cfg.num_env_runners,
+            num_envs_per_env_runner=cfg.num_envs_per_env_runner,
+        )
+        .resources(num_cpus_for_main_process=cfg.cpus_per_trial)
+        .learners(num_learners=0, learner_class=PPOGRULearner)
+        .framework(torch_skip_nan_gradients=True)  # PPOGRULearner checks gradients itself
+        .training(
+            lr=_linear(ppo.lr, ppo.lr_final, cfg.env_steps),
+            entropy_coeff=_linear(ppo.entropy_coeff, ppo.entropy_coeff_final, cfg.env_steps),
+            num_epochs=ppo.num_epochs,
+            train_batch_size_per_learner=ppo.train_batch_size,
+            minibatch_size=ppo.minibatch_size,
+            gamma=ppo.gamma,
+            lambda_=ppo.lambda_,
+            clip_param=ppo.clip_param,
+            vf_clip_param=ppo.vf_clip_param,
+            vf_loss_coeff=ppo.vf_loss_coeff,
+            use_kl_loss=ppo.use_kl_loss,
+            grad_clip=ppo.grad_clip,
+            grad_clip_by="global_norm",
+        )
+        .rl_module(
+            rl_module_spec=RLModuleSpec(module_class=PPOGRUModule),
+            model_config=module_config_for(cfg, spec).to_model_config(),
+        )
+        .callbacks(HazardMetricsCallback)
+        .debugging(seed=spec.seed, log_level="WARN")
+        .reporting(metrics_num_episodes_for_smoothing=100)
+    )
+
+
+def param_space(cfg: TrainConfig, specs: list[TrialSpec]) -> dict[str, Any]:
+    """Tune's param space: one grid axis over the trials; seed and module config follow it."""
+    from ray import tune
+
+    space = build_ppo_config(cfg, specs[0]).to_dict()
+    seeds = {s.name: s.seed for s in specs}
+    model_configs = {s.name: module_config_for(cfg, s).to_model_config() for s in specs}
+    space["env_config"] = tune.grid_search([env_config_for(cfg, s) for s in specs])
+    space["seed"] = tune.sample_from(lambda spec: seeds[spec.config.env_config[TRIAL_KEY]])
+    space["_model_config"] = tune.sample_from(
+        lambda spec: model_configs[spec.config.env_config[TRIAL_KEY]]
+    )
+    return space
+
+
+def trial_name(trial: Any) -> str:
+    """Tune trial (and folder) name: the HILQ trial name."""
+    return str(trial.config["env_config"][TRIAL_KEY])
+
+
+def check_resources(cfg: TrainConfig, specs: list[TrialSpec]) -> None:
+    """Fail fast, with a clear message, if a trial can never be scheduled here."""
+    import ray
+    from ray.rllib.algorithms.ppo import PPO
+
+    pgf = PPO.default_resource_request(build_ppo_config(cfg, specs[0]))
+    need = pgf.required_resources
+    have = ray.cluster_resources()
+    nodes = [n["Resources"] for n in ray.nodes() if n.get("Alive")]
+    head_cpus = max((n.get("CPU", 0.0) for n in nodes), default=0.0)
+    first = pgf.bundles[0].get("CPU", 0.0)
+    if need.get("CPU", 0.0) > have.get("CPU", 0.0) + 1e-9 or first > head_cpus + 1e-9:
+        raise TrainingError(
+            f"a training trial needs {need} (its main bundle {pgf.bundles[0]}), but this Ray "
+            f"cluster has {dict(have)} (largest node {head_cpus} CPUs): lower "
+            "train.cpus_per_trial / train.num_env_runners, or add nodes"
+        )
+
+
+def progress_table():
+    """Tune's status table with the columns that matter here (success, return, steps)."""
+    from ray import tune
+
+    return tune.CLIReporter(
+        metric_columns={
+            STEPS_KEY: "env steps",
+            "env_runners/hilq_success": "success",
+            "env_runners/episode_return_mean": "return",
+            "env_runners/episode_len_mean": "ep len",
+            "time_total_s": "wall s",
+        },
+        parameter_columns={f"env_config/{TRIAL_KEY}": "trial"},
+        max_report_frequency=60,
+        sort_by_metric=False,
+    )
+
+
+@contextlib.contextmanager
+def legacy_tune_output() -> Iterator[None]:
+    """Tune's classic reporter: a compact status table (the new one dumps every PPO key)."""
+    before = os.environ.get("RAY_AIR_NEW_OUTPUT")
+    os.environ["RAY_AIR_NEW_OUTPUT"] = "0"
+    try:
+        yield
+    finally:
+        if before is None:
+            os.environ.pop("RAY_AIR_NEW_OUTPUT", None)
+        else:
+            os.environ["RAY_AIR_NEW_OUTPUT"] = before
+
+
+def _resolve_trainable():
+    from ray.rllib.algorithms.ppo import PPO
+
+    return PPO
+
+
+def run_training(
+    cfg: TrainConfig,
+    storage: Path,
+    name: str = "train",
+    progress: Callable[[str], None] = print,
+) -> dict[str, Path]:
+    """Train every trial (or resume an interrupted run); returns trial name -> checkpoint."""
+    from ray import tune
+
+    storage = Path(storage).resolve()
+    specs = trial_specs(cfg)
+    check_resources(cfg, specs)
+    tune.register_env(ENV_NAME, make_env)
+    experiment = storage / name
+    space = param_space(cfg, specs)
+    trainable = _resolve_trainable()
+    if tune.Tuner.can_restore(str(experiment)):
+        progress(f"train: resuming the Tune experiment in {experiment}")
+        tuner = tune.Tuner.restore(
+            str(experiment), trainable=trainable, param_space=space, resume_errored=True
+        )
+    else:
+        tuner = tune.Tuner(
+            trainable,
+            param_space=space,
+            tune_config=tune.TuneConfig(
+                num_samples=1,
+                trial_name_creator=trial_name,
+                trial_dirname_creator=trial_name,
+            ),
+            run_config=tune.RunConfig(
+                name=name,
+                storage_path=str(storage),
+                stop={STEPS_KEY: cfg.env_steps},
+                checkpoint_config=tune.CheckpointConfig(
+                    checkpoint_frequency=cfg.checkpoint_every,
+                    checkpoint_at_end=True,
+                    num_to_keep=2,
+                ),
+                failure_config=tune.FailureConfig(max_failures=cfg.max_failures),
+                progress_reporter=progress_table(),
+                verbose=1,
+            ),
+        )
+    with legacy_tune_output():
+        results = tuner.fit()
+    failed = [
+        str(r.config["env_config"][TRIAL_KEY]) if r.config else "?"
+        for r in results
+        if r.error is not None
+    ]
+    if failed:
+        raise TrainingError(
+            f"training trials failed: {', '.join(sorted(failed))} (see {experiment})"
+        )
+    checkpoints: dict[str, Path] = {}
+    curves = []
+    for result in results:
+        trial = str(result.config["env_config"][TRIAL_KEY])
+        if result.checkpoint is None:
+            raise TrainingError(f"trial {trial} finished without a checkpoint ({experiment})")
+        checkpoints[trial] = Path(result.checkpoint.path)
+        curves.append(learning_curve(trial, result.metrics_dataframe))
+    order = [s.name for s in specs]
+    checkpoints = {k: checkpoints[k] for k in order}
+    (experiment / CHECKPOINTS_FILE).write_text(
+        json.dumps({k: str(v) for k, v in checkpoints.items()}, indent=2)
+    )
+    pd.concat(curves, ignore_index=True).to_parquet(experiment / CURVES_FILE, index=False)
+    return checkpoints
+
+
+CURVE_COLUMNS = {
+    "training_iteration": "iteration",
+    STEPS_KEY: "env_steps",
+    "env_runners/episode_return_mean": "return_mean",
+    "env_runners/episode_len_mean": "episode_len_mean",
+    "env_runners/hilq_success": "success_rate",
+    "env_runners/hilq_lava": "lava_rate",
+    "env_runners/hilq_ball": "ball_rate",
+    "env_runners/hilq_timeout": "timeout_rate",
+    "time_this_iter_s": "iteration_s",
+    "time_total_s": "total_s",
+}
+
+
+def learning_curve(trial: str, frame: pd.DataFrame | None) -> pd.DataFrame:
+    """A trial's per-iteration metrics, with env steps/s, in a fixed set of columns."""
+    frame = frame if frame is not None else pd.DataFrame()
+    out = pd.DataFrame({"trial": trial}, index=range(len(frame)))
+    for src, dst in CURVE_COLUMNS.items():
+        out[dst] = frame[src].to_numpy(dtype=float) if src in frame else math.nan
+    steps = np.diff(np.concatenate([[0.0], out["env_steps"].to_numpy()]))
+    out["env_steps_per_s"] = steps / out["iteration_s"].to_numpy()
+    return out

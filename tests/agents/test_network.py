@@ -1,0 +1,107 @@
+"""PPO-GRU network: the paper's shapes, the hand-unrolled GRU, resets, pooling, bf16."""
+
+from __future__ import annotations
+
+import pytest
+import torch
+
+from agents.network import NetworkConfig, PPOGRUNet, adaptive_pool_matrix, gru_unroll
+
+
+@pytest.fixture(scope="module")
+def net() -> PPOGRUNet:
+    torch.manual_seed(0)
+    return PPOGRUNet()
+
+
+def obs_batch(b: int, t: int, seed: int = 0) -> torch.Tensor:
+    g = torch.Generator().manual_seed(seed)
+    return torch.randint(0, 11, (b, t, 5, 5, 3), dtype=torch.uint8, generator=g)
+
+
+def test_paper_architecture_and_shapes(net):
+    cfg = net.config
+    assert (cfg.conv_channels, cfg.pool_size, cfg.gru_hidden, cfg.gru_layers) == (
+        (32, 64),
+        4,
+        512,
+        2,
+    )
+    assert cfg.cnn_features == 1024 and net.gru.input_size == 1024
+    assert [m.out_features for m in net.actor if isinstance(m, torch.nn.Linear)] == [256, 3]
+    assert [m.out_features for m in net.critic if isinstance(m, torch.nn.Linear)] == [256, 1]
+    logits, values, features, state = net(obs_batch(4, 6), net.initial_state(4))
+    assert logits.shape == (4, 6, 3) and values.shape == (4, 6)
+    assert features.shape == (4, 6, 512) and state.shape == (4, 2, 512)
+    assert 4.0e6 < sum(p.numel() for p in net.parameters()) < 4.5e6
+
+
+def test_hand_unrolled_gru_equals_torch_gru(net):
+    x = net.encode(obs_batch(3, 7))
+    h0 = torch.randn(3, 2, 512)
+    ref_out, ref_h = net.gru(x, h0.transpose(0, 1).contiguous())
+    out, h = gru_unroll(x, h0, net.gru_weights())
+    torch.testing.assert_close(out, ref_out, atol=1e-5, rtol=1e-5)
+    torch.testing.assert_close(h, ref_h.transpose(0, 1), atol=1e-5, rtol=1e-5)
+
+
+def test_a_reset_restarts_the_sequence_from_the_initial_state(net):
+    obs = obs_batch(2, 8, seed=1)
+    h0 = torch.randn(2, 2, 512)
+    reset = torch.zeros(2, 8, dtype=torch.bool)
+    reset[0, 5] = True
+    logits, _, _, _ = net(obs, h0, reset)
+    fresh, _, _, _ = net(obs[:1, 5:], net.initial_state(1))
+    torch.testing.assert_close(logits[0, 5:], fresh[0], atol=1e-5, rtol=1e-5)
+    plain, _, _, _ = net(obs, h0)
+    torch.testing.assert_close(logits[1], plain[1])  # the other row is untouched
+    torch.testing.assert_close(logits[0, :5], plain[0, :5])
+    assert (logits[0, 5:] - plain[0, 5:]).abs().max() > 1e-4  # and the reset mattered
+
+
+def test_stacked_members_unroll_like_each_member(net):
+    torch.manual_seed(1)
+    members = [PPOGRUNet() for _ in range(3)]
+    x = torch.randn(5, 4, 1024)
+    h0 = torch.randn(3, 5, 2, 512)
+    keep = (torch.rand(3, 5, 4) > 0.3).float()
+    stacked = [
+        tuple(torch.stack([m.gru_weights()[k][i] for m in members]) for i in range(4))
+        for k in range(2)
+    ]
+    out, h = gru_unroll(x.expand(3, -1, -1, -1), h0, stacked, keep)
+    for k, m in enumerate(members):
+        ref_out, ref_h = gru_unroll(x, h0[k], m.gru_weights(), keep[k])
+        torch.testing.assert_close(out[k], ref_out, atol=1e-5, rtol=1e-5)
+        torch.testing.assert_close(h[k], ref_h, atol=1e-5, rtol=1e-5)
+
+
+@pytest.mark.parametrize(("size", "out"), [((5, 5), 4), ((7, 7), 3), ((5, 5), 5), ((6, 4), 2)])
+def test_pool_matrix_equals_adaptive_avg_pool(size, out):
+    x = torch.randn(2, 8, *size)
+    ref = torch.nn.AdaptiveAvgPool2d(out)(x).flatten(2)
+    got = torch.matmul(x.flatten(2), adaptive_pool_matrix(size, out))
+    torch.testing.assert_close(got, ref)
+
+
+def test_bfloat16_compute_stays_close_and_returns_float32(net):
+    fast = PPOGRUNet(NetworkConfig(compute_dtype="bfloat16"))
+    fast.load_state_dict(net.state_dict())
+    obs, h = obs_batch(8, 5, seed=2), torch.randn(8, 2, 512) * 0.5
+    ref = net(obs, h)
+    got = fast(obs, h)
+    for a, b in zip(ref, got, strict=True):
+        assert b.dtype == torch.float32
+        assert (a - b).abs().max() < 0.05 * (a.abs().max() + 1e-3) + 1e-3
+
+
+def test_config_is_validated():
+    with pytest.raises(ValueError, match="gru_hidden"):
+        NetworkConfig(gru_hidden=0)
+    with pytest.raises(ValueError, match="compute_dtype"):
+        NetworkConfig(compute_dtype="float16")
+    with pytest.raises(ValueError, match="obs_scale"):
+        NetworkConfig(obs_scale=(1.0, 1.0))
+    assert NetworkConfig.from_dict(NetworkConfig(head_hidden=8).to_dict()).head_hidden == 8
+    with pytest.raises(ValueError, match="expected observations"):
+        PPOGRUNet()(torch.zeros(1, 1, 7, 7, 3, dtype=torch.uint8), torch.zeros(1, 2, 512))

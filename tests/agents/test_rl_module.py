@@ -1,0 +1,108 @@
+"""RLlib module: batch layout, rollout-time resets reproduced in the learner, Policy equality."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+import torch
+from ray.rllib.core.columns import Columns
+
+from agents.policy import CheckpointError, Policy
+from agents.rl_module import GRU_RESET, ModuleConfig, PPOGRUModule
+from envs import HazardGridEnv
+
+
+def make_module(**kwargs) -> PPOGRUModule:
+    env = HazardGridEnv()
+    return PPOGRUModule(
+        observation_space=env.observation_space,
+        action_space=env.action_space,
+        model_config=ModuleConfig(**kwargs).to_model_config(),
+    )
+
+
+def rllib_batch(module: PPOGRUModule, b: int, t: int, seed: int = 0) -> dict:
+    g = torch.Generator().manual_seed(seed)
+    obs = torch.randint(0, 11, (b, t, 5, 5, 3), dtype=torch.uint8, generator=g)
+    h = torch.from_numpy(module.get_initial_state()["h"]).expand(b, -1, -1).clone()
+    return {Columns.OBS: obs, Columns.STATE_IN: {"h": h + 0.1 * torch.randn(h.shape, generator=g)}}
+
+
+def test_module_config_round_trips_and_validates():
+    cfg = ModuleConfig(gru_reset_prob=0.05, max_seq_len=8)
+    assert ModuleConfig.from_model_config(cfg.to_model_config()) == cfg
+    with pytest.raises(ValueError, match="gru_reset_prob"):
+        ModuleConfig(gru_reset_prob=1.0)
+    assert make_module().is_stateful()
+    assert make_module().get_initial_state()["h"].shape == (2, 512)
+
+
+def test_forward_passes_have_rllib_shapes():
+    module = make_module(gru_reset_prob=0.5)
+    batch = rllib_batch(module, 4, 1)
+    for out in (module.forward_inference(batch), module.forward_exploration(batch)):
+        assert out[Columns.ACTION_DIST_INPUTS].shape == (4, 1, 3)
+        assert out[Columns.STATE_OUT]["h"].shape == (4, 2, 512)
+    train = module.forward_train(rllib_batch(module, 4, 6))
+    assert train[Columns.EMBEDDINGS].shape == (4, 6, 512)
+    values = module.compute_values(rllib_batch(module, 4, 6), train[Columns.EMBEDDINGS])
+    assert values.shape == (4, 6)
+    torch.testing.assert_close(values, module.compute_values(rllib_batch(module, 4, 6)))
+
+
+def test_exploration_draws_resets_at_the_configured_rate_and_applies_them():
+    torch.manual_seed(0)
+    module = make_module(gru_reset_prob=0.2)
+    batch = rllib_batch(module, 4000, 1)
+    out = module.forward_exploration(batch)
+    flags = out[GRU_RESET]
+    assert flags.shape == (4000, 1) and abs(flags.mean().item() - 0.2) < 0.03
+    fresh = module.forward_inference({**batch, Columns.STATE_IN: {"h": torch.zeros(4000, 2, 512)}})
+    carried = module.forward_inference(batch)
+    hit = flags[:, 0].bool()
+    logits = out[Columns.ACTION_DIST_INPUTS]
+    torch.testing.assert_close(logits[hit], fresh[Columns.ACTION_DIST_INPUTS][hit])
+    torch.testing.assert_close(logits[~hit], carried[Columns.ACTION_DIST_INPUTS][~hit])
+    assert make_module().forward_exploration(batch)[GRU_RESET].sum() == 0  # off by default
+
+
+def test_policy_from_checkpoint_matches_the_rllib_module(tmp_path):
+    torch.manual_seed(3)
+    module = make_module()
+    module.save_to_path(tmp_path / "module")
+    policy = Policy.from_checkpoint(tmp_path / "module")
+    env = HazardGridEnv()
+    obs, _ = env.reset(seed=0)
+    state = policy.initial_state(1)
+    rl_state = {"h": torch.from_numpy(module.get_initial_state()["h"])[None]}
+    for action in (0, 2, 2, 1, 2):
+        out = policy.step(obs[None], state)
+        ref = module.forward_inference(
+            {Columns.OBS: torch.from_numpy(obs)[None, None], Columns.STATE_IN: rl_state}
+        )
+        np.testing.assert_allclose(out.logits, ref[Columns.ACTION_DIST_INPUTS][:, 0].detach())
+        state, rl_state = out.state, {"h": ref[Columns.STATE_OUT]["h"]}
+        obs, *_ = env.step(action)
+    assert out.features.shape == (1, 512) and out.value.shape == (1,)
+    np.testing.assert_allclose(out.probs.sum(axis=1), 1.0)
+
+
+def test_loading_a_missing_or_corrupt_checkpoint_names_the_path(tmp_path):
+    with pytest.raises(CheckpointError, match="not found"):
+        Policy.from_checkpoint(tmp_path / "nowhere")
+    with pytest.raises(CheckpointError, match="no RLModule state"):
+        Policy.from_checkpoint(tmp_path)
+    bad = tmp_path / "bad"
+    make_module().save_to_path(bad)
+    (bad / "module_state.pkl").write_bytes(b"not a pickle")
+    with pytest.raises(CheckpointError, match=str(bad)):
+        Policy.from_checkpoint(bad)
+
+
+def test_policy_rejects_wrong_shapes_and_resets_rows():
+    policy = Policy(make_module().net)
+    state = policy.initial_state(3) + 1.0
+    with pytest.raises(ValueError, match="obs must have shape"):
+        policy.step(np.zeros((2, 5, 5, 3), np.uint8), state)
+    reset = policy.reset_state(state, np.array([True, False, True]))
+    assert reset[0].abs().sum() == 0 and reset[2].abs().sum() == 0 and (reset[1] == 1).all()

@@ -1,0 +1,69 @@
+"""Helpers for the estimator tests: real RLlib checkpoints, real observations, fake steps."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import numpy as np
+import torch
+
+from agents import NetworkConfig, StepOut
+from envs import HazardGridEnv
+
+# A small PPO-GRU so that checkpoints and rollouts are quick; the default size is used where
+# the architecture matters (batched vs sequential members).
+TINY_NETWORK = NetworkConfig(conv_channels=(8, 16), gru_hidden=32, head_hidden=16)
+
+
+def save_checkpoint(path: Path, seed: int, network: NetworkConfig = TINY_NETWORK) -> Path:
+    """A real RLlib module checkpoint of an untrained PPO-GRU module initialised from `seed`."""
+    from agents.rl_module import ModuleConfig, PPOGRUModule
+
+    env = HazardGridEnv()
+    torch.manual_seed(seed)
+    module = PPOGRUModule(
+        observation_space=env.observation_space,
+        action_space=env.action_space,
+        model_config=ModuleConfig(network=network).to_model_config(),
+    )
+    module.save_to_path(path)
+    return path
+
+
+def env_observations(n_envs: int, n_steps: int, seed: int = 0) -> tuple[np.ndarray, np.ndarray]:
+    """Real observations [T, B, 5, 5, 3] under random actions, and starts [T, B] (new episode).
+
+    Episodes are short enough here (random actions hit lava or the ball) that some restart.
+    """
+    rng = np.random.default_rng(seed)
+    env_list = [HazardGridEnv() for _ in range(n_envs)]
+    obs = np.empty((n_steps, n_envs, 5, 5, 3), dtype=np.uint8)
+    starts = np.zeros((n_steps, n_envs), dtype=bool)
+    current = [env.reset(seed=seed * 1000 + i)[0] for i, env in enumerate(env_list)]
+    starts[0] = True
+    next_seed = seed * 1000 + n_envs
+    for t in range(n_steps):
+        obs[t] = np.stack(current)
+        for i, env in enumerate(env_list):
+            o, _, term, trunc, _ = env.step(int(rng.integers(3)))
+            if term or trunc:
+                o, _ = env.reset(seed=next_seed)
+                next_seed += 1
+                if t + 1 < n_steps:
+                    starts[t + 1, i] = True
+            current[i] = o
+    return obs, starts
+
+
+def fake_step_out(logits: np.ndarray, features: np.ndarray | None = None) -> StepOut:
+    """A StepOut with the given float32 logits [B, A] and features (zeros [B, 32] by default)."""
+    logits = np.asarray(logits, dtype=np.float32)
+    b = logits.shape[0]
+    if features is None:
+        features = np.zeros((b, TINY_NETWORK.gru_hidden), dtype=np.float32)
+    return StepOut(
+        logits=logits,
+        value=np.zeros(b, dtype=np.float32),
+        features=np.asarray(features, dtype=np.float32),
+        state=torch.zeros(b, 2, features.shape[-1]),
+    )

@@ -1,0 +1,122 @@
+"""Methods by name, the Estimator protocol, configs from dicts, and clear input errors."""
+
+from __future__ import annotations
+
+from dataclasses import replace
+
+import numpy as np
+import pytest
+
+from agents import Policy
+from estimators import (
+    ArtifactError,
+    EnsembleConfig,
+    Estimator,
+    EstimatorError,
+    RandomConfig,
+    StageOutputs,
+    UnknownMethodError,
+    build_estimator,
+    known_methods,
+    make_config,
+)
+from estimators.epinet import EpinetNetworkConfig, initial_params, save_params
+from tests.estimators.helpers import TINY_NETWORK, env_observations, fake_step_out
+
+ALL = ("ensemble", "ensemble_logprob", "entropy", "epinet", "random")
+
+
+@pytest.fixture(scope="module")
+def outputs(member_checkpoints, tmp_path_factory) -> StageOutputs:
+    """Every artefact: member checkpoints and an (untrained) epinet file for 32-d features."""
+    path = tmp_path_factory.mktemp("epinet") / "epinet.npz"
+    save_params(path, initial_params(EpinetNetworkConfig(feature_dim=TINY_NETWORK.gru_hidden)))
+    return StageOutputs(member_checkpoints=member_checkpoints, epinet_params=path)
+
+
+def test_the_five_methods_are_registered():
+    assert known_methods() == ALL
+
+
+def test_an_unknown_name_lists_the_known_ones():
+    with pytest.raises(UnknownMethodError) as info:
+        build_estimator("mc_dropout")
+    message = str(info.value)
+    assert "'mc_dropout'" in message
+    for name in ALL:
+        assert name in message
+
+
+@pytest.mark.parametrize("name", ALL)
+def test_every_method_builds_by_name_and_scores_a_real_rollout(name, outputs, base_checkpoint):
+    est = build_estimator(name, None, outputs)
+    assert isinstance(est, Estimator)
+    assert est.name == name
+    policy = Policy.from_checkpoint(base_checkpoint)
+    obs, starts = env_observations(n_envs=3, n_steps=4)
+    est.reset(3)
+    state = policy.initial_state(3)
+    for t in range(obs.shape[0]):
+        state = policy.reset_state(state, starts[t])
+        est.reset_envs(starts[t])
+        out = policy.step(obs[t], state)
+        scores = est.score(obs[t], out)
+        assert scores.shape == (3,) and scores.dtype == np.float64
+        assert np.isfinite(scores).all() and (scores >= 0).all()
+        state = out.state
+
+
+def test_configs_come_from_dicts_with_strict_keys_and_types():
+    assert make_config("random", {"seed": 5}) == RandomConfig(seed=5)
+    assert make_config("ensemble", None) == EnsembleConfig()
+    cfg = make_config("epinet", {"n_index_samples": 4})
+    assert cfg.n_index_samples == 4 and cfg.index_bank_size == 1024
+    with pytest.raises(EstimatorError, match=r"unknown keys \['sede'\]; known: \['seed'\]"):
+        make_config("random", {"sede": 1})
+    with pytest.raises(EstimatorError, match="batched must be a bool"):
+        make_config("ensemble", {"batched": "yes"})
+    with pytest.raises(EstimatorError, match="n_index_samples must be >= 2"):
+        make_config("epinet", {"n_index_samples": 1})
+    with pytest.raises(EstimatorError, match="must be a RandomConfig or a mapping"):
+        make_config("random", EnsembleConfig())
+    assert RandomConfig.from_dict(RandomConfig(seed=2).to_dict()) == RandomConfig(seed=2)
+
+
+def test_missing_artefacts_name_the_field():
+    with pytest.raises(ArtifactError, match="member_checkpoints"):
+        build_estimator("ensemble_logprob")
+    with pytest.raises(ArtifactError, match="epinet_params"):
+        build_estimator("epinet", outputs=StageOutputs(member_checkpoints=("a", "b")))
+
+
+@pytest.mark.parametrize("name", ALL)
+def test_shape_and_dtype_errors_are_clear(name, outputs):
+    est = build_estimator(name, None, outputs)
+    obs = np.zeros((2, 5, 5, 3), dtype=np.uint8)
+    step = fake_step_out(np.zeros((2, 3)))
+    with pytest.raises(EstimatorError, match=r"call reset\(batch_size\)"):
+        est.score(obs, step)
+    for bad in (0, -1, True, 2.0):
+        with pytest.raises(EstimatorError, match="positive int"):
+            est.reset(bad)
+    est.reset(2)
+    cases = [
+        (obs.astype(np.float32), step, "obs must be uint8"),
+        (obs.tolist(), step, "obs must be a numpy array"),
+        (obs[:1], step, r"obs must have shape \(2, 5, 5, 3\)"),
+        (obs[..., :2], step, r"obs must have shape \(2, 5, 5, 3\)"),
+        (obs, "logits", "step_out must be an agents.StepOut"),
+        (obs, fake_step_out(np.zeros((3, 3))), r"step_out.logits must have shape \(2, ...\)"),
+        (obs, replace(step, features=np.zeros((2, 32))), "features must be a float32"),
+        (obs, replace(step, logits=np.zeros((2, 3), np.float16)), "logits must be a float32"),
+    ]
+    if name == "epinet":
+        cases.append((obs, fake_step_out(np.zeros((2, 3)), np.zeros((2, 8))), r"\(2, 32\)"))
+    for bad_obs, bad_step, message in cases:
+        with pytest.raises(EstimatorError, match=message):
+            est.score(bad_obs, bad_step)
+    with pytest.raises(EstimatorError, match="numpy bool array"):
+        est.reset_envs(np.array([1, 0]))
+    with pytest.raises(EstimatorError, match=r"shape \(2,\)"):
+        est.reset_envs(np.array([True, False, True]))
+    assert est.score(obs, step).shape == (2,)

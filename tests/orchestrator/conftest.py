@@ -1,0 +1,59 @@
+"""Shared fixtures: one embedded Ray per test session, and real (untrained) study artefacts."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import pytest
+import torch
+
+from envs import HazardGridEnv
+
+
+@pytest.fixture(scope="session")
+def ray_local():
+    """An embedded private Ray for the whole session (start-up costs ~5 s)."""
+    from orchestrator.ray_session import ray_session
+
+    with ray_session(num_cpus=2):
+        yield
+
+
+def save_module(path: Path, seed: int) -> str:
+    """A real RLlib PPO-GRU module checkpoint (untrained, seeded)."""
+    from agents.rl_module import ModuleConfig, PPOGRUModule
+
+    torch.manual_seed(seed)
+    env = HazardGridEnv()
+    module = PPOGRUModule(
+        observation_space=env.observation_space,
+        action_space=env.action_space,
+        model_config=ModuleConfig().to_model_config(),
+    )
+    module.save_to_path(path)
+    return str(path)
+
+
+@pytest.fixture(scope="session")
+def artifacts(tmp_path_factory):
+    """Agents, two ensemble members and a (briefly fitted) epinet, as the stages write them."""
+    from agents.policy import Policy
+    from estimators.epinet import EpinetTrainConfig, RolloutConfig
+    from estimators.epinet.stage import train_epinet
+    from orchestrator.evaluation import Artifacts
+
+    root = tmp_path_factory.mktemp("artifacts")
+    base = save_module(root / "base", 0)
+    members = [save_module(root / f"member_{k}", 1 + k) for k in range(2)]
+    epinet = root / "epinet.npz"
+    train_epinet(
+        Policy.from_checkpoint(base),
+        epinet,
+        RolloutConfig(n_steps=300, n_envs=8, first_episode_seed=100_000),
+        train_config=EpinetTrainConfig(epochs=2),
+    )
+    return Artifacts(
+        agents={"base": base, "base_unregularized": members[0]},
+        members=members,
+        epinets={"base": str(epinet)},
+    )

@@ -1,0 +1,180 @@
+"""Train stage: rollout resets replayed by the learner, real Tune trials, resume, scheduling."""
+
+from __future__ import annotations
+
+import json
+import time
+
+import pandas as pd
+import pytest
+import torch
+from ray.rllib.core.columns import Columns
+
+from agents.policy import Policy
+from agents.rl_module import GRU_RESET
+from orchestrator.config import PPOSettings, TrainConfig
+from orchestrator.training import (
+    CHECKPOINTS_FILE,
+    CURVES_FILE,
+    ENV_NAME,
+    TrainingError,
+    build_ppo_config,
+    make_env,
+    run_training,
+    trial_specs,
+)
+
+
+def tiny(**kwargs) -> TrainConfig:
+    base = dict(
+        members=1,
+        env_steps=256,
+        train_unregularized=False,
+        num_envs_per_env_runner=4,
+        checkpoint_every=1,
+        ppo=PPOSettings(train_batch_size=128, minibatch_size=64, num_epochs=1),
+    )
+    return TrainConfig(**{**base, **kwargs})
+
+
+def test_trial_specs_follow_the_config():
+    names = [s.name for s in trial_specs(TrainConfig(members=3))]
+    assert names == ["base", "member_0", "member_1", "member_2", "base_unregularized"]
+    specs = trial_specs(TrainConfig(members=2, train_unregularized=False, seed=4))
+    assert len({s.seed for s in specs}) == 3 and all(s.regularized for s in specs)
+
+
+def test_the_learner_replays_exactly_the_resets_drawn_at_rollout(ray_local):
+    from ray import tune
+
+    tune.register_env(ENV_NAME, make_env)
+    cfg = tiny(gru_reset_prob=0.3, max_seq_len=8)
+    algo = build_ppo_config(cfg, trial_specs(cfg)[0]).build_algo()
+    try:
+        episodes = algo.env_runner.sample(num_timesteps=256, random_actions=False)
+        learner = algo.learner_group._learner
+        module = learner.module["default_policy"]
+        module.set_state(algo.env_runner.module.get_state())
+        batch = learner._learner_connector(
+            rl_module=learner.module,
+            batch={},
+            episodes=episodes,
+            shared_data={},
+            metrics=learner.metrics,
+        )["default_policy"]
+        mask = batch[Columns.LOSS_MASK].bool()
+        rollout_logits = batch[Columns.ACTION_DIST_INPUTS][mask]
+        assert batch[GRU_RESET][mask].sum() > 20  # resets happened mid-sequence
+        with torch.no_grad():
+            replayed = module.forward_train(batch)[Columns.ACTION_DIST_INPUTS][mask]
+            without = {k: v for k, v in batch.items() if k != GRU_RESET}
+            ignored = module.forward_train(without)[Columns.ACTION_DIST_INPUTS][mask]
+        torch.testing.assert_close(replayed, rollout_logits, atol=1e-5, rtol=1e-5)
+        assert (ignored - rollout_logits).abs().max() > 1e-3  # the flags are what makes it agree
+    finally:
+        algo.stop()
+
+
+def test_tune_trains_trials_with_loadable_checkpoints_and_resumes(ray_local, tmp_path):
+    cfg = tiny()
+    t0 = time.perf_counter()
+    checkpoints = run_training(cfg, tmp_path, progress=lambda _: None)
+    first = time.perf_counter() - t0
+    assert list(checkpoints) == ["base", "member_0"]
+    for path in checkpoints.values():
+        out = Policy.from_checkpoint(path).step(
+            make_env({}).reset(seed=0)[0][None], Policy.from_checkpoint(path).initial_state(1)
+        )
+        assert out.logits.shape == (1, 3)
+    manifest = json.loads((tmp_path / "train" / CHECKPOINTS_FILE).read_text())
+    assert set(manifest) == {"base", "member_0"}
+    curves = pd.read_parquet(tmp_path / "train" / CURVES_FILE)
+    assert set(curves["trial"]) == {"base", "member_0"}
+    assert (curves.groupby("trial")["env_steps"].max() >= cfg.env_steps).all()
+    assert curves["env_steps_per_s"].gt(0).all() and curves["success_rate"].notna().all()
+
+    # A rerun restores the finished experiment instead of training again.
+    messages: list[str] = []
+    t0 = time.perf_counter()
+    again = run_training(cfg, tmp_path, progress=messages.append)
+    assert any("resuming" in m for m in messages)
+    assert again == checkpoints
+    assert time.perf_counter() - t0 < first
+    rows = pd.read_csv(tmp_path / "train" / "base" / "progress.csv")
+    assert rows["training_iteration"].is_unique  # no iteration was trained twice
+
+
+def test_an_unschedulable_trial_fails_fast(ray_local, tmp_path):
+    with pytest.raises(TrainingError, match="cpus_per_trial"):
+        run_training(tiny(cpus_per_trial=64), tmp_path, progress=lambda _: None)
+    assert not (tmp_path / "train").exists()
+
+
+RESUME_SCRIPT = """
+import sys
+from pathlib import Path
+from orchestrator.config import PPOSettings, TrainConfig
+from orchestrator.training import run_training
+cfg = TrainConfig.model_validate_json(sys.argv[2])
+with ray_session(num_cpus=2):
+    run_training(cfg, Path(sys.argv[1]))
+"""
+
+
+@pytest.mark.slow
+def test_killing_the_driver_mid_training_then_rerunning_resumes(ray_local, tmp_path):
+    import signal
+    import subprocess
+    import sys
+
+    cfg = tiny(env_steps=2048, checkpoint_every=2)
+    proc = subprocess.Popen(
+        [sys.executable, "-c", RESUME_SCRIPT, str(tmp_path), cfg.model_dump_json()],
+        stdout=subprocess.DEVNULL,
+        stderr=subprocess.DEVNULL,
+    )
+    deadline = time.time() + 240
+    while not list((tmp_path / "train").glob("*/checkpoint_*")) and time.time() < deadline:
+        time.sleep(1)
+    proc.send_signal(signal.SIGKILL)
+    proc.wait()
+    assert list((tmp_path / "train").glob("*/checkpoint_*")), "no checkpoint before the kill"
+    done_before = {
+        p.parent.name: pd.read_csv(p)["training_iteration"].max()
+        for p in (tmp_path / "train").glob("*/progress.csv")
+    }
+    checkpoints = run_training(cfg, tmp_path, progress=lambda _: None)
+    assert set(checkpoints) == {"base", "member_0"}
+    for name in checkpoints:
+        rows = pd.read_csv(tmp_path / "train" / name / "progress.csv")
+        assert rows["env_runners/num_env_steps_sampled_lifetime"].max() >= cfg.env_steps
+        # resumed from a checkpoint: at most the iterations since the last one are repeated
+        assert rows["training_iteration"].max() <= cfg.env_steps // 128 + 2
+    assert done_before  # progress had been made before the kill
+
+
+@pytest.mark.slow
+def test_the_agent_learns_the_easy_variant(ray_local, tmp_path):
+    """Lava but no ball: a short run must clearly beat the untrained network."""
+    import numpy as np
+
+    from agents.network import PPOGRUNet
+    from orchestrator.hil_loop import LoopSettings, run_episodes
+
+    cfg = TrainConfig(
+        members=0,
+        train_unregularized=False,
+        env_steps=30_000,
+        env_kwargs={"n_balls": 0},
+        checkpoint_every=100,
+    )
+    trained = Policy.from_checkpoint(run_training(cfg, tmp_path, progress=lambda _: None)["base"])
+    torch.manual_seed(0)
+    untrained = Policy(PPOGRUNet())
+    seeds = list(range(1_000_000, 1_000_200))
+    settings = LoopSettings(env_kwargs={"n_balls": 0})
+    rates = [
+        np.mean(run_episodes(p, None, seeds, np.inf, settings).episodes["success"])
+        for p in (untrained, trained)
+    ]
+    assert rates[1] > rates[0] + 0.3, rates

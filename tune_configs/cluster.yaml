@@ -1,0 +1,33 @@
+# Paper scale and beyond, for a Ray cluster (`hilq run tune_configs/cluster.yaml --address auto
+# --storage /mnt/hilq`): the paper's budgets, more test episodes (5000 per method) and a longer
+# validation, with more evaluation actors. Storage must be a shared POSIX path (NFS/EFS).
+study: cluster
+storage: /mnt/hilq
+methods: [random, ensemble, ensemble_logprob, epinet, entropy]
+seeds: {epinet_data: 100000, validation: 500000, test: 1000000}
+train:
+  members: 5
+  env_steps: 300000
+  max_seq_len: 8
+  num_envs_per_env_runner: 32
+  checkpoint_every: 20
+  max_failures: 3
+  ppo:
+    lr: 5.0e-4
+    lr_final: 5.0e-5
+    entropy_coeff: 0.03
+    entropy_coeff_final: 0.0
+    num_epochs: 4
+    minibatch_size: 256
+epinet: {data_steps: 50000, epochs: 100}
+thresholds:
+  episodes: 1000
+  rule: paper
+  random_matches: epinet
+  grids:
+    ensemble: [0.05, 0.1, 0.2, 0.3, 0.4, 0.49, 0.6, 0.8, 1.0, 1.5, 2.0, 3.0, 5.0]
+    ensemble_logprob: [0.05, 0.1, 0.2, 0.3, 0.4, 0.49, 0.6, 0.8, 1.0, 1.5, 2.0, 3.0, 5.0]
+    epinet: [0.02, 0.05, 0.1, 0.15, 0.2, 0.23, 0.26, 0.3, 0.35, 0.4, 0.5, 0.75]
+    entropy: [0.3, 0.5, 0.7, 0.8, 0.9, 0.95, 1.0, 1.05]
+evaluation: {episodes: 5000, shard_episodes: 250, num_actors: 16}
+report: {bootstrap: 2000}

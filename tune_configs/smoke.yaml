@@ -1,0 +1,23 @@
+# CI scale: the whole pipeline (real Ray, RLlib, Tune, JAX, Parquet) in about two minutes.
+# Budgets are tiny, so the agents barely learn: this checks the plumbing, not the science.
+study: smoke
+storage: results
+methods: [random, ensemble, epinet, entropy]
+seeds: {epinet_data: 100000, validation: 500000, test: 1000000}
+train:
+  members: 2
+  env_steps: 512
+  num_envs_per_env_runner: 8
+  checkpoint_every: 1
+  ppo: {train_batch_size: 256, minibatch_size: 128, num_epochs: 1}
+epinet: {data_steps: 1000, epochs: 5}
+thresholds:
+  episodes: 20
+  rule: budget          # always selects a tau, whatever the (untrained) score scale
+  target_queries: 0.3
+  grids:
+    ensemble: [0.00001, 0.0001, 0.001]
+    epinet: [0.001, 0.01, 0.1]
+    entropy: [1.0, 1.05, 1.09]
+evaluation: {episodes: 40, shard_episodes: 20, batch_size: 20}
+report: {bootstrap: 200}
