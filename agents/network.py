@@ -91,17 +91,23 @@ def gru_unroll(
         return torch.matmul(a, b) if low is None else torch.matmul(a.to(low), b).to(dtype)
 
     n_steps = inputs.shape[-2]
+
     layer_input = inputs
     finals = []
     for layer, (w_ih, w_hh, b_ih, b_hh) in enumerate(weights):
         # Input projections for all steps at once; only the recurrent part is sequential.
-        w_ih_t = w_ih.transpose(-1, -2)
-        if w_ih_t.dim() > 2:  # stacked members: [..., 1, I, 3H] broadcasts over B
-            w_ih_t = w_ih_t.unsqueeze(-3)
-        w_hh_t = w_hh.transpose(-1, -2)
+        w_ih_t, w_hh_t = w_ih.transpose(-1, -2), w_hh.transpose(-1, -2)
         if low is not None:  # cast the weights once per call, not once per step
             w_ih_t, w_hh_t = w_ih_t.to(low), w_hh_t.to(low)
-        gi = mm(layer_input, w_ih_t) + b_ih.unsqueeze(-2).unsqueeze(-2)
+        if w_ih_t.dim() > 2:
+            # Stacked members [..., K, I, 3H]: fold (B, T) into rows so this is one bmm per
+            # member; broadcasting [..., K, B, T, I] against the weights would copy them B times.
+            lead = layer_input.shape[:-2]
+            rows = layer_input.reshape(*lead[:-1], -1, layer_input.shape[-1])
+            gi = mm(rows, w_ih_t).reshape(*lead, n_steps, -1)
+        else:
+            gi = mm(layer_input, w_ih_t)
+        gi = gi + b_ih.unsqueeze(-2).unsqueeze(-2)
         gi_r, gi_z, gi_n = gi.chunk(3, dim=-1)
         h = h0[..., layer, :]
         outs = []

@@ -68,6 +68,7 @@ def seeded_policy(seed: int) -> Policy:
 
 
 def main() -> None:
+    """Print the per-step table, the ratios, and the stage-2 figures."""
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--members", type=int, default=5)
     parser.add_argument("--steps", type=int, default=50_000, help="epinet rollout steps")

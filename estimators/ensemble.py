@@ -1,10 +1,15 @@
 """The deep ensemble (paper 3.4, eq. 3): disagreement of K PPO-GRU members' logits.
 
 The K members run as one batched forward over a stacked member dimension: their first convs
-concatenated into one conv, their second convs as one grouped conv (groups = K), their GRUs
-through `agents.gru_unroll` with stacked weights, and their actor heads as `baddbmm`. Each
-member carries its own GRU state [K, B, layers, H], advanced once per `score` call, in lock step
-with the base policy and fed the same observations.
+concatenated into one conv, their second convs as one grouped conv (groups = K), and their GRU
+step and actor heads as `baddbmm` over [K, B, .] with weights pre-transposed to [K, in, out]
+(`nn.GRU`'s equations, gate order r, z, n). Each member carries its own GRU state
+[K, B, layers, H], advanced once per `score` call, in lock step with the base policy and fed the
+same observations.
+
+The GRU step is written here rather than through `agents.gru_unroll`: with stacked weights
+`torch.matmul` broadcasts them over the batch by expanding (copying) them B times, which took
+seconds per step at batch 64.
 """
 
 from __future__ import annotations
@@ -18,7 +23,7 @@ import torch
 from torch import Tensor
 from torch.nn import functional as F
 
-from agents import Policy, PPOGRUNet, StepOut, gru_unroll
+from agents import Policy, PPOGRUNet, StepOut
 from estimators.base import ArtifactError, BaseEstimator, EstimatorConfig, StageOutputs
 
 Space = Literal["logits", "logprob"]
@@ -66,11 +71,17 @@ class StackedMembers:
             self.conv1_b = torch.cat([c.bias for c in conv1]).detach().clone()
             self.conv2_w = torch.cat([c.weight for c in conv2]).detach().clone()
             self.conv2_b = torch.cat([c.bias for c in conv2]).detach().clone()
-            per_layer = zip(*(n.gru_weights() for n in nets), strict=True)
-            self.gru = [
-                tuple(torch.stack(ws).detach().clone() for ws in zip(*layer, strict=True))
-                for layer in per_layer
-            ]
+            self.gru = []  # per layer: w_ih^T [K, I, 3H], w_hh^T [K, H, 3H], b_ih, b_hh [K, 1, 3H]
+            for layer in zip(*(n.gru_weights() for n in nets), strict=True):
+                w_ih, w_hh, b_ih, b_hh = (torch.stack(ws) for ws in zip(*layer, strict=True))
+                self.gru.append(
+                    (
+                        w_ih.transpose(1, 2).detach().contiguous(),
+                        w_hh.transpose(1, 2).detach().contiguous(),
+                        b_ih.unsqueeze(1).detach().clone(),
+                        b_hh.unsqueeze(1).detach().clone(),
+                    )
+                )
             self.heads = []
             for idx in (0, 2):  # actor: Linear, ReLU, Linear
                 w = torch.stack([n.actor[idx].weight for n in nets]).transpose(1, 2)
@@ -92,10 +103,19 @@ class StackedMembers:
         x = F.relu(F.conv2d(x, self.conv2_w, self.conv2_b, padding=1, groups=self.k))
         x = F.adaptive_avg_pool2d(x, self.config.pool_size)
         x = x.reshape(b, self.k, self.config.cnn_features).transpose(0, 1)  # [K, B, 1024]
-        features, state_out = gru_unroll(x.unsqueeze(2), state, self.gru)
+        finals = []
+        for layer, (w_ih_t, w_hh_t, b_ih, b_hh) in enumerate(self.gru):
+            h = state[:, :, layer]
+            gi_r, gi_z, gi_n = torch.baddbmm(b_ih, x, w_ih_t).chunk(3, dim=-1)
+            gh_r, gh_z, gh_n = torch.baddbmm(b_hh, h, w_hh_t).chunk(3, dim=-1)
+            r = torch.sigmoid(gi_r + gh_r)
+            z = torch.sigmoid(gi_z + gh_z)
+            n = torch.tanh(gi_n + r * gh_n)
+            x = n + z * (h - n)  # (1 - z) * n + z * h
+            finals.append(x)
         (w0, b0), (w1, b1) = self.heads
-        hidden = F.relu(torch.baddbmm(b0, features[:, :, 0], w0))
-        return torch.baddbmm(b1, hidden, w1), state_out
+        hidden = F.relu(torch.baddbmm(b0, x, w0))
+        return torch.baddbmm(b1, hidden, w1), torch.stack(finals, dim=2)
 
 
 @dataclass(frozen=True)

@@ -19,13 +19,25 @@ from orchestrator.config import StudyConfig
 
 # The paper's own figures (Table 1 and Table 2), printed beside ours for reference.
 PAPER_TABLE1 = {
-    "random": {"querying_accuracy": 0.6913, "terminal_avoidance": 0.0085, "success_rate": 0.725,
-               "queries_per_episode": 0.27},
-    "ensemble": {"querying_accuracy": 0.8576, "terminal_avoidance": 0.0315,
-                 "success_rate": 0.7240, "queries_per_episode": 0.29},
-    "epinet": {"querying_accuracy": 0.9567, "terminal_avoidance": 0.0412, "success_rate": 0.7570,
-               "queries_per_episode": 0.32},
-}  # fmt: skip
+    "random": {
+        "querying_accuracy": 0.6913,
+        "terminal_avoidance": 0.0085,
+        "success_rate": 0.725,
+        "queries_per_episode": 0.27,
+    },
+    "ensemble": {
+        "querying_accuracy": 0.8576,
+        "terminal_avoidance": 0.0315,
+        "success_rate": 0.7240,
+        "queries_per_episode": 0.29,
+    },
+    "epinet": {
+        "querying_accuracy": 0.9567,
+        "terminal_avoidance": 0.0412,
+        "success_rate": 0.7570,
+        "queries_per_episode": 0.32,
+    },
+}
 PAPER_TABLE2 = {
     "agent": 0.744,
     "epinet": 0.757,
@@ -94,8 +106,13 @@ def table1(summary: pd.DataFrame, methods: list[str]) -> str:
     by = {(r.method, r.metric): r for r in summary.itertuples(index=False)}
     header = ["Metric", *[METHOD_LABELS.get(m, m) for m in methods]]
     rows = []
-    for metric in ("querying_accuracy", "querying_not_optimal", "terminal_avoidance",
-                   "success_rate", "queries_per_episode"):  # fmt: skip
+    for metric in (
+        "querying_accuracy",
+        "querying_not_optimal",
+        "terminal_avoidance",
+        "success_rate",
+        "queries_per_episode",
+    ):
         row = [METRIC_LABELS[metric]]
         for m in methods:
             text = cell(by[(m, metric)]) if (m, metric) in by else "n/a"
@@ -136,14 +153,23 @@ def table2(summary: pd.DataFrame) -> str:
 def ranking_table(summary: pd.DataFrame, methods: list[str]) -> str:
     """Threshold-free quality of each score: AUROC / AUPRC for two labels."""
     by = {(r.method, r.metric): r for r in summary.itertuples(index=False)}
-    names = ("auroc_not_optimal", "auprc_not_optimal", "auroc_would_terminate",
-             "auprc_would_terminate")  # fmt: skip
+    names = (
+        "auroc_not_optimal",
+        "auprc_not_optimal",
+        "auroc_would_terminate",
+        "auprc_would_terminate",
+    )
     rows = [
         [METHOD_LABELS.get(m, m), *[cell(by[(m, n)]) if (m, n) in by else "n/a" for n in names]]
         for m in methods
     ]
-    header = ["Method", "AUROC not optimal", "AUPRC not optimal", "AUROC would terminate",
-              "AUPRC would terminate"]  # fmt: skip
+    header = [
+        "Method",
+        "AUROC not optimal",
+        "AUPRC not optimal",
+        "AUROC would terminate",
+        "AUPRC would terminate",
+    ]
     return _table(header, rows)
 
 

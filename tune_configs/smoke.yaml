@@ -12,12 +12,12 @@ train:
   ppo: {train_batch_size: 256, minibatch_size: 128, num_epochs: 1}
 epinet: {data_steps: 1000, epochs: 5}
 thresholds:
-  episodes: 20
+  episodes: 10
   rule: budget          # always selects a tau, whatever the (untrained) score scale
   target_queries: 0.3
   grids:
-    ensemble: [0.00001, 0.0001, 0.001]
-    epinet: [0.001, 0.01, 0.1]
-    entropy: [1.0, 1.05, 1.09]
-evaluation: {episodes: 40, shard_episodes: 20, batch_size: 20}
+    ensemble: [0.0001, 0.001]
+    epinet: [0.01, 0.1]
+    entropy: [1.0, 1.09]
+evaluation: {episodes: 20, shard_episodes: 10, batch_size: 10}
 report: {bootstrap: 200}

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import functools
+from collections.abc import Callable
 
 import jax
 import jax.numpy as jnp
@@ -10,22 +11,22 @@ import numpy as np
 
 from agents import StepOut
 from estimators.base import ArtifactError, BaseEstimator, EstimatorError, StageOutputs
-from estimators.epinet.config import EpinetConfig
+from estimators.epinet.config import EpinetConfig, EpinetNetworkConfig
 from estimators.epinet.network import EpinetParams, index_std, make_epinet, predict
 from estimators.epinet.params_io import load_params
 
 
-@functools.partial(jax.jit, static_argnums=0)
-def _predict(config, train, prior, h, z):
-    """Jitted `predict` (compiled once per network config and shapes)."""
-    return predict(make_epinet(config), train, prior, h, z)
+@functools.lru_cache(maxsize=16)
+def _compiled(config: EpinetNetworkConfig) -> tuple[Callable, Callable]:
+    """Jitted (scores, predict) for one network config, shared by all estimators that use it."""
+    net = make_epinet(config)
 
+    def scores(train, prior, h, bank, step):
+        """Std over the M indices of set `step % bank` of the outputs for h [B, F] -> [B]."""
+        z = jax.lax.dynamic_index_in_dim(bank, step % bank.shape[0], keepdims=False)
+        return index_std(predict(net, train, prior, h, z[:, None, :]))
 
-@functools.partial(jax.jit, static_argnums=0)
-def _scores(config, train, prior, h, bank, step):
-    """Std over the M indices of set `step % bank` of the outputs for h [B, F] -> [B]."""
-    z = jax.lax.dynamic_index_in_dim(bank, step % bank.shape[0], keepdims=False)
-    return index_std(predict(make_epinet(config), train, prior, h, z[:, None, :]))
+    return jax.jit(scores), jax.jit(functools.partial(predict, net))
 
 
 def draw_index_bank(config: EpinetConfig, index_dim: int) -> np.ndarray:
@@ -51,6 +52,7 @@ class EpinetEstimator(BaseEstimator):
         self._bank = jnp.asarray(draw_index_bank(self.config, params.config.index_dim))
         self._train = jax.tree.map(jnp.asarray, params.train)
         self._prior = jax.tree.map(jnp.asarray, params.prior)
+        self._scores, self._predict = _compiled(params.config)
         self._step = 0
 
     @classmethod
@@ -68,15 +70,13 @@ class EpinetEstimator(BaseEstimator):
         z = np.asarray(z, np.float32)
         if z.ndim != 2 or z.shape[1] != self.params.config.index_dim:
             raise EstimatorError(f"z must be [M, {self.params.config.index_dim}], got {z.shape}")
-        cfg = self.params.config
-        return np.asarray(_predict(cfg, self._train, self._prior, h, z[:, None, :]))
+        return np.asarray(self._predict(self._train, self._prior, h, z[:, None, :]))
 
     def score_features(self, features: np.ndarray, step: int = 0) -> np.ndarray:
         """float64 [B] scores of features [B, F] with index set `step` (no state touched)."""
         h = self._check_features(features)
-        cfg = self.params.config
-        out = _scores(cfg, self._train, self._prior, h, self._bank, np.int32(step))
-        return np.asarray(out).astype(np.float64)
+        out = self._scores(self._train, self._prior, h, self._bank, np.int32(step))
+        return np.asarray(out, dtype=np.float64)
 
     def _check_features(self, features: np.ndarray) -> np.ndarray:
         """float32 [B, F] features, or a clear error."""

@@ -51,7 +51,7 @@ def write(tmp_path: Path, mutate) -> Path:
         (lambda d: d["thresholds"]["grids"].update(epinet=[]), "grids"),
         (lambda d: d.update(methods=["random", "mc_dropout"]), "methods"),
         (lambda d: d["train"]["ppo"].update(lr="fast"), "train.ppo.lr"),
-        (lambda d: d["seeds"].update(test=500_010), "overlap"),
+        (lambda d: d["seeds"].update(test=500_005), "overlap"),
         (lambda d: d["thresholds"]["grids"].update(epinet=[0.1, float("inf")]), "non-finite"),
         (lambda d: d.update(estimators={"epinet": {"n_index_sample": 3}}), "n_index_sample"),
     ],
@@ -79,8 +79,10 @@ def test_explain_describes_every_field(capsys):
     out = capsys.readouterr().out
     for key in ("train.ppo.lr", "thresholds.rule", "evaluation.handover_steps", "seeds.test"):
         assert key in out
-    assert all("#" in line or line.endswith(("stage", "ranges", "hyperparameters"))
-               or ":" in line for line in out.splitlines()[1:])  # fmt: skip
+    assert all(
+        "#" in line or line.endswith(("stage", "ranges", "hyperparameters")) or ":" in line
+        for line in out.splitlines()[1:]
+    )
 
 
 def test_python_dash_m_orchestrator_is_the_cli():

@@ -142,9 +142,14 @@ def test_ray_actors_survive_a_kill_without_duplicates(ray_local, artifacts, tmp_
 
     settings = LoopSettings(batch_size=6)
     summary = evaluate(
-        shards, artifacts, settings, "unit", tmp_path, progress=lambda _: None,
+        shards,
+        artifacts,
+        settings,
+        "unit",
+        tmp_path,
+        progress=lambda _: None,
         on_shard=kill_the_first_worker,
-    )  # fmt: skip
+    )
     assert killed and summary["episodes"] == 48
     for arm in arms:
         eps = results.read_dataset(tmp_path, "episodes", method=arm.name, split="test")

@@ -1,0 +1,126 @@
+"""End to end: a smoke study through the real CLI (real Ray, RLlib, Tune, JAX, Parquet)."""
+
+from __future__ import annotations
+
+import json
+import re
+import subprocess
+import sys
+from pathlib import Path
+
+import pandas as pd
+import pytest
+import yaml
+
+from orchestrator import metrics, results
+from orchestrator.report import fmt
+from orchestrator.study import STAGES
+
+ROOT = Path(__file__).resolve().parents[2]
+
+
+def hilq(*args: str, timeout: int = 900) -> subprocess.CompletedProcess:
+    return subprocess.run(
+        [sys.executable, "-m", "orchestrator", *args],
+        capture_output=True,
+        text=True,
+        timeout=timeout,
+        cwd=ROOT,
+    )
+
+
+@pytest.fixture(scope="module")
+def smoke(tmp_path_factory):
+    """The shipped smoke config, run once into a temporary storage folder."""
+    storage = tmp_path_factory.mktemp("studies")
+    run = hilq("run", "tune_configs/smoke.yaml", "--storage", str(storage))
+    assert run.returncode == 0, run.stdout[-3000:] + run.stderr[-3000:]
+    return storage / "smoke", run
+
+
+def test_every_stage_ran_and_wrote_its_outputs(smoke):
+    root, run = smoke
+    for stage in STAGES:
+        assert (root / stage / "_DONE").exists(), stage
+        assert f"stage {stage}: done in" in run.stdout
+    assert json.loads((root / "config.json").read_text())["study"] == "smoke"
+    ckpts = json.loads((root / "train" / "checkpoints.json").read_text())
+    assert set(ckpts) == {"base", "member_0", "member_1", "base_unregularized"}
+    assert (root / "train" / "learning_curves.parquet").exists()
+    assert (root / "epinet" / "base.npz").exists()
+    assert (root / "epinet" / "base_unregularized.npz").exists()
+    grid = pd.read_parquet(root / "thresholds" / "thresholds.parquet")
+    assert set(grid["method"]) >= {"ensemble", "epinet", "entropy", "random"}
+    assert grid["selected"].sum() >= 4
+    for name in (
+        "report.md",
+        "metrics.parquet",
+        "uncertainty_histograms.png",
+        "tau_sweep.png",
+        "learning_curves.png",
+    ):
+        assert (root / "report" / name).stat().st_size > 0, name
+    assert "episodes/s" in run.stdout  # evaluation progress is visible
+
+
+def test_test_and_validation_rows_are_complete_and_disjoint(smoke):
+    root, _ = smoke
+    cfg = yaml.safe_load((ROOT / "tune_configs" / "smoke.yaml").read_text())
+    test = results.read_dataset(root / "evaluate", "episodes", split="test").to_pandas()
+    val = results.read_dataset(root / "thresholds" / "data", "episodes").to_pandas()
+    n = cfg["evaluation"]["episodes"]
+    for _method, eps in test.groupby("method"):
+        assert sorted(eps["episode_id"]) == list(range(n))
+    assert set(test["seed"]).isdisjoint(set(val["seed"]))
+    steps = results.read_dataset(root / "evaluate", "steps", split="test")
+    results.check_episodes_match_steps(steps, results.read_dataset(root / "evaluate", "episodes"))
+
+
+def test_report_numbers_equal_metrics_on_the_datasets(smoke):
+    root, _ = smoke
+    cfg = yaml.safe_load((ROOT / "tune_configs" / "smoke.yaml").read_text())
+    steps = results.read_dataset(root / "evaluate", "steps", split="test").to_pandas()
+    episodes = results.read_dataset(root / "evaluate", "episodes", split="test").to_pandas()
+    summary = metrics.summary_table(steps, episodes, n_resamples=cfg["report"]["bootstrap"], seed=0)
+    saved = pd.read_parquet(root / "report" / "metrics.parquet")
+    pd.testing.assert_frame_equal(saved, summary)
+    text = (root / "report" / "report.md").read_text()
+    table1 = text.split("## Table 1")[1].split("## Table 2")[0]
+    for method in cfg["methods"]:
+        for metric in (
+            "querying_accuracy",
+            "terminal_avoidance",
+            "success_rate",
+            "queries_per_episode",
+        ):
+            row = summary[(summary.method == method) & (summary.metric == metric)].iloc[0]
+            assert fmt(metric, row.value) in table1, (method, metric)
+    agent = summary[(summary.method == "agent") & (summary.metric == "success_rate")].iloc[0]
+    assert re.search(rf"Agent alone \| {re.escape(fmt('success_rate', agent.value))}", text)
+
+
+def test_rerun_skips_finished_stages_and_report_is_identical(smoke):
+    root, _ = smoke
+    before = (root / "report" / "report.md").read_text()
+    run = hilq("run", "tune_configs/smoke.yaml", "--storage", str(root.parent))
+    assert run.returncode == 0, run.stderr[-2000:]
+    for stage in ("train", "epinet", "thresholds", "evaluate"):
+        assert f"stage {stage}: already done, skipped" in run.stdout
+    assert (root / "report" / "report.md").read_text() == before
+    again = hilq("report", str(root))
+    assert again.returncode == 0 and (root / "report" / "report.md").read_text() == before
+    status = hilq("status", str(root))
+    assert status.returncode == 0 and status.stdout.count(" done ") == len(STAGES)
+
+
+def test_a_changed_config_is_refused_with_a_diff(smoke, tmp_path):
+    root, _ = smoke
+    data = yaml.safe_load((ROOT / "tune_configs" / "smoke.yaml").read_text())
+    data["evaluation"]["episodes"] = data["evaluation"]["episodes"] + 1
+    changed = tmp_path / "smoke.yaml"
+    changed.write_text(yaml.safe_dump(data))
+    run = hilq("run", str(changed), "--storage", str(root.parent), "--stages", "report")
+    assert run.returncode == 2
+    assert (
+        "different config" in run.stderr and '"episodes"' in run.stderr and "--fresh" in run.stderr
+    )
