@@ -14,7 +14,7 @@ $(STAMP): pyproject.toml requirements.lock
 	touch $(STAMP)
 
 study: $(STAMP)
-	$(VENV)/bin/hilq demo --episodes 1000
+	$(VENV)/bin/hilq run tune_configs/local.yaml
 
 demo: $(STAMP)
 	$(VENV)/bin/hilq demo
@@ -31,6 +31,9 @@ test-slow: $(STAMP)
 
 bench: $(STAMP)
 	$(PY) benchmarks/bench_env.py
+	$(PY) benchmarks/bench_estimators.py
+	$(PY) benchmarks/bench_eval.py
+	$(PY) benchmarks/bench_train.py
 
 lock: $(STAMP)
 	{ sed -n '1,3p' requirements.lock; $(VENV)/bin/pip freeze --exclude-editable | sed 's/+cpu$$//'; } > requirements.lock.new

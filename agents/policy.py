@@ -44,6 +44,13 @@ class StepOut:
         return -(p * np.log(np.clip(p, 1e-300, None))).sum(axis=-1)
 
 
+def sample_actions(probs: np.ndarray, uniforms: np.ndarray) -> np.ndarray:
+    """Inverse-CDF sampling of one action per row of `probs` [B, A] from uniforms [B] in [0, 1)."""
+    cdf = np.cumsum(probs, axis=1)
+    cdf[:, -1] = 1.0  # guard against rounding: the last action absorbs the remainder
+    return (uniforms[:, None] >= cdf).sum(axis=1).astype(np.int64)
+
+
 def resolve_module_dir(path: str | Path) -> Path:
     """The RLModule folder inside an algorithm checkpoint (or the folder itself)."""
     path = Path(path)

@@ -90,6 +90,16 @@ class _Layout:
     def walkable(self, cell: Cell) -> bool:
         return 0 < cell[0] < self.width - 1 and 0 < cell[1] < self.height - 1
 
+    def poses(self) -> list[tuple[int, int, int]]:
+        """Every (x, y, direction) on a cell that is neither lava nor the goal."""
+        return [
+            (x, y, d)
+            for x in range(1, self.width - 1)
+            for y in range(1, self.height - 1)
+            for d in range(4)
+            if (x, y) not in self.lava and (x, y) != self.goal
+        ]
+
 
 def _layout(state: HazardState) -> _Layout:
     return _Layout(state.width, state.height, state.goal, state.lava)
@@ -111,13 +121,7 @@ def _step_pose(layout: _Layout, x: int, y: int, d: int, action: int) -> tuple[in
 def static_distance(layout: _Layout) -> dict[tuple[int, int, int], float]:
     """Fewest steps from each pose to the goal, avoiding lava and ignoring the ball."""
     dist: dict[tuple[int, int, int], float] = {}
-    poses = [
-        (x, y, d)
-        for x in range(1, layout.width - 1)
-        for y in range(1, layout.height - 1)
-        for d in range(4)
-        if (x, y) not in layout.lava and (x, y) != layout.goal
-    ]
+    poses = layout.poses()
     # Reverse graph: which poses reach `p` in one action.
     preds: dict[tuple[int, int, int] | str, list[tuple[int, int, int]]] = {}
     for pose in poses:
@@ -330,13 +334,7 @@ class ExactTables:
 @lru_cache(maxsize=128)
 def exact_tables(layout: _Layout, has_ball: bool, max_steps: int) -> ExactTables:
     """Value iteration V_k(s) = max_a E[V_{k-1}(s')] with V_0 = 0 and reaching the goal worth 1."""
-    poses = [
-        (x, y, d)
-        for x in range(1, layout.width - 1)
-        for y in range(1, layout.height - 1)
-        for d in range(4)
-        if (x, y) not in layout.lava and (x, y) != layout.goal
-    ]
+    poses = layout.poses()
     agent_index = {p: i for i, p in enumerate(poses)}
     n_a = len(poses)
     probe = HazardState(

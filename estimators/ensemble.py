@@ -15,7 +15,7 @@ seconds per step at batch 64.
 from __future__ import annotations
 
 from collections.abc import Sequence
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from typing import Literal
 
 import numpy as np
@@ -59,9 +59,10 @@ class StackedMembers:
     def __init__(self, nets: Sequence[PPOGRUNet]):
         if not nets:
             raise ValueError("StackedMembers needs at least one network")
-        self.config = nets[0].config
+        # The stacked forward runs in float32 whatever precision a member trained with.
+        self.config = replace(nets[0].config, compute_dtype="float32")
         for k, net in enumerate(nets):
-            if net.config != self.config:
+            if replace(net.config, compute_dtype="float32") != self.config:
                 raise ValueError(f"member {k} has config {net.config}, member 0 {self.config}")
         self.k = len(nets)
         with torch.no_grad():

@@ -70,7 +70,12 @@ def _run(args: argparse.Namespace) -> int:
     cfg = load_config(args.config)
     t0 = time.perf_counter()
     root = run_study(
-        cfg, storage=args.storage, address=args.address, stages=args.stages, fresh=args.fresh
+        cfg,
+        storage=args.storage,
+        address=args.address,
+        stages=args.stages,
+        fresh=args.fresh,
+        rerun_from=args.rerun_from,
     )
     print(f"hilq: study {cfg.study} finished in {time.perf_counter() - t0:.0f} s: {root}")
     report = root / "report" / "report.md"
@@ -172,6 +177,12 @@ def build_parser() -> argparse.ArgumentParser:
     run.add_argument("--storage", help="override the config's storage folder (S3/NFS on clusters)")
     run.add_argument("--stages", nargs="+", choices=STAGES, help="run only these stages")
     run.add_argument("--fresh", action="store_true", help="wipe the study folder and start over")
+    run.add_argument(
+        "--rerun-from",
+        choices=STAGES,
+        help="wipe and rerun this stage and the later ones, keeping the earlier ones (allowed "
+        "when a config change does not affect the earlier stages)",
+    )
     run.set_defaults(func=_run)
 
     validate = sub.add_parser("validate", help="check a study config without running anything")

@@ -19,7 +19,7 @@ from typing import Any, Literal, Protocol
 
 import numpy as np
 
-from agents.policy import Policy, StepOut
+from agents.policy import Policy, StepOut, sample_actions
 from envs import HazardGridEnv
 from envs.oracle import DEFAULT_HORIZON, query
 
@@ -109,13 +109,6 @@ class _Slot:
         self.rng = np.random.default_rng([sample_seed, seed])
         self.ret, self.n_queries, self.avoided, self.expert_left = 0.0, 0, False, 0
         self.active = True
-
-
-def sample_actions(probs: np.ndarray, uniforms: np.ndarray) -> np.ndarray:
-    """Inverse-CDF sampling of one action per row from `probs` [B, A] with uniforms [B]."""
-    cdf = np.cumsum(probs, axis=1)
-    cdf[:, -1] = 1.0  # guard against rounding: the last action absorbs the remainder
-    return (uniforms[:, None] >= cdf).sum(axis=1).astype(np.int64)
 
 
 def run_episodes(

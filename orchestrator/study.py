@@ -87,20 +87,57 @@ def config_diff(old: dict[str, Any], new: dict[str, Any]) -> str:
     return "\n".join(difflib.unified_diff(a, b, "saved config", "this config", lineterm=""))
 
 
-def prepare_folder(cfg: StudyConfig, root: Path, fresh: bool) -> None:
-    """Create (or check, or with `fresh` wipe) the study folder and save the resolved config."""
+# The first stage that reads each top-level config section: a change there invalidates that
+# stage and every later one, never an earlier one.
+FIRST_READER = {
+    "study": "train",
+    "train": "train",
+    "epinet": "epinet",
+    "seeds": "epinet",
+    "estimators": "thresholds",
+    "methods": "thresholds",
+    "thresholds": "thresholds",
+    "evaluation": "thresholds",
+    "report": "report",
+}
+
+
+def first_affected_stage(old: dict[str, Any], new: dict[str, Any]) -> str | None:
+    """The earliest stage whose config sections differ between two identities."""
+    changed = {k for k in set(old) | set(new) if old.get(k) != new.get(k)}
+    stages = [FIRST_READER.get(k, "train") for k in changed]
+    return min(stages, key=STAGES.index) if stages else None
+
+
+def prepare_folder(
+    cfg: StudyConfig, root: Path, fresh: bool, rerun_from: str | None = None
+) -> None:
+    """Create (or check, or with `fresh` wipe) the study folder and save the resolved config.
+
+    A changed config is refused with a diff, unless `fresh` (start over) or `rerun_from` names a
+    stage no later than the first one the change affects: that stage and the later ones are
+    wiped and rerun, the earlier ones kept.
+    """
     saved = root / CONFIG_FILE
     if fresh and root.exists():
         shutil.rmtree(root)
     if saved.exists():
         old = json.loads(saved.read_text())
         old_identity = {k: v for k, v in old.items() if k not in RUNTIME_KEYS}
-        if old_identity != identity(cfg):
+        first = first_affected_stage(old_identity, identity(cfg))
+        if first is not None and (
+            rerun_from is None or STAGES.index(rerun_from) > STAGES.index(first)
+        ):
             diff = config_diff(old_identity, identity(cfg))
             raise StudyError(
-                f"{root} holds a study run with a different config; rerun with --fresh to "
-                f"start over, or use another study name:\n{diff}"
+                f"{root} holds a study run with a different config; the change affects stage "
+                f"{first!r} and later: rerun with --rerun-from {first} to keep the stages before "
+                f"it, or --fresh to start over (or use another study name):\n{diff}"
             )
+    if rerun_from is not None:
+        for stage in STAGES[STAGES.index(rerun_from) :]:
+            if (root / stage).exists():
+                shutil.rmtree(root / stage)
     root.mkdir(parents=True, exist_ok=True)
     tmp = saved.with_suffix(".tmp")
     tmp.write_text(json.dumps(cfg.model_dump(mode="json"), indent=2, sort_keys=True))
@@ -328,17 +365,20 @@ def run_study(
     address: str | None = None,
     stages: Sequence[str] | None = None,
     fresh: bool = False,
+    rerun_from: str | None = None,
     progress: Callable[[str], None] = print,
 ) -> Path:
     """Run (or resume) the study; returns its folder."""
     from orchestrator.ray_session import ray_session
 
-    root = Path(storage or cfg.storage) / cfg.study
+    root = (Path(storage or cfg.storage) / cfg.study).resolve()  # Tune wants absolute paths
     wanted = list(stages or STAGES)
     unknown = [s for s in wanted if s not in STAGES]
     if unknown:
         raise StudyError(f"unknown stages {unknown}; stages are {list(STAGES)}")
-    prepare_folder(cfg, root, fresh)
+    if rerun_from is not None and rerun_from not in STAGES:
+        raise StudyError(f"unknown stage {rerun_from!r}; stages are {list(STAGES)}")
+    prepare_folder(cfg, root, fresh, rerun_from)
     study = Study(cfg, root, progress)
     todo = [s for s in STAGES if s in wanted and (s == "report" or not study.paths.done(s))]
     for stage in STAGES:

@@ -113,7 +113,7 @@ def run_grid(
 
     from orchestrator.training import legacy_tune_output
 
-    root = Path(root)
+    root = Path(root).resolve()
     fixed = dict(
         artifacts=artifacts,
         settings=settings,

@@ -28,9 +28,12 @@ thresholds:
   episodes: 200
   rule: paper
   random_matches: epinet
+  # Score scales differ from the paper's 0.49 (ensemble): measured on the agents this config
+  # trains, 0.2-0.4 queries per episode lie near tau 5-8 (ensemble), 0.25-0.33 (epinet, close to
+  # the paper's 0.23) and 0.9-0.95 (entropy).
   grids:
-    ensemble: [0.1, 0.3, 0.49, 1.0, 2.0, 4.0]
-    epinet: [0.05, 0.1, 0.23, 0.4, 0.6]
-    entropy: [0.5, 0.8, 0.95, 1.05]
+    ensemble: [4.0, 5.0, 5.5, 6.0, 6.5, 7.0, 7.5, 8.0, 9.0, 10.0, 12.0]
+    epinet: [0.2, 0.23, 0.25, 0.27, 0.29, 0.31, 0.33, 0.35, 0.4]
+    entropy: [0.85, 0.88, 0.9, 0.92, 0.94, 0.95, 0.97, 1.0]
 evaluation: {episodes: 1000}
 report: {bootstrap: 2000}

@@ -33,9 +33,11 @@ thresholds:
   query_band: [0.2, 0.4]
   random_matches: epinet
   grids:
-    ensemble: [0.05, 0.1, 0.2, 0.3, 0.4, 0.49, 0.6, 0.8, 1.0, 1.5, 2.0, 3.0, 5.0]
-    ensemble_logprob: [0.05, 0.1, 0.2, 0.3, 0.4, 0.49, 0.6, 0.8, 1.0, 1.5, 2.0, 3.0, 5.0]
-    epinet: [0.02, 0.05, 0.1, 0.15, 0.2, 0.23, 0.26, 0.3, 0.35, 0.4, 0.5, 0.75]
-    entropy: [0.3, 0.5, 0.7, 0.8, 0.9, 0.95, 1.0, 1.05]
+    # The paper's taus (0.49, 0.23) and the scales measured here on trained agents (top 2% of
+    # steps: ensemble ~15-30, entropy ~1.0): wide, log-spaced.
+    ensemble: [0.1, 0.25, 0.49, 1.0, 2.0, 4.0, 6.0, 8.0, 10.0, 12.0, 15.0, 18.0, 22.0, 27.0, 33.0, 40.0, 50.0]
+    ensemble_logprob: [0.1, 0.25, 0.49, 1.0, 2.0, 4.0, 6.0, 8.0, 10.0, 12.0, 15.0, 18.0, 22.0, 27.0, 33.0, 40.0, 50.0]
+    epinet: [0.005, 0.01, 0.02, 0.03, 0.05, 0.07, 0.1, 0.15, 0.2, 0.23, 0.26, 0.3, 0.35, 0.5, 0.75]
+    entropy: [0.5, 0.7, 0.8, 0.9, 0.95, 0.98, 1.0, 1.02, 1.04, 1.06, 1.08]
 evaluation: {episodes: 1000, oracle: astar, handover_reset: true, handover_steps: 1}
 report: {bootstrap: 2000}

@@ -16,6 +16,7 @@ import numpy as np
 
 import envs  # noqa: F401  (registers the HazardGrid ids)
 from agents import Policy
+from agents.policy import sample_actions
 from estimators.base import EstimatorError
 from estimators.epinet.config import RolloutConfig
 
@@ -32,13 +33,6 @@ class RolloutData:
 
     def __len__(self) -> int:
         return int(self.entropy.shape[0])
-
-
-def sample_actions(probs: np.ndarray, rng: np.random.Generator) -> np.ndarray:
-    """One action per row of `probs` [B, A] by inverse CDF on a uniform draw."""
-    u = rng.random(probs.shape[0])
-    actions = (np.cumsum(probs, axis=-1) < u[:, None]).sum(axis=-1)
-    return np.minimum(actions, probs.shape[-1] - 1)
 
 
 def check_disjoint(config: RolloutConfig, exclude_seeds: Sequence[range]) -> None:
@@ -88,7 +82,7 @@ def collect_rollout(
         filled += take
         if filled == n:
             break
-        actions = sample_actions(out.probs, rng)
+        actions = sample_actions(out.probs, rng.random(out.probs.shape[0]))
         done = np.zeros(b, dtype=bool)
         for i, env in enumerate(env_list):
             o, _, terminated, truncated, _ = env.step(int(actions[i]))

@@ -9,7 +9,7 @@ import numpy as np
 import pandas as pd
 import pytest
 
-from agents.policy import Policy
+from agents.policy import Policy, sample_actions
 from envs import HazardGridEnv
 from envs.oracle import query
 from orchestrator import metrics, results
@@ -22,7 +22,7 @@ from orchestrator.evaluation import (
     shard_done,
     write_result,
 )
-from orchestrator.hil_loop import LoopSettings, run_episodes, sample_actions
+from orchestrator.hil_loop import LoopSettings, run_episodes
 
 SEEDS = list(range(1_000_000, 1_000_030))
 

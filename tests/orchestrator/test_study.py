@@ -124,3 +124,55 @@ def test_a_changed_config_is_refused_with_a_diff(smoke, tmp_path):
     assert (
         "different config" in run.stderr and '"episodes"' in run.stderr and "--fresh" in run.stderr
     )
+
+
+def test_the_selected_taus_follow_the_rule_on_the_saved_grid(smoke):
+    from orchestrator.thresholds import calibrate_random, interpolate_budget, load_selected
+
+    root, _ = smoke
+    cfg = yaml.safe_load((ROOT / "tune_configs" / "smoke.yaml").read_text())
+    grid = pd.read_parquet(root / "thresholds" / "thresholds.parquet")
+    selected = load_selected(root / "thresholds")
+    target = cfg["thresholds"]["target_queries"]
+    for method, rows in grid[grid.phase == "grid"].groupby("method"):
+        assert selected[method] == pytest.approx(interpolate_budget(rows, target)), method
+    partner = grid[(grid.method == "epinet") & (grid.tau == selected["epinet"])].iloc[-1]
+    assert selected["random"] == pytest.approx(calibrate_random(partner))
+    assert grid["selected"].sum() == len(selected)
+
+
+@pytest.mark.slow
+def test_killing_the_driver_mid_study_then_rerunning_completes_without_duplicates(tmp_path):
+    import signal
+    import time
+
+    proc = subprocess.Popen(
+        [
+            sys.executable,
+            "-m",
+            "orchestrator",
+            "run",
+            "tune_configs/smoke.yaml",
+            "--storage",
+            str(tmp_path),
+        ],
+        cwd=ROOT,
+        stdout=subprocess.DEVNULL,
+        stderr=subprocess.DEVNULL,
+    )
+    train = tmp_path / "smoke" / "train"
+    deadline = time.time() + 300
+    while not list(train.glob("*/checkpoint_*")) and time.time() < deadline:
+        time.sleep(0.5)
+    proc.send_signal(signal.SIGKILL)
+    proc.wait()
+    assert not (train / "_DONE").exists(), "killed too late to test a resume"
+    run = hilq("run", "tune_configs/smoke.yaml", "--storage", str(tmp_path))
+    assert run.returncode == 0, run.stderr[-3000:]
+    assert "resuming" in run.stdout
+    root = tmp_path / "smoke"
+    episodes = results.read_dataset(root / "evaluate", "episodes").to_pandas()
+    keys = episodes[["method", "split", "tau", "episode_id"]]
+    assert not keys.duplicated().any()
+    n = yaml.safe_load((ROOT / "tune_configs" / "smoke.yaml").read_text())["evaluation"]["episodes"]
+    assert (episodes.groupby("method").size() == n).all()

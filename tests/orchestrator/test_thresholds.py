@@ -1,0 +1,130 @@
+"""Threshold selection rules on grids with known answers, and the full stage logic."""
+
+from __future__ import annotations
+
+import math
+
+import pandas as pd
+import pytest
+
+from orchestrator.evaluation import Arm
+from orchestrator.thresholds import (
+    ThresholdError,
+    calibrate_random,
+    interpolate_budget,
+    run_thresholds,
+    select_paper,
+)
+
+
+def grid(method: str, rows: list[tuple[float, float, float]]) -> pd.DataFrame:
+    """(tau, queries_per_episode, querying_accuracy) rows; episodes are 10 steps long."""
+    return pd.DataFrame(
+        [
+            {
+                "method": method,
+                "tau": t,
+                "queries_per_episode": q,
+                "querying_accuracy": a,
+                "mean_length": 10.0,
+            }
+            for t, q, a in rows
+        ]
+    )
+
+
+ENSEMBLE = grid(
+    "ensemble", [(1.0, 0.9, 0.70), (2.0, 0.35, 0.80), (3.0, 0.25, 0.90), (4.0, 0.1, 0.99)]
+)
+
+
+def test_paper_rule_takes_the_best_accuracy_inside_the_band():
+    assert select_paper(ENSEMBLE, (0.2, 0.4))["tau"] == 3.0  # 0.99 is outside the band
+    assert select_paper(ENSEMBLE, (0.3, 1.0))["tau"] == 2.0
+
+
+def test_paper_rule_fails_clearly_when_no_tau_is_in_the_band():
+    with pytest.raises(ThresholdError, match=r"ensemble.*\[0.5, 0.6\].*widen"):
+        select_paper(ENSEMBLE, (0.5, 0.6))
+
+
+def test_budget_rule_interpolates_in_log_query_rate():
+    tau = interpolate_budget(ENSEMBLE, 0.3)
+    assert 2.0 < tau < 3.0
+    # exactly halfway in log space between q=0.35 (tau 2) and q=0.25 (tau 3)
+    w = (math.log(0.35) - math.log(0.3)) / (math.log(0.35) - math.log(0.25))
+    assert tau == pytest.approx(2.0 + w)
+    assert interpolate_budget(ENSEMBLE, 5.0) == 1.0  # off the grid: the nearest end
+
+
+def test_random_is_calibrated_to_the_paired_query_rate():
+    # 0.3 queries in 10-step episodes = 3% of steps: uniform scores above 0.97
+    row = pd.Series({"queries_per_episode": 0.3, "mean_length": 10.0})
+    assert calibrate_random(row) == pytest.approx(0.97)
+
+
+def test_the_stage_grids_selects_and_checks_calibrated_taus():
+    calls: list[tuple[str, list[Arm]]] = []
+
+    def run(arms, name):
+        calls.append((name, list(arms)))
+        rows = []
+        for a in arms:
+            q = 3.0 / (1.0 + a.tau) if a.name != "random" else 10 * (1 - a.tau)
+            rows.append(
+                {
+                    "method": a.name,
+                    "tau": a.tau,
+                    "queries_per_episode": q,
+                    "querying_accuracy": 0.5 + 0.1 * a.tau,
+                    "mean_length": 10.0,
+                }
+            )
+        return pd.DataFrame(rows)
+
+    tuned = [Arm("epinet", "base", "epinet")]
+    table, selected = run_thresholds(
+        tuned,
+        Arm("random", "base", "random"),
+        "epinet",
+        {"epinet": [5.0, 8.0, 10.0, 20.0]},
+        "paper",
+        (0.2, 0.4),
+        0.3,
+        run,
+    )
+    # q = 3 / (1 + tau): 0.5, 0.33, 0.27, 0.14 -> in band: 8 and 10; best accuracy: 10
+    assert selected["epinet"] == 10.0
+    assert selected["random"] == pytest.approx(1 - (3 / 11) / 10)
+    assert [name for name, _ in calls] == ["grid", "check"]
+    assert set(table["phase"]) == {"grid", "check"}
+
+    _, budget = run_thresholds(
+        tuned, None, "epinet", {"epinet": [5.0, 8.0, 10.0, 20.0]}, "budget", (0.2, 0.4), 0.3, run
+    )
+    assert 8.0 < budget["epinet"] < 10.0
+
+
+def test_random_needs_a_tuned_partner():
+    with pytest.raises(ThresholdError, match="random is paired with 'ensemble'"):
+        run_thresholds(
+            [Arm("epinet", "base", "epinet")],
+            Arm("random", "base", "random"),
+            "ensemble",
+            {"epinet": [1.0]},
+            "budget",
+            (0.2, 0.4),
+            0.3,
+            lambda arms, name: pd.DataFrame(
+                [
+                    {
+                        "method": a.name,
+                        "tau": a.tau,
+                        "queries_per_episode": 0.3,
+                        "querying_accuracy": 0.5,
+                        "mean_length": 10.0,
+                    }
+                    for a in arms
+                ]
+            ),
+        )
