@@ -63,6 +63,7 @@ class TrainConfig(_Strict):
     num_env_runners: int = Field(0, ge=0, description="remote env runners per trial (0: local)")
     cpus_per_trial: float = Field(1.0, gt=0, description="CPUs Tune reserves per trial")
     checkpoint_every: int = Field(10, ge=1, description="checkpoint every N iterations")
+    keep_checkpoints: int = Field(2, ge=1, description="checkpoints kept per trial (newest)")
     max_failures: int = Field(1, ge=0, description="Tune retries of a crashed trial")
     compute_dtype: str = Field(
         "float32", pattern="^(float32|bfloat16)$", description="matmul precision of CNN and GRU"

@@ -240,7 +240,7 @@ def run_training(
                 checkpoint_config=tune.CheckpointConfig(
                     checkpoint_frequency=cfg.checkpoint_every,
                     checkpoint_at_end=True,
-                    num_to_keep=2,
+                    num_to_keep=cfg.keep_checkpoints,
                 ),
                 failure_config=tune.FailureConfig(max_failures=cfg.max_failures),
                 progress_reporter=progress_table(),

@@ -16,6 +16,7 @@ train:
   max_seq_len: 8
   num_envs_per_env_runner: 32
   checkpoint_every: 20
+  compute_dtype: bfloat16       # bf16 matrix products (AMX/AVX512-BF16 CPUs), fp32 GRU state
   ppo:
     lr: 5.0e-4
     lr_final: 5.0e-5            # "a learning rate scheduler" (paper 3.2): linear decay
