@@ -23,8 +23,6 @@ from agents.policy import Policy
 from orchestrator import results
 from orchestrator.hil_loop import LoopResult, LoopSettings, run_episodes
 
-NO_ESTIMATOR = None
-
 
 class EvaluationError(RuntimeError):
     """An evaluation shard failed for good (after its retries)."""

@@ -15,13 +15,16 @@ from __future__ import annotations
 
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
-from typing import Any, Literal, Protocol
+from typing import TYPE_CHECKING, Any, Literal
 
 import numpy as np
 
-from agents.policy import Policy, StepOut, sample_actions
+from agents.policy import Policy, sample_actions
 from envs import HazardGridEnv
 from envs.oracle import DEFAULT_HORIZON, query
+
+if TYPE_CHECKING:  # a runtime import would load JAX for every loop user
+    from estimators.base import Estimator
 
 STEP_COLUMNS = (
     "episode_id",
@@ -50,16 +53,6 @@ EPISODE_COLUMNS = (
     "terminal_avoided",
     "termination",
 )
-
-
-class ScoringEstimator(Protocol):
-    """What the loop needs from an estimator (see `estimators.base.Estimator`)."""
-
-    def reset(self, batch_size: int) -> None: ...
-
-    def reset_envs(self, mask: np.ndarray) -> None: ...
-
-    def score(self, obs: np.ndarray, step_out: StepOut) -> np.ndarray: ...
 
 
 @dataclass(frozen=True)
@@ -113,7 +106,7 @@ class _Slot:
 
 def run_episodes(
     policy: Policy,
-    estimator: ScoringEstimator | None,
+    estimator: Estimator | None,
     seeds: Sequence[int],
     tau: float,
     settings: LoopSettings,

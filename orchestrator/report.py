@@ -9,7 +9,6 @@ from __future__ import annotations
 
 import math
 from pathlib import Path
-from typing import Any
 
 import numpy as np
 import pandas as pd
@@ -330,9 +329,3 @@ def write_report(root: Path, cfg: StudyConfig) -> Path:
     tmp.write_text("\n".join(parts))
     tmp.replace(path)
     return path
-
-
-def metric_value(summary: pd.DataFrame, method: str, metric: str) -> Any:
-    """One value of the summary (for tests and notes)."""
-    row = summary[(summary.method == method) & (summary.metric == metric)]
-    return float(row["value"].iloc[0]) if len(row) else math.nan

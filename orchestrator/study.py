@@ -9,6 +9,7 @@ existing study folder is refused with a diff unless `fresh=True`.
 
 from __future__ import annotations
 
+import contextlib
 import difflib
 import json
 import math
@@ -389,7 +390,7 @@ def run_study(
         if missing:
             raise StudyError(f"stage {stage} needs {missing} first (run them, or all stages)")
     needs_ray = any(s in ("train", "thresholds", "evaluate") for s in todo)
-    session = ray_session(address, cfg.num_cpus) if needs_ray else _no_ray()
+    session = ray_session(address, cfg.num_cpus) if needs_ray else contextlib.nullcontext()
     with session:
         for stage in todo:
             t0 = time.perf_counter()
@@ -399,11 +400,3 @@ def run_study(
             study.paths.mark_done(stage, {"wall_s": wall, "finished": time.time(), **info})
             progress(f"stage {stage}: done in {wall:.1f} s")
     return root
-
-
-class _no_ray:
-    def __enter__(self) -> None:
-        return None
-
-    def __exit__(self, *exc: object) -> None:
-        return None
