@@ -21,9 +21,13 @@ class PPOSettings(_Strict):
     lr_final: float = Field(
         1e-4, ge=0, description="learning rate reached linearly at the end of training"
     )
-    entropy_coeff: float = Field(0.05, ge=0, description="initial entropy bonus coefficient")
+    entropy_coeff: float = Field(
+        0.08,
+        ge=0,
+        description="initial entropy bonus coefficient (benchmarks/sweeps/learning.yaml)",
+    )
     entropy_coeff_final: float = Field(
-        0.01, ge=0, description="entropy coefficient reached linearly at the end of training"
+        0.0, ge=0, description="entropy coefficient reached linearly at the end of training"
     )
     num_epochs: int = Field(4, ge=1, description="SGD passes over each train batch")
     train_batch_size: int = Field(2048, ge=64, description="env steps per training iteration")

@@ -126,18 +126,41 @@ def build_ppo_config(cfg: TrainConfig, spec: TrialSpec):
     )
 
 
-def param_space(cfg: TrainConfig, specs: list[TrialSpec]) -> dict[str, Any]:
-    """Tune's param space: one grid axis over the trials; seed and module config follow it."""
+def _same(a: Any, b: Any) -> bool:
+    """Config values equal (identity first: some values are classes or functions)."""
+    if a is b:
+        return True
+    try:
+        return type(a) is type(b) and bool(a == b)
+    except (TypeError, ValueError):
+        return False
+
+
+def param_space(
+    cfg: TrainConfig,
+    specs: list[TrialSpec],
+    configs: Mapping[str, TrainConfig] | None = None,
+) -> dict[str, Any]:
+    """Tune's param space: one grid axis over the trials; every differing key follows it.
+
+    Each trial's PPO config is built in full (`configs[name]`, default `cfg`); the grid runs
+    over `env_config`, which carries the trial name, and every other key whose value differs
+    between trials (the seed, the module config, in a sweep the PPO settings) is a
+    `sample_from` looked up by that name, so each trial resolves to exactly its own config.
+    """
     from ray import tune
 
-    space = build_ppo_config(cfg, specs[0]).to_dict()
-    seeds = {s.name: s.seed for s in specs}
-    model_configs = {s.name: module_config_for(cfg, s).to_model_config() for s in specs}
-    space["env_config"] = tune.grid_search([env_config_for(cfg, s) for s in specs])
-    space["seed"] = tune.sample_from(lambda spec: seeds[spec.config.env_config[TRIAL_KEY]])
-    space["_model_config"] = tune.sample_from(
-        lambda spec: model_configs[spec.config.env_config[TRIAL_KEY]]
-    )
+    configs = configs or {}
+    full = {s.name: build_ppo_config(configs.get(s.name, cfg), s).to_dict() for s in specs}
+    first = full[specs[0].name]
+    space = dict(first)
+    space["env_config"] = tune.grid_search([full[s.name]["env_config"] for s in specs])
+    for key in sorted(k for k in first if k != "env_config"):
+        if all(_same(first[key], f[key]) for f in full.values()):
+            continue
+        space[key] = tune.sample_from(
+            lambda spec, key=key: full[spec.config.env_config[TRIAL_KEY]][key]
+        )
     return space
 
 
@@ -208,16 +231,22 @@ def run_training(
     storage: Path,
     name: str = "train",
     progress: Callable[[str], None] = print,
+    specs: list[TrialSpec] | None = None,
+    space: dict[str, Any] | None = None,
 ) -> dict[str, Path]:
-    """Train every trial (or resume an interrupted run); returns trial name -> checkpoint."""
+    """Train every trial (or resume an interrupted run); returns trial name -> checkpoint.
+
+    `specs` and `space` default to the study's trials; a sweep (`benchmarks/sweep_training.py`)
+    passes its own, built the same way with more keys following the trial name.
+    """
     from ray import tune
 
     storage = Path(storage).resolve()
-    specs = trial_specs(cfg)
+    specs = specs if specs is not None else trial_specs(cfg)
     check_resources(cfg, specs)
     tune.register_env(ENV_NAME, make_env)
     experiment = storage / name
-    space = param_space(cfg, specs)
+    space = space if space is not None else param_space(cfg, specs)
     trainable = _resolve_trainable()
     if tune.Tuner.can_restore(str(experiment)):
         progress(f"train: resuming the Tune experiment in {experiment}")

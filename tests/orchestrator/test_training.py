@@ -17,9 +17,12 @@ from orchestrator.training import (
     CHECKPOINTS_FILE,
     CURVES_FILE,
     ENV_NAME,
+    TRIAL_KEY,
     TrainingError,
+    TrialSpec,
     build_ppo_config,
     make_env,
+    param_space,
     run_training,
     trial_specs,
 )
@@ -35,6 +38,37 @@ def tiny(**kwargs) -> TrainConfig:
         ppo=PPOSettings(train_batch_size=128, minibatch_size=64, num_epochs=1),
     )
     return TrainConfig(**{**base, **kwargs})
+
+
+def resolve(space: dict) -> dict[str, dict]:
+    """Tune's own resolution of a param space: trial name -> resolved config."""
+    from ray.tune.search.variant_generator import generate_variants
+
+    return {cfg["env_config"][TRIAL_KEY]: cfg for _, cfg in generate_variants(space)}
+
+
+def test_param_space_resolves_each_study_trial_to_its_own_config():
+    cfg = TrainConfig(members=1)
+    trials = resolve(param_space(cfg, trial_specs(cfg)))
+    assert set(trials) == {"base", "member_0", "base_unregularized"}
+    for spec in trial_specs(cfg):
+        want = build_ppo_config(cfg, spec).to_dict()
+        got = trials[spec.name]
+        assert got["seed"] == spec.seed
+        assert got["_model_config"] == want["_model_config"]
+        assert got["env_config"] == want["env_config"]
+    assert trials["base_unregularized"]["_model_config"]["gru_reset_prob"] == 0.0
+    assert trials["base"]["_model_config"]["gru_reset_prob"] == cfg.gru_reset_prob
+
+
+def test_param_space_gives_sweep_variants_their_own_ppo_settings():
+    a = TrainConfig(members=0, train_unregularized=False)
+    b = a.model_copy(update={"ppo": a.ppo.model_copy(update={"lambda_": 0.98})})
+    specs = [TrialSpec("a", 1, True), TrialSpec("b", 2, True)]
+    trials = resolve(param_space(a, specs, {"b": b}))
+    assert (trials["a"]["lambda"], trials["b"]["lambda"]) == (0.95, 0.98)
+    assert (trials["a"]["seed"], trials["b"]["seed"]) == (1, 2)
+    assert trials["a"]["lr"] == trials["b"]["lr"]
 
 
 def test_trial_specs_follow_the_config():
