@@ -30,12 +30,13 @@ thresholds:
   episodes: 200
   rule: paper
   random_matches: epinet
-  # Score scales differ from the paper's 0.49 (ensemble) and depend on the agents; measured
-  # on agents trained here, 0.2-0.4 queries per episode lie near tau 4-12 (ensemble of 3),
-  # 0.2-0.35 (epinet, close to the paper's 0.23) and 0.9-0.95 (entropy): wide grids.
+  # Score scales differ from the paper's 0.49 (ensemble) and depend on the agents (and on K):
+  # measured on the agents this config trains, 0.2-0.4 queries per episode lie near tau 2-3
+  # (ensemble of 2), 0.33-0.40 (epinet) and 0.96-1.02 (entropy). Other agents need other
+  # grids: the stage stops with every tau's query rate when no tau lands in the band.
   grids:
-    ensemble: [2.0, 3.0, 4.0, 5.0, 6.0, 7.0, 8.0, 10.0, 12.0, 15.0, 18.0, 22.0, 27.0]
-    epinet: [0.1, 0.15, 0.2, 0.23, 0.25, 0.27, 0.3, 0.33, 0.36, 0.4, 0.5]
-    entropy: [0.8, 0.85, 0.88, 0.9, 0.92, 0.94, 0.96, 0.98, 1.0, 1.02, 1.05]
+    ensemble: [2.0, 2.2, 2.4, 2.6, 2.8, 3.0, 3.3, 3.6, 4.0]
+    epinet: [0.3, 0.32, 0.33, 0.34, 0.35, 0.36, 0.37, 0.38, 0.4, 0.45]
+    entropy: [0.94, 0.96, 0.98, 1.0, 1.01, 1.02, 1.03, 1.05]
 evaluation: {episodes: 1000}
 report: {bootstrap: 2000}
