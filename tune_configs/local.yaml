@@ -1,5 +1,5 @@
 # The quick-start default: the paper's pipeline, reduced so that the whole study finishes in
-# about 45 minutes on a 2-core laptop. What is reduced against paper.yaml:
+# about 50 minutes on a 2-core laptop. What is reduced against paper.yaml:
 #   - 2 ensemble members instead of 5 (the fewest an ensemble can have), so that the four
 #     agents (base, 2 members, unregularised) train as two pairs of parallel trials, each at the
 #     paper's 300k env steps (about 20 minutes a pair at ~250 env steps/s per trial): an agent

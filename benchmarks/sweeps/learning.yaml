@@ -9,7 +9,9 @@
 #   entropy_003  seed 0: 67.3% [bf16; float32: 69.5%]
 #   lambda_098   seed 0: 61.6% [43.7%]
 #   entropy_005  seed 0: 77.4% [69.4%]; 7936: 71.2% [59.0%]; 15855: 65.5% [49.6%]
-#   entropy_008  7936: 82.5% [77.1%]; 15855: 79.9% [74.1%]; seed 0: the study's base (README)
+#   entropy_008  7936: 82.5% [77.1%]; 15855: 79.9% [74.1%]; 0 / 1 / 2 (the local study's base,
+#                member_0, member_1): 68.6% [55.0%] / 80.0% [72.8%] / 73.7% [62.9%]
+#   entropy_012  seed 0: 77.7% [70.8%]
 base: tune_configs/paper.yaml
 seeds: [0, 7936, 15855]
 train:
