@@ -14,6 +14,24 @@ from typing import Any
 import torch
 from torch import Tensor, nn
 
+COMPUTE_DTYPES = ("float32", "bfloat16", "auto")
+
+
+def cpu_has_bf16() -> bool:
+    """Whether this CPU runs bf16 matrix products natively (AVX512-BF16 or AMX)."""
+    cpu = torch.cpu
+    checks = ("_is_avx512_bf16_supported", "_is_amx_tile_supported")
+    return any(getattr(cpu, name, lambda: False)() for name in checks)
+
+
+def resolve_compute_dtype(name: str) -> str:
+    """`auto` -> bfloat16 where the CPU has bf16 instructions, else float32; others as given."""
+    if name not in COMPUTE_DTYPES:
+        raise ValueError(f"compute_dtype must be one of {COMPUTE_DTYPES}, got {name!r}")
+    if name == "auto":
+        return "bfloat16" if cpu_has_bf16() else "float32"
+    return name
+
 
 @dataclass(frozen=True)
 class NetworkConfig:
@@ -29,13 +47,14 @@ class NetworkConfig:
     # MiniGrid's (object, colour, state) codes divided by their largest values (10, 5, 2).
     obs_scale: tuple[float, float, float] = (0.1, 0.2, 0.5)
     # "bfloat16" runs the CNN and the GRU's matrix products in bf16 (AMX/AVX512-BF16 CPUs:
-    # faster training); gates, recurrent state, heads and outputs stay float32.
+    # faster training); gates, recurrent state, heads and outputs stay float32. "auto" picks
+    # bf16 only where the CPU has bf16 instructions: emulated, bf16 measured 1.9x slower.
     compute_dtype: str = "float32"
 
     def __post_init__(self) -> None:
-        if self.compute_dtype not in ("float32", "bfloat16"):
+        if self.compute_dtype not in COMPUTE_DTYPES:
             raise ValueError(
-                f"compute_dtype must be float32 or bfloat16, got {self.compute_dtype!r}"
+                f"compute_dtype must be one of {COMPUTE_DTYPES}, got {self.compute_dtype!r}"
             )
         for f in fields(self):
             if f.name == "compute_dtype":
@@ -132,6 +151,8 @@ class PPOGRUNet(nn.Module):
     def __init__(self, config: NetworkConfig | None = None):
         super().__init__()
         self.config = config = config or NetworkConfig()
+        # Resolved where the module is built (a cluster's nodes may differ from the driver's).
+        self.compute_dtype = resolve_compute_dtype(config.compute_dtype)
         c1, c2 = config.conv_channels
         self.encoder = nn.Sequential(
             nn.Conv2d(config.obs_shape[-1], c1, 3, padding=1),
@@ -199,7 +220,7 @@ class PPOGRUNet(nn.Module):
 
         Returns (logits [B, T, A], values [B, T], features [B, T, H], final state [B, L, H]).
         """
-        bf16 = self.config.compute_dtype == "bfloat16"
+        bf16 = self.compute_dtype == "bfloat16"
         with torch.autocast("cpu", dtype=torch.bfloat16, enabled=bf16):
             x = self.encode(obs)
         keep = None if reset is None else 1.0 - reset.float()

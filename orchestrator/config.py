@@ -22,7 +22,7 @@ class PPOSettings(_Strict):
         1e-4, ge=0, description="learning rate reached linearly at the end of training"
     )
     entropy_coeff: float = Field(
-        0.08,
+        0.12,
         ge=0,
         description="initial entropy bonus coefficient (benchmarks/sweeps/learning.yaml)",
     )
@@ -70,7 +70,9 @@ class TrainConfig(_Strict):
     keep_checkpoints: int = Field(2, ge=1, description="checkpoints kept per trial (newest)")
     max_failures: int = Field(1, ge=0, description="Tune retries of a crashed trial")
     compute_dtype: str = Field(
-        "float32", pattern="^(float32|bfloat16)$", description="matmul precision of CNN and GRU"
+        "float32",
+        pattern="^(float32|bfloat16|auto)$",
+        description="matmul precision of CNN and GRU (auto: bf16 only on CPUs with bf16 units)",
     )
     env_kwargs: dict[str, Any] = Field(
         default_factory=dict, description="extra HazardGridEnv kwargs (e.g. n_balls: 0)"

@@ -21,7 +21,7 @@ import numpy as np
 import pandas as pd
 
 from agents.learner import PPOGRULearner
-from agents.network import NetworkConfig
+from agents.network import NetworkConfig, resolve_compute_dtype
 from agents.rl_module import ModuleConfig, PPOGRUModule
 from envs import HazardGridEnv
 from orchestrator.config import TrainConfig
@@ -244,6 +244,9 @@ def run_training(
     storage = Path(storage).resolve()
     specs = specs if specs is not None else trial_specs(cfg)
     check_resources(cfg, specs)
+    if cfg.compute_dtype == "auto":
+        dtype = resolve_compute_dtype("auto")
+        progress(f"train: compute_dtype auto -> {dtype} on this CPU (each trial resolves its own)")
     tune.register_env(ENV_NAME, make_env)
     experiment = storage / name
     space = space if space is not None else param_space(cfg, specs)

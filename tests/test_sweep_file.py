@@ -8,6 +8,8 @@ from pathlib import Path
 
 import pytest
 
+from orchestrator.cli import load_config
+
 ROOT = Path(__file__).resolve().parents[1]
 
 
@@ -24,11 +26,12 @@ def test_sweep_variants_validate_and_differ_only_where_they_say(sweep_module, mo
     monkeypatch.chdir(ROOT)
     variants, seeds = sweep_module.load_sweep(ROOT / "benchmarks" / "sweeps" / "learning.yaml")
     assert 0 in seeds and len(set(seeds)) == len(seeds)
-    shipped = variants["entropy_008"]
+    shipped = variants["entropy_012"]  # the variant marked "paper.yaml now"
     assert shipped.members == 0 and not shipped.train_unregularized
     assert variants["lambda_098"].ppo.lambda_ == 0.98
     assert variants["entropy_003"].ppo.entropy_coeff == 0.03
-    assert shipped.ppo.entropy_coeff == 0.08
+    assert shipped.ppo == load_config(ROOT / "tune_configs" / "paper.yaml").train.ppo
+    assert variants["entropy_008"].ppo.entropy_coeff == 0.08
     assert variants["entropy_003"].ppo.lr == shipped.ppo.lr
     sweep_module.check_shared(variants)
 

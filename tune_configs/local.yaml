@@ -17,11 +17,11 @@ train:
   max_seq_len: 8
   num_envs_per_env_runner: 32
   checkpoint_every: 20
-  compute_dtype: bfloat16       # bf16 matrix products (AMX/AVX512-BF16): ~1.5x faster here
+  compute_dtype: auto           # bf16 matmuls where the CPU has AMX/AVX512-BF16 (~1.5x faster), else fp32
   ppo:
     lr: 5.0e-4
     lr_final: 5.0e-5
-    entropy_coeff: 0.08          # benchmarks/sweeps/learning.yaml: 0.08 -> 0 beats 0.05 and 0.03
+    entropy_coeff: 0.12          # decays to 0; measured against 0.03-0.08 in benchmarks/sweeps/learning.yaml
     entropy_coeff_final: 0.0
     num_epochs: 4
     minibatch_size: 256

@@ -21,8 +21,8 @@ variants:
   entropy_003: {ppo: {entropy_coeff: 0.03}}                   # paper.yaml before this sweep
   lambda_098: {ppo: {entropy_coeff: 0.03, lambda_: 0.98}}
   entropy_005: {ppo: {entropy_coeff: 0.05}}
-  entropy_008: {ppo: {entropy_coeff: 0.08}}                   # paper.yaml now
-  entropy_012: {ppo: {entropy_coeff: 0.12}}
+  entropy_008: {ppo: {entropy_coeff: 0.08}}
+  entropy_012: {ppo: {entropy_coeff: 0.12}}                   # paper.yaml now
   vf_025: {ppo: {entropy_coeff: 0.08, vf_loss_coeff: 0.25}}
   clip_01: {ppo: {entropy_coeff: 0.08, clip_param: 0.1}}
   batch_4096: {ppo: {entropy_coeff: 0.08, train_batch_size: 4096, minibatch_size: 512}}

@@ -2,10 +2,19 @@
 
 from __future__ import annotations
 
+from pathlib import Path
+
 import pytest
 import torch
 
-from agents.network import NetworkConfig, PPOGRUNet, adaptive_pool_matrix, gru_unroll
+from agents.network import (
+    NetworkConfig,
+    PPOGRUNet,
+    adaptive_pool_matrix,
+    cpu_has_bf16,
+    gru_unroll,
+    resolve_compute_dtype,
+)
 
 
 @pytest.fixture(scope="module")
@@ -93,6 +102,19 @@ def test_bfloat16_compute_stays_close_and_returns_float32(net):
     for a, b in zip(ref, got, strict=True):
         assert b.dtype == torch.float32
         assert (a - b).abs().max() < 0.05 * (a.abs().max() + 1e-3) + 1e-3
+
+
+def test_auto_compute_dtype_follows_the_cpu():
+    cpuinfo = Path("/proc/cpuinfo")
+    if cpuinfo.exists():  # Linux: the kernel's own flags agree with torch's check
+        flags = set(cpuinfo.read_text().split())
+        assert cpu_has_bf16() == bool(flags & {"avx512_bf16", "amx_tile"})
+    expected = "bfloat16" if cpu_has_bf16() else "float32"
+    assert resolve_compute_dtype("auto") == expected
+    assert PPOGRUNet(NetworkConfig(compute_dtype="auto")).compute_dtype == expected
+    assert PPOGRUNet(NetworkConfig(compute_dtype="bfloat16")).compute_dtype == "bfloat16"
+    with pytest.raises(ValueError, match="compute_dtype"):
+        resolve_compute_dtype("fp8")
 
 
 def test_config_is_validated():
