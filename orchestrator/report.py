@@ -233,7 +233,7 @@ def write_figures(root: Path, out: Path, methods: list[str]) -> list[str]:
     if grid_path.exists():
         grid = pd.read_parquet(grid_path)
         fig, axes = plt.subplots(1, 2, figsize=(10, 3.6))
-        for m, g in grid[grid["phase"] == "grid"].groupby("method"):
+        for m, g in grid[grid["phase"].isin(["grid", "refine"])].groupby("method"):
             g = g.sort_values("queries_per_episode")
             label = METHOD_LABELS.get(str(m), str(m))
             axes[0].plot(g["queries_per_episode"], g["success_rate"], "o-", label=label)

@@ -6,7 +6,10 @@ recomputed from those rows (`metrics.threshold_table`), so every number is audit
 
 Selection rules:
 - `paper`: among the taus whose queries per episode fall in the band (paper: [0.2, 0.4]), the
-  one with the best querying accuracy; none in the band is an error that suggests a wider grid.
+  one with the best querying accuracy. Score scales move with the agents, so a grid that steps
+  over the band (one tau above it, the next below) is refined once: taus interpolated (in log
+  query rate) at a quarter, half and three quarters of the band run as a `refine` phase. A
+  grid that lies wholly on one side of the band is an error that suggests a wider grid.
 - `budget`: the tau whose queries per episode best match a target, interpolated (in log query
   rate) between the two grid points around the target and checked by one more validation run.
 - `random` is not tuned: its tau is calibrated so that its expected queries per episode match
@@ -185,6 +188,20 @@ def interpolate_budget(table: pd.DataFrame, target: float) -> float:
     return float(taus[i] + w * (taus[j] - taus[i]))
 
 
+def refine_taus(table: pd.DataFrame, band: tuple[float, float]) -> list[float]:
+    """Taus inside the band, interpolated, when the grid steps over it; else none."""
+    q = table["queries_per_episode"].to_numpy(float)
+    if table["queries_per_episode"].between(*band).any() or not (
+        (q > band[1]).any() and (q < band[0]).any()
+    ):
+        return []
+    lo, hi = band
+    targets = [lo + f * (hi - lo) for f in (0.25, 0.5, 0.75)]
+    known = set(table["tau"].round(12))
+    taus = {round(interpolate_budget(table, t), 6) for t in targets}
+    return sorted(t for t in taus if round(t, 12) not in known)
+
+
 def calibrate_random(matched: pd.Series) -> float:
     """Random scores are U[0, 1): query rate per step 1 - tau; match the paired method's rate."""
     per_step = matched["queries_per_episode"] / max(matched["mean_length"], 1e-9)
@@ -247,6 +264,16 @@ def run_thresholds(
         arms += [Arm(template.name, template.agent, template.estimator, t) for t in taus]
     grid = run(arms, "grid") if arms else pd.DataFrame()
     grid["phase"] = "grid"
+    if rule == "paper" and arms:
+        extra = [
+            Arm(a.name, a.agent, a.estimator, tau)
+            for a in tuned
+            for tau in refine_taus(grid[grid.method == a.name], band)
+        ]
+        if extra:
+            refined = run(extra, "refine")
+            refined["phase"] = "refine"
+            grid = pd.concat([grid, refined], ignore_index=True)
     selected = select_all(grid, rule, band, target) if arms else {}
     checks = []
     if rule == "budget":

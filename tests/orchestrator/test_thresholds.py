@@ -12,6 +12,7 @@ from orchestrator.thresholds import (
     ThresholdError,
     calibrate_random,
     interpolate_budget,
+    refine_taus,
     run_thresholds,
     select_paper,
 )
@@ -103,6 +104,45 @@ def test_the_stage_grids_selects_and_checks_calibrated_taus():
         tuned, None, "epinet", {"epinet": [5.0, 8.0, 10.0, 20.0]}, "budget", (0.2, 0.4), 0.3, run
     )
     assert 8.0 < budget["epinet"] < 10.0
+
+
+def test_a_grid_that_steps_over_the_band_is_refined_inside_it():
+    coarse = grid("ensemble", [(1.0, 0.9, 0.7), (2.0, 0.1, 0.8)])  # 0.9 -> 0.1: over the band
+    taus = refine_taus(coarse, (0.2, 0.4))
+    assert len(taus) == 3 and all(1.0 < t < 2.0 for t in taus) and taus == sorted(taus)
+    assert refine_taus(ENSEMBLE, (0.2, 0.4)) == []  # already has taus in the band
+    assert refine_taus(ENSEMBLE, (1.5, 2.0)) == []  # wholly below the band: widen instead
+
+    def run(arms, name):
+        # q = 0.9 at tau 1 falling to 0.1 at tau 2, log-linear in between
+        rows = [
+            {
+                "method": a.name,
+                "tau": a.tau,
+                "queries_per_episode": 0.9 * (0.1 / 0.9) ** (a.tau - 1.0),
+                "querying_accuracy": 0.5 + 0.1 * a.tau,
+                "mean_length": 10.0,
+            }
+            for a in arms
+        ]
+        return pd.DataFrame(rows)
+
+    table, selected = run_thresholds(
+        [Arm("ensemble", "base", "ensemble")],
+        None,
+        "ensemble",
+        {"ensemble": [1.0, 2.0]},
+        "paper",
+        (0.2, 0.4),
+        0.3,
+        run,
+    )
+    assert list(table["phase"]) == ["grid", "grid", "refine", "refine", "refine"]
+    refined = table[table["phase"] == "refine"]
+    assert refined["queries_per_episode"].between(0.2, 0.4).all()
+    # best accuracy in the band: the largest tau, the one aimed at 0.25 queries per episode
+    assert selected["ensemble"] == pytest.approx(refined["tau"].max())
+    assert 0.24 < refined.loc[refined["tau"].idxmax(), "queries_per_episode"] < 0.26
 
 
 def test_random_needs_a_tuned_partner():
