@@ -33,6 +33,7 @@ bench: $(STAMP)
 	$(PY) benchmarks/bench_env.py
 	$(PY) benchmarks/bench_estimators.py
 	$(PY) benchmarks/bench_eval.py
+	$(PY) benchmarks/bench_dtype.py
 	$(PY) benchmarks/bench_train.py
 
 lock: $(STAMP)
