@@ -83,7 +83,8 @@ class Policy:
         """Load the trained module from an RLlib checkpoint, without building an Algorithm."""
         from ray.rllib.core.rl_module.rl_module import RLModule
 
-        module_dir = resolve_module_dir(path)
+        # RLlib reads checkpoints through pyarrow, which refuses relative paths ("empty scheme").
+        module_dir = resolve_module_dir(Path(path).resolve())
         try:
             module = RLModule.from_checkpoint(module_dir)
         except Exception as err:  # RLlib raises many types for a corrupt checkpoint

@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+from pathlib import Path
+
 import numpy as np
 import pytest
 import torch
@@ -85,6 +87,16 @@ def test_policy_from_checkpoint_matches_the_rllib_module(tmp_path):
         obs, *_ = env.step(action)
     assert out.features.shape == (1, 512) and out.value.shape == (1,)
     np.testing.assert_allclose(out.probs.sum(axis=1), 1.0)
+
+
+def test_policy_loads_from_a_relative_path(tmp_path, monkeypatch):
+    torch.manual_seed(4)
+    module = make_module()
+    module.save_to_path(tmp_path / "ckpt" / "module")
+    monkeypatch.chdir(tmp_path)
+    policy = Policy.from_checkpoint(Path("ckpt") / "module")
+    for name, value in module.net.state_dict().items():
+        torch.testing.assert_close(policy.net.state_dict()[name], value)
 
 
 def test_loading_a_missing_or_corrupt_checkpoint_names_the_path(tmp_path):
