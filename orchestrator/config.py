@@ -3,7 +3,7 @@
 from __future__ import annotations
 
 import math
-from typing import Any
+from typing import Any, Literal
 
 from pydantic import BaseModel, ConfigDict, Field, field_validator, model_validator
 
@@ -121,8 +121,9 @@ class ThresholdStage(_Strict):
     """The thresholds stage: a Tune grid over tau per method on validation episodes."""
 
     episodes: int = Field(300, ge=1, description="validation episodes per (method, tau)")
-    grids: dict[str, list[float]] = Field(
-        default_factory=dict, description="tau grid per method (random is calibrated instead)"
+    grids: dict[str, list[float] | Literal["auto"]] = Field(
+        default_factory=dict,
+        description="tau grid per method, or auto: from a pilot's scores (random is calibrated)",
     )
     rule: str = Field(
         "paper", pattern="^(paper|budget)$", description="paper: best accuracy in the band"
@@ -137,8 +138,12 @@ class ThresholdStage(_Strict):
 
     @field_validator("grids")
     @classmethod
-    def _grids_are_finite(cls, grids: dict[str, list[float]]) -> dict[str, list[float]]:
+    def _grids_are_finite(
+        cls, grids: dict[str, list[float] | Literal["auto"]]
+    ) -> dict[str, list[float] | Literal["auto"]]:
         for method, taus in grids.items():
+            if taus == "auto":
+                continue
             if not taus:
                 raise ValueError(f"the tau grid of {method!r} is empty")
             if any(not math.isfinite(t) for t in taus):

@@ -294,6 +294,10 @@ class Study:
                 name=name,
             )
 
+        def pilot(arms):
+            run(arms, "pilot")
+            return {a.name: th.pilot_scores((stage / "data").resolve(), a) for a in arms}
+
         table, selected = th.run_thresholds(
             tuned,
             random_arm,
@@ -303,6 +307,7 @@ class Study:
             cfg.query_band,
             cfg.target_queries,
             run,
+            pilot,
         )
         th.save(stage, table, selected)
         for method, tau in sorted(selected.items()):

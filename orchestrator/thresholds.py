@@ -12,6 +12,11 @@ Selection rules:
   grid that lies wholly on one side of the band is an error that suggests a wider grid.
 - `budget`: the tau whose queries per episode best match a target, interpolated (in log query
   rate) between the two grid points around the target and checked by one more validation run.
+- `auto` grids (`thresholds.grids.<method>: auto`): score scales move with the agents (and K),
+  so a pilot run with the agent alone (tau = +inf) records the method's scores on the same
+  validation episodes, and the grid is the taus whose expected queries per episode, read off
+  those scores, span the band from half its low end to twice its high end. Handovers change
+  the trajectories, so the grid rows (and a refine) measure the real rates.
 - `random` is not tuned: its tau is calibrated so that its expected queries per episode match
   the chosen tau of the method it is paired with (paper 4.3), then checked by a validation run.
 """
@@ -39,6 +44,7 @@ from orchestrator.evaluation import (
 )
 from orchestrator.hil_loop import LoopSettings
 
+AUTO = "auto"
 GRID_FILE = "thresholds.parquet"
 SELECTED_FILE = "selected.json"
 SPLIT = "validation"
@@ -188,6 +194,30 @@ def interpolate_budget(table: pd.DataFrame, target: float) -> float:
     return float(taus[i] + w * (taus[j] - taus[i]))
 
 
+def pilot_scores(root: Path, arm: Arm) -> tuple[np.ndarray, int]:
+    """The per-step scores and the episode count of one arm's validation rows on disk."""
+    steps = results.read_dataset(root, "steps", method=arm.name, split=SPLIT).to_pandas()
+    episodes = results.read_dataset(root, "episodes", method=arm.name, split=SPLIT).to_pandas()
+    scores = steps.loc[steps["tau"] == arm.tau, "score"].to_numpy(float)
+    return scores, int((episodes["tau"] == arm.tau).sum())
+
+
+def auto_grid(scores: np.ndarray, n_episodes: int, band: tuple[float, float]) -> list[float]:
+    """Taus at which `scores` (agent alone) would give 0.5 x low .. 2 x high queries/episode."""
+    scores = np.asarray(scores, dtype=float)
+    scores = scores[np.isfinite(scores)]
+    if scores.size == 0 or n_episodes < 1:
+        raise ThresholdError("an auto tau grid needs the pilot's scores; the pilot has none")
+    lo, hi = band
+    rates = [r for r in (0.5 * lo, 0.75 * lo, *np.linspace(lo, hi, 5), 1.5 * hi, 2 * hi) if r > 0]
+    taus = set()
+    for rate in rates:
+        above = rate * n_episodes / scores.size  # share of steps that should score above tau
+        if above < 1:
+            taus.add(float(f"{np.quantile(scores, 1 - above):.4g}"))
+    return sorted(taus)
+
+
 def refine_taus(table: pd.DataFrame, band: tuple[float, float]) -> list[float]:
     """Taus inside the band, interpolated, when the grid steps over it; else none."""
     q = table["queries_per_episode"].to_numpy(float)
@@ -248,17 +278,26 @@ def run_thresholds(
     band: tuple[float, float],
     target: float,
     run: Callable[[Sequence[Arm], str], pd.DataFrame],
+    pilot: Callable[[Sequence[Arm]], dict[str, tuple[np.ndarray, int]]] | None = None,
 ) -> tuple[pd.DataFrame, dict[str, float]]:
-    """Grid, select, then check the calibrated taus (budget rule and random) by a run.
+    """(Pilot,) grid, select, then check the calibrated taus (budget rule and random) by a run.
 
     `tuned` holds one template arm per tuned method (its tau is ignored); `run(arms, name)`
-    evaluates arms on validation and returns their grid rows.
+    evaluates arms on validation and returns their grid rows; `pilot(arms)` runs the agent-alone
+    arms of the methods with `auto` grids and returns each one's (scores, episodes).
     """
     if not tuned and random_arm is None:
         raise ThresholdError("no methods to select thresholds for")
+    lookup = {t.name: grids.get(t.name) or grids.get(t.estimator or "") for t in tuned}
+    auto = [Arm(t.name, t.agent, t.estimator, math.inf) for t in tuned if lookup[t.name] == AUTO]
+    if auto:
+        if pilot is None:
+            raise ThresholdError(f"auto tau grids for {[a.name for a in auto]} need a pilot run")
+        observed = pilot(auto)
+        lookup.update({a.name: auto_grid(*observed[a.name], band) for a in auto})
     arms = []
     for template in tuned:
-        taus = grids.get(template.name) or grids.get(template.estimator or "")
+        taus = lookup[template.name]
         if not taus:
             raise ThresholdError(f"no tau grid for {template.name!r}")
         arms += [Arm(template.name, template.agent, template.estimator, t) for t in taus]

@@ -30,13 +30,9 @@ thresholds:
   episodes: 200
   rule: paper
   random_matches: epinet
-  # Score scales differ from the paper's 0.49 (ensemble) and depend on the agents (and on K):
-  # measured on the agents this config trains, 0.2-0.4 queries per episode lie near tau 2-3
-  # (ensemble of 2), 0.33-0.40 (epinet) and 0.96-1.02 (entropy). Other agents need other
-  # grids: the stage stops with every tau's query rate when no tau lands in the band.
-  grids:
-    ensemble: [2.0, 2.2, 2.4, 2.6, 2.8, 3.0, 3.3, 3.6, 4.0]
-    epinet: [0.3, 0.32, 0.33, 0.34, 0.35, 0.36, 0.37, 0.38, 0.4, 0.45]
-    entropy: [0.94, 0.96, 0.98, 1.0, 1.01, 1.02, 1.03, 1.05]
+  # Score scales move with the agents (and K): the paper's 0.49 (ensemble) was 2-3 on one set
+  # of agents trained here and 6-8 on the next. `auto` runs a pilot (agent alone) on the same
+  # validation episodes and spans the 0.2-0.4 queries/episode band from those scores.
+  grids: {ensemble: auto, epinet: auto, entropy: auto}
 evaluation: {episodes: 1000}
 report: {bootstrap: 2000}

@@ -4,12 +4,14 @@ from __future__ import annotations
 
 import math
 
+import numpy as np
 import pandas as pd
 import pytest
 
 from orchestrator.evaluation import Arm
 from orchestrator.thresholds import (
     ThresholdError,
+    auto_grid,
     calibrate_random,
     interpolate_budget,
     refine_taus,
@@ -143,6 +145,69 @@ def test_a_grid_that_steps_over_the_band_is_refined_inside_it():
     # best accuracy in the band: the largest tau, the one aimed at 0.25 queries per episode
     assert selected["ensemble"] == pytest.approx(refined["tau"].max())
     assert 0.24 < refined.loc[refined["tau"].idxmax(), "queries_per_episode"] < 0.26
+
+
+def test_auto_grid_spans_the_band_in_expected_queries():
+    scores = np.linspace(0.0, 1.0, 10_001)  # 100 episodes of ~100 steps: 100 steps per query/ep
+    taus = auto_grid(scores, 100, (0.2, 0.4))
+    expected = [np.mean(scores > t) * scores.size / 100 for t in taus]
+    assert taus == sorted(taus) and len(taus) == 9
+    assert min(expected) == pytest.approx(0.1, abs=0.02)  # half the band's low end
+    assert max(expected) == pytest.approx(0.8, abs=0.02)  # twice its high end
+    assert sum(0.2 <= q <= 0.4 for q in expected) == 5
+    with pytest.raises(ThresholdError, match="pilot"):
+        auto_grid(np.array([np.nan]), 100, (0.2, 0.4))
+
+
+def test_an_auto_grid_comes_from_the_pilot_and_lands_in_the_band():
+    rng = np.random.default_rng(0)
+    scores = rng.exponential(5.0, 20_000)  # 200 episodes x 100 steps, scale unknown up front
+
+    def run(arms, name):
+        rows = [
+            {
+                "method": a.name,
+                "tau": a.tau,
+                "queries_per_episode": float((scores > a.tau).sum() / 200),
+                "querying_accuracy": 0.5,
+                "mean_length": 100.0,
+            }
+            for a in arms
+        ]
+        return pd.DataFrame(rows)
+
+    piloted = []
+
+    def pilot(arms):
+        piloted.extend(arms)
+        return {a.name: (scores, 200) for a in arms}
+
+    table, selected = run_thresholds(
+        [Arm("ensemble", "base", "ensemble"), Arm("entropy", "base", "entropy")],
+        None,
+        "ensemble",
+        {"ensemble": "auto", "entropy": [0.1, 100.0]},
+        "paper",
+        (0.2, 0.4),
+        0.3,
+        run,
+        pilot,
+    )
+    assert [(a.name, a.tau) for a in piloted] == [("ensemble", math.inf)]
+    ens = table[table["method"] == "ensemble"]
+    assert (ens["phase"] == "grid").all() and ens["queries_per_episode"].between(0.2, 0.4).any()
+    assert 0.2 <= float(ens.loc[ens["tau"] == selected["ensemble"], "queries_per_episode"].iloc[0])
+    with pytest.raises(ThresholdError, match="need a pilot"):
+        run_thresholds(
+            [Arm("ensemble", "base", "ensemble")],
+            None,
+            "ensemble",
+            {"ensemble": "auto"},
+            "paper",
+            (0.2, 0.4),
+            0.3,
+            run,
+        )
 
 
 def test_random_needs_a_tuned_partner():
