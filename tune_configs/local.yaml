@@ -1,11 +1,12 @@
 # The quick-start default: the paper's pipeline, reduced so that the whole study finishes in
-# about 50 minutes on a 2-core laptop. What is reduced against paper.yaml:
+# about 50 minutes on a 2-core laptop with AMX (bf16), about 80 without. Reduced against
+# paper.yaml:
 #   - 2 ensemble members instead of 5 (the fewest an ensemble can have), so that the four
 #     agents (base, 2 members, unregularised) train as two pairs of parallel trials, each at the
-#     paper's 300k env steps (about 20 minutes a pair at ~250 env steps/s per trial): an agent
+#     paper's 300k env steps (20-37 minutes a pair at 140-285 env steps/s per trial): an agent
 #     trained on half the budget does not reach the learning target (README);
 #   - the epinet's data: 20k steps instead of 50k, 50 epochs instead of 100;
-#   - 200 validation episodes per tau, fewer taus; 1000 test episodes as in the paper.
+#   - 200 validation episodes per tau, auto tau grids; 1000 test episodes as in the paper.
 # Everything else (network, regularisation, selection rule, metrics) is the paper's.
 study: local
 storage: results

@@ -201,7 +201,7 @@ def test_the_agent_learns_the_easy_variant(ray_local, tmp_path):
         train_unregularized=False,
         env_steps=60_000,
         env_kwargs={"n_balls": 0},
-        compute_dtype="bfloat16",
+        compute_dtype="auto",
         ppo=PPOSettings(
             lr=5e-4, lr_final=5e-5, entropy_coeff=0.03, entropy_coeff_final=0.0, minibatch_size=256
         ),
