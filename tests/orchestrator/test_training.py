@@ -189,6 +189,7 @@ def test_killing_the_driver_mid_training_then_rerunning_resumes(ray_local, tmp_p
 
 
 @pytest.mark.slow
+@pytest.mark.timeout(1200)  # 60k env steps: ~4 min with bf16 units, ~6-8 without
 def test_the_agent_learns_the_easy_variant(ray_local, tmp_path):
     """Lava but no ball: a short run must clearly beat the untrained network."""
     import numpy as np
