@@ -62,7 +62,10 @@ def measure(cfg: TrainConfig, label: str) -> dict[str, float]:
         curves = pd.read_parquet(Path(tmp) / "train" / CURVES_FILE)
     curves = curves.sort_values(["trial", "iteration"])
     curves["steps"] = curves.groupby("trial")["env_steps"].diff().fillna(curves["env_steps"])
-    steady = curves[curves["iteration"] > 1].groupby("trial")[["steps", "iteration_s"]].sum()
+    # Drop each trial's first iteration (start-up), unless it is the trial's only one.
+    many = curves.groupby("trial")["iteration"].transform("size") > 1
+    steady = curves[(curves["iteration"] > 1) | ~many]
+    steady = steady.groupby("trial")[["steps", "iteration_s"]].sum()
     per_trial = steady["steps"] / steady["iteration_s"]
     out = {
         "aggregate": float(per_trial.sum()),
