@@ -48,7 +48,8 @@ class NetworkConfig:
     obs_scale: tuple[float, float, float] = (0.1, 0.2, 0.5)
     # "bfloat16" runs the CNN and the GRU's matrix products in bf16 (AMX/AVX512-BF16 CPUs:
     # faster training); gates, recurrent state, heads and outputs stay float32. "auto" picks
-    # bf16 only where the CPU has bf16 instructions: emulated, bf16 measured 1.9x slower.
+    # bf16 only where the CPU has bf16 instructions: emulated, bf16 is ~2.4x slower
+    # (benchmarks/bench_dtype.py).
     compute_dtype: str = "float32"
 
     def __post_init__(self) -> None:

@@ -83,11 +83,16 @@ def run_arm_on_validation(
     return grid_row(root, arm)
 
 
-def grid_row(root: Path, arm: Arm) -> dict[str, Any]:
-    """The grid-table row of one (arm, tau), from its validation rows on disk."""
+def arm_rows(root: Path, arm: Arm) -> tuple[pd.DataFrame, pd.DataFrame]:
+    """The validation step and episode rows of one (arm, tau) on disk."""
     steps = results.read_dataset(root, "steps", method=arm.name, split=SPLIT).to_pandas()
     episodes = results.read_dataset(root, "episodes", method=arm.name, split=SPLIT).to_pandas()
-    steps, episodes = steps[steps["tau"] == arm.tau], episodes[episodes["tau"] == arm.tau]
+    return steps[steps["tau"] == arm.tau], episodes[episodes["tau"] == arm.tau]
+
+
+def grid_row(root: Path, arm: Arm) -> dict[str, Any]:
+    """The grid-table row of one (arm, tau), from its validation rows on disk."""
+    steps, episodes = arm_rows(root, arm)
     row = metrics.threshold_table(steps).iloc[0].to_dict()
     row.update(
         method=arm.name,
@@ -196,10 +201,8 @@ def interpolate_budget(table: pd.DataFrame, target: float) -> float:
 
 def pilot_scores(root: Path, arm: Arm) -> tuple[np.ndarray, int]:
     """The per-step scores and the episode count of one arm's validation rows on disk."""
-    steps = results.read_dataset(root, "steps", method=arm.name, split=SPLIT).to_pandas()
-    episodes = results.read_dataset(root, "episodes", method=arm.name, split=SPLIT).to_pandas()
-    scores = steps.loc[steps["tau"] == arm.tau, "score"].to_numpy(float)
-    return scores, int((episodes["tau"] == arm.tau).sum())
+    steps, episodes = arm_rows(root, arm)
+    return steps["score"].to_numpy(float), len(episodes)
 
 
 def auto_grid(scores: np.ndarray, n_episodes: int, band: tuple[float, float]) -> list[float]:
@@ -220,16 +223,13 @@ def auto_grid(scores: np.ndarray, n_episodes: int, band: tuple[float, float]) ->
 
 def refine_taus(table: pd.DataFrame, band: tuple[float, float]) -> list[float]:
     """Taus inside the band, interpolated, when the grid steps over it; else none."""
-    q = table["queries_per_episode"].to_numpy(float)
-    if table["queries_per_episode"].between(*band).any() or not (
-        (q > band[1]).any() and (q < band[0]).any()
-    ):
-        return []
     lo, hi = band
-    targets = [lo + f * (hi - lo) for f in (0.25, 0.5, 0.75)]
-    known = set(table["tau"].round(12))
-    taus = {round(interpolate_budget(table, t), 6) for t in targets}
-    return sorted(t for t in taus if round(t, 12) not in known)
+    q = table["queries_per_episode"].to_numpy(float)
+    if ((q >= lo) & (q <= hi)).any() or not ((q > hi).any() and (q < lo).any()):
+        return []
+    known = set(table["tau"].round(6))
+    taus = {round(interpolate_budget(table, lo + f * (hi - lo)), 6) for f in (0.25, 0.5, 0.75)}
+    return sorted(taus - known)
 
 
 def calibrate_random(matched: pd.Series) -> float:
