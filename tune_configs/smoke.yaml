@@ -18,6 +18,6 @@ thresholds:
   grids:
     ensemble: [0.0001, 0.001]
     epinet: [0.01, 0.1]
-    entropy: [1.0, 1.09]
+    entropy: auto       # from a pilot run (agent alone) on the same validation episodes
 evaluation: {episodes: 20, shard_episodes: 10, batch_size: 10}
 report: {bootstrap: 200}

@@ -141,6 +141,20 @@ def test_the_selected_taus_follow_the_rule_on_the_saved_grid(smoke):
     assert grid["selected"].sum() == len(selected)
 
 
+def test_an_auto_grid_is_read_off_the_pilot_rows(smoke):
+    from orchestrator.evaluation import Arm
+    from orchestrator.thresholds import auto_grid, pilot_scores
+
+    root, _ = smoke
+    cfg = yaml.safe_load((ROOT / "tune_configs" / "smoke.yaml").read_text())
+    assert cfg["thresholds"]["grids"]["entropy"] == "auto"
+    scores, n = pilot_scores(root / "thresholds" / "data", Arm("entropy", "base", "entropy"))
+    assert n == cfg["thresholds"]["episodes"] and len(scores) >= n
+    grid = pd.read_parquet(root / "thresholds" / "thresholds.parquet")
+    taus = sorted(grid[(grid.method == "entropy") & (grid.phase == "grid")]["tau"])
+    assert taus == auto_grid(scores, n, tuple(cfg["thresholds"].get("query_band", (0.2, 0.4))))
+
+
 @pytest.mark.slow
 def test_killing_the_driver_mid_study_then_rerunning_completes_without_duplicates(tmp_path):
     import signal
