@@ -18,8 +18,7 @@ from pathlib import Path
 
 import torch
 
-from orchestrator.evaluation import Arm, EvalWorker, evaluate, make_shards
-from orchestrator.hil_loop import LoopSettings
+from orchestrator.evaluation import EvalWorker, evaluate, make_shards
 from orchestrator.ray_session import ray_session
 from orchestrator.study import Study, load_study_config
 
@@ -35,25 +34,24 @@ def main() -> None:
     root = Path(args.study_dir)
     cfg = load_study_config(root)
     study = Study(cfg, root, progress=lambda _: None)
-    artifacts, settings = study.artifacts(), study.loop_settings()
     tau = args.tau
     if tau is None:
         from orchestrator.thresholds import load_selected
 
-        tau = load_selected(root / "thresholds").get(args.method, 0.0)
-    arm = Arm(args.method, "base", args.method, tau)
+        tau = load_selected(study.paths.selected).get(args.method, {"tau": 0.0})["tau"]
+    arm = study.arm(args.method, args.method, tau=tau)
     shards = make_shards([arm], "test", args.episodes, cfg.seeds.test, 100)
 
     with tempfile.TemporaryDirectory(prefix="hilq-bench-eval-") as tmp, ray_session(num_cpus=2):
+        worker_args = study.worker_args(Path(tmp))
         t0 = time.perf_counter()
-        evaluate(
-            shards, artifacts, settings, cfg.study, Path(tmp), num_actors=2, progress=lambda _: None
-        )
+        evaluate(shards, worker_args, num_actors=2, progress=lambda _: None)
         vectorised = time.perf_counter() - t0
 
     torch.set_num_threads(1)  # as in an actor: one core
-    worker = EvalWorker(artifacts, LoopSettings(**{**settings.__dict__, "batch_size": 1}), "b", ".")
-    worker.policy("base"), worker.estimator("base", args.method)  # load outside the timing
+    artifacts, loop, env_spec = worker_args[:3]
+    worker = EvalWorker(artifacts, loop.model_copy(update={"batch_size": 1}), env_spec, "b", ".")
+    worker.policy(arm.agent), worker.estimator(arm)  # load outside the timing
     t0 = time.perf_counter()
     for shard in shards:
         worker.run(shard)
@@ -61,7 +59,7 @@ def main() -> None:
 
     print(f"{args.episodes} test episodes, method {args.method}, tau {tau:.4g}")
     print(
-        f"  vectorised (2 Ray actors, batch {settings.batch_size}): {vectorised:7.1f} s"
+        f"  vectorised (2 Ray actors, batch {loop.batch_size}): {vectorised:7.1f} s"
         f"  ({args.episodes / vectorised:.1f} episodes/s; target <= 60 s)"
     )
     print(f"  one env at a time (1 process, batch 1): {sequential:7.1f} s")

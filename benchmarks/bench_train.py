@@ -19,8 +19,9 @@ from pathlib import Path
 import pandas as pd
 
 from orchestrator.config import PPOSettings, TrainConfig
+from orchestrator.paths import CURVES_FILE
 from orchestrator.ray_session import ray_session
-from orchestrator.training import CURVES_FILE, run_training
+from orchestrator.training import run_training
 
 PAPER_AGENTS, PAPER_STEPS = 7, 300_000
 

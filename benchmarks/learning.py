@@ -19,9 +19,9 @@ from pathlib import Path
 import numpy as np
 
 from agents.policy import Policy
+from core.rollout import LoopConfig, run_episodes
 from envs import HazardGridEnv
 from envs.baselines import SCRIPTED, straight_path_blocked
-from orchestrator.hil_loop import LoopSettings, run_episodes
 
 TEST_SEED_START = 1_000_000  # the study's default test range starts here
 
@@ -82,7 +82,7 @@ def main() -> None:
         policy = Policy.from_checkpoint(ckpt)
         for greedy in (False, True):
             t0 = time.perf_counter()
-            result = run_episodes(policy, None, seeds.tolist(), np.inf, LoopSettings(greedy=greedy))
+            result = run_episodes(policy, None, seeds.tolist(), np.inf, LoopConfig(greedy=greedy))
             order = np.argsort(result.episodes["seed"])
             success = result.episodes["success"][order]
             label = f"{ckpt.parent.name}/{ckpt.name} ({'greedy' if greedy else 'sampled'})"

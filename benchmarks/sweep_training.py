@@ -36,9 +36,9 @@ from learning import TEST_SEED_START, blocked_mask, scripted_success
 from pydantic import ValidationError
 
 from agents.policy import Policy
+from core.rollout import LoopConfig, run_episodes
 from orchestrator.cli import load_config
 from orchestrator.config import TrainConfig
-from orchestrator.hil_loop import LoopSettings, run_episodes
 from orchestrator.ray_session import ray_session
 from orchestrator.training import TrialSpec, param_space, run_training
 
@@ -88,7 +88,7 @@ def check_shared(variants: dict[str, TrainConfig]) -> TrainConfig:
 def score(checkpoint: Path, seeds: np.ndarray, blocked: np.ndarray) -> dict[str, float]:
     """Sampled-action success overall, on blocked and on clear layouts, and mean length."""
     result = run_episodes(
-        Policy.from_checkpoint(checkpoint), None, seeds.tolist(), np.inf, LoopSettings(greedy=False)
+        Policy.from_checkpoint(checkpoint), None, seeds.tolist(), np.inf, LoopConfig()
     )
     order = np.argsort(result.episodes["seed"])
     success = np.asarray(result.episodes["success"])[order]

@@ -1,6 +1,7 @@
 """Uncertainty estimators: one score per environment per step, higher means more uncertain.
 
-Build one by name: `build_estimator("ensemble", {"batched": True}, StageOutputs(...))`.
+Build one by name: `build_estimator("ensemble", {"batched": True}, StageOutputs(...))`; score
+with `estimator.score(obs, step_out, StepContext(...))` (the rollout loop in `core` does).
 """
 
 from estimators.base import (
@@ -10,12 +11,13 @@ from estimators.base import (
     EstimatorConfig,
     EstimatorError,
     StageOutputs,
+    StepContext,
     UnknownMethodError,
+    per_step_uniforms,
 )
 from estimators.ensemble import (
     EnsembleConfig,
     EnsembleEstimator,
-    StackedMembers,
     ensemble_score,
     log_softmax,
     logit_variance,
@@ -48,8 +50,8 @@ __all__ = [
     "MethodSpec",
     "RandomConfig",
     "RandomEstimator",
-    "StackedMembers",
     "StageOutputs",
+    "StepContext",
     "UnknownMethodError",
     "build_estimator",
     "ensemble_score",
@@ -58,5 +60,6 @@ __all__ = [
     "logit_variance",
     "make_config",
     "method_spec",
+    "per_step_uniforms",
     "register",
 ]

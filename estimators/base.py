@@ -1,26 +1,27 @@
 """The `Estimator` interface, the study artefacts estimators are built from, and input checks.
 
 An estimator scores, once per step and per environment, how uncertain the base policy is about
-its next action: higher means more uncertain. The evaluation loop calls `reset(B)` once, then at
-every step `score(obs, step_out)` with the observations the base policy just read and the
-`StepOut` it returned; `reset_envs(mask)` restarts the per-environment state (an ensemble's GRU
-states) of the environments that the loop refills with a new episode.
+its next action: higher means more uncertain. The rollout loop (`core.rollout`) calls
+`reset(B)` once, then at every step `score(obs, step_out, context)` with the observations the
+base policy just read, the `StepOut` it returned and a `StepContext` (each env's episode seed,
+step t and the agent's intended action); `reset_envs(mask)` restarts the per-environment state
+(an ensemble's GRU states) of the environments the loop refills or hands back after the expert.
 
-Determinism contract: after `reset(B)`, the scores are a pure function of the method's config,
-its artefacts and the inputs passed since (random draws restart from the config's seed).
+Determinism contract: the scores are a pure function of the method's config, its artefacts and
+the inputs passed since `reset`; any random draw derives from (config seed, episode seed, t)
+(`per_step_uniforms`), so an episode's scores do not depend on the batch or on the shard.
 """
 
 from __future__ import annotations
 
 import abc
-import dataclasses
-import math
-from collections.abc import Mapping, Sequence
+from collections.abc import Mapping
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any, Protocol, Self, runtime_checkable
 
 import numpy as np
+from pydantic import BaseModel, ConfigDict, ValidationError, field_validator
 
 from agents import StepOut
 from agents.network import NetworkConfig
@@ -54,6 +55,47 @@ class StageOutputs:
             object.__setattr__(self, "epinet_params", Path(self.epinet_params))
 
 
+@dataclass(frozen=True)
+class StepContext:
+    """Per environment of the batch: where in which episode the step is, and what the agent
+    intends to do."""
+
+    episode_seed: np.ndarray  # int64 [B]
+    t: np.ndarray  # int64 [B]: the step within the episode
+    intended: np.ndarray  # int64 [B]: the agent's intended action
+
+    @classmethod
+    def first_steps(cls, seeds: np.ndarray, intended: np.ndarray | None = None) -> StepContext:
+        """Step 0 of episodes `seeds` (intended actions default to 0)."""
+        seeds = np.asarray(seeds, dtype=np.int64)
+        actions = np.zeros_like(seeds) if intended is None else np.asarray(intended, np.int64)
+        return cls(seeds, np.zeros_like(seeds), actions)
+
+
+_GOLDEN = np.uint64(0x9E3779B97F4A7C15)
+
+
+def _splitmix64(x: np.ndarray) -> np.ndarray:
+    """SplitMix64's finaliser: a bijective, well-mixed hash of uint64 values."""
+    with np.errstate(over="ignore"):
+        x = (x ^ (x >> np.uint64(30))) * np.uint64(0xBF58476D1CE4E5B9)
+        x = (x ^ (x >> np.uint64(27))) * np.uint64(0x94D049BB133111EB)
+    return x ^ (x >> np.uint64(31))
+
+
+def per_step_hash(seed: int, context: StepContext) -> np.ndarray:
+    """uint64 [B]: a hash of (config seed, episode seed, t), the root of per-step randomness."""
+    with np.errstate(over="ignore"):
+        x = _splitmix64(np.full(context.t.shape, seed, np.uint64) + _GOLDEN)
+        x = _splitmix64(x ^ context.episode_seed.astype(np.uint64))
+        return _splitmix64(x ^ context.t.astype(np.uint64))
+
+
+def per_step_uniforms(seed: int, context: StepContext) -> np.ndarray:
+    """float64 [B] uniforms in [0, 1), one per (config seed, episode seed, t)."""
+    return (per_step_hash(seed, context) >> np.uint64(11)).astype(np.float64) * 2.0**-53
+
+
 @runtime_checkable
 class Estimator(Protocol):
     """Scores one step per environment; higher means more uncertain."""
@@ -71,74 +113,41 @@ class Estimator(Protocol):
         """Restart the per-env state of the environments where the bool `mask` [B] is true."""
         ...
 
-    def score(self, obs: np.ndarray, step_out: StepOut) -> np.ndarray:
-        """float64 [B] scores for uint8 obs [B, 5, 5, 3] and the base policy's `StepOut`."""
+    def score(self, obs: np.ndarray, step_out: StepOut, context: StepContext) -> np.ndarray:
+        """float64 [B] scores for uint8 obs [B, 5, 5, 3], the base policy's `StepOut` and the
+        step's context."""
         ...
 
 
-@dataclass(frozen=True)
-class EstimatorConfig:
-    """Base of the per-method configs: frozen, and built from plain dicts with strict keys."""
+class EstimatorConfig(BaseModel):
+    """Base of the per-method configs: frozen pydantic models with strict keys and types."""
+
+    model_config = ConfigDict(extra="forbid", frozen=True, strict=True)
+
+    @field_validator("*", mode="before")
+    @classmethod
+    def _lists_as_tuples(cls, value: Any) -> Any:
+        """YAML gives lists where the configs hold (hashable) tuples."""
+        return tuple(value) if isinstance(value, list) else value
 
     @classmethod
     def from_dict(cls, data: Mapping[str, Any] | None) -> Self:
         """Build from a plain (YAML/JSON) mapping; unknown keys or wrong types raise."""
-        data = dict(data or {})
-        known = {f.name: f for f in dataclasses.fields(cls)}
-        unknown = sorted(set(data) - set(known))
-        if unknown:
-            raise EstimatorError(
-                f"{cls.__name__}: unknown keys {unknown}; known: {sorted(known) or 'none'}"
+        try:
+            return cls.model_validate(dict(data or {}))
+        except ValidationError as err:
+            problems = "; ".join(
+                f"{'.'.join(str(p) for p in e['loc']) or '(top)'}: {e['msg']}" for e in err.errors()
             )
-        kwargs = {}
-        for key, value in data.items():
-            kwargs[key] = _coerce(cls.__name__, key, known[key].type, value)
-        return cls(**kwargs)
+            raise EstimatorError(f"{cls.__name__}: {problems}") from None
 
     def to_dict(self) -> dict[str, Any]:
         """A JSON/YAML-friendly copy."""
-        return {k: list(v) if isinstance(v, tuple) else v for k, v in self.asdict().items()}
+        return self.model_dump(mode="json")
 
-    def asdict(self) -> dict[str, Any]:
-        """The fields as a dict (tuples kept)."""
-        return dataclasses.asdict(self)
-
-
-def _coerce(owner: str, key: str, annotation: Any, value: Any) -> Any:
-    """Check a config value against its field's annotation (a string under postponed hints)."""
-    ann = annotation if isinstance(annotation, str) else getattr(annotation, "__name__", "")
-    if ann == "bool":
-        if not isinstance(value, bool):
-            raise EstimatorError(f"{owner}.{key} must be a bool, got {value!r}")
-    elif ann == "int":
-        if isinstance(value, bool) or not isinstance(value, int | np.integer):
-            raise EstimatorError(f"{owner}.{key} must be an int, got {value!r}")
-        value = int(value)
-    elif ann == "float":
-        if isinstance(value, bool) or not isinstance(value, int | float | np.number):
-            raise EstimatorError(f"{owner}.{key} must be a number, got {value!r}")
-        value = float(value)
-    elif ann.startswith("tuple"):
-        if not isinstance(value, Sequence) or isinstance(value, str):
-            raise EstimatorError(f"{owner}.{key} must be a list, got {value!r}")
-        value = tuple(value)
-    elif ann == "str" and not isinstance(value, str):
-        raise EstimatorError(f"{owner}.{key} must be a string, got {value!r}")
-    return value
-
-
-def check_positive_int(owner: str, key: str, value: Any) -> None:
-    """Raise unless `value` is an int >= 1 (bools rejected)."""
-    if isinstance(value, bool) or not isinstance(value, int) or value < 1:
-        raise EstimatorError(f"{owner}.{key} must be a positive int, got {value!r}")
-
-
-def check_finite_positive(owner: str, key: str, value: Any) -> None:
-    """Raise unless `value` is a finite number > 0."""
-    if isinstance(value, bool) or not isinstance(value, int | float) or not value > 0:
-        raise EstimatorError(f"{owner}.{key} must be a positive number, got {value!r}")
-    if not math.isfinite(value):
-        raise EstimatorError(f"{owner}.{key} must be finite, got {value!r}")
+    def replace(self, **changes: Any) -> Self:
+        """A validated copy with some fields changed."""
+        return type(self).from_dict({**self.model_dump(), **changes})
 
 
 def check_mask(mask: Any, batch_size: int) -> np.ndarray:
@@ -149,6 +158,17 @@ def check_mask(mask: Any, batch_size: int) -> np.ndarray:
     if mask.shape != (batch_size,):
         raise EstimatorError(f"mask must have shape ({batch_size},), got {mask.shape}")
     return mask
+
+
+def check_context(context: Any, batch_size: int) -> None:
+    """Raise a clear `EstimatorError` unless `context` is a StepContext of `batch_size` ints."""
+    if not isinstance(context, StepContext):
+        raise EstimatorError(f"context must be a StepContext, got {type(context).__name__}")
+    for name in ("episode_seed", "t", "intended"):
+        arr = getattr(context, name)
+        if not isinstance(arr, np.ndarray) or arr.shape != (batch_size,) or arr.dtype != np.int64:
+            got = (arr.shape, arr.dtype) if isinstance(arr, np.ndarray) else type(arr).__name__
+            raise EstimatorError(f"context.{name} must be int64 [{batch_size}], got {got}")
 
 
 def check_step_inputs(
@@ -201,7 +221,8 @@ class BaseEstimator(abc.ABC):
 
     def reset(self, batch_size: int) -> None:
         """Start a run over `batch_size` environments: all per-env state back to its start."""
-        check_positive_int(type(self).__name__, "reset(batch_size)", batch_size)
+        if isinstance(batch_size, bool) or not isinstance(batch_size, int) or batch_size < 1:
+            raise EstimatorError(f"{type(self).__name__}.reset(batch_size) needs an int >= 1")
         self._batch_size = batch_size
         self._reset(batch_size)
 
@@ -209,11 +230,13 @@ class BaseEstimator(abc.ABC):
         """Restart the per-env state of the environments where the bool `mask` [B] is true."""
         self._reset_envs(check_mask(mask, self._require_batch()))
 
-    def score(self, obs: np.ndarray, step_out: StepOut) -> np.ndarray:
-        """float64 [B] scores for uint8 obs [B, 5, 5, 3] and the base policy's `StepOut`."""
+    def score(self, obs: np.ndarray, step_out: StepOut, context: StepContext) -> np.ndarray:
+        """float64 [B] scores for uint8 obs [B, 5, 5, 3], the base policy's `StepOut` and the
+        step's context."""
         batch = self._require_batch()
         check_step_inputs(obs, step_out, batch, self.obs_shape, self.feature_dim)
-        scores = self._score(obs, step_out)
+        check_context(context, batch)
+        scores = self._score(obs, step_out, context)
         assert scores.shape == (batch,) and scores.dtype == np.float64, scores
         return scores
 
@@ -232,7 +255,7 @@ class BaseEstimator(abc.ABC):
         del mask
 
     @abc.abstractmethod
-    def _score(self, obs: np.ndarray, step_out: StepOut) -> np.ndarray:
+    def _score(self, obs: np.ndarray, step_out: StepOut, context: StepContext) -> np.ndarray:
         """Method-specific scores, inputs already checked."""
 
     def __repr__(self) -> str:

@@ -2,30 +2,32 @@
 
 from __future__ import annotations
 
-from dataclasses import dataclass
-
 import numpy as np
+from pydantic import Field
 
 from agents import StepOut
-from estimators.base import BaseEstimator, EstimatorConfig, EstimatorError, StageOutputs
+from estimators.base import (
+    BaseEstimator,
+    EstimatorConfig,
+    StageOutputs,
+    StepContext,
+    per_step_uniforms,
+)
 
 
-@dataclass(frozen=True)
 class RandomConfig(EstimatorConfig):
-    """Seed of the uniform scores' generator (restarted by every `reset`)."""
+    """Seed of the uniform scores (each score is a hash of seed, episode seed and t)."""
 
-    seed: int = 0
-
-    def __post_init__(self) -> None:
-        if isinstance(self.seed, bool) or not isinstance(self.seed, int) or self.seed < 0:
-            raise EstimatorError(f"RandomConfig.seed must be an int >= 0, got {self.seed!r}")
+    seed: int = Field(0, ge=0)
 
 
 class RandomEstimator(BaseEstimator):
-    """Uniform [0, 1) scores from a seeded generator; its threshold matches another's query rate.
+    """Uniform [0, 1) scores, one per (seed, episode seed, t); its threshold matches another's
+    query rate.
 
     Paper 4.3: the same threshold search applied to random values, so that it queries as often
-    as the method it is compared with but without regard to uncertainty.
+    as the method it is compared with but without regard to uncertainty. Each score depends only
+    on its episode and step, so the random arm's rows do not depend on batching or sharding.
     """
 
     name = "random"
@@ -33,7 +35,6 @@ class RandomEstimator(BaseEstimator):
     def __init__(self, config: RandomConfig | None = None):
         super().__init__()
         self.config = config or RandomConfig()
-        self._rng = np.random.default_rng(self.config.seed)
 
     @classmethod
     def from_stage_outputs(
@@ -44,15 +45,13 @@ class RandomEstimator(BaseEstimator):
         return cls(config)
 
     def _reset(self, batch_size: int) -> None:
-        """Restart the generator from the seed."""
-        self._rng = np.random.default_rng(self.config.seed)
+        """Stateless."""
 
-    def _score(self, obs: np.ndarray, step_out: StepOut) -> np.ndarray:
-        """One uniform draw per environment."""
-        return self._rng.random(obs.shape[0], dtype=np.float64)
+    def _score(self, obs: np.ndarray, step_out: StepOut, context: StepContext) -> np.ndarray:
+        """One uniform per environment, from its (episode seed, t)."""
+        return per_step_uniforms(self.config.seed, context)
 
 
-@dataclass(frozen=True)
 class EntropyConfig(EstimatorConfig):
     """The entropy baseline has no settings."""
 
@@ -81,6 +80,6 @@ class EntropyEstimator(BaseEstimator):
     def _reset(self, batch_size: int) -> None:
         """Stateless."""
 
-    def _score(self, obs: np.ndarray, step_out: StepOut) -> np.ndarray:
+    def _score(self, obs: np.ndarray, step_out: StepOut, context: StepContext) -> np.ndarray:
         """H(pi) per environment, float64."""
         return step_out.entropy

@@ -65,6 +65,7 @@ def explain(model: Any, prefix: str = "") -> list[str]:
 
 
 def _run(args: argparse.Namespace) -> int:
+    from orchestrator.paths import StudyPaths
     from orchestrator.study import run_study
 
     cfg = load_config(args.config)
@@ -78,7 +79,7 @@ def _run(args: argparse.Namespace) -> int:
         rerun_from=args.rerun_from,
     )
     print(f"hilq: study {cfg.study} finished in {time.perf_counter() - t0:.0f} s: {root}")
-    report = root / "report" / "report.md"
+    report = StudyPaths(root).report_md
     if report.exists():
         print(f"hilq: report at {report}")
     return 0
@@ -103,7 +104,9 @@ def _report(args: argparse.Namespace) -> int:
 
 
 def _status(args: argparse.Namespace) -> int:
-    from orchestrator.study import STAGES, StudyPaths, load_study_config
+    from core import results
+    from orchestrator.paths import STAGES, StudyPaths
+    from orchestrator.study import load_study_config
 
     root = Path(args.study_dir)
     cfg = load_study_config(root)
@@ -117,7 +120,11 @@ def _status(args: argparse.Namespace) -> int:
             print(f"  {stage:10s} started  (not finished: rerun `hilq run` to resume)")
         else:
             print(f"  {stage:10s} pending")
-    shards = list((root / "evaluate").glob("steps/*/*/*.parquet"))
+    shards = (
+        results.list_shards(paths.test_data, "steps")
+        if (paths.test_data / "steps").is_dir()
+        else []
+    )
     if shards:
         print(f"  evaluation shards written: {len(shards)}")
     return 0
@@ -163,7 +170,7 @@ def _positive(text: str) -> int:
 
 def build_parser() -> argparse.ArgumentParser:
     """The argument parser of `hilq`."""
-    from orchestrator.study import STAGES
+    from orchestrator.paths import STAGES
 
     parser = argparse.ArgumentParser(
         prog="hilq",

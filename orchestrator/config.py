@@ -1,4 +1,10 @@
-"""Study configuration: validated data (pydantic, extra="forbid"), checked before Ray starts."""
+"""Study configuration: validated data (pydantic, extra="forbid"), checked before Ray starts.
+
+`StudyConfig` composes each component's own config, defined beside the component: the rollout
+loop's (`core.rollout.LoopConfig`, extended here by the evaluate stage), the epinet stage's
+(`estimators.epinet.EpinetStageConfig`) and each estimator's (its registry entry); the train
+stage's settings are this module's.
+"""
 
 from __future__ import annotations
 
@@ -6,6 +12,11 @@ import math
 from typing import Any, Literal
 
 from pydantic import BaseModel, ConfigDict, Field, field_validator, model_validator
+
+from core.rollout import LoopConfig
+from envs.spec import EnvSpec
+from estimators import EstimatorError, known_methods, make_config
+from estimators.epinet import EpinetStageConfig
 
 
 class _Strict(BaseModel):
@@ -82,12 +93,10 @@ class TrainConfig(_Strict):
     @field_validator("env_kwargs")
     @classmethod
     def _env_kwargs_build(cls, value: dict[str, Any]) -> dict[str, Any]:
-        from envs import HazardGridEnv
-
         if "random_start_dir_prob" in value:
             raise ValueError("set random_start_dir_prob as train.random_start_dir_prob")
         try:
-            HazardGridEnv(**value)
+            EnvSpec.of(value).make()
         except (TypeError, ValueError) as err:
             raise ValueError(f"HazardGridEnv rejects {value}: {err}") from err
         return value
@@ -99,22 +108,6 @@ class SeedRanges(_Strict):
     epinet_data: int = Field(100_000, ge=0, description="first seed of the epinet's rollouts")
     validation: int = Field(500_000, ge=0, description="first seed of validation episodes")
     test: int = Field(1_000_000, ge=0, description="first seed of test episodes")
-
-
-class EpinetStage(_Strict):
-    """The epinet stage: rollouts of the frozen base policy, then the Haiku/Optax fit."""
-
-    data_steps: int = Field(50_000, ge=256, description="env steps of rollout data (paper: 50k)")
-    epochs: int = Field(100, ge=1, description="training epochs (paper: 100)")
-    batch_size: int = Field(256, ge=1, description="minibatch size (paper: 256)")
-    learning_rate: float = Field(1e-3, gt=0, description="Adam learning rate (paper: 1e-3)")
-    seed: int = Field(0, ge=0, description="seed of the fit and of the rollout's actions")
-    index_samples: int = Field(
-        1, ge=1, description="index draws per example per SGD step (the loss averages them)"
-    )
-    network: dict[str, Any] = Field(
-        default_factory=dict, description="EpinetNetworkConfig fields (default: the paper's)"
-    )
 
 
 class ThresholdStage(_Strict):
@@ -160,18 +153,16 @@ class ThresholdStage(_Strict):
         return band
 
 
-class EvaluationStage(_Strict):
-    """The evaluate stage and the HIL loop settings shared with the thresholds stage."""
+class EvaluationStage(LoopConfig):
+    """The evaluate stage: the rollout loop's settings (shared with thresholds) and sharding."""
 
     episodes: int = Field(1000, ge=1, description="test episodes per method (paper: 1000)")
-    oracle: str = Field("astar", pattern="^(astar|optimal)$", description="the expert")
-    oracle_horizon: int = Field(6, ge=1, description="A* ball-forecast horizon (steps)")
-    handover_reset: bool = Field(True, description="reset the agent's GRU after the expert acts")
-    handover_steps: int = Field(1, ge=1, description="expert steps per query (paper: 1)")
-    batch_size: int = Field(64, ge=1, description="envs stepped in lock step per actor")
     shard_episodes: int = Field(100, ge=1, description="episodes per result shard")
     num_actors: int = Field(2, ge=1, description="Ray evaluation actors")
-    sample_seed: int = Field(0, ge=0, description="seeds the agent's action sampling")
+
+    def loop(self) -> LoopConfig:
+        """The rollout loop's own settings."""
+        return LoopConfig(**self.model_dump(include=set(LoopConfig.model_fields)))
 
 
 class ReportStage(_Strict):
@@ -179,9 +170,6 @@ class ReportStage(_Strict):
 
     bootstrap: int = Field(2000, ge=0, description="bootstrap resamples for 95% CIs")
     seed: int = Field(0, ge=0, description="bootstrap seed")
-
-
-KNOWN_METHODS = ("random", "ensemble", "ensemble_logprob", "epinet", "entropy")
 
 
 class StudyConfig(_Strict):
@@ -196,7 +184,9 @@ class StudyConfig(_Strict):
     )
     seeds: SeedRanges = Field(default_factory=SeedRanges, description="episode seed ranges")
     train: TrainConfig = Field(default_factory=TrainConfig, description="the train stage")
-    epinet: EpinetStage = Field(default_factory=EpinetStage, description="the epinet stage")
+    epinet: EpinetStageConfig = Field(
+        default_factory=EpinetStageConfig, description="the epinet stage"
+    )
     thresholds: ThresholdStage = Field(
         default_factory=ThresholdStage, description="the thresholds stage"
     )
@@ -213,9 +203,9 @@ class StudyConfig(_Strict):
     def _methods_known(cls, methods: list[str]) -> list[str]:
         if not methods:
             raise ValueError("methods is empty")
-        unknown = [m for m in methods if m not in KNOWN_METHODS]
+        unknown = [m for m in methods if m not in known_methods()]
         if unknown:
-            raise ValueError(f"unknown methods {unknown}; known: {list(KNOWN_METHODS)}")
+            raise ValueError(f"unknown methods {unknown}; known: {list(known_methods())}")
         if len(set(methods)) != len(methods):
             raise ValueError("methods lists a method twice")
         return methods
@@ -234,7 +224,7 @@ class StudyConfig(_Strict):
                 f"thresholds.random_matches={self.thresholds.random_matches!r} is not a tuned "
                 f"method ({tuned})"
             )
-        _check_estimator_configs(self.estimators, self.epinet.network)
+        _check_estimator_configs(self.estimators)
         if any(m.startswith("ensemble") for m in self.methods) and self.train.members < 2:
             raise ValueError("the ensemble methods need train.members >= 2")
         s, n = self.seeds, self.evaluation.episodes
@@ -251,20 +241,18 @@ class StudyConfig(_Strict):
                     raise ValueError(f"seed ranges {a} {spans[a]} and {b} {spans[b]} overlap")
         return self
 
+    @property
+    def env_spec(self) -> EnvSpec:
+        """The env every stage builds (training adds its regularisation to it)."""
+        return EnvSpec.of(self.train.env_kwargs)
 
-def _check_estimator_configs(configs: dict[str, dict[str, Any]], network: dict[str, Any]) -> None:
+
+def _check_estimator_configs(configs: dict[str, dict[str, Any]]) -> None:
     """Let each method's own config class judge its section (unknown keys, types, ranges)."""
-    from estimators import EstimatorError, make_config
-    from estimators.epinet import EpinetNetworkConfig
-
     for method, config in configs.items():
-        if method not in KNOWN_METHODS:
-            raise ValueError(f"estimators.{method}: unknown method; known: {list(KNOWN_METHODS)}")
+        if method not in known_methods():
+            raise ValueError(f"estimators.{method}: unknown method; known: {list(known_methods())}")
         try:
             make_config(method, config)
         except EstimatorError as err:
             raise ValueError(f"estimators.{method}: {err}") from err
-    try:
-        EpinetNetworkConfig.from_dict(network)
-    except EstimatorError as err:
-        raise ValueError(f"epinet.network: {err}") from err

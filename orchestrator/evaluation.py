@@ -1,15 +1,14 @@
-"""Human-in-the-loop evaluation on Ray actors: deterministic shards written to Parquet.
+"""Arms on Ray actors: the rollout loop's episodes in deterministic shards, written to Parquet.
 
-An *arm* is one evaluated configuration: which trained agent acts, which estimator scores its
-steps (or none), and the threshold. Episodes of a split are cut into shards by seed range; an
-`EvalWorker` (a Ray actor with the models loaded once) runs a shard through the vectorised HIL
-loop and writes its `steps` and `episodes` rows with `orchestrator.results` under a
-deterministic name, so a retried shard overwrites and a rerun skips the shards already written.
+Episodes of a split are cut into shards by seed range; an `EvalWorker` (a Ray actor, or a Tune
+trial's process, with the models loaded once) runs a shard through `core.rollout` and writes
+its `steps` and `episodes` rows with `core.results` under `arm=<id>/split=<split>/seeds-A-B`,
+so a retried shard overwrites and a rerun skips the shards already written.
 """
 
 from __future__ import annotations
 
-import math
+import json
 import os
 import time
 from collections.abc import Callable, Mapping, Sequence
@@ -20,27 +19,14 @@ from typing import Any
 import numpy as np
 
 from agents.policy import Policy
-from orchestrator import results
-from orchestrator.hil_loop import LoopResult, LoopSettings, run_episodes
+from core import results
+from core.arms import Arm
+from core.rollout import LoopConfig, LoopResult, run_episodes
+from envs.spec import EnvSpec
 
 
 class EvaluationError(RuntimeError):
     """An evaluation shard failed for good (after its retries)."""
-
-
-@dataclass(frozen=True)
-class Arm:
-    """One evaluated configuration; its `name` is the `method` column of the datasets."""
-
-    name: str
-    agent: str = "base"  # which trained agent acts (a train trial name)
-    estimator: str | None = None  # a registered estimator method, or None (score 0)
-    tau: float = math.inf  # query when score > tau: +inf never (agent alone), -inf always
-
-    def __post_init__(self) -> None:
-        object.__setattr__(self, "tau", float(self.tau))  # a plain float: its repr names files
-        if math.isnan(self.tau):
-            raise ValueError(f"arm {self.name}: tau must be a number or +-inf, not nan")
 
 
 @dataclass(frozen=True)
@@ -66,9 +52,9 @@ class Shard:
 
     @property
     def name(self) -> str:
-        """Deterministic file name: the arm's tau and the seed range."""
+        """Deterministic file name: the seed range (the arm id names the folder)."""
         seeds = self.seeds
-        return results.shard_name(seeds[0], seeds[-1], tag=f"tau{self.arm.tau!r}")
+        return results.shard_name(seeds[0], seeds[-1])
 
 
 def make_shards(
@@ -77,6 +63,9 @@ def make_shards(
     """Every arm's episodes cut into shards of at most `shard_episodes`."""
     if n_episodes < 1 or shard_episodes < 1:
         raise ValueError("n_episodes and shard_episodes must be at least 1")
+    ids = [a.id for a in arms]
+    if len(set(ids)) != len(ids):
+        raise ValueError(f"arm ids must be unique, got {ids}")
     return [
         Shard(arm, split, first, min(shard_episodes, n_episodes - first), seed_start)
         for arm in arms
@@ -91,17 +80,24 @@ class Artifacts:
     agents: Mapping[str, str]  # agent name -> RLlib checkpoint
     members: Sequence[str] = ()  # ensemble member checkpoints (they score the base agent)
     epinets: Mapping[str, str] = field(default_factory=dict)  # agent name -> epinet .npz
-    estimator_configs: Mapping[str, Mapping[str, Any]] = field(default_factory=dict)
+
+    def key(self) -> str:
+        """A stable text identity (workers are cached per artefacts, loop and env)."""
+        return json.dumps(
+            [dict(self.agents), list(self.members), dict(self.epinets)], sort_keys=True
+        )
 
 
 class EvalWorker:
     """Runs shards; models are loaded on first use and kept (one worker per Ray actor)."""
 
-    def __init__(self, artifacts: Artifacts, settings: LoopSettings, study: str, root: str):
-        self.artifacts, self.settings, self.study = artifacts, settings, study
+    def __init__(
+        self, artifacts: Artifacts, loop: LoopConfig, env_spec: EnvSpec, study: str, root: str
+    ):
+        self.artifacts, self.loop, self.env_spec, self.study = artifacts, loop, env_spec, study
         self.root = Path(root)
         self._policies: dict[str, Policy] = {}
-        self._estimators: dict[tuple[str, str], Any] = {}
+        self._estimators: dict[str, Any] = {}
 
     def policy(self, agent: str) -> Policy:
         """The agent's policy (loaded once)."""
@@ -111,21 +107,20 @@ class EvalWorker:
             self._policies[agent] = Policy.from_checkpoint(self.artifacts.agents[agent])
         return self._policies[agent]
 
-    def estimator(self, agent: str, method: str | None):
-        """The arm's estimator (built once per agent and method), or None."""
-        if method is None:
+    def estimator(self, arm: Arm):
+        """The arm's estimator (built once per agent, method and params), or None."""
+        if arm.method is None:
             return None
-        key = (agent, method)
+        key = json.dumps([arm.agent, arm.method, arm.params], sort_keys=True, default=str)
         if key not in self._estimators:
             from estimators import StageOutputs, build_estimator
 
-            epinet = self.artifacts.epinets.get(agent)
+            epinet = self.artifacts.epinets.get(arm.agent)
             outputs = StageOutputs(
                 member_checkpoints=tuple(self.artifacts.members),
                 epinet_params=Path(epinet) if epinet else None,
             )
-            config = self.artifacts.estimator_configs.get(method)
-            self._estimators[key] = build_estimator(method, config, outputs)
+            self._estimators[key] = build_estimator(arm.method, arm.params, outputs)
         return self._estimators[key]
 
     def run(self, shard: Shard) -> LoopResult:
@@ -133,20 +128,23 @@ class EvalWorker:
         arm = shard.arm
         return run_episodes(
             self.policy(arm.agent),
-            self.estimator(arm.agent, arm.estimator),
+            self.estimator(arm),
             shard.seeds,
             arm.tau,
-            self.settings,
+            self.loop,
+            self.env_spec,
             episode_ids=shard.episode_ids,
         )
 
     def run_and_write(self, shard: Shard) -> dict[str, Any]:
-        """Run a shard and write its two datasets; returns a small summary."""
+        """Run a shard (unless it is on disk already) and write its two datasets."""
         t0 = time.perf_counter()
+        if shard_done(self.root, shard):
+            return {"arm": shard.arm.id, "shard": shard.name, "episodes": 0, "skipped": True}
         out = self.run(shard)
         write_result(self.root, self.study, shard, out)
         return {
-            "arm": shard.arm.name,
+            "arm": shard.arm.id,
             "shard": shard.name,
             "pid": os.getpid(),
             "episodes": out.n_episodes,
@@ -157,14 +155,17 @@ class EvalWorker:
 
 
 def write_result(root: Path, study: str, shard: Shard, out: LoopResult) -> None:
-    """Add the study/method/split/tau columns and write both shards (steps last: done marker)."""
+    """Add the arm columns and write both shards (steps last: its file marks the shard done)."""
+    arm = shard.arm
     for kind, cols in (("episodes", out.episodes), ("steps", out.steps)):
         n = len(next(iter(cols.values())))
         full = {
             "study": [study] * n,
-            "method": [shard.arm.name] * n,
+            "arm": [arm.id] * n,
+            "method": [arm.method_name] * n,
+            "agent": [arm.agent] * n,
             "split": [shard.split] * n,
-            "tau": np.full(n, shard.arm.tau),
+            "tau": np.full(n, arm.tau),
             **cols,
         }
         if kind == "episodes":
@@ -175,9 +176,7 @@ def write_result(root: Path, study: str, shard: Shard, out: LoopResult) -> None:
 def shard_done(root: Path, shard: Shard) -> bool:
     """Whether both of a shard's files exist and read back valid (so a rerun skips it)."""
     for kind in ("episodes", "steps"):
-        path = results.partition_dir(root, kind, shard.arm.name, shard.split) / (
-            shard.name + ".parquet"
-        )
+        path = results.shard_path(root, kind, shard.arm.id, shard.split, shard.name)
         if not path.exists():
             return False
         try:
@@ -189,10 +188,7 @@ def shard_done(root: Path, shard: Shard) -> bool:
 
 def evaluate(
     shards: Sequence[Shard],
-    artifacts: Artifacts,
-    settings: LoopSettings,
-    study: str,
-    root: Path,
+    worker_args: tuple[Artifacts, LoopConfig, EnvSpec, str, str],
     num_actors: int = 2,
     progress: Callable[[str], None] = print,
     max_retries: int = 2,
@@ -200,13 +196,15 @@ def evaluate(
 ) -> dict[str, Any]:
     """Run every shard not yet on disk on `num_actors` Ray actors; raise if any fails for good.
 
-    An actor that dies is restarted (up to `max_retries` times) and its in-flight shard is
-    retried; shard writes are atomic renames, so a retry overwrites and never duplicates.
+    `worker_args` are `EvalWorker`'s (artifacts, loop, env spec, study, root). An actor that
+    dies is restarted (up to `max_retries` times) and its in-flight shard is retried; shard
+    writes are atomic renames, so a retry overwrites and never duplicates. `on_shard` sees
+    each finished shard's summary (arm, shard, pid, episodes, steps, successes, seconds).
     """
     import ray
     from ray.util import ActorPool
 
-    root = Path(root)
+    root = Path(worker_args[-1])
     todo = [s for s in shards if not shard_done(root, s)]
     skipped = len(shards) - len(todo)
     total = sum(s.n_episodes for s in todo)
@@ -217,10 +215,7 @@ def evaluate(
     Actor = ray.remote(num_cpus=1, max_restarts=max_retries, max_task_retries=max_retries)(
         EvalWorker
     )
-    actors = [
-        Actor.remote(artifacts, settings, study, str(root))
-        for _ in range(max(1, min(num_actors, len(todo))))
-    ]
+    actors = [Actor.remote(*worker_args) for _ in range(max(1, min(num_actors, len(todo))))]
     pool = ActorPool(actors)
     t0, done_eps, failures = time.perf_counter(), 0, []
     for shard in todo:
@@ -237,7 +232,8 @@ def evaluate(
         rate = done_eps / max(time.perf_counter() - t0, 1e-9)
         progress(
             f"evaluate: {done_eps}/{total} episodes ({rate:.1f} episodes/s), "
-            f"last shard {summary['arm']}: {summary['success']}/{summary['episodes']} successes"
+            f"last shard {summary['arm']}: {summary.get('success', 0)}/{summary['episodes']} "
+            "successes"
         )
     for actor in actors:
         ray.kill(actor)

@@ -1,20 +1,25 @@
 """The report stage: the paper's tables and figures, and more, recomputed from the Parquet rows.
 
-Every number in `report.md` comes from `orchestrator.metrics` applied to the study's datasets
+Every number in `report.md` comes from `core.metrics` applied to the study's datasets
 (`evaluate/` for the test split, `thresholds/` for the validation grid), and is also saved in
-`metrics.parquet`; `hilq report STUDY_DIR` regenerates the same files from the same rows.
+`metrics.parquet`; `hilq report STUDY_DIR` regenerates the same files from the same rows. Rows
+and metrics are keyed by arm id (`core.arms`): a method's test arm has the method's name.
 """
 
 from __future__ import annotations
 
 import math
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 import pandas as pd
 
-from orchestrator import metrics, results
+from core import metrics, results
+from core.arms import AGENT_ALONE, ORACLE_ALONE, UNREG_ALONE, UNREG_EPINET
+from core.atomic import atomic_write
 from orchestrator.config import StudyConfig
+from orchestrator.paths import StudyPaths
 
 # The paper's own figures (Table 1 and Table 2), printed beside ours for reference.
 PAPER_TABLE1 = {
@@ -38,10 +43,10 @@ PAPER_TABLE1 = {
     },
 }
 PAPER_TABLE2 = {
-    "agent": 0.744,
+    AGENT_ALONE: 0.744,
     "epinet": 0.757,
-    "agent_unregularized": 0.811,
-    "epinet_unregularized": 0.639,
+    UNREG_ALONE: 0.811,
+    UNREG_EPINET: 0.639,
 }
 METRIC_LABELS = {
     "querying_accuracy": "Querying accuracy (intended != oracle)",
@@ -56,10 +61,10 @@ METHOD_LABELS = {
     "ensemble_logprob": "Ensemble (log-softmax)",
     "epinet": "Epinet",
     "entropy": "Policy entropy",
-    "agent": "Agent alone",
-    "oracle": "A* oracle alone",
-    "agent_unregularized": "Unregularised agent alone",
-    "epinet_unregularized": "Unregularised agent + epinet + oracle",
+    AGENT_ALONE: "Agent alone",
+    ORACLE_ALONE: "A* oracle alone",
+    UNREG_ALONE: "Unregularised agent alone",
+    UNREG_EPINET: "Unregularised agent + epinet + oracle",
 }
 RATE_METRICS = {"queries_per_episode"}  # printed as numbers, not percentages
 
@@ -89,7 +94,7 @@ def _table(header: list[str], rows: list[list[str]]) -> str:
 
 def compute_metrics(root: Path, cfg: StudyConfig) -> pd.DataFrame:
     """The test-split summary of every arm (one row per arm and metric), from the rows."""
-    data = Path(root) / "evaluate"
+    data = StudyPaths(root).test_data
     steps = results.read_dataset(data, "steps", split="test").to_pandas()
     episodes = results.read_dataset(data, "episodes", split="test").to_pandas()
     results.check_episodes_match_steps(
@@ -100,9 +105,14 @@ def compute_metrics(root: Path, cfg: StudyConfig) -> pd.DataFrame:
     )
 
 
+def _by_arm(summary: pd.DataFrame) -> dict[tuple[str, str], Any]:
+    """Summary rows by (arm id, metric)."""
+    return {(r.arm, r.metric): r for r in summary.itertuples(index=False)}
+
+
 def table1(summary: pd.DataFrame, methods: list[str]) -> str:
     """The paper's Table 1: four metrics per method, with 95% CIs and the paper's figures."""
-    by = {(r.method, r.metric): r for r in summary.itertuples(index=False)}
+    by = _by_arm(summary)
     header = ["Metric", *[METHOD_LABELS.get(m, m) for m in methods]]
     rows = []
     for metric in (
@@ -125,9 +135,9 @@ def table1(summary: pd.DataFrame, methods: list[str]) -> str:
 
 def reference_rows(summary: pd.DataFrame, ceiling: float) -> str:
     """Success of the agent alone, the oracle alone and the exact ceiling."""
-    by = {(r.method, r.metric): r for r in summary.itertuples(index=False)}
+    by = _by_arm(summary)
     rows = []
-    for arm in ("agent", "oracle"):
+    for arm in (AGENT_ALONE, ORACLE_ALONE):
         if (arm, "success_rate") in by:
             rows.append([METHOD_LABELS[arm], cell(by[(arm, "success_rate")])])
     rows.append(["Exact ceiling (value iteration, expected over all starts)", fmt("s", ceiling)])
@@ -136,12 +146,12 @@ def reference_rows(summary: pd.DataFrame, ceiling: float) -> str:
 
 def table2(summary: pd.DataFrame) -> str:
     """The paper's Table 2: base and base + epinet + oracle, regularised and unregularised."""
-    by = {(r.method, r.metric): r for r in summary.itertuples(index=False)}
+    by = _by_arm(summary)
     rows = []
     for arm, label in (
-        ("agent_unregularized", "Base model with no regularization"),
-        ("epinet_unregularized", "Base model with no regularization + Epinet + Oracle"),
-        ("agent", "Base model"),
+        (UNREG_ALONE, "Base model with no regularization"),
+        (UNREG_EPINET, "Base model with no regularization + Epinet + Oracle"),
+        (AGENT_ALONE, "Base model"),
         ("epinet", "Base model + Epinet + Oracle"),
     ):
         if (arm, "success_rate") in by:
@@ -151,7 +161,7 @@ def table2(summary: pd.DataFrame) -> str:
 
 def ranking_table(summary: pd.DataFrame, methods: list[str]) -> str:
     """Threshold-free quality of each score: AUROC / AUPRC for two labels."""
-    by = {(r.method, r.metric): r for r in summary.itertuples(index=False)}
+    by = _by_arm(summary)
     names = (
         "auroc_not_optimal",
         "auprc_not_optimal",
@@ -174,30 +184,33 @@ def ranking_table(summary: pd.DataFrame, methods: list[str]) -> str:
 
 def thresholds_table(root: Path) -> str:
     """The chosen tau of each method with its validation query rate and accuracy."""
-    path = Path(root) / "thresholds" / "thresholds.parquet"
+    path = StudyPaths(root).threshold_grid
     if not path.exists():
         return "(no thresholds stage output)"
     grid = pd.read_parquet(path)
-    chosen = grid[grid["selected"]].drop_duplicates("method", keep="last")
+    chosen = grid[grid["selected"]]
     rows = [
         [
-            METHOD_LABELS.get(r.method, r.method),
+            METHOD_LABELS.get(r.name, r.name),
             f"{r.tau:.4g}",
+            r.arm,
             f"{r.queries_per_episode:.3f}",
             fmt("querying_accuracy", r.querying_accuracy),
             r.phase,
         ]
-        for r in chosen.sort_values("method").itertuples(index=False)
+        for r in chosen.sort_values("name").itertuples(index=False)
     ]
-    return _table(["Method", "tau", "Queries/episode (val.)", "Accuracy (val.)", "from"], rows)
+    header = ["Method", "tau", "Validation arm", "Queries/episode (val.)", "Accuracy (val.)"]
+    return _table([*header, "from"], rows)
 
 
 def rescue_table(root: Path, methods: list[str]) -> str:
     """Beyond the paper: of the episodes where a query avoided a terminal action, how many won?"""
-    episodes = results.read_dataset(Path(root) / "evaluate", "episodes", split="test").to_pandas()
+    data = StudyPaths(root).test_data
+    episodes = results.read_dataset(data, "episodes", split="test").to_pandas()
     rows = []
     for m in methods:
-        e = episodes[episodes["method"] == m]
+        e = episodes[episodes["arm"] == m]
         saved = e[e["terminal_avoided"]]
         share = fmt("s", saved["success"].mean()) if len(saved) else "n/a"
         causes = saved["termination"].value_counts().to_dict()
@@ -214,11 +227,11 @@ def write_figures(root: Path, out: Path, methods: list[str]) -> list[str]:
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    made = []
-    steps = results.read_dataset(Path(root) / "evaluate", "steps", split="test").to_pandas()
+    made, paths = [], StudyPaths(root)
+    steps = results.read_dataset(paths.test_data, "steps", split="test").to_pandas()
     fig, axes = plt.subplots(1, len(methods), figsize=(4 * len(methods), 3.2), squeeze=False)
     for ax, m in zip(axes[0], methods, strict=True):
-        s = steps.loc[steps["method"] == m, "score"].to_numpy()
+        s = steps.loc[steps["arm"] == m, "score"].to_numpy()
         s = s[np.isfinite(s)]
         ax.hist(s, bins=10, color="tab:blue")
         ax.set_title(f"{METHOD_LABELS.get(m, m)} (n={len(s)})")
@@ -229,11 +242,10 @@ def write_figures(root: Path, out: Path, methods: list[str]) -> list[str]:
     plt.close(fig)
     made.append("uncertainty_histograms.png")
 
-    grid_path = Path(root) / "thresholds" / "thresholds.parquet"
-    if grid_path.exists():
-        grid = pd.read_parquet(grid_path)
+    if paths.threshold_grid.exists():
+        grid = pd.read_parquet(paths.threshold_grid)
         fig, axes = plt.subplots(1, 2, figsize=(10, 3.6))
-        for m, g in grid[grid["phase"].isin(["grid", "refine"])].groupby("method"):
+        for m, g in grid[grid["phase"].isin(["grid", "refine"])].groupby("name"):
             g = g.sort_values("queries_per_episode")
             label = METHOD_LABELS.get(str(m), str(m))
             axes[0].plot(g["queries_per_episode"], g["success_rate"], "o-", label=label)
@@ -248,9 +260,8 @@ def write_figures(root: Path, out: Path, methods: list[str]) -> list[str]:
         plt.close(fig)
         made.append("tau_sweep.png")
 
-    curves_path = Path(root) / "train" / "learning_curves.parquet"
-    if curves_path.exists():
-        curves = pd.read_parquet(curves_path)
+    if paths.learning_curves.exists():
+        curves = pd.read_parquet(paths.learning_curves)
         fig, axes = plt.subplots(1, 2, figsize=(10, 3.6))
         for trial, c in curves.groupby("trial"):
             axes[0].plot(c["env_steps"], c["success_rate"], label=str(trial))
@@ -271,14 +282,12 @@ def write_report(root: Path, cfg: StudyConfig) -> Path:
     """Write `report/report.md`, `report/metrics.parquet` and the figures; returns report.md."""
     from envs.oracle import exact_success_rate
 
-    root = Path(root)
-    out = root / "report"
+    paths = StudyPaths(root)
+    out = paths.report_md.parent
     out.mkdir(parents=True, exist_ok=True)
     summary = compute_metrics(root, cfg)
-    tmp = out / ".metrics.parquet.tmp"
-    summary.to_parquet(tmp, index=False)
-    tmp.replace(out / "metrics.parquet")
-    present = set(summary["method"])
+    atomic_write(paths.metrics, lambda f: summary.to_parquet(f, index=False))
+    present = set(summary["arm"])
     methods = [m for m in cfg.methods if m in present]
     figures = write_figures(root, out, methods)
     ceiling = exact_success_rate(**cfg.train.env_kwargs)
@@ -290,7 +299,7 @@ def write_report(root: Path, cfg: StudyConfig) -> Path:
         f"`{cfg.evaluation.oracle}`, handover: {cfg.evaluation.handover_steps} step(s), GRU "
         f"reset on handover: {cfg.evaluation.handover_reset}. Brackets: bootstrap 95% CIs over "
         f"episodes ({cfg.report.bootstrap} resamples). Every number is recomputed from the "
-        "`evaluate/` Parquet rows by `orchestrator.metrics` (also in `metrics.parquet`).",
+        "`evaluate/` Parquet rows by `core.metrics` (also in `metrics.parquet`).",
         "",
         "## Table 1: uncertainty-aware querying (test split)",
         "",
@@ -324,8 +333,4 @@ def write_report(root: Path, cfg: StudyConfig) -> Path:
         *[f"![{name}]({name})" for name in figures],
         "",
     ]
-    path = out / "report.md"
-    tmp = out / ".report.md.tmp"
-    tmp.write_text("\n".join(parts))
-    tmp.replace(path)
-    return path
+    return atomic_write(paths.report_md, "\n".join(parts))

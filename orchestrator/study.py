@@ -16,13 +16,22 @@ import math
 import shutil
 import time
 from collections.abc import Callable, Sequence
-from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
+from core.arms import (
+    AGENT_ALONE,
+    BASE_AGENT,
+    ORACLE_ALONE,
+    UNREG_AGENT,
+    UNREG_ALONE,
+    UNREG_EPINET,
+    Arm,
+)
+from core.atomic import atomic_write
 from orchestrator.config import StudyConfig
+from orchestrator.paths import STAGES, StudyPaths
 
-STAGES = ("train", "epinet", "thresholds", "evaluate", "report")
 NEEDS = {
     "train": (),
     "epinet": ("train",),
@@ -30,47 +39,11 @@ NEEDS = {
     "evaluate": ("train", "epinet", "thresholds"),
     "report": ("evaluate",),
 }
-CONFIG_FILE = "config.json"
-DONE_FILE = "_DONE"
 RUNTIME_KEYS = ("storage", "num_cpus")  # where and how fast, not what: not part of the identity
-
-# Evaluated arms beyond the estimators (their `method` names in the datasets).
-AGENT_ALONE = "agent"
-ORACLE_ALONE = "oracle"
-UNREG_ALONE = "agent_unregularized"
-UNREG_EPINET = "epinet_unregularized"
 
 
 class StudyError(RuntimeError):
     """A study cannot run as asked (changed config, missing stage, failed stage)."""
-
-
-@dataclass(frozen=True)
-class StudyPaths:
-    """Where a study's stages live."""
-
-    root: Path
-
-    def stage(self, name: str) -> Path:
-        """The folder of one stage."""
-        return self.root / name
-
-    def done(self, name: str) -> bool:
-        """Whether the stage finished (its marker exists)."""
-        return (self.stage(name) / DONE_FILE).exists()
-
-    def mark_done(self, name: str, info: dict[str, Any]) -> None:
-        """Write the stage's completion marker atomically."""
-        path = self.stage(name) / DONE_FILE
-        path.parent.mkdir(parents=True, exist_ok=True)
-        tmp = path.with_suffix(".tmp")
-        tmp.write_text(json.dumps(info, indent=2, sort_keys=True, default=str))
-        tmp.replace(path)
-
-    def info(self, name: str) -> dict[str, Any]:
-        """The completion marker's contents ({} while not done)."""
-        path = self.stage(name) / DONE_FILE
-        return json.loads(path.read_text()) if path.exists() else {}
 
 
 def identity(cfg: StudyConfig) -> dict[str, Any]:
@@ -119,7 +92,7 @@ def prepare_folder(
     stage no later than the first one the change affects: that stage and the later ones are
     wiped and rerun, the earlier ones kept.
     """
-    saved = root / CONFIG_FILE
+    saved = StudyPaths(root).config
     if fresh and root.exists():
         shutil.rmtree(root)
     if saved.exists():
@@ -139,17 +112,14 @@ def prepare_folder(
         for stage in STAGES[STAGES.index(rerun_from) :]:
             if (root / stage).exists():
                 shutil.rmtree(root / stage)
-    root.mkdir(parents=True, exist_ok=True)
-    tmp = saved.with_suffix(".tmp")
-    tmp.write_text(json.dumps(cfg.model_dump(mode="json"), indent=2, sort_keys=True))
-    tmp.replace(saved)
+    atomic_write(saved, json.dumps(cfg.model_dump(mode="json"), indent=2, sort_keys=True))
 
 
 def load_study_config(root: Path) -> StudyConfig:
     """The resolved config saved in a study folder."""
-    path = Path(root) / CONFIG_FILE
+    path = StudyPaths(root).config
     if not path.exists():
-        raise StudyError(f"{root} is not a study folder (no {CONFIG_FILE})")
+        raise StudyError(f"{root} is not a study folder (no {path.name})")
     return StudyConfig.model_validate(json.loads(path.read_text()))
 
 
@@ -162,47 +132,37 @@ class Study:
     # ------------------------------------------------------------------ artefacts
     @property
     def agents(self) -> list[str]:
-        """The trained agents used for evaluation."""
-        return ["base", *(["base_unregularized"] if self.cfg.train.train_unregularized else [])]
+        """The trained agents that act in evaluation."""
+        return [BASE_AGENT, *([UNREG_AGENT] if self.cfg.train.train_unregularized else [])]
 
     def checkpoints(self) -> dict[str, str]:
         """Train-stage output: trial name -> checkpoint path."""
-        from orchestrator.training import CHECKPOINTS_FILE
-
-        return json.loads((self.paths.stage("train") / CHECKPOINTS_FILE).read_text())
-
-    def epinet_path(self, agent: str) -> Path:
-        """Epinet-stage output for one agent."""
-        return self.paths.stage("epinet") / f"{agent}.npz"
+        return json.loads(self.paths.checkpoints.read_text())
 
     def artifacts(self):
         """What evaluation workers load."""
         from orchestrator.evaluation import Artifacts
 
         ckpts = self.checkpoints()
-        members = [ckpts[k] for k in sorted(ckpts) if k.startswith("member_")]
-        epinets = {a: str(self.epinet_path(a)) for a in self.agents if self.epinet_path(a).exists()}
+        members = sorted(
+            (k for k in ckpts if k.startswith("member_")), key=lambda k: int(k.split("_")[-1])
+        )
+        epinets = {a: self.paths.epinet_params(a) for a in self.agents}
         return Artifacts(
             agents={a: ckpts[a] for a in self.agents},
-            members=sorted(members, key=lambda p: int(Path(p).parent.name.split("_")[-1])),
-            epinets=epinets,
-            estimator_configs=self.cfg.estimators,
+            members=[ckpts[k] for k in members],
+            epinets={a: str(p) for a, p in epinets.items() if p.exists()},
         )
 
-    def loop_settings(self):
-        """The HIL loop settings shared by thresholds and evaluation."""
-        from orchestrator.hil_loop import LoopSettings
+    def worker_args(self, root: Path) -> tuple:
+        """`EvalWorker`'s arguments for datasets under `root`."""
+        loop = self.cfg.evaluation.loop()
+        return (self.artifacts(), loop, self.cfg.env_spec, self.cfg.study, str(root))
 
-        ev = self.cfg.evaluation
-        return LoopSettings(
-            oracle=ev.oracle,  # type: ignore[arg-type]
-            oracle_horizon=ev.oracle_horizon,
-            handover_reset=ev.handover_reset,
-            handover_steps=ev.handover_steps,
-            batch_size=ev.batch_size,
-            sample_seed=ev.sample_seed,
-            env_kwargs=dict(self.cfg.train.env_kwargs),
-        )
+    def arm(self, name: str, method: str | None, agent: str = BASE_AGENT, tau: float = math.inf):
+        """An arm with the study's config for its method."""
+        params = self.cfg.estimators.get(method, {}) if method else {}
+        return Arm(name, method, agent, tau, params)
 
     # ------------------------------------------------------------------ stages
     def run_train(self) -> dict[str, Any]:
@@ -213,41 +173,23 @@ class Study:
         return {"trials": sorted(ckpts)}
 
     def run_epinet(self) -> dict[str, Any]:
-        """Stage 2: one epinet per evaluated agent, on seeds disjoint from validation and test."""
+        """Stage 2: one epinet per acting agent, on its own seeds, through the rollout loop."""
         if "epinet" not in self.cfg.methods:
             return {"skipped": "epinet not in methods"}
         from agents.policy import Policy
-        from estimators.epinet import EpinetNetworkConfig, EpinetTrainConfig, RolloutConfig
-        from estimators.epinet.stage import train_epinet
+        from core.estimator_data import fit_epinet
 
-        ep, seeds = self.cfg.epinet, self.cfg.seeds
-        exclude = [
-            range(seeds.validation, seeds.validation + self.cfg.thresholds.episodes),
-            range(seeds.test, seeds.test + self.cfg.evaluation.episodes),
-        ]
-        ckpts, out = self.checkpoints(), {}
+        ep, ckpts, out = self.cfg.epinet, self.checkpoints(), {}
+        loop = self.cfg.evaluation.loop().model_copy(update={"sample_seed": ep.seed})
         for agent in self.agents:
             t0 = time.perf_counter()
-            policy = Policy.from_checkpoint(ckpts[agent])
-            result = train_epinet(
-                policy,
-                self.epinet_path(agent),
-                RolloutConfig(
-                    n_steps=ep.data_steps,
-                    first_episode_seed=seeds.epinet_data,
-                    action_seed=ep.seed,
-                ),
-                EpinetNetworkConfig.from_dict(
-                    {"feature_dim": policy.config.gru_hidden, **ep.network}
-                ),
-                EpinetTrainConfig(
-                    learning_rate=ep.learning_rate,
-                    batch_size=ep.batch_size,
-                    epochs=ep.epochs,
-                    index_samples=ep.index_samples,
-                    seed=ep.seed,
-                ),
-                exclude_seeds=exclude,
+            result = fit_epinet(
+                Policy.from_checkpoint(ckpts[agent]),
+                self.paths.epinet_params(agent),
+                ep,
+                self.cfg.seeds.epinet_data,
+                loop,
+                self.cfg.env_spec,
             )
             losses = [float(x) for x in result.loss_history]
             out[agent] = {
@@ -261,80 +203,60 @@ class Study:
             )
         return out
 
-    def threshold_arms(self):
-        """One template arm per tuned method (and the unregularised epinet), and random's."""
-        from orchestrator.evaluation import Arm
-
-        tuned = [Arm(m, "base", m) for m in self.cfg.methods if m != "random"]
-        if "epinet" in self.cfg.methods and "base_unregularized" in self.agents:
-            tuned.append(Arm(UNREG_EPINET, "base_unregularized", "epinet"))
-        random_arm = Arm("random", "base", "random") if "random" in self.cfg.methods else None
+    def threshold_templates(self) -> tuple[list[Arm], Arm | None]:
+        """One template arm per tuned name (and the unregularised epinet), and random's."""
+        tuned = [self.arm(m, m) for m in self.cfg.methods if m != "random"]
+        if "epinet" in self.cfg.methods and UNREG_AGENT in self.agents:
+            tuned.append(self.arm(UNREG_EPINET, "epinet", UNREG_AGENT))
+        random_arm = self.arm("random", "random") if "random" in self.cfg.methods else None
         return tuned, random_arm
 
     def run_thresholds(self) -> dict[str, Any]:
         """Stage 3: the Tune grid on validation episodes and the selection rule."""
         from orchestrator import thresholds as th
 
-        cfg, stage = self.cfg.thresholds, self.paths.stage("thresholds")
-        tuned, random_arm = self.threshold_arms()
-        grids = {**cfg.grids}
-        if UNREG_EPINET not in grids and "epinet" in grids:
-            grids[UNREG_EPINET] = grids["epinet"]
-
-        def run(arms, name):
-            return th.run_grid(
-                arms,
-                self.artifacts(),
-                self.loop_settings(),
-                self.cfg.study,
-                stage / "data",
-                cfg.episodes,
-                self.cfg.seeds.validation,
-                self.cfg.evaluation.shard_episodes,
-                name=name,
-            )
-
-        def pilot(arms):
-            run(arms, "pilot")
-            return {a.name: th.pilot_scores((stage / "data").resolve(), a) for a in arms}
-
-        table, selected = th.run_thresholds(
+        cfg, root = self.cfg.thresholds, self.paths.validation_data.resolve()
+        validation = th.Validation(
+            *self.worker_args(root)[:4],
+            root=root,
+            n_episodes=cfg.episodes,
+            seed_start=self.cfg.seeds.validation,
+            shard_episodes=self.cfg.evaluation.shard_episodes,
+        )
+        tuned, random_arm = self.threshold_templates()
+        grid, selected = th.run_thresholds(
             tuned,
             random_arm,
             cfg.random_matches,
-            grids,
+            dict(cfg.grids),
             cfg.rule,
             cfg.query_band,
             cfg.target_queries,
-            run,
-            pilot,
+            lambda points, phase: th.run_grid(points, validation, phase),
+            lambda arm_id: th.pilot_scores(root, arm_id),
         )
-        th.save(stage, table, selected)
-        for method, tau in sorted(selected.items()):
-            row = table[(table.method == method) & (table.tau == tau)].iloc[-1]
+        th.save(self.paths.threshold_grid, self.paths.selected, grid, selected)
+        for name, chosen in sorted(selected.items()):
+            row = grid[grid.arm == chosen["arm"]].iloc[-1]
             self.progress(
-                f"thresholds: {method} tau={tau:.4g} -> {row.queries_per_episode:.3f} queries/ep, "
-                f"accuracy {row.querying_accuracy:.3f} (validation)"
+                f"thresholds: {name} tau={chosen['tau']:.4g} ({chosen['arm']}) -> "
+                f"{row.queries_per_episode:.3f} queries/ep, accuracy {row.querying_accuracy:.3f} "
+                "(validation)"
             )
         return {"selected": selected}
 
-    def test_arms(self):
+    def test_arms(self) -> list[Arm]:
         """Every arm evaluated on the test split, at the selected taus."""
         from orchestrator import thresholds as th
-        from orchestrator.evaluation import Arm
 
-        selected = th.load_selected(self.paths.stage("thresholds"))
-        arms = [Arm(m, "base", m, selected[m]) for m in self.cfg.methods]
-        arms += [
-            Arm(AGENT_ALONE, "base", None, math.inf),
-            Arm(ORACLE_ALONE, "base", None, -math.inf),
-        ]
-        if "base_unregularized" in self.agents:
-            arms.append(Arm(UNREG_ALONE, "base_unregularized", None, math.inf))
+        selected = th.load_selected(self.paths.selected)
+        arms = [self.arm(m, m, tau=selected[m]["tau"]) for m in self.cfg.methods]
+        arms += [self.arm(AGENT_ALONE, None), self.arm(ORACLE_ALONE, None, tau=-math.inf)]
+        if UNREG_AGENT in self.agents:
+            arms.append(self.arm(UNREG_ALONE, None, UNREG_AGENT))
             if UNREG_EPINET in selected:
-                arms.append(
-                    Arm(UNREG_EPINET, "base_unregularized", "epinet", selected[UNREG_EPINET])
-                )
+                tau = selected[UNREG_EPINET]["tau"]
+                arms.append(self.arm(UNREG_EPINET, "epinet", UNREG_AGENT, tau))
         return arms
 
     def run_evaluate(self) -> dict[str, Any]:
@@ -347,10 +269,7 @@ class Study:
         )
         return evaluate(
             shards,
-            self.artifacts(),
-            self.loop_settings(),
-            self.cfg.study,
-            self.paths.stage("evaluate"),
+            self.worker_args(self.paths.test_data),
             num_actors=ev.num_actors,
             progress=self.progress,
         )

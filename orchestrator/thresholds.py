@@ -1,22 +1,23 @@
-"""The thresholds stage: a Ray Tune grid over tau per method, on validation episodes only.
+"""The thresholds stage: a Ray Tune grid of arms per method, on validation episodes only.
 
-One Tune trial per (arm, tau) runs its validation episodes through the same `EvalWorker` code
-as the test evaluation and writes the same `steps`/`episodes` shards; the grid table is then
-recomputed from those rows (`metrics.threshold_table`), so every number is auditable.
+A tau grid is a list of arms (`core.arms.grid_arms`): ids `<name>-grid00`, `<name>-grid01`, ...
+carrying their taus as values. One Tune trial per arm runs its validation episodes through the
+same `EvalWorker` code as the test evaluation and writes the same `steps`/`episodes` shards
+under its own `arm=<id>` folder; its row of the grid table is recomputed from exactly those
+rows (`metrics.threshold_table`), so every number is auditable and no float is a key.
 
 Selection rules:
-- `paper`: among the taus whose queries per episode fall in the band (paper: [0.2, 0.4]), the
+- `paper`: among the arms whose queries per episode fall in the band (paper: [0.2, 0.4]), the
   one with the best querying accuracy. Score scales move with the agents, so a grid that steps
   over the band (one tau above it, the next below) is refined once: taus interpolated (in log
-  query rate) at a quarter, half and three quarters of the band run as a `refine` phase. A
-  grid that lies wholly on one side of the band is an error that suggests a wider grid.
+  query rate) at a quarter, half and three quarters of the band run as `refine` arms. A grid
+  that lies wholly on one side of the band is an error that suggests a wider grid.
 - `budget`: the tau whose queries per episode best match a target, interpolated (in log query
   rate) between the two grid points around the target and checked by one more validation run.
-- `auto` grids (`thresholds.grids.<method>: auto`): score scales move with the agents (and K),
-  so a pilot run with the agent alone (tau = +inf) records the method's scores on the same
-  validation episodes, and the grid is the taus whose expected queries per episode, read off
-  those scores, span the band from half its low end to twice its high end. Handovers change
-  the trajectories, so the grid rows (and a refine) measure the real rates.
+- `auto` grids (`thresholds.grids.<method>: auto`): a `pilot` arm (the agent alone, tau = +inf)
+  records the method's scores on the same validation episodes, and the grid is the taus whose
+  expected queries per episode, read off those scores, span the band from half its low end to
+  twice its high end. Handovers change the trajectories, so the grid rows measure real rates.
 - `random` is not tuned: its tau is calibrated so that its expected queries per episode match
   the chosen tau of the method it is paired with (paper 4.3), then checked by a validation run.
 """
@@ -26,77 +27,98 @@ from __future__ import annotations
 import json
 import math
 from collections.abc import Callable, Sequence
-from dataclasses import asdict
+from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
 import numpy as np
 import pandas as pd
 
-from orchestrator import metrics, results
-from orchestrator.evaluation import (
-    Arm,
-    Artifacts,
-    EvalWorker,
-    make_shards,
-    shard_done,
-    write_result,
-)
-from orchestrator.hil_loop import LoopSettings
+from core import metrics, results
+from core.arms import Arm, grid_arms
+from core.atomic import atomic_write
+from core.rollout import LoopConfig
+from envs.spec import EnvSpec
+from orchestrator.evaluation import Artifacts, EvalWorker, make_shards, shard_done, write_result
 
 AUTO = "auto"
-GRID_FILE = "thresholds.parquet"
-SELECTED_FILE = "selected.json"
 SPLIT = "validation"
+GRID_COLUMNS = ("name", "arm", "phase", "tau")  # then the metrics of `grid_row`
 
 
 class ThresholdError(ValueError):
     """No tau satisfies the selection rule, or the grid is malformed."""
 
 
-_WORKERS: dict[str, EvalWorker] = {}  # per trial process: models stay loaded across trials
+@dataclass(frozen=True)
+class GridPoint:
+    """One validation arm and what it is for: the arm `name` it tunes, in which phase."""
+
+    name: str  # the test arm this point tunes (e.g. "ensemble", "epinet_unregularized")
+    phase: str  # pilot | grid | refine | check
+    arm: Arm
 
 
-def _worker(artifacts: Artifacts, settings: LoopSettings, study: str, root: str) -> EvalWorker:
-    key = json.dumps([asdict(artifacts), repr(settings), study, root], sort_keys=True, default=str)
-    if key not in _WORKERS:
-        _WORKERS.clear()
-        _WORKERS[key] = EvalWorker(artifacts, settings, study, root)
-    return _WORKERS[key]
+def points(name: str, phase: str, template: Arm, taus: Sequence[float]) -> list[GridPoint]:
+    """The grid points of one phase: arms `<name>-<phase>NN` at `taus`."""
+    return [GridPoint(name, phase, a) for a in grid_arms(template.at(name, 0.0), phase, list(taus))]
 
 
-def run_arm_on_validation(
-    arm: Arm,
-    artifacts: Artifacts,
-    settings: LoopSettings,
-    study: str,
-    root: Path,
-    n_episodes: int,
-    seed_start: int,
-    shard_episodes: int,
-) -> dict[str, Any]:
-    """Run (or reuse) one arm's validation shards and return its row of the grid table."""
-    worker = _worker(artifacts, settings, study, str(root))
-    for shard in make_shards([arm], SPLIT, n_episodes, seed_start, shard_episodes):
-        if not shard_done(root, shard):
-            write_result(root, study, shard, worker.run(shard))
-    return grid_row(root, arm)
+@dataclass(frozen=True)
+class Validation:
+    """Where validation arms run: the workers' arguments and the split's episodes."""
+
+    artifacts: Artifacts
+    loop: LoopConfig
+    env_spec: EnvSpec
+    study: str
+    root: Path  # the validation datasets' folder
+    n_episodes: int
+    seed_start: int
+    shard_episodes: int
+
+    def worker(self) -> EvalWorker:
+        """This process's worker (models stay loaded across the trials it runs)."""
+        key = json.dumps(
+            [self.artifacts.key(), self.loop.model_dump(), self.env_spec.to_dict(), self.study]
+        ) + str(self.root)
+        if key not in _WORKERS:
+            _WORKERS.clear()
+            _WORKERS[key] = EvalWorker(
+                self.artifacts, self.loop, self.env_spec, self.study, str(self.root)
+            )
+        return _WORKERS[key]
+
+    def run_point(self, point: GridPoint) -> dict[str, Any]:
+        """Run (or reuse) one point's validation shards and return its grid row."""
+        worker = self.worker()
+        for shard in make_shards(
+            [point.arm], SPLIT, self.n_episodes, self.seed_start, self.shard_episodes
+        ):
+            if not shard_done(self.root, shard):
+                write_result(self.root, self.study, shard, worker.run(shard))
+        return grid_row(self.root, point)
 
 
-def arm_rows(root: Path, arm: Arm) -> tuple[pd.DataFrame, pd.DataFrame]:
-    """The validation step and episode rows of one (arm, tau) on disk."""
-    steps = results.read_dataset(root, "steps", method=arm.name, split=SPLIT).to_pandas()
-    episodes = results.read_dataset(root, "episodes", method=arm.name, split=SPLIT).to_pandas()
-    return steps[steps["tau"] == arm.tau], episodes[episodes["tau"] == arm.tau]
+_WORKERS: dict[str, EvalWorker] = {}  # per trial process
 
 
-def grid_row(root: Path, arm: Arm) -> dict[str, Any]:
-    """The grid-table row of one (arm, tau), from its validation rows on disk."""
-    steps, episodes = arm_rows(root, arm)
+def arm_rows(root: Path, arm_id: str) -> tuple[pd.DataFrame, pd.DataFrame]:
+    """The validation step and episode rows of one arm (its partition alone)."""
+    steps = results.read_dataset(root, "steps", arm=arm_id, split=SPLIT).to_pandas()
+    episodes = results.read_dataset(root, "episodes", arm=arm_id, split=SPLIT).to_pandas()
+    return steps, episodes
+
+
+def grid_row(root: Path, point: GridPoint) -> dict[str, Any]:
+    """The grid-table row of one point, from its arm's validation rows on disk."""
+    steps, episodes = arm_rows(root, point.arm.id)
+    if steps.empty:
+        raise ThresholdError(f"arm {point.arm.id} has no validation rows in {root}")
     row = metrics.threshold_table(steps).iloc[0].to_dict()
     row.update(
-        method=arm.name,
-        tau=arm.tau,
+        name=point.name,
+        phase=point.phase,
         success_rate=float(episodes["success"].mean()),
         mean_length=float(episodes["length"].mean()),
         terminal_avoidance=float(episodes["terminal_avoided"].mean()),
@@ -104,58 +126,44 @@ def grid_row(root: Path, arm: Arm) -> dict[str, Any]:
     return row
 
 
-def _trainable(config: dict[str, Any], **fixed: Any) -> None:
+def _trainable(config: dict[str, Any], validation: Validation, by_id: dict[str, GridPoint]):
     from ray import tune
 
-    row = run_arm_on_validation(Arm(**config["arm"]), **fixed)
+    row = validation.run_point(by_id[config["arm"]])
     tune.report({k: v for k, v in row.items() if isinstance(v, int | float)})
 
 
-def run_grid(
-    arms: Sequence[Arm],
-    artifacts: Artifacts,
-    settings: LoopSettings,
-    study: str,
-    root: Path,
-    n_episodes: int,
-    seed_start: int,
-    shard_episodes: int,
-    name: str,
-) -> pd.DataFrame:
-    """One Tune trial per arm (each arm carries its tau); returns the grid rows from disk."""
+def run_grid(points_: Sequence[GridPoint], validation: Validation, name: str) -> pd.DataFrame:
+    """One Tune trial per grid point (keyed by arm id); returns the grid rows from disk."""
     from ray import tune
 
     from orchestrator.training import legacy_tune_output
 
-    root = Path(root).resolve()
-    fixed = dict(
-        artifacts=artifacts,
-        settings=settings,
-        study=study,
-        root=root,
-        n_episodes=n_episodes,
-        seed_start=seed_start,
-        shard_episodes=shard_episodes,
+    by_id = {p.arm.id: p for p in points_}
+    if len(by_id) != len(points_):
+        raise ThresholdError(f"grid arm ids repeat: {[p.arm.id for p in points_]}")
+    trainable = tune.with_resources(
+        tune.with_parameters(_trainable, validation=validation, by_id=by_id), {"cpu": 1}
     )
-    trainable = tune.with_resources(tune.with_parameters(_trainable, **fixed), {"cpu": 1})
     tuner = tune.Tuner(
         trainable,
-        param_space={"arm": tune.grid_search([asdict(a) for a in arms])},
+        param_space={"arm": tune.grid_search(list(by_id))},
         tune_config=tune.TuneConfig(
             reuse_actors=True,
-            trial_name_creator=lambda t: f"{t.config['arm']['name']}_tau{t.config['arm']['tau']}",
-            trial_dirname_creator=lambda t: f"{t.config['arm']['name']}_{t.trial_id}",
+            trial_name_creator=lambda t: str(t.config["arm"]),
+            trial_dirname_creator=lambda t: f"{t.config['arm']}_{t.trial_id}",
         ),
         run_config=tune.RunConfig(
             name=name,
-            storage_path=str(root.parent / "tune"),
+            storage_path=str(Path(validation.root).parent / "tune"),
             progress_reporter=tune.CLIReporter(
                 metric_columns={
+                    "tau": "tau",
                     "queries_per_episode": "queries/ep",
                     "querying_accuracy": "accuracy",
                     "success_rate": "success",
                 },
-                parameter_columns={"arm/name": "method", "arm/tau": "tau"},
+                parameter_columns={"arm": "arm"},
                 max_report_frequency=30,
             ),
             verbose=1,
@@ -163,23 +171,23 @@ def run_grid(
     )
     with legacy_tune_output():
         grid = tuner.fit()
-    failed = [str(r.config["arm"]["name"]) for r in grid if r.error is not None]
+    failed = [str(r.config["arm"]) for r in grid if r.error is not None]
     if failed:
-        raise ThresholdError(f"threshold trials failed for {sorted(set(failed))}")
-    return pd.DataFrame([grid_row(root, a) for a in arms])
+        raise ThresholdError(f"threshold trials failed for {sorted(failed)}")
+    return pd.DataFrame([grid_row(validation.root, p) for p in points_])
 
 
 def select_paper(table: pd.DataFrame, band: tuple[float, float]) -> pd.Series:
-    """Best querying accuracy among the taus whose queries per episode fall in `band`."""
-    method = table["method"].iloc[0]
+    """Best querying accuracy among the arms whose queries per episode fall in `band`."""
+    name = table["name"].iloc[0]
     inside = table[table["queries_per_episode"].between(*band)]
     if inside.empty:
         seen = ", ".join(
             f"tau={r.tau:g}: {r.queries_per_episode:.3f}" for r in table.itertuples(index=False)
         )
         raise ThresholdError(
-            f"no tau of {method!r} gives queries per episode in [{band[0]}, {band[1]}] "
-            f"({seen}); widen thresholds.grids.{method}"
+            f"no tau of {name!r} gives queries per episode in [{band[0]}, {band[1]}] "
+            f"({seen}); widen thresholds.grids.{name}"
         )
     best = inside.sort_values(["querying_accuracy", "tau"], ascending=[False, False])
     return best.iloc[0]
@@ -199,9 +207,9 @@ def interpolate_budget(table: pd.DataFrame, target: float) -> float:
     return float(taus[i] + w * (taus[j] - taus[i]))
 
 
-def pilot_scores(root: Path, arm: Arm) -> tuple[np.ndarray, int]:
+def pilot_scores(root: Path, arm_id: str) -> tuple[np.ndarray, int]:
     """The per-step scores and the episode count of one arm's validation rows on disk."""
-    steps, episodes = arm_rows(root, arm)
+    steps, episodes = arm_rows(root, arm_id)
     return steps["score"].to_numpy(float), len(episodes)
 
 
@@ -238,98 +246,89 @@ def calibrate_random(matched: pd.Series) -> float:
     return float(min(max(1.0 - per_step, 0.0), 1.0))
 
 
-def select_all(
-    grid: pd.DataFrame, rule: str, band: tuple[float, float], target: float
-) -> dict[str, float]:
-    """The chosen tau of every tuned arm (before any check runs)."""
-    chosen = {}
-    for method, table in grid.groupby("method", sort=True):
-        if rule == "paper":
-            chosen[str(method)] = float(select_paper(table, band)["tau"])
-        else:
-            chosen[str(method)] = interpolate_budget(table, target)
-    return chosen
-
-
-def save(stage_dir: Path, table: pd.DataFrame, selected: dict[str, float]) -> None:
-    """Write the grid (with check rows and the selection marked) and the chosen taus."""
-    stage_dir.mkdir(parents=True, exist_ok=True)
+def save(paths_grid: Path, paths_selected: Path, table: pd.DataFrame, selected: dict) -> None:
+    """Write the grid (the chosen arms marked) and the chosen arm of each name."""
     table = table.copy()
-    table["selected"] = [
-        selected.get(m) == t for m, t in zip(table["method"], table["tau"], strict=True)
-    ]
-    tmp = stage_dir / f".{GRID_FILE}.tmp"
-    table.to_parquet(tmp, index=False)
-    tmp.replace(stage_dir / GRID_FILE)
-    (stage_dir / SELECTED_FILE).write_text(json.dumps(selected, indent=2, sort_keys=True))
+    chosen = {v["arm"] for v in selected.values()}
+    table["selected"] = table["arm"].isin(chosen)
+    atomic_write(paths_grid, lambda f: table.to_parquet(f, index=False))
+    atomic_write(paths_selected, json.dumps(selected, indent=2, sort_keys=True))
 
 
-def load_selected(stage_dir: Path) -> dict[str, float]:
-    """The chosen taus written by `save`."""
-    return {k: float(v) for k, v in json.loads((stage_dir / SELECTED_FILE).read_text()).items()}
+def load_selected(path: Path) -> dict[str, dict[str, Any]]:
+    """The chosen arms written by `save`: name -> {"arm": id, "tau": tau}."""
+    return json.loads(Path(path).read_text())
+
+
+RunPhase = Callable[[Sequence[GridPoint], str], pd.DataFrame]
 
 
 def run_thresholds(
     tuned: Sequence[Arm],
     random_arm: Arm | None,
     random_matches: str,
-    grids: dict[str, list[float]],
+    grids: dict[str, list[float] | str],
     rule: str,
     band: tuple[float, float],
     target: float,
-    run: Callable[[Sequence[Arm], str], pd.DataFrame],
-    pilot: Callable[[Sequence[Arm]], dict[str, tuple[np.ndarray, int]]] | None = None,
-) -> tuple[pd.DataFrame, dict[str, float]]:
+    run: RunPhase,
+    scores: Callable[[str], tuple[np.ndarray, int]] | None = None,
+) -> tuple[pd.DataFrame, dict[str, dict[str, Any]]]:
     """(Pilot,) grid, select, then check the calibrated taus (budget rule and random) by a run.
 
-    `tuned` holds one template arm per tuned method (its tau is ignored); `run(arms, name)`
-    evaluates arms on validation and returns their grid rows; `pilot(arms)` runs the agent-alone
-    arms of the methods with `auto` grids and returns each one's (scores, episodes).
+    `tuned` holds one template arm per tuned name (its id is the name, its tau is ignored);
+    `run(points, phase)` evaluates grid points on validation and returns their rows;
+    `scores(arm_id)` reads a pilot arm's (scores, episodes) back from disk.
     """
     if not tuned and random_arm is None:
         raise ThresholdError("no methods to select thresholds for")
-    lookup = {t.name: grids.get(t.name) or grids.get(t.estimator or "") for t in tuned}
-    auto = [Arm(t.name, t.agent, t.estimator, math.inf) for t in tuned if lookup[t.name] == AUTO]
+    lookup = {t.id: grids.get(t.id) or grids.get(t.method or "") for t in tuned}
+    auto = [p for t in tuned if lookup[t.id] == AUTO for p in points(t.id, "pilot", t, [math.inf])]
     if auto:
-        if pilot is None:
-            raise ThresholdError(f"auto tau grids for {[a.name for a in auto]} need a pilot run")
-        observed = pilot(auto)
-        lookup.update({a.name: auto_grid(*observed[a.name], band) for a in auto})
-    arms = []
+        if scores is None:
+            raise ThresholdError(f"auto tau grids for {[p.name for p in auto]} need pilot scores")
+        run(auto, "pilot")
+        lookup.update({p.name: auto_grid(*scores(p.arm.id), band) for p in auto})
+    grid_points = []
     for template in tuned:
-        taus = lookup[template.name]
-        if not taus:
-            raise ThresholdError(f"no tau grid for {template.name!r}")
-        arms += [Arm(template.name, template.agent, template.estimator, t) for t in taus]
-    grid = run(arms, "grid") if arms else pd.DataFrame()
-    grid["phase"] = "grid"
-    if rule == "paper" and arms:
-        extra = [
-            Arm(a.name, a.agent, a.estimator, tau)
-            for a in tuned
-            for tau in refine_taus(grid[grid.method == a.name], band)
-        ]
+        taus = lookup[template.id]
+        if not taus or taus == AUTO:
+            raise ThresholdError(f"no tau grid for {template.id!r}")
+        grid_points += points(template.id, "grid", template, taus)
+    grid = run(grid_points, "grid") if grid_points else pd.DataFrame(columns=list(GRID_COLUMNS))
+    if rule == "paper" and grid_points:
+        extra = []
+        for t in tuned:
+            taus = refine_taus(grid[grid.name == t.id], band)
+            extra += points(t.id, "refine", t, taus)
         if extra:
-            refined = run(extra, "refine")
-            refined["phase"] = "refine"
-            grid = pd.concat([grid, refined], ignore_index=True)
-    selected = select_all(grid, rule, band, target) if arms else {}
+            grid = pd.concat([grid, run(extra, "refine")], ignore_index=True)
+    selected: dict[str, dict[str, Any]] = {}
     checks = []
-    if rule == "budget":
-        checks += [
-            Arm(a.name, a.agent, a.estimator, selected[a.name])
-            for a in tuned
-            if not (grid[(grid.method == a.name)]["tau"] == selected[a.name]).any()
-        ]
+    for t in tuned:
+        table = grid[grid.name == t.id]
+        if rule == "paper":
+            row = select_paper(table, band)
+            selected[t.id] = {"arm": str(row["arm"]), "tau": float(row["tau"])}
+        else:
+            tau = interpolate_budget(table, target)
+            hit = table[table["tau"] == tau]
+            if len(hit):
+                selected[t.id] = {"arm": str(hit["arm"].iloc[0]), "tau": tau}
+            else:
+                checks += points(t.id, "check", t, [tau])
+                selected[t.id] = {"arm": checks[-1].arm.id, "tau": tau}
     if random_arm is not None:
         if random_matches not in selected:
             raise ThresholdError(f"random is paired with {random_matches!r}, which was not tuned")
-        row = grid[(grid.method == random_matches) & (grid.tau == selected[random_matches])]
-        tau_random = calibrate_random(row.iloc[0])
-        selected[random_arm.name] = tau_random
-        checks.append(Arm(random_arm.name, random_arm.agent, random_arm.estimator, tau_random))
+        matched = grid[grid.arm == selected[random_matches]["arm"]]
+        if matched.empty:  # the paired tau was itself a check: calibrate after that run
+            matched = run([c for c in checks if c.name == random_matches], "check")
+            checks = [c for c in checks if c.name != random_matches]
+            grid = pd.concat([grid, matched], ignore_index=True)
+        tau_random = calibrate_random(matched.iloc[0])
+        checks += points(random_arm.id, "check", random_arm, [tau_random])
+        selected[random_arm.id] = {"arm": checks[-1].arm.id, "tau": tau_random}
     if checks:
-        checked = run(checks, "check")
-        checked["phase"] = "check"
-        grid = pd.concat([grid, checked], ignore_index=True)
+        grid = pd.concat([grid, run(checks, "check")], ignore_index=True)
     return grid, selected

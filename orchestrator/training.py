@@ -23,14 +23,14 @@ import pandas as pd
 from agents.learner import PPOGRULearner
 from agents.network import NetworkConfig, resolve_compute_dtype
 from agents.rl_module import ModuleConfig, PPOGRUModule
-from envs import HazardGridEnv
+from core.atomic import atomic_write
+from envs.spec import EnvSpec
 from orchestrator.config import TrainConfig
+from orchestrator.paths import CHECKPOINTS_FILE, CURVES_FILE
 
 ENV_NAME = "hilq_hazard_grid"
 TRIAL_KEY = "hilq_trial"  # in env_config: which trial this is
 STEPS_KEY = "env_runners/num_env_steps_sampled_lifetime"
-CHECKPOINTS_FILE = "checkpoints.json"
-CURVES_FILE = "learning_curves.parquet"
 
 
 class TrainingError(RuntimeError):
@@ -55,17 +55,17 @@ def trial_specs(cfg: TrainConfig) -> list[TrialSpec]:
     return specs
 
 
-def make_env(env_config: Mapping[str, Any]) -> HazardGridEnv:
-    """RLlib's env creator: HazardGrid with the trial's kwargs (the trial name stripped)."""
-    return HazardGridEnv(**{k: v for k, v in dict(env_config).items() if k != TRIAL_KEY})
+def make_env(env_config: Mapping[str, Any]):
+    """RLlib's env creator: the trial's env spec (its kwargs, the trial name stripped)."""
+    return EnvSpec.of({k: v for k, v in dict(env_config).items() if k != TRIAL_KEY}).make()
 
 
 def env_config_for(cfg: TrainConfig, spec: TrialSpec) -> dict[str, Any]:
     """The env kwargs of one trial (random start direction only when regularised)."""
+    prob = cfg.random_start_dir_prob if spec.regularized else 0.0
     return {
-        **cfg.env_kwargs,
+        **EnvSpec.of(cfg.env_kwargs, random_start_dir_prob=prob).to_dict(),
         TRIAL_KEY: spec.name,
-        "random_start_dir_prob": cfg.random_start_dir_prob if spec.regularized else 0.0,
     }
 
 
@@ -300,10 +300,10 @@ def run_training(
         curves.append(learning_curve(trial, result.metrics_dataframe))
     order = [s.name for s in specs]
     checkpoints = {k: checkpoints[k] for k in order}
-    (experiment / CHECKPOINTS_FILE).write_text(
-        json.dumps({k: str(v) for k, v in checkpoints.items()}, indent=2)
-    )
-    pd.concat(curves, ignore_index=True).to_parquet(experiment / CURVES_FILE, index=False)
+    text = json.dumps({k: str(v) for k, v in checkpoints.items()}, indent=2)
+    atomic_write(experiment / CHECKPOINTS_FILE, text)
+    table = pd.concat(curves, ignore_index=True)
+    atomic_write(experiment / CURVES_FILE, lambda f: table.to_parquet(f, index=False))
     return checkpoints
 
 

@@ -3,10 +3,9 @@
 from estimators.epinet.config import (
     EpinetConfig,
     EpinetNetworkConfig,
+    EpinetStageConfig,
     EpinetTrainConfig,
-    RolloutConfig,
 )
-from estimators.epinet.data import RolloutData, collect_rollout
 from estimators.epinet.estimator import EpinetEstimator, draw_index_bank
 from estimators.epinet.network import (
     EpinetParams,
@@ -18,10 +17,9 @@ from estimators.epinet.network import (
 from estimators.epinet.params_io import (
     FORMAT_VERSION,
     ParamsFileError,
+    encode_params,
     load_params,
-    save_params,
 )
-from estimators.epinet.stage import train_epinet
 from estimators.epinet.train import FitResult, evaluate_loss, fit
 
 __all__ = [
@@ -30,13 +28,12 @@ __all__ = [
     "EpinetEstimator",
     "EpinetNetworkConfig",
     "EpinetParams",
+    "EpinetStageConfig",
     "EpinetTrainConfig",
     "FitResult",
     "ParamsFileError",
-    "RolloutConfig",
-    "RolloutData",
-    "collect_rollout",
     "draw_index_bank",
+    "encode_params",
     "evaluate_loss",
     "fit",
     "init_params",
@@ -44,6 +41,4 @@ __all__ = [
     "load_params",
     "make_epinet",
     "predict",
-    "save_params",
-    "train_epinet",
 ]

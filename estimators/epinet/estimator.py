@@ -10,7 +10,14 @@ import jax.numpy as jnp
 import numpy as np
 
 from agents import StepOut
-from estimators.base import ArtifactError, BaseEstimator, EstimatorError, StageOutputs
+from estimators.base import (
+    ArtifactError,
+    BaseEstimator,
+    EstimatorError,
+    StageOutputs,
+    StepContext,
+    per_step_hash,
+)
 from estimators.epinet.config import EpinetConfig, EpinetNetworkConfig
 from estimators.epinet.network import EpinetParams, index_std, make_epinet, predict
 from estimators.epinet.params_io import load_params
@@ -21,10 +28,9 @@ def _compiled(config: EpinetNetworkConfig) -> tuple[Callable, Callable]:
     """Jitted (scores, predict) for one network config, shared by all estimators that use it."""
     net = make_epinet(config)
 
-    def scores(train, prior, h, bank, step):
-        """Std over the M indices of set `step % bank` of the outputs for h [B, F] -> [B]."""
-        z = jax.lax.dynamic_index_in_dim(bank, step % bank.shape[0], keepdims=False)
-        return index_std(predict(net, train, prior, h, z[:, None, :]))
+    def scores(train, prior, h, z):
+        """Std over the M indices z [M, B | 1, D] of the outputs for h [B, F] -> [B]."""
+        return index_std(predict(net, train, prior, h, z))
 
     return jax.jit(scores), jax.jit(functools.partial(predict, net))
 
@@ -38,8 +44,8 @@ def draw_index_bank(config: EpinetConfig, index_dim: int) -> np.ndarray:
 class EpinetEstimator(BaseEstimator):
     """Reads the base policy's `step_out.features`; no extra torch forward.
 
-    Step t of a run (counted from `reset`) uses index set `t % index_bank_size` of a bank drawn
-    once from the seed, so each call is one jitted function of (features, step).
+    Each env's step uses the index set `hash(seed, episode seed, t) % index_bank_size` of a
+    bank drawn once from the seed, so a score depends only on its episode and step.
     """
 
     name = "epinet"
@@ -49,11 +55,10 @@ class EpinetEstimator(BaseEstimator):
         self.params = params
         self.config = config or EpinetConfig()
         self.feature_dim = params.config.feature_dim
-        self._bank = jnp.asarray(draw_index_bank(self.config, params.config.index_dim))
+        self._bank = draw_index_bank(self.config, params.config.index_dim)
         self._train = jax.tree.map(jnp.asarray, params.train)
         self._prior = jax.tree.map(jnp.asarray, params.prior)
         self._scores, self._predict = _compiled(params.config)
-        self._step = 0
 
     @classmethod
     def from_stage_outputs(
@@ -72,11 +77,24 @@ class EpinetEstimator(BaseEstimator):
             raise EstimatorError(f"z must be [M, {self.params.config.index_dim}], got {z.shape}")
         return np.asarray(self._predict(self._train, self._prior, h, z[:, None, :]))
 
-    def score_features(self, features: np.ndarray, step: int = 0) -> np.ndarray:
-        """float64 [B] scores of features [B, F] with index set `step` (no state touched)."""
+    def score_features(
+        self, features: np.ndarray, index_sets: np.ndarray | None = None
+    ) -> np.ndarray:
+        """float64 [B] scores of features [B, F], row b with bank set `index_sets[b]` (0)."""
         h = self._check_features(features)
-        out = self._scores(self._train, self._prior, h, self._bank, np.int32(step))
-        return np.asarray(out, dtype=np.float64)
+        sets = np.zeros(h.shape[0], np.int64) if index_sets is None else np.asarray(index_sets)
+        if sets.shape != (h.shape[0],):
+            raise EstimatorError(f"index_sets must be [{h.shape[0]}], got {sets.shape}")
+        if self._bank.shape[0] == 1:  # one fixed set: shared by the batch (a faster product)
+            z = self._bank[0][:, None, :]
+        else:
+            z = np.swapaxes(self._bank[sets % self._bank.shape[0]], 0, 1)  # [M, B, D]
+        return np.asarray(self._scores(self._train, self._prior, h, z), dtype=np.float64)
+
+    def index_sets(self, context: StepContext) -> np.ndarray:
+        """int64 [B]: the bank set each env's step uses."""
+        n = np.uint64(self.config.index_bank_size)
+        return (per_step_hash(self.config.seed, context) % n).astype(np.int64)
 
     def _check_features(self, features: np.ndarray) -> np.ndarray:
         """float32 [B, F] features, or a clear error."""
@@ -89,11 +107,8 @@ class EpinetEstimator(BaseEstimator):
         return features
 
     def _reset(self, batch_size: int) -> None:
-        """Back to the first index set of the bank."""
-        self._step = 0
+        """Stateless: the index sets follow from each step's context."""
 
-    def _score(self, obs: np.ndarray, step_out: StepOut) -> np.ndarray:
-        """Scores of the base policy's features with this step's index set."""
-        scores = self.score_features(step_out.features, self._step)
-        self._step = (self._step + 1) % self.config.index_bank_size
-        return scores
+    def _score(self, obs: np.ndarray, step_out: StepOut, context: StepContext) -> np.ndarray:
+        """Scores of the base policy's features with each step's index set."""
+        return self.score_features(step_out.features, self.index_sets(context))

@@ -48,6 +48,10 @@ class EpinetParams:
     prior: hk.Params
     meta: dict[str, Any] = field(default_factory=dict)  # JSON-able: how it was fitted
 
+    def with_meta(self, **entries: Any) -> EpinetParams:
+        """The same parameters with more (JSON-able) metadata."""
+        return EpinetParams(self.config, self.train, self.prior, {**self.meta, **entries})
+
 
 class IndexedMLP(hk.Module):
     """ENN's `ProjectedMLP`: an MLP on concat(x, z) whose `index_dim` outputs are dotted with z.

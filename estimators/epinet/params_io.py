@@ -2,15 +2,15 @@
 
 The file holds every parameter array under `train|<module>|<name>` or `prior|<module>|<name>`,
 plus `__format__`, `__version__`, the network config (`__config__`, JSON) and the fit metadata
-(`__meta__`, JSON). It is written to a temporary name and renamed into place. Loading checks the
-format, the version, and every parameter's shape against the config, naming the file on error.
+(`__meta__`, JSON). `encode_params` gives the file's bytes (the study publishes them with
+`core.atomic.atomic_write`). Loading checks the format, the version, and every parameter's
+shape against the config, naming the file on error.
 """
 
 from __future__ import annotations
 
+import io
 import json
-import os
-import tempfile
 import zipfile
 from pathlib import Path
 from typing import Any
@@ -31,9 +31,8 @@ class ParamsFileError(ArtifactError):
     """An epinet parameter file is missing, of another format or version, or does not fit."""
 
 
-def save_params(path: str | Path, params: EpinetParams) -> Path:
-    """Write `params` to `path` (atomically: temporary file, fsync, rename); returns the path."""
-    path = Path(path)
+def encode_params(params: EpinetParams) -> bytes:
+    """The `.npz` bytes of `params` (deterministic for the same parameters and metadata)."""
     arrays: dict[str, np.ndarray] = {
         "__format__": np.array(FORMAT),
         "__version__": np.array(FORMAT_VERSION, dtype=np.int64),
@@ -44,22 +43,13 @@ def save_params(path: str | Path, params: EpinetParams) -> Path:
         for module, leaves in tree.items():
             for name, value in leaves.items():
                 arrays[_SEP.join((part, module, name))] = np.asarray(value, dtype=np.float32)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
-    try:
-        with os.fdopen(fd, "wb") as f:
-            np.savez(f, **arrays)
-            f.flush()
-            os.fsync(f.fileno())
-        os.replace(tmp, path)
-    except BaseException:
-        Path(tmp).unlink(missing_ok=True)
-        raise
-    return path
+    buffer = io.BytesIO()
+    np.savez(buffer, **arrays)
+    return buffer.getvalue()
 
 
 def load_params(path: str | Path) -> EpinetParams:
-    """Read a file written by `save_params`; a clear `ParamsFileError` naming it otherwise."""
+    """Read a file of `encode_params` bytes; a clear `ParamsFileError` naming it otherwise."""
     path = Path(path)
     if not path.is_file():
         raise ParamsFileError(f"epinet parameter file not found: {path}")

@@ -9,6 +9,7 @@ import torch
 
 from agents import NetworkConfig, StepOut
 from envs import HazardGridEnv
+from estimators.base import StepContext
 
 # A small PPO-GRU so that checkpoints and rollouts are quick; the default size is used where
 # the architecture matters (batched vs sequential members).
@@ -53,6 +54,12 @@ def env_observations(n_envs: int, n_steps: int, seed: int = 0) -> tuple[np.ndarr
                     starts[t + 1, i] = True
             current[i] = o
     return obs, starts
+
+
+def context(batch: int, t: int = 0, first_seed: int = 100) -> StepContext:
+    """Step `t` of episodes `first_seed ..` for a batch of envs (intended actions 0)."""
+    seeds = np.arange(first_seed, first_seed + batch, dtype=np.int64)
+    return StepContext(seeds, np.full(batch, t, np.int64), np.zeros(batch, np.int64))
 
 
 def fake_step_out(logits: np.ndarray, features: np.ndarray | None = None) -> StepOut:

@@ -1,29 +1,23 @@
-"""Epinet fit: the loss falls, the prior stays put, the epistemic property, a real rollout."""
+"""Epinet fit: the loss falls, the prior stays put, the epistemic property, determinism."""
 
 from __future__ import annotations
 
 import math
-from dataclasses import replace
 
 import numpy as np
 import pytest
 
-from agents import Policy
-from estimators import EstimatorError, StageOutputs, build_estimator
+from estimators import EstimatorError
 from estimators.epinet import (
     EpinetConfig,
     EpinetEstimator,
     EpinetNetworkConfig,
     EpinetTrainConfig,
-    RolloutConfig,
-    collect_rollout,
     evaluate_loss,
     fit,
     initial_params,
-    load_params,
-    train_epinet,
 )
-from tests.estimators.helpers import TINY_NETWORK, env_observations
+from tests.estimators.helpers import TINY_NETWORK
 
 FEATURES = TINY_NETWORK.gru_hidden  # 32: the tiny policy's GRU size, used throughout
 NETWORK = EpinetNetworkConfig(feature_dim=FEATURES)
@@ -95,9 +89,9 @@ def test_scores_far_from_the_training_data_are_clearly_higher(synthetic):
 
 def test_fit_is_deterministic_per_seed(synthetic):
     h, y = synthetic["h"], synthetic["y"]
-    short = replace(TRAIN, epochs=2)
+    short = TRAIN.replace(epochs=2)
     a, b = fit(h, y, NETWORK, short), fit(h, y, NETWORK, short)
-    c = fit(h, y, NETWORK, replace(short, seed=1))
+    c = fit(h, y, NETWORK, short.replace(seed=1))
     for (_, _, x), (_, _, w) in zip(leaves(a.params.train), leaves(b.params.train), strict=True):
         np.testing.assert_array_equal(x, w)
     np.testing.assert_array_equal(a.loss_history, b.loss_history)
@@ -120,72 +114,3 @@ def test_fit_rejects_bad_data(synthetic):
     bad[3] = np.nan
     with pytest.raises(EstimatorError, match="finite"):
         fit(h, bad, NETWORK, TRAIN)
-
-
-ROLLOUT = RolloutConfig(n_steps=N, n_envs=16, first_episode_seed=50_000, action_seed=3)
-
-
-@pytest.fixture(scope="module")
-def policy(base_checkpoint) -> Policy:
-    return Policy.from_checkpoint(base_checkpoint)
-
-
-def test_rollout_of_a_real_checkpoint(policy):
-    data = collect_rollout(policy, ROLLOUT)
-    assert len(data) == N
-    assert data.features.shape == (N, FEATURES) and data.features.dtype == np.float32
-    assert data.entropy.shape == (N,) and data.entropy.dtype == np.float32
-    assert data.obs.shape == (N, 5, 5, 3) and data.obs.dtype == np.uint8
-    assert ((data.entropy > 0) & (data.entropy <= math.log(3) + 1e-6)).all()
-    # Every env starts an episode at step 0, and (random-ish untrained play) many more follow.
-    assert data.episode_start[:16].all()
-    n_episodes = int(data.episode_start.sum())
-    assert n_episodes > 16
-    assert data.episode_seeds == range(50_000, 50_000 + n_episodes)
-    assert data.episode_seeds.stop <= ROLLOUT.max_episode_seeds().stop
-    # An episode's first step runs from a fresh GRU state; later steps carry the state.
-    starts = np.flatnonzero(data.episode_start)
-    fresh = policy.step(data.obs[starts], policy.initial_state(len(starts)))
-    np.testing.assert_allclose(data.features[starts], fresh.features, atol=1e-5)
-    np.testing.assert_allclose(data.entropy[starts], fresh.entropy, atol=1e-5)
-    later = np.flatnonzero(~data.episode_start)[:64]
-    stateless = policy.step(data.obs[later], policy.initial_state(len(later)))
-    assert not np.allclose(data.features[later], stateless.features, atol=1e-4)
-    # The same config gives the same data.
-    again = collect_rollout(policy, replace(ROLLOUT, n_steps=256))
-    np.testing.assert_array_equal(again.features, data.features[:256])
-    np.testing.assert_array_equal(again.obs, data.obs[:256])
-
-
-def test_rollout_seeds_must_be_disjoint_from_excluded_ranges(policy):
-    with pytest.raises(EstimatorError, match="overlap excluded seeds"):
-        collect_rollout(policy, ROLLOUT, exclude_seeds=[range(51_000, 52_000)])
-
-
-def test_epinet_trained_from_a_real_rollout_serves_by_name(policy, tmp_path):
-    path = tmp_path / "stage" / "epinet.npz"
-    result = train_epinet(
-        policy,
-        path,
-        ROLLOUT,
-        train_config=replace(TRAIN, epochs=3),
-        exclude_seeds=[range(0, 10_000)],  # e.g. validation and test seeds
-    )
-    assert np.isfinite(result.loss_history).all()
-    loaded = load_params(path)
-    assert loaded.config == NETWORK
-    assert loaded.meta["rollout_config"] == ROLLOUT.to_dict()
-    assert loaded.meta["episode_seeds"][0] == 50_000
-    est = build_estimator("epinet", {"n_index_samples": 10}, StageOutputs(epinet_params=path))
-    obs, starts = env_observations(n_envs=3, n_steps=5, seed=9)
-    est.reset(3)
-    state = policy.initial_state(3)
-    for t in range(obs.shape[0]):
-        state = policy.reset_state(state, starts[t])
-        out = policy.step(obs[t], state)
-        scores = est.score(obs[t], out)
-        assert scores.shape == (3,) and np.isfinite(scores).all() and (scores > 0).all()
-        np.testing.assert_allclose(scores, est.score_features(out.features, t), rtol=1e-6)
-        state = out.state
-    with pytest.raises(EstimatorError, match="feature_dim 512"):
-        train_epinet(policy, path, ROLLOUT, EpinetNetworkConfig())

@@ -4,13 +4,13 @@ from __future__ import annotations
 
 import functools
 import json
-from dataclasses import replace
 
 import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
 
+from core.atomic import atomic_write
 from estimators import EstimatorError
 from estimators.epinet import (
     EpinetConfig,
@@ -18,17 +18,17 @@ from estimators.epinet import (
     EpinetNetworkConfig,
     ParamsFileError,
     draw_index_bank,
+    encode_params,
     initial_params,
     load_params,
     make_epinet,
     predict,
-    save_params,
 )
 from estimators.epinet.loss import mse_loss
-from tests.estimators.helpers import fake_step_out
+from tests.estimators.helpers import context, fake_step_out
 
 SMALL = EpinetNetworkConfig(feature_dim=12, torso_hiddens=(8, 8), index_dim=4)
-ODD = replace(SMALL, train_hiddens=(6, 5), prior_hiddens=(), prior_scale=2.5)
+ODD = SMALL.replace(train_hiddens=(6, 5), prior_hiddens=(), prior_scale=2.5)
 
 
 def relu(x):
@@ -111,7 +111,7 @@ def test_prior_is_separate_and_stopped_in_gradients():
     assert all(np.any(g) for g in jax.tree.leaves(grads_train))
     # ... although the prior does shape the output (scaled by prior_scale).
     zs = np.asarray(z[:, 0])
-    without = np_forward(replace(SMALL, prior_scale=0.0), params, np.asarray(h), zs)
+    without = np_forward(SMALL.replace(prior_scale=0.0), params, np.asarray(h), zs)
     assert not np.allclose(np_forward(SMALL, params, np.asarray(h), zs), without)
 
 
@@ -137,12 +137,17 @@ def test_score_is_the_std_over_the_step_index_set():
     bank = draw_index_bank(SCORING, SMALL.index_dim)
     assert bank.shape == (3, 5, 4) and bank.dtype == np.float32
     h = np.random.default_rng(3).normal(size=(7, 12)).astype(np.float32)
-    for step in range(5):
-        outputs = np_forward(SMALL, params, h.astype(np.float64), bank[step % 3].astype(float))
+    for k in range(3):
+        outputs = np_forward(SMALL, params, h.astype(np.float64), bank[k].astype(float))
         expected = outputs.std(axis=0)  # ddof 0, over the M = 5 indices
-        got = est.score_features(h, step)
+        got = est.score_features(h, np.full(7, k))
         assert got.shape == (7,) and got.dtype == np.float64
         np.testing.assert_allclose(got, expected, rtol=1e-4)
+    # each row may use its own index set
+    sets = np.array([0, 1, 2, 0, 1, 2, 2])
+    mixed = est.score_features(h, sets)
+    for b, k in enumerate(sets):
+        assert mixed[b] == pytest.approx(est.score_features(h[b : b + 1], np.array([k]))[0], 1e-5)
     np.testing.assert_allclose(
         est.predict(h, bank[1]), np_forward(SMALL, params, h, bank[1]), rtol=1e-4, atol=1e-5
     )
@@ -150,7 +155,7 @@ def test_score_is_the_std_over_the_step_index_set():
         est.predict(h, bank[1][:, :3])
 
 
-def test_scores_are_deterministic_per_seed_and_cycle_the_bank():
+def test_scores_are_deterministic_per_seed_episode_and_step():
     params = initial_params(SMALL, seed=2)
     h = np.random.default_rng(3).normal(size=(7, 12)).astype(np.float32)
     obs = np.zeros((7, 5, 5, 3), np.uint8)
@@ -159,18 +164,22 @@ def test_scores_are_deterministic_per_seed_and_cycle_the_bank():
     def run(cfg):
         est = EpinetEstimator(params, cfg)
         est.reset(7)
-        return np.stack([est.score(obs, step) for _ in range(4)])
+        return np.stack([est.score(obs, step, context(7, t)) for t in range(6)])
 
     a = run(SCORING)
     np.testing.assert_array_equal(a, run(SCORING))
-    assert not np.array_equal(a, run(replace(SCORING, seed=10)))
-    assert not np.array_equal(a[0], a[1])  # a fresh index set each step ...
-    np.testing.assert_array_equal(a[0], a[3])  # ... cycling through the bank of 3
+    assert not np.array_equal(a, run(SCORING.replace(seed=10)))
+    assert not np.array_equal(a[0], a[1])  # the index set changes with t ...
+    est = EpinetEstimator(params, SCORING)
+    sets = np.stack([est.index_sets(context(7, t)) for t in range(6)])
+    assert set(np.unique(sets)) == {0, 1, 2}  # ... drawn from the bank of 3
+    for t in range(6):  # ... and each row's score is that of its own set
+        np.testing.assert_allclose(a[t], est.score_features(h, sets[t]), rtol=1e-6)
 
 
 def test_parameters_round_trip(tmp_path):
-    params = replace(initial_params(SMALL, seed=4), meta={"note": "x", "n": 3})
-    path = save_params(tmp_path / "sub" / "epinet.npz", params)
+    params = initial_params(SMALL, seed=4).with_meta(note="x", n=3)
+    path = atomic_write(tmp_path / "sub" / "epinet.npz", encode_params(params))
     assert path.is_file() and not list(path.parent.glob("*.tmp"))
     loaded = load_params(path)
     assert loaded.config == SMALL and loaded.meta == {"note": "x", "n": 3}
@@ -201,7 +210,7 @@ def rewrite(src, dst, **changes):
 
 
 def test_loading_a_mismatched_file_names_it(tmp_path):
-    good = save_params(tmp_path / "good.npz", initial_params(SMALL))
+    good = atomic_write(tmp_path / "good.npz", encode_params(initial_params(SMALL)))
     with pytest.raises(ParamsFileError, match=r"not found: .*missing\.npz"):
         load_params(tmp_path / "missing.npz")
     (tmp_path / "junk.npz").write_text("not a zip")

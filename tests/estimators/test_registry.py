@@ -8,6 +8,7 @@ import numpy as np
 import pytest
 
 from agents import Policy
+from core.atomic import atomic_write
 from estimators import (
     ArtifactError,
     EnsembleConfig,
@@ -20,8 +21,8 @@ from estimators import (
     known_methods,
     make_config,
 )
-from estimators.epinet import EpinetNetworkConfig, initial_params, save_params
-from tests.estimators.helpers import TINY_NETWORK, env_observations, fake_step_out
+from estimators.epinet import EpinetNetworkConfig, encode_params, initial_params
+from tests.estimators.helpers import TINY_NETWORK, context, env_observations, fake_step_out
 
 ALL = ("ensemble", "ensemble_logprob", "entropy", "epinet", "random")
 
@@ -30,7 +31,8 @@ ALL = ("ensemble", "ensemble_logprob", "entropy", "epinet", "random")
 def outputs(member_checkpoints, tmp_path_factory) -> StageOutputs:
     """Every artefact: member checkpoints and an (untrained) epinet file for 32-d features."""
     path = tmp_path_factory.mktemp("epinet") / "epinet.npz"
-    save_params(path, initial_params(EpinetNetworkConfig(feature_dim=TINY_NETWORK.gru_hidden)))
+    params = initial_params(EpinetNetworkConfig(feature_dim=TINY_NETWORK.gru_hidden))
+    atomic_write(path, encode_params(params))
     return StageOutputs(member_checkpoints=member_checkpoints, epinet_params=path)
 
 
@@ -60,7 +62,7 @@ def test_every_method_builds_by_name_and_scores_a_real_rollout(name, outputs, ba
         state = policy.reset_state(state, starts[t])
         est.reset_envs(starts[t])
         out = policy.step(obs[t], state)
-        scores = est.score(obs[t], out)
+        scores = est.score(obs[t], out, context(3, t))
         assert scores.shape == (3,) and scores.dtype == np.float64
         assert np.isfinite(scores).all() and (scores >= 0).all()
         state = out.state
@@ -71,11 +73,11 @@ def test_configs_come_from_dicts_with_strict_keys_and_types():
     assert make_config("ensemble", None) == EnsembleConfig()
     cfg = make_config("epinet", {"n_index_samples": 4})
     assert cfg.n_index_samples == 4 and cfg.index_bank_size == 1024
-    with pytest.raises(EstimatorError, match=r"unknown keys \['sede'\]; known: \['seed'\]"):
+    with pytest.raises(EstimatorError, match=r"RandomConfig: sede: Extra inputs"):
         make_config("random", {"sede": 1})
-    with pytest.raises(EstimatorError, match="batched must be a bool"):
+    with pytest.raises(EstimatorError, match="batched: Input should be a valid boolean"):
         make_config("ensemble", {"batched": "yes"})
-    with pytest.raises(EstimatorError, match="n_index_samples must be >= 2"):
+    with pytest.raises(EstimatorError, match="n_index_samples: Input should be greater than"):
         make_config("epinet", {"n_index_samples": 1})
     with pytest.raises(EstimatorError, match="must be a RandomConfig or a mapping"):
         make_config("random", EnsembleConfig())
@@ -94,10 +96,11 @@ def test_shape_and_dtype_errors_are_clear(name, outputs):
     est = build_estimator(name, None, outputs)
     obs = np.zeros((2, 5, 5, 3), dtype=np.uint8)
     step = fake_step_out(np.zeros((2, 3)))
+    ctx = context(2)
     with pytest.raises(EstimatorError, match=r"call reset\(batch_size\)"):
-        est.score(obs, step)
+        est.score(obs, step, ctx)
     for bad in (0, -1, True, 2.0):
-        with pytest.raises(EstimatorError, match="positive int"):
+        with pytest.raises(EstimatorError, match="int >= 1"):
             est.reset(bad)
     est.reset(2)
     cases = [
@@ -114,9 +117,13 @@ def test_shape_and_dtype_errors_are_clear(name, outputs):
         cases.append((obs, fake_step_out(np.zeros((2, 3)), np.zeros((2, 8))), r"\(2, 32\)"))
     for bad_obs, bad_step, message in cases:
         with pytest.raises(EstimatorError, match=message):
-            est.score(bad_obs, bad_step)
+            est.score(bad_obs, bad_step, ctx)
+    with pytest.raises(EstimatorError, match="context must be a StepContext"):
+        est.score(obs, step, None)
+    with pytest.raises(EstimatorError, match=r"context.t must be int64 \[2\]"):
+        est.score(obs, step, replace(ctx, t=np.zeros(2, np.int32)))
     with pytest.raises(EstimatorError, match="numpy bool array"):
         est.reset_envs(np.array([1, 0]))
     with pytest.raises(EstimatorError, match=r"shape \(2,\)"):
         est.reset_envs(np.array([True, False, True]))
-    assert est.score(obs, step).shape == (2,)
+    assert est.score(obs, step, ctx).shape == (2,)

@@ -38,19 +38,23 @@ def save_module(path: Path, seed: int) -> str:
 def artifacts(tmp_path_factory):
     """Agents, two ensemble members and a (briefly fitted) epinet, as the stages write them."""
     from agents.policy import Policy
-    from estimators.epinet import EpinetTrainConfig, RolloutConfig
-    from estimators.epinet.stage import train_epinet
+    from core.estimator_data import fit_epinet
+    from core.rollout import LoopConfig
+    from envs.spec import EnvSpec
+    from estimators.epinet import EpinetStageConfig
     from orchestrator.evaluation import Artifacts
 
     root = tmp_path_factory.mktemp("artifacts")
     base = save_module(root / "base", 0)
     members = [save_module(root / f"member_{k}", 1 + k) for k in range(2)]
     epinet = root / "epinet.npz"
-    train_epinet(
+    fit_epinet(
         Policy.from_checkpoint(base),
         epinet,
-        RolloutConfig(n_steps=300, n_envs=8, first_episode_seed=100_000),
-        train_config=EpinetTrainConfig(epochs=2),
+        EpinetStageConfig(data_steps=300, epochs=2),
+        100_000,
+        LoopConfig(batch_size=8),
+        EnvSpec(),
     )
     return Artifacts(
         agents={"base": base, "base_unregularized": members[0]},

@@ -1,4 +1,4 @@
-"""HIL evaluation: the loop's limits, determinism, Ray actors with a kill, and shard reuse."""
+"""HIL evaluation: the rollout loop's limits, determinism, Ray actors with a kill, shard reuse."""
 
 from __future__ import annotations
 
@@ -9,12 +9,14 @@ import numpy as np
 import pandas as pd
 import pytest
 
-from agents.policy import Policy, sample_actions
+from agents.policy import sample_actions
+from core import metrics, results
+from core.arms import Arm
+from core.rollout import LoopConfig, run_episodes
 from envs import HazardGridEnv
 from envs.oracle import query
-from orchestrator import metrics, results
+from envs.spec import EnvSpec
 from orchestrator.evaluation import (
-    Arm,
     EvaluationError,
     EvalWorker,
     evaluate,
@@ -22,16 +24,18 @@ from orchestrator.evaluation import (
     shard_done,
     write_result,
 )
-from orchestrator.hil_loop import LoopSettings, run_episodes
 
 SEEDS = list(range(1_000_000, 1_000_030))
 
 
 @pytest.fixture(scope="module")
 def worker(artifacts, tmp_path_factory):
-    return EvalWorker(
-        artifacts, LoopSettings(batch_size=8), "unit", str(tmp_path_factory.mktemp("w"))
-    )
+    root = str(tmp_path_factory.mktemp("w"))
+    return EvalWorker(artifacts, LoopConfig(batch_size=8), EnvSpec(), "unit", root)
+
+
+def est(worker, method: str, agent: str = "base"):
+    return worker.estimator(Arm(method, method, agent))
 
 
 def oracle_alone_success(seeds) -> float:
@@ -57,8 +61,8 @@ def test_sample_actions_inverts_the_cdf():
 
 
 def test_tau_plus_inf_never_queries_and_matches_the_agent_alone(worker):
-    policy, estimator = worker.policy("base"), worker.estimator("base", "ensemble")
-    settings = LoopSettings(batch_size=8)
+    policy, estimator = worker.policy("base"), est(worker, "ensemble")
+    settings = LoopConfig(batch_size=8)
     alone = run_episodes(policy, None, SEEDS, math.inf, settings)
     scored = run_episodes(policy, estimator, SEEDS, math.inf, settings)
     assert not scored.steps["queried"].any() and not scored.steps["expert_acting"].any()
@@ -68,22 +72,20 @@ def test_tau_plus_inf_never_queries_and_matches_the_agent_alone(worker):
 
 
 def test_tau_minus_inf_is_the_oracle_alone(worker):
-    out = run_episodes(worker.policy("base"), None, SEEDS, -math.inf, LoopSettings(batch_size=8))
+    out = run_episodes(worker.policy("base"), None, SEEDS, -math.inf, LoopConfig(batch_size=8))
     assert out.steps["queried"].all()
     np.testing.assert_array_equal(out.steps["executed_action"], out.steps["oracle_action"])
     assert out.episodes["success"].mean() == pytest.approx(oracle_alone_success(SEEDS))
     # querying accuracy is then the agent-oracle disagreement rate over all steps
     disagree = np.mean(out.steps["agent_action"] != out.steps["oracle_action"])
-    frame = pd.DataFrame(out.steps).assign(method="x", split="test", tau=-math.inf)
+    frame = pd.DataFrame(out.steps).assign(arm="x", method="none", split="test", tau=-math.inf)
     table = metrics.threshold_table(frame)
     assert table["querying_accuracy"].iloc[0] == pytest.approx(disagree)
 
 
 def test_handover_steps_keep_the_expert_in_control(worker):
-    settings = LoopSettings(batch_size=8, handover_steps=3)
-    out = run_episodes(
-        worker.policy("base"), worker.estimator("base", "random"), SEEDS, 0.9, settings
-    )
+    settings = LoopConfig(batch_size=8, handover_steps=3)
+    out = run_episodes(worker.policy("base"), est(worker, "random"), SEEDS, 0.9, settings)
     steps = out.steps
     expert = steps["expert_acting"]
     assert expert.sum() > steps["queried"].sum() > 0
@@ -100,22 +102,43 @@ def test_handover_steps_keep_the_expert_in_control(worker):
                 assert not any(q2 for q2, _ in rows[i + 1 : i + 3])
 
 
-def test_rows_do_not_depend_on_the_batch_size(worker):
-    policy, est = worker.policy("base"), worker.estimator("base", "random")
-    a = run_episodes(policy, est, SEEDS, 0.95, LoopSettings(batch_size=4))
-    b = run_episodes(policy, est, SEEDS, 0.95, LoopSettings(batch_size=30))
-    order_a = np.lexsort((a.episodes["episode_id"],))
-    order_b = np.lexsort((b.episodes["episode_id"],))
-    # the random estimator draws per batch, so only the agent-alone columns must agree
-    np.testing.assert_array_equal(a.episodes["seed"][order_a], b.episodes["seed"][order_b])
-    alone_a = run_episodes(policy, None, SEEDS, math.inf, LoopSettings(batch_size=4))
-    alone_b = run_episodes(policy, None, SEEDS, math.inf, LoopSettings(batch_size=30))
-    ia, ib = np.argsort(alone_a.episodes["episode_id"]), np.argsort(alone_b.episodes["episode_id"])
-    np.testing.assert_array_equal(alone_a.episodes["length"][ia], alone_b.episodes["length"][ib])
+def safe_tau(scores: np.ndarray, quantile: float) -> float:
+    """A tau near `quantile` of `scores`, in the widest gap nearby: float rounding of the
+    scores across batch sizes cannot move a step across it."""
+    values = np.unique(scores)
+    k = int(quantile * (len(values) - 1))
+    window = values[max(k - 10, 0) : k + 11]
+    gap = int(np.argmax(np.diff(window)))
+    return float((window[gap] + window[gap + 1]) / 2)
+
+
+def sorted_steps(out) -> pd.DataFrame:
+    return pd.DataFrame(out.steps).sort_values(["episode_id", "t"]).reset_index(drop=True)
+
+
+@pytest.mark.parametrize("method", ["random", "epinet", "ensemble", "entropy"])
+def test_rows_do_not_depend_on_the_batch_size_or_the_shard(worker, method):
+    policy, estimator = worker.policy("base"), est(worker, method)
+    pilot = run_episodes(policy, estimator, SEEDS, math.inf, LoopConfig(batch_size=8))
+    tau = safe_tau(pilot.steps["score"], 0.8)  # about one step in five queries
+    whole = sorted_steps(run_episodes(policy, estimator, SEEDS, tau, LoopConfig(batch_size=4)))
+    halves = [
+        run_episodes(
+            policy, estimator, SEEDS[a:b], tau, LoopConfig(batch_size=30), episode_ids=range(a, b)
+        )
+        for a, b in ((0, 13), (13, len(SEEDS)))
+    ]
+    split = pd.concat([sorted_steps(h) for h in halves]).reset_index(drop=True)
+    assert whole["queried"].any() and not whole["queried"].all()
+    # Every score (random draws and epinet index sets included) depends only on its episode
+    # and step; the ensemble's batched members agree across batch sizes to float rounding.
+    exact = [c for c in whole.columns if c != "score"]
+    pd.testing.assert_frame_equal(whole[exact], split[exact])
+    np.testing.assert_allclose(whole["score"], split["score"], rtol=1e-5, atol=1e-7)
 
 
 def test_shards_are_byte_identical_on_a_rerun(worker, tmp_path):
-    shard = make_shards([Arm("epinet", "base", "epinet", 0.05)], "test", 12, SEEDS[0], 12)[0]
+    shard = make_shards([Arm("epinet", "epinet", "base", 0.05)], "test", 12, SEEDS[0], 12)[0]
     write_result(tmp_path / "a", "unit", shard, worker.run(shard))
     write_result(tmp_path / "b", "unit", shard, worker.run(shard))
     for kind in ("steps", "episodes"):
@@ -131,7 +154,7 @@ def test_ray_actors_survive_a_kill_without_duplicates(ray_local, artifacts, tmp_
     import os
     import signal
 
-    arms = [Arm("ensemble", "base", "ensemble", 0.001), Arm("agent", "base", None, math.inf)]
+    arms = [Arm("ensemble", "ensemble", "base", 0.001), Arm("agent", None, "base", math.inf)]
     shards = make_shards(arms, "test", 24, SEEDS[0], 6)
     killed: list[int] = []
 
@@ -140,29 +163,21 @@ def test_ray_actors_survive_a_kill_without_duplicates(ray_local, artifacts, tmp_
             killed.append(summary["pid"])
             os.kill(summary["pid"], signal.SIGKILL)
 
-    settings = LoopSettings(batch_size=6)
-    summary = evaluate(
-        shards,
-        artifacts,
-        settings,
-        "unit",
-        tmp_path,
-        progress=lambda _: None,
-        on_shard=kill_the_first_worker,
-    )
+    worker_args = (artifacts, LoopConfig(batch_size=6), EnvSpec(), "unit", str(tmp_path))
+    summary = evaluate(shards, worker_args, progress=lambda _: None, on_shard=kill_the_first_worker)
     assert killed and summary["episodes"] == 48
     for arm in arms:
-        eps = results.read_dataset(tmp_path, "episodes", method=arm.name, split="test")
+        eps = results.read_dataset(tmp_path, "episodes", arm=arm.id, split="test")
         assert sorted(eps.column("episode_id").to_pylist()) == list(range(24))
-        steps = results.read_dataset(tmp_path, "steps", method=arm.name, split="test")
+        steps = results.read_dataset(tmp_path, "steps", arm=arm.id, split="test")
         results.check_episodes_match_steps(steps, eps)
     # a rerun finds every shard on disk and runs nothing
-    again = evaluate(shards, artifacts, settings, "unit", tmp_path, progress=lambda _: None)
+    again = evaluate(shards, worker_args, progress=lambda _: None)
     assert again["shards"] == 0 and again["skipped"] == len(shards)
 
 
 def test_a_truncated_shard_is_rerun_not_trusted(worker, tmp_path):
-    shard = make_shards([Arm("agent", "base", None, math.inf)], "test", 6, SEEDS[0], 6)[0]
+    shard = make_shards([Arm("agent", None, "base", math.inf)], "test", 6, SEEDS[0], 6)[0]
     write_result(tmp_path, "unit", shard, worker.run(shard))
     assert shard_done(tmp_path, shard)
     (path,) = results.list_shards(tmp_path, "steps")
@@ -173,9 +188,56 @@ def test_a_truncated_shard_is_rerun_not_trusted(worker, tmp_path):
 
 
 def test_a_missing_agent_is_a_clear_error(artifacts, tmp_path):
-    w = EvalWorker(artifacts, LoopSettings(), "unit", str(tmp_path))
+    w = EvalWorker(artifacts, LoopConfig(), EnvSpec(), "unit", str(tmp_path))
     with pytest.raises(EvaluationError, match="no checkpoint for agent 'nobody'"):
         w.policy("nobody")
     with pytest.raises(ValueError, match="nan"):
         Arm("x", tau=math.nan)
-    assert Policy is not None
+    with pytest.raises(ValueError, match="folder name"):
+        Arm("a/b")
+    with pytest.raises(ValueError, match="unique"):
+        make_shards([Arm("a"), Arm("a", tau=1.0)], "test", 4, 0, 2)
+
+
+def test_a_recorder_sees_every_step_and_can_stop_the_run(worker):
+    seen = []
+
+    class Stopper:
+        def on_step(self, batch):
+            seen.append(int(batch.active.sum()))
+            return sum(seen) >= 25
+
+    out = run_episodes(
+        worker.policy("base"),
+        None,
+        SEEDS,
+        math.inf,
+        LoopConfig(batch_size=8),
+        recorders=[Stopper()],
+    )
+    assert sum(seen) >= 25 and seen[0] == 8
+    # episodes still running at the stop are left out: every episode in the result is whole
+    steps = pd.DataFrame(out.steps)
+    assert set(steps["episode_id"]) == set(out.episodes["episode_id"])
+    assert len(steps) == out.episodes["length"].sum() < sum(seen)
+
+
+class ObsRecorder:
+    """Keeps every observation the policy read."""
+
+    def __init__(self):
+        self.obs = []
+
+    def on_step(self, batch):
+        self.obs.append(batch.obs[batch.active])
+        return False
+
+
+def test_the_env_spec_reaches_every_env(worker):
+    ball_code = 6  # MiniGrid's OBJECT_TO_IDX["ball"]
+    for spec, balls_seen in ((EnvSpec.of({"n_balls": 0}), False), (EnvSpec(), True)):
+        rec = ObsRecorder()
+        run_episodes(
+            worker.policy("base"), None, SEEDS, -math.inf, LoopConfig(), spec, recorders=[rec]
+        )
+        assert (np.concatenate(rec.obs)[..., 0] == ball_code).any() == balls_seen

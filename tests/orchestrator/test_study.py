@@ -12,9 +12,9 @@ import pandas as pd
 import pytest
 import yaml
 
-from orchestrator import metrics, results
+from core import metrics, results
+from orchestrator.paths import STAGES, StudyPaths
 from orchestrator.report import fmt
-from orchestrator.study import STAGES
 
 ROOT = Path(__file__).resolve().parents[2]
 
@@ -69,7 +69,7 @@ def test_test_and_validation_rows_are_complete_and_disjoint(smoke):
     test = results.read_dataset(root / "evaluate", "episodes", split="test").to_pandas()
     val = results.read_dataset(root / "thresholds" / "data", "episodes").to_pandas()
     n = cfg["evaluation"]["episodes"]
-    for _method, eps in test.groupby("method"):
+    for _arm, eps in test.groupby("arm"):
         assert sorted(eps["episode_id"]) == list(range(n))
     assert set(test["seed"]).isdisjoint(set(val["seed"]))
     steps = results.read_dataset(root / "evaluate", "steps", split="test")
@@ -93,9 +93,9 @@ def test_report_numbers_equal_metrics_on_the_datasets(smoke):
             "success_rate",
             "queries_per_episode",
         ):
-            row = summary[(summary.method == method) & (summary.metric == metric)].iloc[0]
+            row = summary[(summary.arm == method) & (summary.metric == metric)].iloc[0]
             assert fmt(metric, row.value) in table1, (method, metric)
-    agent = summary[(summary.method == "agent") & (summary.metric == "success_rate")].iloc[0]
+    agent = summary[(summary.arm == "agent") & (summary.metric == "success_rate")].iloc[0]
     assert re.search(rf"Agent alone \| {re.escape(fmt('success_rate', agent.value))}", text)
 
 
@@ -131,28 +131,75 @@ def test_the_selected_taus_follow_the_rule_on_the_saved_grid(smoke):
 
     root, _ = smoke
     cfg = yaml.safe_load((ROOT / "tune_configs" / "smoke.yaml").read_text())
-    grid = pd.read_parquet(root / "thresholds" / "thresholds.parquet")
-    selected = load_selected(root / "thresholds")
+    paths = StudyPaths(root)
+    grid = pd.read_parquet(paths.threshold_grid)
+    selected = load_selected(paths.selected)
     target = cfg["thresholds"]["target_queries"]
-    for method, rows in grid[grid.phase == "grid"].groupby("method"):
-        assert selected[method] == pytest.approx(interpolate_budget(rows, target)), method
-    partner = grid[(grid.method == "epinet") & (grid.tau == selected["epinet"])].iloc[-1]
-    assert selected["random"] == pytest.approx(calibrate_random(partner))
+    for name, rows in grid[grid.phase == "grid"].groupby("name"):
+        assert selected[name]["tau"] == pytest.approx(interpolate_budget(rows, target)), name
+        assert selected[name]["arm"].startswith(f"{name}-")
+    partner = grid[grid.arm == selected["epinet"]["arm"]].iloc[-1]
+    assert selected["random"]["tau"] == pytest.approx(calibrate_random(partner))
     assert grid["selected"].sum() == len(selected)
+    assert grid["arm"].is_unique  # one row per validation arm: ids are the keys, taus values
+    # the test arms carry the chosen taus
+    test = results.read_dataset(paths.test_data, "episodes").to_pandas()
+    for name, chosen in selected.items():
+        assert set(test.loc[test.arm == name, "tau"]) == {chosen["tau"]}
 
 
 def test_an_auto_grid_is_read_off_the_pilot_rows(smoke):
-    from orchestrator.evaluation import Arm
     from orchestrator.thresholds import auto_grid, pilot_scores
 
     root, _ = smoke
     cfg = yaml.safe_load((ROOT / "tune_configs" / "smoke.yaml").read_text())
     assert cfg["thresholds"]["grids"]["entropy"] == "auto"
-    scores, n = pilot_scores(root / "thresholds" / "data", Arm("entropy", "base", "entropy"))
+    scores, n = pilot_scores(StudyPaths(root).validation_data, "entropy-pilot00")
     assert n == cfg["thresholds"]["episodes"] and len(scores) >= n
-    grid = pd.read_parquet(root / "thresholds" / "thresholds.parquet")
-    taus = sorted(grid[(grid.method == "entropy") & (grid.phase == "grid")]["tau"])
+    grid = pd.read_parquet(StudyPaths(root).threshold_grid)
+    taus = sorted(grid[(grid.name == "entropy") & (grid.phase == "grid")]["tau"])
     assert taus == auto_grid(scores, n, tuple(cfg["thresholds"].get("query_band", (0.2, 0.4))))
+
+
+GOLDEN = ROOT / "tests" / "data" / "smoke_test_steps_before.parquet"
+
+
+def test_the_test_rows_are_those_of_the_code_before_the_experiment_core(smoke):
+    """The smoke study's test rows equal those written by commit 6361565 (before `core/`).
+
+    Only the new arm columns and the scores of the per-episode seeded methods differ: random's
+    uniforms and the epinet's (its training data now come from the one rollout loop and its
+    index sets from (episode seed, t)); the ensemble's batched forward is now the agents' own
+    network (its pooling matrix instead of adaptive_avg_pool2d), equal to float rounding.
+    Training is bit-reproducible only on the same CPU kernels, so other CPUs skip.
+    """
+    import json
+
+    import numpy as np
+    import pyarrow.parquet as pq
+    import torch
+
+    from agents.network import cpu_has_bf16
+
+    golden = pq.read_table(GOLDEN)
+    made_on = json.loads(golden.schema.metadata[b"hilq.golden"])
+    here = {"cpu_capability": torch.backends.cpu.get_cpu_capability(), "bf16": cpu_has_bf16()}
+    if {k: made_on[k] for k in here} != here:
+        pytest.skip(f"golden rows were written on {made_on}, this CPU is {here}")
+    root, _ = smoke
+    before = golden.to_pandas()
+    after = results.read_dataset(root / "evaluate", "steps", split="test").to_pandas()
+    assert sorted(set(after["arm"])) == sorted(set(before["method"]))
+    for arm, old in before.groupby("method"):
+        new = after[after.arm == arm]
+        old, new = (f.sort_values(["episode_id", "t"]).reset_index(drop=True) for f in (old, new))
+        assert len(new) == len(old), arm
+        for column in old.columns:
+            if column in ("method", "score"):
+                continue
+            np.testing.assert_array_equal(new[column], old[column], err_msg=f"{arm}: {column}")
+        if arm not in ("random", "epinet", "epinet_unregularized"):
+            np.testing.assert_allclose(new["score"], old["score"], rtol=1e-6, atol=1e-9)
 
 
 @pytest.mark.slow
@@ -186,7 +233,7 @@ def test_killing_the_driver_mid_study_then_rerunning_completes_without_duplicate
     assert "resuming" in run.stdout
     root = tmp_path / "smoke"
     episodes = results.read_dataset(root / "evaluate", "episodes").to_pandas()
-    keys = episodes[["method", "split", "tau", "episode_id"]]
+    keys = episodes[["arm", "split", "episode_id"]]
     assert not keys.duplicated().any()
     n = yaml.safe_load((ROOT / "tune_configs" / "smoke.yaml").read_text())["evaluation"]["episodes"]
-    assert (episodes.groupby("method").size() == n).all()
+    assert (episodes.groupby("arm").size() == n).all()

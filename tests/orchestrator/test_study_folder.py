@@ -9,14 +9,8 @@ import pytest
 import yaml
 
 from orchestrator.cli import load_config
-from orchestrator.study import (
-    CONFIG_FILE,
-    StudyError,
-    StudyPaths,
-    first_affected_stage,
-    identity,
-    prepare_folder,
-)
+from orchestrator.paths import CONFIG_FILE, StudyPaths
+from orchestrator.study import StudyError, first_affected_stage, identity, prepare_folder
 
 ROOT = Path(__file__).resolve().parents[2]
 
@@ -62,3 +56,19 @@ def test_changes_are_refused_unless_fresh_or_rerun_from_a_stage_early_enough(tmp
     assert saved["thresholds"]["episodes"] == 12
     prepare_folder(smoke(train={"env_steps": 600}), tmp_path, fresh=True)
     assert not paths.done("train")
+
+
+def test_the_epinet_stage_honours_the_env_kwargs(artifacts, tmp_path):
+    """A study without a ball fits its epinet on episodes without a ball."""
+    from estimators.epinet import load_params
+    from orchestrator.study import Study
+
+    cfg = smoke(train={"env_kwargs": {"n_balls": 0}}, epinet={"data_steps": 256, "epochs": 1})
+    study = Study(cfg, tmp_path, progress=lambda _: None)
+    study.paths.checkpoints.parent.mkdir(parents=True)
+    study.paths.checkpoints.write_text(json.dumps(dict(artifacts.agents)))
+    info = study.run_epinet()
+    assert set(info) == {"base", "base_unregularized"}
+    for agent in info:
+        meta = load_params(study.paths.epinet_params(agent)).meta
+        assert meta["env"] == {"n_balls": 0} and meta["data_steps"] == 256

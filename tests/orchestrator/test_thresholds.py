@@ -8,7 +8,7 @@ import numpy as np
 import pandas as pd
 import pytest
 
-from orchestrator.evaluation import Arm
+from core.arms import Arm
 from orchestrator.thresholds import (
     ThresholdError,
     auto_grid,
@@ -25,13 +25,32 @@ def grid(method: str, rows: list[tuple[float, float, float]]) -> pd.DataFrame:
     return pd.DataFrame(
         [
             {
-                "method": method,
+                "name": method,
+                "arm": f"{method}-grid{k:02d}",
                 "tau": t,
                 "queries_per_episode": q,
                 "querying_accuracy": a,
                 "mean_length": 10.0,
             }
-            for t, q, a in rows
+            for k, (t, q, a) in enumerate(rows)
+        ]
+    )
+
+
+def rows_of(points, q, accuracy=lambda p: 0.5, length=10.0) -> pd.DataFrame:
+    """The grid rows `run` returns: each point with queries/episode `q(point)`."""
+    return pd.DataFrame(
+        [
+            {
+                "name": p.name,
+                "arm": p.arm.id,
+                "phase": p.phase,
+                "tau": p.arm.tau,
+                "queries_per_episode": q(p),
+                "querying_accuracy": accuracy(p),
+                "mean_length": length,
+            }
+            for p in points
         ]
     )
 
@@ -67,28 +86,20 @@ def test_random_is_calibrated_to_the_paired_query_rate():
 
 
 def test_the_stage_grids_selects_and_checks_calibrated_taus():
-    calls: list[tuple[str, list[Arm]]] = []
+    calls: list[tuple[str, list]] = []
 
-    def run(arms, name):
-        calls.append((name, list(arms)))
-        rows = []
-        for a in arms:
-            q = 3.0 / (1.0 + a.tau) if a.name != "random" else 10 * (1 - a.tau)
-            rows.append(
-                {
-                    "method": a.name,
-                    "tau": a.tau,
-                    "queries_per_episode": q,
-                    "querying_accuracy": 0.5 + 0.1 * a.tau,
-                    "mean_length": 10.0,
-                }
-            )
-        return pd.DataFrame(rows)
+    def run(points, phase):
+        calls.append((phase, list(points)))
+        return rows_of(
+            points,
+            lambda p: 3.0 / (1.0 + p.arm.tau) if p.name != "random" else 10 * (1 - p.arm.tau),
+            lambda p: 0.5 + 0.1 * p.arm.tau,
+        )
 
-    tuned = [Arm("epinet", "base", "epinet")]
+    tuned = [Arm("epinet", "epinet")]
     table, selected = run_thresholds(
         tuned,
-        Arm("random", "base", "random"),
+        Arm("random", "random"),
         "epinet",
         {"epinet": [5.0, 8.0, 10.0, 20.0]},
         "paper",
@@ -97,15 +108,19 @@ def test_the_stage_grids_selects_and_checks_calibrated_taus():
         run,
     )
     # q = 3 / (1 + tau): 0.5, 0.33, 0.27, 0.14 -> in band: 8 and 10; best accuracy: 10
-    assert selected["epinet"] == 10.0
-    assert selected["random"] == pytest.approx(1 - (3 / 11) / 10)
-    assert [name for name, _ in calls] == ["grid", "check"]
+    assert selected["epinet"] == {"arm": "epinet-grid02", "tau": 10.0}
+    assert selected["random"]["arm"] == "random-check00"
+    assert selected["random"]["tau"] == pytest.approx(1 - (3 / 11) / 10)
+    assert [phase for phase, _ in calls] == ["grid", "check"]
     assert set(table["phase"]) == {"grid", "check"}
+    # grid arms are ids with taus as values: the tau is never part of the key
+    assert [p.arm.id for p in calls[0][1]] == [f"epinet-grid{k:02d}" for k in range(4)]
+    assert all(p.arm.method == "epinet" for p in calls[0][1])
 
     _, budget = run_thresholds(
         tuned, None, "epinet", {"epinet": [5.0, 8.0, 10.0, 20.0]}, "budget", (0.2, 0.4), 0.3, run
     )
-    assert 8.0 < budget["epinet"] < 10.0
+    assert 8.0 < budget["epinet"]["tau"] < 10.0 and budget["epinet"]["arm"] == "epinet-check00"
 
 
 def test_a_grid_that_steps_over_the_band_is_refined_inside_it():
@@ -115,22 +130,16 @@ def test_a_grid_that_steps_over_the_band_is_refined_inside_it():
     assert refine_taus(ENSEMBLE, (0.2, 0.4)) == []  # already has taus in the band
     assert refine_taus(ENSEMBLE, (1.5, 2.0)) == []  # wholly below the band: widen instead
 
-    def run(arms, name):
+    def run(points, phase):
         # q = 0.9 at tau 1 falling to 0.1 at tau 2, log-linear in between
-        rows = [
-            {
-                "method": a.name,
-                "tau": a.tau,
-                "queries_per_episode": 0.9 * (0.1 / 0.9) ** (a.tau - 1.0),
-                "querying_accuracy": 0.5 + 0.1 * a.tau,
-                "mean_length": 10.0,
-            }
-            for a in arms
-        ]
-        return pd.DataFrame(rows)
+        return rows_of(
+            points,
+            lambda p: 0.9 * (0.1 / 0.9) ** (p.arm.tau - 1.0),
+            lambda p: 0.5 + 0.1 * p.arm.tau,
+        )
 
     table, selected = run_thresholds(
-        [Arm("ensemble", "base", "ensemble")],
+        [Arm("ensemble", "ensemble")],
         None,
         "ensemble",
         {"ensemble": [1.0, 2.0]},
@@ -143,7 +152,8 @@ def test_a_grid_that_steps_over_the_band_is_refined_inside_it():
     refined = table[table["phase"] == "refine"]
     assert refined["queries_per_episode"].between(0.2, 0.4).all()
     # best accuracy in the band: the largest tau, the one aimed at 0.25 queries per episode
-    assert selected["ensemble"] == pytest.approx(refined["tau"].max())
+    assert selected["ensemble"]["tau"] == pytest.approx(refined["tau"].max())
+    assert selected["ensemble"]["arm"].startswith("ensemble-refine")
     assert 0.24 < refined.loc[refined["tau"].idxmax(), "queries_per_episode"] < 0.26
 
 
@@ -163,27 +173,19 @@ def test_an_auto_grid_comes_from_the_pilot_and_lands_in_the_band():
     rng = np.random.default_rng(0)
     scores = rng.exponential(5.0, 20_000)  # 200 episodes x 100 steps, scale unknown up front
 
-    def run(arms, name):
-        rows = [
-            {
-                "method": a.name,
-                "tau": a.tau,
-                "queries_per_episode": float((scores > a.tau).sum() / 200),
-                "querying_accuracy": 0.5,
-                "mean_length": 100.0,
-            }
-            for a in arms
-        ]
-        return pd.DataFrame(rows)
-
     piloted = []
 
-    def pilot(arms):
-        piloted.extend(arms)
-        return {a.name: (scores, 200) for a in arms}
+    def run(points, phase):
+        if phase == "pilot":
+            piloted.extend(points)
+        return rows_of(points, lambda p: float((scores > p.arm.tau).sum() / 200), length=100.0)
+
+    def pilot(arm_id):
+        assert arm_id in [p.arm.id for p in piloted]
+        return scores, 200
 
     table, selected = run_thresholds(
-        [Arm("ensemble", "base", "ensemble"), Arm("entropy", "base", "entropy")],
+        [Arm("ensemble", "ensemble"), Arm("entropy", "entropy")],
         None,
         "ensemble",
         {"ensemble": "auto", "entropy": [0.1, 100.0]},
@@ -193,13 +195,14 @@ def test_an_auto_grid_comes_from_the_pilot_and_lands_in_the_band():
         run,
         pilot,
     )
-    assert [(a.name, a.tau) for a in piloted] == [("ensemble", math.inf)]
-    ens = table[table["method"] == "ensemble"]
+    assert [(p.arm.id, p.arm.tau) for p in piloted] == [("ensemble-pilot00", math.inf)]
+    ens = table[table["name"] == "ensemble"]
     assert (ens["phase"] == "grid").all() and ens["queries_per_episode"].between(0.2, 0.4).any()
-    assert 0.2 <= float(ens.loc[ens["tau"] == selected["ensemble"], "queries_per_episode"].iloc[0])
-    with pytest.raises(ThresholdError, match="need a pilot"):
+    chosen = ens[ens["arm"] == selected["ensemble"]["arm"]]
+    assert 0.2 <= float(chosen["queries_per_episode"].iloc[0]) <= 0.4
+    with pytest.raises(ThresholdError, match="need pilot scores"):
         run_thresholds(
-            [Arm("ensemble", "base", "ensemble")],
+            [Arm("ensemble", "ensemble")],
             None,
             "ensemble",
             {"ensemble": "auto"},
@@ -213,23 +216,12 @@ def test_an_auto_grid_comes_from_the_pilot_and_lands_in_the_band():
 def test_random_needs_a_tuned_partner():
     with pytest.raises(ThresholdError, match="random is paired with 'ensemble'"):
         run_thresholds(
-            [Arm("epinet", "base", "epinet")],
-            Arm("random", "base", "random"),
+            [Arm("epinet", "epinet")],
+            Arm("random", "random"),
             "ensemble",
             {"epinet": [1.0]},
             "budget",
             (0.2, 0.4),
             0.3,
-            lambda arms, name: pd.DataFrame(
-                [
-                    {
-                        "method": a.name,
-                        "tau": a.tau,
-                        "queries_per_episode": 0.3,
-                        "querying_accuracy": 0.5,
-                        "mean_length": 10.0,
-                    }
-                    for a in arms
-                ]
-            ),
+            lambda points, phase: rows_of(points, lambda p: 0.3),
         )

@@ -13,9 +13,8 @@ from ray.rllib.core.columns import Columns
 from agents.policy import Policy
 from agents.rl_module import GRU_RESET
 from orchestrator.config import PPOSettings, TrainConfig
+from orchestrator.paths import CHECKPOINTS_FILE, CURVES_FILE
 from orchestrator.training import (
-    CHECKPOINTS_FILE,
-    CURVES_FILE,
     ENV_NAME,
     TRIAL_KEY,
     TrainingError,
@@ -195,7 +194,8 @@ def test_the_agent_learns_the_easy_variant(ray_local, tmp_path):
     import numpy as np
 
     from agents.network import PPOGRUNet
-    from orchestrator.hil_loop import LoopSettings, run_episodes
+    from core.rollout import LoopConfig, run_episodes
+    from envs.spec import EnvSpec
 
     cfg = TrainConfig(
         members=0,
@@ -212,9 +212,9 @@ def test_the_agent_learns_the_easy_variant(ray_local, tmp_path):
     torch.manual_seed(0)
     untrained = Policy(PPOGRUNet())
     seeds = list(range(1_000_000, 1_000_200))
-    settings = LoopSettings(env_kwargs={"n_balls": 0})
+    no_ball = EnvSpec.of({"n_balls": 0})
     rates = [
-        np.mean(run_episodes(p, None, seeds, np.inf, settings).episodes["success"])
+        np.mean(run_episodes(p, None, seeds, np.inf, LoopConfig(), no_ball).episodes["success"])
         for p in (untrained, trained)
     ]
     assert rates[1] > rates[0] + 0.25, rates

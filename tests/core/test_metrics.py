@@ -9,8 +9,8 @@ import pandas as pd
 import pyarrow as pa
 import pytest
 
-from orchestrator import metrics
-from orchestrator.metrics import (
+from core import metrics
+from core.metrics import (
     auroc,
     average_precision,
     bootstrap_counts,
@@ -34,6 +34,7 @@ STEP_FIELDS = (
 def frame(rows: list[tuple], *, method: str = "epinet", tau: float = 0.5) -> pd.DataFrame:
     """Steps from (episode_id, t, score, queried, agent, oracle, optimal, would) tuples."""
     out = pd.DataFrame(rows, columns=list(STEP_FIELDS))
+    out.insert(0, "arm", f"{method}-{tau}")
     out.insert(0, "method", method)
     out.insert(1, "tau", tau)
     out.insert(2, "split", "test")
@@ -61,6 +62,7 @@ HAND = [
 ]
 HAND_EPISODES = pd.DataFrame(
     {
+        "arm": "epinet-0.5",
         "method": "epinet",
         "tau": 0.5,
         "split": "test",
@@ -134,7 +136,7 @@ def test_success_is_recomputed_from_the_steps_raw_reward():
         summary_table(steps, wrong, n_resamples=0)
 
 
-def test_groups_by_method_and_tau():
+def test_groups_by_arm():
     steps = pd.concat(
         [
             frame(HAND, method="epinet", tau=0.5),
@@ -143,9 +145,10 @@ def test_groups_by_method_and_tau():
         ]
     )
     table = summary_table(steps, n_resamples=0)
-    keys = list(dict.fromkeys(zip(table["method"], table["tau"], strict=True)))
-    assert keys == [("epinet", 0.5), ("epinet", 0.9), ("random", 0.5)]
-    high = by_metric(table[(table["method"] == "epinet") & (table["tau"] == 0.9)])
+    keys = list(dict.fromkeys(zip(table["arm"], table["method"], table["tau"], strict=True)))
+    expected = [("epinet-0.5", "epinet", 0.5), ("epinet-0.9", "epinet", 0.9)]
+    assert keys == [*expected, ("random-0.5", "random", 0.5)]
+    high = by_metric(table[table["arm"] == "epinet-0.9"])
     assert high["querying_accuracy"].value == pytest.approx(2 / 3)
     assert high["queries_per_episode"].value == pytest.approx(3 / 2)
     rand = by_metric(table[table["method"] == "random"])
@@ -273,6 +276,7 @@ def synthetic(n_episodes: int, seed: int) -> tuple[pd.DataFrame, pd.DataFrame]:
     ep = np.repeat(np.arange(n_episodes), lengths)
     steps = pd.DataFrame(
         {
+            "arm": "epinet",
             "method": "epinet",
             "tau": 0.5,
             "episode_id": ep,
@@ -286,6 +290,7 @@ def synthetic(n_episodes: int, seed: int) -> tuple[pd.DataFrame, pd.DataFrame]:
     )
     episodes = pd.DataFrame(
         {
+            "arm": "epinet",
             "method": "epinet",
             "tau": 0.5,
             "episode_id": np.arange(n_episodes),
@@ -350,12 +355,12 @@ def test_bootstrap_is_deterministic_under_a_seed():
 def test_group_results_do_not_depend_on_other_groups():
     steps, episodes = synthetic(60, seed=4)
     other_steps, other_eps = synthetic(30, seed=9)
-    other_steps["method"] = other_eps["method"] = "ensemble"
+    other_steps["arm"] = other_eps["arm"] = "ensemble"
     alone = summary_table(steps, episodes, n_resamples=200)
     both = summary_table(
         pd.concat([other_steps, steps]), pd.concat([other_eps, episodes]), n_resamples=200
     )
-    pd.testing.assert_frame_equal(alone, both[both["method"] == "epinet"].reset_index(drop=True))
+    pd.testing.assert_frame_equal(alone, both[both["arm"] == "epinet"].reset_index(drop=True))
 
 
 def test_ranking_bootstrap_matches_recomputation_on_resampled_episodes():

@@ -11,8 +11,8 @@ import pyarrow as pa
 import pyarrow.parquet as pq
 import pytest
 
-from orchestrator import results
-from orchestrator.results import (
+from core import results
+from core.results import (
     EPISODES_SCHEMA,
     PARTITION_KEY,
     SCHEMA_KEY,
@@ -47,7 +47,9 @@ def step_rows(
         rows.append(
             {
                 "study": "unit",
+                "arm": method,
                 "method": method,
+                "agent": "base",
                 "split": split,
                 "tau": tau,
                 "episode_id": episode_id,
@@ -88,7 +90,9 @@ def episode_row(
 ) -> dict:
     return {
         "study": "unit",
+        "arm": method,
         "method": method,
+        "agent": "base",
         "split": split,
         "tau": tau,
         "episode_id": episode_id,
@@ -109,10 +113,10 @@ def write_raw(path: Path, table: pa.Table, metadata: dict[bytes, bytes] | None) 
 
 
 def body_without_partition(table: pa.Table) -> pa.Table:
-    return table.drop_columns(["method", "split"])
+    return table.drop_columns(["arm", "split"])
 
 
-GOOD_META = {SCHEMA_KEY: b"steps/2", PARTITION_KEY: b"method=epinet/split=test"}
+GOOD_META = {SCHEMA_KEY: b"steps/3", PARTITION_KEY: b"arm=epinet/split=test"}
 
 
 @pytest.fixture
@@ -131,21 +135,18 @@ def expected_order(rows: list[dict]) -> list[dict]:
 
 def test_shard_name_is_zero_padded_and_inclusive():
     assert shard_name(0, 99) == "seeds-000000-000099"
-    assert shard_name(1000, 1999, tag="tau0.5") == "tau0.5-seeds-001000-001999"
     with pytest.raises(ResultsError):
         shard_name(10, 9)
-    with pytest.raises(ResultsError):
-        shard_name(0, 1, tag="a/b")
 
 
 def test_schemas_carry_their_version_and_exact_types():
-    assert STEPS_SCHEMA.metadata[SCHEMA_KEY] == b"steps/2"
+    assert STEPS_SCHEMA.metadata[SCHEMA_KEY] == b"steps/3"
     assert STEPS_SCHEMA.field("raw_reward").type == pa.float64()
-    assert EPISODES_SCHEMA.metadata[SCHEMA_KEY] == b"episodes/1"
+    assert EPISODES_SCHEMA.metadata[SCHEMA_KEY] == b"episodes/2"
     assert STEPS_SCHEMA.field("t").type == pa.int32()
     assert STEPS_SCHEMA.field("agent_action").type == pa.int8()
     assert EPISODES_SCHEMA.field("n_queries").type == pa.int32()
-    assert "method" not in results.file_schema("steps").names
+    assert "arm" not in results.file_schema("steps").names
 
 
 # ---------------------------------------------------------------------------------------------
@@ -154,7 +155,7 @@ def test_schemas_carry_their_version_and_exact_types():
 
 def test_round_trip_equals_input(tmp_path, two_episodes):
     path = write_shard(tmp_path, "steps", steps_table(two_episodes), shard_name(0, 1))
-    assert path == tmp_path / "steps/method=epinet/split=test/seeds-000000-000001.parquet"
+    assert path == tmp_path / "steps/arm=epinet/split=test/seeds-000000-000001.parquet"
     back = read_dataset(tmp_path, "steps")
     assert back.schema.equals(STEPS_SCHEMA, check_metadata=True)
     assert back.to_pylist() == expected_order(two_episodes)
@@ -196,13 +197,11 @@ def test_partition_filtering(tmp_path):
         return set(zip(table["method"].to_pylist(), table["split"].to_pylist(), strict=True))
 
     assert combos(read_dataset(tmp_path, "steps")) == set(parts)
-    assert combos(read_dataset(tmp_path, "steps", method="epinet")) == set(parts[:2])
+    assert combos(read_dataset(tmp_path, "steps", arm="epinet")) == set(parts[:2])
     assert combos(read_dataset(tmp_path, "steps", split="test")) == {parts[0], parts[2]}
-    assert combos(read_dataset(tmp_path, "steps", method="epinet", split="validation")) == {
-        parts[1]
-    }
-    assert read_dataset(tmp_path, "steps", method="random").num_rows == 0
-    assert len(list_shards(tmp_path, "steps", method=["epinet", "ensemble"])) == 3
+    assert combos(read_dataset(tmp_path, "steps", arm="epinet", split="validation")) == {parts[1]}
+    assert read_dataset(tmp_path, "steps", arm="random").num_rows == 0
+    assert len(list_shards(tmp_path, "steps", arm=["epinet", "ensemble"])) == 3
 
 
 def test_reader_sorts_across_shards(tmp_path):
@@ -233,7 +232,9 @@ def test_write_accepts_typed_numpy_columns_and_python_lists(tmp_path):
     n = 2
     cols = {
         "study": ["unit"] * n,
+        "arm": np.array(["epinet"] * n),
         "method": np.array(["epinet"] * n),
+        "agent": np.array(["base"] * n),
         "split": ["test"] * n,
         "tau": np.full(n, 0.5),
         "episode_id": np.zeros(n, dtype=np.int64),
@@ -313,12 +314,15 @@ def test_write_refuses_nulls(tmp_path, two_episodes):
 
 def test_write_refuses_mixed_partitions_and_bad_values(tmp_path):
     mixed = step_rows(0, 1, method="epinet") + step_rows(1, 1, method="ensemble")
-    with pytest.raises(ResultsError, match="one method"):
+    with pytest.raises(ResultsError, match="one arm"):
         write_shard(tmp_path, "steps", steps_table(mixed), shard_name(0, 1))
     with pytest.raises(ResultsError, match="split"):
         write_shard(tmp_path, "steps", steps_table(step_rows(0, 1, split="train")), "s0")
-    with pytest.raises(ResultsError, match="method"):
+    with pytest.raises(ResultsError, match="bad arm name"):
         write_shard(tmp_path, "steps", steps_table(step_rows(0, 1, method="a=b")), "s0")
+    one_arm_two_taus = step_rows(0, 1) + step_rows(1, 1, tau=0.25)
+    with pytest.raises(ResultsError, match="arm 'epinet' has several taus"):
+        write_shard(tmp_path, "steps", steps_table(one_arm_two_taus), shard_name(0, 1))
     with pytest.raises(ResultsError, match="empty"):
         write_shard(tmp_path, "steps", STEPS_SCHEMA.empty_table(), "s0")
     bad_cause = [episode_row(0, 1, 0.0, 0, False, "fell")]
@@ -367,7 +371,7 @@ def test_truncated_shard_is_named(tmp_path, keep):
 def test_file_with_extra_column_is_named(tmp_path, two_episodes):
     body = body_without_partition(steps_table(two_episodes))
     body = body.append_column("note", pa.array(["x"] * body.num_rows))
-    path = tmp_path / "steps/method=epinet/split=test/x.parquet"
+    path = tmp_path / "steps/arm=epinet/split=test/x.parquet"
     write_raw(path, body, GOOD_META)
     with pytest.raises(ResultsError, match="note") as err:
         read_dataset(tmp_path, "steps")
@@ -376,7 +380,7 @@ def test_file_with_extra_column_is_named(tmp_path, two_episodes):
 
 def test_file_with_missing_column_is_named(tmp_path, two_episodes):
     body = body_without_partition(steps_table(two_episodes)).drop_columns(["queried"])
-    path = tmp_path / "steps/method=epinet/split=test/x.parquet"
+    path = tmp_path / "steps/arm=epinet/split=test/x.parquet"
     write_raw(path, body, GOOD_META)
     with pytest.raises(ResultsError, match="queried") as err:
         read_dataset(tmp_path, "steps")
@@ -387,7 +391,7 @@ def test_file_with_int64_column_is_named(tmp_path, two_episodes):
     body = body_without_partition(steps_table(two_episodes))
     i = body.schema.get_field_index("t")
     body = body.set_column(i, "t", body["t"].cast(pa.int64()))
-    path = tmp_path / "steps/method=epinet/split=test/x.parquet"
+    path = tmp_path / "steps/arm=epinet/split=test/x.parquet"
     write_raw(path, body, GOOD_META)
     with pytest.raises(ResultsError, match=r"'t'.*int64") as err:
         read_dataset(tmp_path, "steps")
@@ -397,14 +401,14 @@ def test_file_with_int64_column_is_named(tmp_path, two_episodes):
 @pytest.mark.parametrize(
     ("meta", "match"),
     [
-        ({SCHEMA_KEY: b"steps/1", PARTITION_KEY: b"method=epinet/split=test"}, "steps/1"),
-        ({SCHEMA_KEY: b"episodes/1", PARTITION_KEY: b"method=epinet/split=test"}, "episodes"),
+        ({SCHEMA_KEY: b"steps/2", PARTITION_KEY: b"arm=epinet/split=test"}, "steps/2"),
+        ({SCHEMA_KEY: b"episodes/2", PARTITION_KEY: b"arm=epinet/split=test"}, "episodes"),
         (None, "foreign"),
     ],
 )
 def test_wrong_version_or_foreign_schema_is_named(tmp_path, two_episodes, meta, match):
     body = body_without_partition(steps_table(two_episodes))
-    path = tmp_path / "steps/method=epinet/split=test/x.parquet"
+    path = tmp_path / "steps/arm=epinet/split=test/x.parquet"
     write_raw(path, body, meta)
     with pytest.raises(ResultsError, match=match) as err:
         read_dataset(tmp_path, "steps")
@@ -413,11 +417,11 @@ def test_wrong_version_or_foreign_schema_is_named(tmp_path, two_episodes, meta, 
 
 def test_misplaced_shard_is_named(tmp_path, two_episodes):
     path = write_shard(tmp_path, "steps", steps_table(two_episodes), shard_name(0, 1))
-    moved = tmp_path / "steps/method=ensemble/split=test" / path.name
+    moved = tmp_path / "steps/arm=ensemble/split=test" / path.name
     moved.parent.mkdir(parents=True)
     shutil.copy(path, moved)
     with pytest.raises(ResultsError, match="partition") as err:
-        read_dataset(tmp_path, "steps", method="ensemble")
+        read_dataset(tmp_path, "steps", arm="ensemble")
     assert str(moved) in str(err.value)
 
 
@@ -486,7 +490,7 @@ def test_check_names_the_first_mismatching_episode(consistent, change, match):
     episodes[0].update(change)
     with pytest.raises(ResultsError, match=match) as err:
         check_episodes_match_steps(steps, pa.Table.from_pylist(episodes, EPISODES_SCHEMA))
-    assert "method='epinet', split='test', tau=0.5, episode_id=0" in str(err.value)
+    assert "arm='epinet', split='test', episode_id=0" in str(err.value)
 
 
 def test_check_tolerates_only_rounding_in_the_return(consistent):

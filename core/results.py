@@ -1,7 +1,10 @@
 """Result datasets: the one place that defines, versions, writes and reads `steps` and `episodes`.
 
-Layout: ``<root>/<kind>/method=<method>/split=<split>/<shard>.parquet`` (hive partitions). The
-partition columns ``method`` and ``split`` live in the path, as the hive convention wants (so
+Rows are keyed by *arm* (`core.arms`): an arm id is a key, its method, acting agent and tau
+are values carried in every row, and no float is ever part of a key or a file name.
+
+Layout: ``<root>/<kind>/arm=<arm>/split=<split>/<shard>.parquet`` (hive partitions). The
+partition columns ``arm`` and ``split`` live in the path, as the hive convention wants (so
 ``pandas.read_parquet(<root>/steps)`` also works), and are recorded in each file's metadata too,
 so that a file moved into the wrong folder is caught. Every shard is validated on its own when it
 is read: Arrow's dataset reader fails as a whole on one truncated file, infers the schema from the
@@ -13,7 +16,6 @@ from __future__ import annotations
 
 import os
 import re
-import uuid
 from collections.abc import Iterable, Mapping, Sequence
 from pathlib import Path
 from typing import Any, Literal
@@ -23,6 +25,8 @@ import pandas as pd
 import pyarrow as pa
 import pyarrow.parquet as pq
 
+from core.atomic import atomic_write
+
 Kind = Literal["steps", "episodes"]
 TableLike = pa.Table | pd.DataFrame | Mapping[str, Any]
 
@@ -31,17 +35,20 @@ PARTITION_KEY = b"hilq.partition"
 KINDS: tuple[str, ...] = ("steps", "episodes")
 SPLITS: tuple[str, ...] = ("validation", "test")
 TERMINATIONS: tuple[str, ...] = ("goal", "lava", "ball", "timeout")
-PARTITION_COLUMNS: tuple[str, ...] = ("method", "split")
-# steps/2 added raw_reward (so success is recomputable from steps alone) and expert_acting.
-SCHEMA_VERSIONS: dict[str, int] = {"steps": 2, "episodes": 1}
+PARTITION_COLUMNS: tuple[str, ...] = ("arm", "split")
+# steps/2 added raw_reward (so success is recomputable from steps alone) and expert_acting;
+# steps/3 and episodes/2 key rows by arm id (with method, agent and tau as values).
+SCHEMA_VERSIONS: dict[str, int] = {"steps": 3, "episodes": 2}
+NO_METHOD = "none"  # the `method` of arms without an estimator (agent or expert alone)
 
 # Identifies one episode; `seed` is carried along but is not part of the identity.
-EPISODE_KEY: tuple[str, ...] = ("study", "method", "split", "tau", "episode_id")
+EPISODE_KEY: tuple[str, ...] = ("study", "arm", "split", "episode_id")
+ARM_VALUES: tuple[str, ...] = ("method", "agent", "tau")  # one value per arm
 SORT_KEYS: dict[str, tuple[str, ...]] = {"steps": (*EPISODE_KEY, "t"), "episodes": EPISODE_KEY}
 
-_METHOD_RE = re.compile(r"^[A-Za-z0-9][A-Za-z0-9_.+-]*$")
+NAME_RE = re.compile(r"^[A-Za-z0-9][A-Za-z0-9_.+-]*$")  # arm ids and method names: path-safe
 _SHARD_RE = re.compile(r"^[A-Za-z0-9][A-Za-z0-9_.+-]*$")
-_SEEDS_RE = re.compile(r"(?:^|-)seeds-(\d+)-(\d+)$")
+_SEEDS_RE = re.compile(r"^seeds-(\d+)-(\d+)$")
 
 # Pinned so that the same rows always give the same bytes (the writer stores no timestamps).
 _WRITE_OPTIONS: dict[str, Any] = {
@@ -59,7 +66,9 @@ _WRITE_OPTIONS: dict[str, Any] = {
 
 _KEY_FIELDS = [
     ("study", pa.string()),
+    ("arm", pa.string()),
     ("method", pa.string()),
+    ("agent", pa.string()),
     ("split", pa.string()),
     ("tau", pa.float64()),
     ("episode_id", pa.int64()),
@@ -123,16 +132,11 @@ def file_schema(kind: str) -> pa.Schema:
     return pa.schema([f for f in full if f.name not in PARTITION_COLUMNS], metadata=full.metadata)
 
 
-def shard_name(start_seed: int, end_seed: int, *, tag: str | None = None) -> str:
+def shard_name(start_seed: int, end_seed: int) -> str:
     """Deterministic shard name for the inclusive seed range, e.g. "seeds-000000-000099"."""
     if not 0 <= start_seed <= end_seed:
         raise ResultsError(f"bad seed range {start_seed}..{end_seed}")
-    name = f"seeds-{start_seed:06d}-{end_seed:06d}"
-    if tag is not None:
-        if not _SHARD_RE.match(tag):
-            raise ResultsError(f"bad shard tag {tag!r}")
-        name = f"{tag}-{name}"
-    return name
+    return f"seeds-{start_seed:06d}-{end_seed:06d}"
 
 
 def _check_kind(kind: str) -> None:
@@ -223,11 +227,12 @@ def _np(table: pa.Table, name: str) -> np.ndarray:
 
 
 def _check_domains(kind: str, table: pa.Table, where: str) -> None:
-    """Values that the schema cannot express: enums, path-safe method names, signs, NaN."""
-    bad = [m for m in np.unique(_np(table, "method")) if not _METHOD_RE.match(m)]
-    if bad:
-        # The method names a folder: no "/", "=" or spaces.
-        raise ResultsError(f"{where}: bad method name(s) {bad} (letters, digits, _ . + -)")
+    """Values that the schema cannot express: enums, path-safe names, signs, NaN."""
+    for name in ("arm", "method", "agent"):
+        bad = [m for m in np.unique(_np(table, name)) if not NAME_RE.match(m)]
+        if bad:
+            # The arm id names a folder: no "/", "=" or spaces.
+            raise ResultsError(f"{where}: bad {name} name(s) {bad} (letters, digits, _ . + -)")
     bad = sorted(set(np.unique(_np(table, "split"))) - set(SPLITS))
     if bad:
         raise ResultsError(f"{where}: split {bad} not in {SPLITS}")
@@ -295,6 +300,17 @@ def _check_unique(kind: str, table: pa.Table, where: str) -> None:
         )
 
 
+def _check_arm_values(table: pa.Table, where: str) -> None:
+    """Every row of one arm carries the same method, agent and tau (the arm's definition)."""
+    arms = _np(table, "arm")
+    for arm in np.unique(arms):
+        rows = arms == arm
+        for name in ARM_VALUES:
+            values = np.unique(_np(table, name)[rows])
+            if len(values) > 1:
+                raise ResultsError(f"{where}: arm {arm!r} has several {name}s {list(values)}")
+
+
 def _check_step_episodes(table: pa.Table, where: str) -> None:
     """Each episode is complete: t = 0..n-1, one seed, and only its last step is done."""
     starts, ends, lengths = _episode_bounds(table)
@@ -324,6 +340,7 @@ def validate_table(kind: str, data: TableLike, *, where: str = "table") -> pa.Ta
     _check_domains(kind, table, where)
     table = _sorted(kind, table)
     _check_unique(kind, table, where)
+    _check_arm_values(table, where)
     if kind == "steps":
         _check_step_episodes(table, where)
     return table
@@ -353,18 +370,15 @@ def _check_seed_range(table: pa.Table, name: str) -> None:
         )
 
 
-def _fsync_dir(path: Path) -> None:
-    fd = os.open(path, os.O_RDONLY)
-    try:
-        os.fsync(fd)
-    finally:
-        os.close(fd)
-
-
-def partition_dir(root: str | os.PathLike[str], kind: str, method: str, split: str) -> Path:
-    """The folder of one (method, split) partition of a dataset."""
+def partition_dir(root: str | os.PathLike[str], kind: str, arm: str, split: str) -> Path:
+    """The folder of one (arm, split) partition of a dataset."""
     _check_kind(kind)
-    return Path(root) / kind / f"method={method}" / f"split={split}"
+    return Path(root) / kind / f"arm={arm}" / f"split={split}"
+
+
+def shard_path(root: str | os.PathLike[str], kind: str, arm: str, split: str, name: str) -> Path:
+    """Where one shard file of an (arm, split) partition lives."""
+    return partition_dir(root, kind, arm, split) / f"{name}.parquet"
 
 
 def write_shard(
@@ -376,28 +390,14 @@ def write_shard(
     table = validate_table(kind, table_or_columns, where=f"shard {shard_name!r}")
     if table.num_rows == 0:
         raise ResultsError(f"shard {shard_name!r} is empty")
-    method, split = _single_value(table, "method"), _single_value(table, "split")
+    arm, split = _single_value(table, "arm"), _single_value(table, "split")
     _check_seed_range(table, shard_name)
 
     meta = dict(file_schema(kind).metadata)
-    meta[PARTITION_KEY] = f"method={method}/split={split}".encode()
+    meta[PARTITION_KEY] = f"arm={arm}/split={split}".encode()
     body = table.drop_columns(list(PARTITION_COLUMNS)).replace_schema_metadata(meta)
-
-    folder = partition_dir(root, kind, method, split)
-    folder.mkdir(parents=True, exist_ok=True)
-    final = folder / f"{shard_name}.parquet"
-    tmp = folder / f".{shard_name}.parquet.{os.getpid()}.{uuid.uuid4().hex}.tmp"
-    try:
-        with open(tmp, "wb") as f:
-            pq.write_table(body, f, **_WRITE_OPTIONS)
-            f.flush()
-            os.fsync(f.fileno())
-        os.replace(tmp, final)
-    except BaseException:
-        tmp.unlink(missing_ok=True)  # never leave a half-written temp file behind
-        raise
-    _fsync_dir(folder)
-    return final
+    path = shard_path(root, kind, arm, split, shard_name)
+    return atomic_write(path, lambda f: pq.write_table(body, f, **_WRITE_OPTIONS))
 
 
 # ---------------------------------------------------------------------------------------------
@@ -426,25 +426,23 @@ def list_shards(
     root: str | os.PathLike[str],
     kind: str,
     *,
-    method: str | Iterable[str] | None = None,
+    arm: str | Iterable[str] | None = None,
     split: str | Iterable[str] | None = None,
 ) -> list[Path]:
-    """Every shard file of the dataset (optionally of some methods/splits), sorted by path."""
+    """Every shard file of the dataset (optionally of some arms/splits), sorted by path."""
     _check_kind(kind)
     base = Path(root) / kind
     if not base.is_dir():
         raise ResultsError(f"{base}: no {kind} dataset here")
-    methods, splits = _as_filter(method), _as_filter(split)
+    arms, splits = _as_filter(arm), _as_filter(split)
     shards: list[Path] = []
-    for m_dir in _visible(base):
-        m = _partition_value(m_dir, "method")
-        for s_dir in _visible(m_dir):
+    for a_dir in _visible(base):
+        a = _partition_value(a_dir, "arm")
+        for s_dir in _visible(a_dir):
             s = _partition_value(s_dir, "split")
             if s not in SPLITS:
                 raise ResultsError(f"{s_dir}: split {s!r} not in {SPLITS}")
-            if (methods is not None and m not in methods) or (
-                splits is not None and s not in splits
-            ):
+            if (arms is not None and a not in arms) or (splits is not None and s not in splits):
                 continue
             for f in _visible(s_dir):
                 if not (f.is_file() and f.suffix == ".parquet"):
@@ -465,7 +463,7 @@ def read_shard(path: str | os.PathLike[str], kind: str) -> pa.Table:
     """Read and validate one shard file; partition columns come from its folder names."""
     _check_kind(kind)
     path = Path(path)
-    method = _partition_value(path.parent.parent, "method")
+    arm = _partition_value(path.parent.parent, "arm")
     split = _partition_value(path.parent, "split")
     pf, file_schema_ = _read_file_schema(path)
     meta = file_schema_.metadata or {}
@@ -476,7 +474,7 @@ def read_shard(path: str | os.PathLike[str], kind: str) -> pa.Table:
             f"{path}: schema {meta[SCHEMA_KEY].decode(errors='replace')!r}, "
             f"expected {_version_tag(kind).decode()!r}"
         )
-    partition = f"method={method}/split={split}".encode()
+    partition = f"arm={arm}/split={split}".encode()
     if meta.get(PARTITION_KEY) != partition:
         raise ResultsError(
             f"{path}: written for partition {meta.get(PARTITION_KEY)!r}, found in {partition!r}"
@@ -486,7 +484,7 @@ def read_shard(path: str | os.PathLike[str], kind: str) -> pa.Table:
     except (pa.ArrowException, OSError) as e:
         raise ResultsError(f"{path}: unreadable Parquet data: {e}") from e
     n = body.num_rows
-    body = body.append_column("method", pa.array([method] * n, pa.string()))
+    body = body.append_column("arm", pa.array([arm] * n, pa.string()))
     body = body.append_column("split", pa.array([split] * n, pa.string()))
     return validate_table(kind, body, where=str(path))
 
@@ -495,11 +493,11 @@ def read_dataset(
     root: str | os.PathLike[str],
     kind: str,
     *,
-    method: str | Iterable[str] | None = None,
+    arm: str | Iterable[str] | None = None,
     split: str | Iterable[str] | None = None,
 ) -> pa.Table:
     """All (matching) shards, each validated, concatenated and sorted by SORT_KEYS[kind]."""
-    paths = list_shards(root, kind, method=method, split=split)
+    paths = list_shards(root, kind, arm=arm, split=split)
     tables = [read_shard(p, kind) for p in paths]
     if not tables:
         return schema(kind).empty_table()
@@ -514,7 +512,9 @@ def read_dataset(
         raise ResultsError(
             f"{kind} row {_describe_key(table, row, SORT_KEYS[kind])} is in several shards: {files}"
         )
-    return table.drop_columns(["__shard"]).replace_schema_metadata(schema(kind).metadata)
+    table = table.drop_columns(["__shard"]).replace_schema_metadata(schema(kind).metadata)
+    _check_arm_values(table, f"{kind} dataset {Path(root) / kind}")  # across shards too
+    return table
 
 
 # ---------------------------------------------------------------------------------------------

@@ -1,11 +1,11 @@
 """Headline metrics from result rows alone: ratios with episode-bootstrap CIs, AUROC and AUPRC.
 
 Maths only, no I/O: every function takes tables (pyarrow or pandas) with the columns of
-`orchestrator.results` and returns numbers or a tidy pandas DataFrame. The bootstrap resamples
+`core.results` and returns numbers or a tidy pandas DataFrame. The bootstrap resamples
 EPISODES (steps of one episode are not independent): per-episode numerators and denominators are
-summed under a matrix of resample counts, so all metrics of one (method, tau) share the same
-resamples, and a fresh generator per group means methods with the same episode count draw the
-same episode positions (a paired bootstrap when they ran the same episode ids).
+summed under a matrix of resample counts, so all metrics of one arm share the same resamples,
+and a fresh generator per arm means arms with the same episode count draw the same episode
+positions (a paired bootstrap when they ran the same episode ids).
 """
 
 from __future__ import annotations
@@ -41,7 +41,9 @@ METRICS: tuple[str, ...] = (
     AUPRC_WOULD_TERMINATE,
 )
 SUMMARY_COLUMNS: tuple[str, ...] = (
+    "arm",
     "method",
+    "agent",
     "tau",
     "metric",
     "value",
@@ -52,6 +54,7 @@ SUMMARY_COLUMNS: tuple[str, ...] = (
 )
 
 _THRESHOLD_COLUMNS = [
+    "arm",
     "method",
     "tau",
     "n_episodes",
@@ -107,19 +110,40 @@ def _require_single(table: TableLike, name: str) -> None:
             raise ValueError(f"rows from several {name}s {list(values)}; filter to one first")
 
 
-def _groups(table: TableLike) -> list[tuple[str, float, np.ndarray]]:
-    """(method, tau, row indices) per group, sorted by method then tau."""
+@dataclass(frozen=True)
+class _Group:
+    """One arm's rows: its id, its (single) method, agent and tau, and its row indices."""
+
+    arm: str
+    method: str
+    agent: str
+    tau: float
+    rows: np.ndarray
+
+
+def _groups(table: TableLike) -> list[_Group]:
+    """One group per arm, sorted by arm id."""
     if _num_rows(table) == 0:
         return []
-    method = _column(table, "method").astype(str)
-    tau = _column(table, "tau").astype(np.float64)
-    methods, m_code = np.unique(method, return_inverse=True)
-    taus, t_code = np.unique(tau, return_inverse=True)
-    code = m_code * len(taus) + t_code
+    arm = _column(table, "arm").astype(str)
+    arms, code = np.unique(arm, return_inverse=True)
     groups = []
-    for c in np.unique(code):
+    for c, name in enumerate(arms):
         rows = np.flatnonzero(code == c)
-        groups.append((str(methods[c // len(taus)]), float(taus[c % len(taus)]), rows))
+        values = {}
+        for col in ("method", "agent", "tau"):
+            if not _has(table, col):
+                values[col] = "" if col != "tau" else float("nan")
+                continue
+            v = np.unique(_column(table, col)[rows])
+            if v.size != 1:
+                raise ValueError(f"arm {name!r} has several {col}s {list(v)}")
+            values[col] = v[0]
+        groups.append(
+            _Group(
+                str(name), str(values["method"]), str(values["agent"]), float(values["tau"]), rows
+            )
+        )
     return groups
 
 
@@ -340,7 +364,7 @@ def _ranking_with_ci(
 
 @dataclass(frozen=True)
 class _Episodes:
-    """One (method, tau) group's steps folded per episode (episodes sorted by episode_id)."""
+    """One arm's steps folded per episode (episodes sorted by episode_id)."""
 
     ids: np.ndarray
     step_episode: np.ndarray  # episode position of each step of the group
@@ -385,25 +409,21 @@ class _Episodes:
         )
 
 
-def _success_per_episode(
-    episodes: TableLike, method: str, tau: float, ids: np.ndarray
-) -> np.ndarray:
+def _success_per_episode(episodes: TableLike, arm: str, ids: np.ndarray) -> np.ndarray:
     """Success of each episode in `ids` from the episodes table; the id sets must agree."""
     if _num_rows(episodes) == 0:
-        raise ValueError(f"episodes table has no rows for method={method!r}, tau={tau!r}")
-    mask = (_column(episodes, "method").astype(str) == method) & (
-        _column(episodes, "tau").astype(np.float64) == tau
-    )
+        raise ValueError(f"episodes table has no rows for arm={arm!r}")
+    mask = _column(episodes, "arm").astype(str) == arm
     ep_ids = _column(episodes, "episode_id")[mask]
     success = _column(episodes, "success")[mask].astype(bool)
     if ep_ids.size != np.unique(ep_ids).size:
-        raise ValueError(f"duplicate episode ids in episodes for method={method!r}, tau={tau!r}")
+        raise ValueError(f"duplicate episode ids in episodes for arm={arm!r}")
     order = np.argsort(ep_ids)
     if not np.array_equal(ep_ids[order], ids):
         missing = np.setdiff1d(ids, ep_ids)[:5].tolist()
         extra = np.setdiff1d(ep_ids, ids)[:5].tolist()
         raise ValueError(
-            f"method={method!r}, tau={tau!r}: episode ids differ between steps and episodes "
+            f"arm={arm!r}: episode ids differ between steps and episodes "
             f"(only in steps: {missing}, only in episodes: {extra})"
         )
     return success[order].astype(np.float64)
@@ -416,13 +436,13 @@ def _success_per_episode(
 def _group_metrics(
     steps: TableLike,
     episodes: TableLike | None,
-    group: tuple[str, float, np.ndarray],
+    group: _Group,
     counts: np.ndarray | None,
     confidence: float,
     ranking_ci: bool,
 ) -> list[tuple[str, _Stat, float]]:
-    """(metric, (value, lo, hi), n) for one (method, tau) group, in METRICS order."""
-    method, tau, rows = group
+    """(metric, (value, lo, hi), n) for one arm, in METRICS order."""
+    rows = group.rows
     ep = _Episodes.fold(steps, rows)
     n_ep, n_queries, ones = ep.ids.size, ep.queries.sum(), np.ones(ep.ids.size)
     out: list[tuple[str, _Stat, float]] = [
@@ -435,9 +455,9 @@ def _group_metrics(
         out.append((TERMINAL_AVOIDANCE, _ratio_with_ci(ep.avoided, ones, counts, confidence), n_ep))
     success = ep.success
     if episodes is not None:
-        from_episodes = _success_per_episode(episodes, method, tau, ep.ids)
+        from_episodes = _success_per_episode(episodes, group.arm, ep.ids)
         if success is not None and not np.array_equal(success, from_episodes):
-            raise ValueError(f"method={method!r}, tau={tau!r}: success differs from the steps")
+            raise ValueError(f"arm={group.arm!r}: success differs from the steps")
         success = from_episodes
     if success is not None:
         out.append((SUCCESS_RATE, _ratio_with_ci(success, ones, counts, confidence), n_ep))
@@ -473,7 +493,7 @@ def summary_table(
     seed: int = 0,
     ranking_ci: bool = True,
 ) -> pd.DataFrame:
-    """One row per (method, tau, metric): value, ci_low, ci_high, n (denominator), n_episodes."""
+    """One row per (arm, metric): value, ci_low, ci_high, n (denominator), n_episodes."""
     for table in (steps, episodes):
         if table is not None:
             _require_single(table, "split")
@@ -482,9 +502,8 @@ def summary_table(
         raise ValueError("need n_resamples >= 0 and 0 < confidence < 1")
     records: list[dict[str, object]] = []
     for group in _groups(steps):
-        method, tau, rows = group
-        n_ep = np.unique(_column(steps, "episode_id")[rows]).size
-        # A fresh generator per group: results do not depend on which other groups are present.
+        n_ep = np.unique(_column(steps, "episode_id")[group.rows]).size
+        # A fresh generator per arm: results do not depend on which other arms are present.
         rng = np.random.default_rng(seed)
         counts = bootstrap_counts(n_ep, n_resamples, rng) if n_resamples else None
         for metric, (value, lo, hi), n in _group_metrics(
@@ -492,8 +511,10 @@ def summary_table(
         ):
             records.append(
                 {
-                    "method": method,
-                    "tau": tau,
+                    "arm": group.arm,
+                    "method": group.method,
+                    "agent": group.agent,
+                    "tau": group.tau,
                     "metric": metric,
                     "value": value,
                     "ci_low": lo,
@@ -507,16 +528,17 @@ def summary_table(
 
 
 def threshold_table(steps: TableLike) -> pd.DataFrame:
-    """Per (method, tau) of a tau grid: query rate, queries per episode and querying accuracy."""
+    """Per arm of a tau grid: query rate, queries per episode and querying accuracy."""
     _require_single(steps, "split")
     _require_single(steps, "study")
     records = []
-    for method, tau, rows in _groups(steps):
-        ep = _Episodes.fold(steps, rows)
+    for group in _groups(steps):
+        ep = _Episodes.fold(steps, group.rows)
         n_steps, n_queries = ep.steps.sum(), ep.queries.sum()
         record: dict[str, object] = dict(
-            method=method,
-            tau=tau,
+            arm=group.arm,
+            method=group.method,
+            tau=group.tau,
             n_episodes=ep.ids.size,
             n_steps=int(n_steps),
             n_queries=int(n_queries),

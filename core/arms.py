@@ -1,0 +1,66 @@
+"""Arms: what one evaluated configuration is, and the names of the study's fixed arms.
+
+An arm is (id, method, params, tau) plus the trained agent that acts. The id is the key that
+rows, shard folders, Tune trials and selections are stored under; tau is a value it carries,
+never a key or a file name, so two arms may share a tau and a float never has to round-trip.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+from collections.abc import Mapping
+from dataclasses import dataclass, field
+from typing import Any
+
+from core.results import NAME_RE, NO_METHOD
+
+# The arms every study evaluates beside its methods (their ids, also their rows' `arm`).
+AGENT_ALONE = "agent"
+ORACLE_ALONE = "oracle"
+UNREG_ALONE = "agent_unregularized"
+UNREG_EPINET = "epinet_unregularized"
+BASE_AGENT = "base"
+UNREG_AGENT = "base_unregularized"
+
+
+@dataclass(frozen=True)
+class Arm:
+    """One evaluated configuration: `method` scores `agent`'s steps, the expert acts above `tau`.
+
+    `method` None means no estimator (score 0): tau +inf is the agent alone, -inf the expert
+    alone. `params` are the estimator's config (the study's `estimators.<method>` section).
+    """
+
+    id: str
+    method: str | None = None
+    agent: str = BASE_AGENT
+    tau: float = math.inf
+    params: Mapping[str, Any] = field(default_factory=dict, hash=False, compare=False)
+
+    def __post_init__(self) -> None:
+        if not NAME_RE.match(self.id):
+            raise ValueError(f"arm id {self.id!r} must be letters, digits, _ . + - (a folder name)")
+        object.__setattr__(self, "tau", float(self.tau))
+        if math.isnan(self.tau):
+            raise ValueError(f"arm {self.id}: tau must be a number or +-inf, not nan")
+        object.__setattr__(self, "params", dict(self.params))
+
+    @property
+    def method_name(self) -> str:
+        """The `method` column of this arm's rows (`"none"` without an estimator)."""
+        return self.method or NO_METHOD
+
+    def at(self, arm_id: str, tau: float) -> Arm:
+        """The same method, agent and params under another id and tau (a grid point)."""
+        return Arm(arm_id, self.method, self.agent, tau, self.params)
+
+    def describe(self) -> str:
+        """A short human-readable label: id, method, agent, tau."""
+        params = f" {json.dumps(self.params, sort_keys=True)}" if self.params else ""
+        return f"{self.id} ({self.method_name} on {self.agent}, tau={self.tau:.4g}{params})"
+
+
+def grid_arms(template: Arm, phase: str, taus: list[float], start: int = 0) -> list[Arm]:
+    """The arms of one tau grid: ids `<template>-<phase><k>`, k counting from `start`."""
+    return [template.at(f"{template.id}-{phase}{start + k:02d}", t) for k, t in enumerate(taus)]

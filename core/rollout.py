@@ -1,0 +1,251 @@
+"""The one rollout loop: the human-in-the-loop episode loop (paper 3.3), vectorised over envs.
+
+Every place that steps HazardGrid envs with a trained policy outside RLlib runs through
+`run_episodes`: test and validation episodes, the thresholds' pilot, the estimators' training
+data (through a `Recorder`) and the learning benchmark.
+
+Each step, for every env in lock step: the base policy steps -> the agent's intended action is
+sampled from pi(.|s) -> the estimator scores the step (given each env's episode seed, t and the
+intended action) -> if `score > tau` the expert (an oracle) acts instead and keeps control for
+`handover_steps` steps, after which (optionally) the agent's GRU state is reset; otherwise the
+intended action is executed. At every step, queried or not, the oracle's answer and
+`would_terminate(intended)` are recorded as shadow labels, so that any threshold can be audited.
+
+Finished envs are refilled with the next episode seed, so one batched policy call and one
+batched estimator call serve the whole batch. Every random choice derives from the episode's
+seed (and t), so an episode's rows do not depend on the batch size or on which worker ran it.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+from dataclasses import dataclass
+from typing import TYPE_CHECKING, Any, Literal, Protocol
+
+import numpy as np
+from pydantic import BaseModel, ConfigDict, Field
+
+from agents.policy import Policy, StepOut, sample_actions
+from envs.oracle import DEFAULT_HORIZON, query
+from envs.spec import EnvSpec
+
+if TYPE_CHECKING:  # a runtime import would load JAX for every loop user
+    from estimators.base import Estimator, StepContext
+
+
+class LoopConfig(BaseModel):
+    """How the expert is consulted and how episodes are batched (the evaluation section)."""
+
+    model_config = ConfigDict(extra="forbid", frozen=True)
+
+    oracle: Literal["astar", "optimal"] = Field("astar", description="the expert")
+    oracle_horizon: int = Field(DEFAULT_HORIZON, ge=1, description="A* ball-forecast horizon")
+    handover_reset: bool = Field(True, description="reset the agent's GRU after the expert acts")
+    handover_steps: int = Field(1, ge=1, description="expert steps per query (paper: 1)")
+    batch_size: int = Field(64, ge=1, description="envs stepped in lock step per worker")
+    sample_seed: int = Field(0, ge=0, description="seeds the agent's action sampling")
+    greedy: bool = Field(False, description="the intended action is the most likely one")
+
+
+STEP_DTYPES: dict[str, Any] = {
+    "episode_id": np.int64,
+    "seed": np.int64,
+    "t": np.int32,
+    "score": np.float64,
+    "queried": np.bool_,
+    "agent_action": np.int8,
+    "oracle_action": np.int8,
+    "agent_action_optimal": np.bool_,
+    "agent_would_terminate": np.bool_,
+    "executed_action": np.int8,
+    "expert_acting": np.bool_,
+    "reward": np.float64,
+    "raw_reward": np.float64,
+    "terminated": np.bool_,
+    "truncated": np.bool_,
+}
+EPISODE_DTYPES: dict[str, Any] = {
+    "episode_id": np.int64,
+    "seed": np.int64,
+    "length": np.int32,
+    "return": np.float64,
+    "success": np.bool_,
+    "n_queries": np.int32,
+    "terminal_avoided": np.bool_,
+    "termination": object,
+}
+
+
+@dataclass(frozen=True)
+class StepBatch:
+    """One lock step as the loop saw it, before any env moved: what a `Recorder` reads."""
+
+    active: np.ndarray  # bool [B]: the slot runs an episode (the others are padding)
+    obs: np.ndarray  # uint8 [B, 5, 5, 3]: what the policy read
+    out: StepOut  # the policy's step
+    context: StepContext  # episode seeds, t and intended actions
+    scores: np.ndarray  # float64 [B]
+
+
+class Recorder(Protocol):
+    """Collects what one consumer needs from every lock step (e.g. an estimator's data)."""
+
+    def on_step(self, batch: StepBatch) -> bool:
+        """Record one lock step; return True to end the run now (enough data)."""
+        ...
+
+
+@dataclass
+class LoopResult:
+    """Column arrays for the `steps` and `episodes` datasets (without the arm columns)."""
+
+    steps: dict[str, np.ndarray]
+    episodes: dict[str, np.ndarray]
+
+    @property
+    def n_episodes(self) -> int:
+        """How many episodes finished."""
+        return len(self.episodes["episode_id"])
+
+
+class _Slot:
+    """One env of the batch and the bookkeeping of the episode it is running."""
+
+    def __init__(self, env_spec: EnvSpec):
+        self.env = env_spec.make()
+        self.active = False
+        self.obs = np.zeros(self.env.observation_space.shape, dtype=np.uint8)
+        self.episode_id, self.seed, self.t = -1, -1, 0
+
+    def start(self, episode_id: int, seed: int, sample_seed: int) -> None:
+        self.obs, _ = self.env.reset(seed=seed)
+        self.episode_id, self.seed, self.t = episode_id, seed, 0
+        self.rng = np.random.default_rng([sample_seed, seed])
+        self.ret, self.n_queries, self.avoided, self.expert_left = 0.0, 0, False, 0
+        self.active = True
+
+
+def run_episodes(
+    policy: Policy,
+    estimator: Estimator | None,
+    seeds: Sequence[int],
+    tau: float,
+    loop: LoopConfig,
+    env_spec: EnvSpec | None = None,
+    *,
+    episode_ids: Sequence[int] | None = None,
+    recorders: Sequence[Recorder] = (),
+) -> LoopResult:
+    """Run one episode per seed and record every step.
+
+    With `estimator=None` every score is 0, so `tau=inf` never queries (the agent alone) and
+    `tau=-inf` always does (the expert alone). A recorder that asks to stop ends the run at
+    once; episodes still running then are left out of the result.
+    """
+    from estimators.base import StepContext
+
+    if np.isnan(tau):
+        raise ValueError(f"tau must be a number or +-inf, got {tau}")
+    env_spec = env_spec or EnvSpec()
+    ids = list(range(len(seeds))) if episode_ids is None else list(episode_ids)
+    if len(ids) != len(seeds):
+        raise ValueError("episode_ids and seeds differ in length")
+    queue = list(zip(ids, seeds, strict=True))[::-1]
+    n_slots = max(1, min(loop.batch_size, len(queue)))
+    slots = [_Slot(env_spec) for _ in range(n_slots)]
+    for slot in slots:
+        if queue:
+            slot.start(*queue.pop(), loop.sample_seed)
+    state = policy.initial_state(n_slots)
+    if estimator is not None:
+        estimator.reset(n_slots)
+    steps: dict[str, list] = {k: [] for k in STEP_DTYPES}
+    episodes: dict[str, list] = {k: [] for k in EPISODE_DTYPES}
+
+    while any(s.active for s in slots):
+        obs = np.stack([s.obs for s in slots])
+        out = policy.step(obs, state)
+        active = np.array([s.active for s in slots])
+        uniforms = np.array([s.rng.random() if s.active else 0.0 for s in slots])
+        intended = out.logits.argmax(axis=1) if loop.greedy else sample_actions(out.probs, uniforms)
+        context = StepContext(
+            episode_seed=np.array([s.seed for s in slots], dtype=np.int64),
+            t=np.array([s.t for s in slots], dtype=np.int64),
+            intended=intended.astype(np.int64),
+        )
+        scores = (
+            np.zeros(n_slots)
+            if estimator is None
+            else np.asarray(estimator.score(obs, out, context), dtype=np.float64)
+        )
+        batch = StepBatch(active, obs, out, context, scores)
+        if any([r.on_step(batch) for r in recorders]):  # a list: every recorder sees the step
+            break
+        expert_acted = np.zeros(n_slots, dtype=bool)
+        refill = np.zeros(n_slots, dtype=bool)
+        for b, slot in enumerate(slots):
+            if not slot.active:
+                continue
+            answer = query(slot.env, loop.oracle, horizon=loop.oracle_horizon)
+            agent_action = int(intended[b])
+            would_die = slot.env.would_terminate(agent_action)
+            queried = bool(scores[b] > tau) and slot.expert_left == 0
+            if queried:
+                slot.expert_left = loop.handover_steps
+            executed = answer.action if slot.expert_left > 0 else agent_action
+            expert_acted[b] = slot.expert_left > 0
+            slot.expert_left = max(0, slot.expert_left - 1)
+            slot.obs, reward, terminated, truncated, info = slot.env.step(executed)
+            slot.ret += reward
+            slot.n_queries += queried
+            slot.avoided |= queried and would_die
+            for key, value in (
+                ("episode_id", slot.episode_id),
+                ("seed", slot.seed),
+                ("t", slot.t),
+                ("score", scores[b]),
+                ("queried", queried),
+                ("agent_action", agent_action),
+                ("oracle_action", answer.action),
+                ("agent_action_optimal", agent_action in answer.optimal_actions),
+                ("agent_would_terminate", would_die),
+                ("executed_action", executed),
+                ("expert_acting", expert_acted[b]),
+                ("reward", reward),
+                ("raw_reward", info["raw_reward"]),
+                ("terminated", terminated),
+                ("truncated", truncated),
+            ):
+                steps[key].append(value)
+            slot.t += 1
+            if terminated or truncated:
+                for key, value in (
+                    ("episode_id", slot.episode_id),
+                    ("seed", slot.seed),
+                    ("length", slot.t),
+                    ("return", slot.ret),
+                    ("success", info["termination"] == "goal"),
+                    ("n_queries", slot.n_queries),
+                    ("terminal_avoided", slot.avoided),
+                    ("termination", info["termination"]),
+                ):
+                    episodes[key].append(value)
+                slot.active = False
+                refill[b] = True
+                if queue:
+                    slot.start(*queue.pop(), loop.sample_seed)
+        # The agent's GRU restarts after each expert step (paper 4.6) and with a new episode.
+        reset_rows = refill | (expert_acted if loop.handover_reset else False)
+        state = policy.reset_state(out.state, reset_rows) if reset_rows.any() else out.state
+        if estimator is not None and reset_rows.any():
+            estimator.reset_envs(reset_rows)
+
+    step_cols = _columns(steps, STEP_DTYPES)
+    finished = np.isin(step_cols["episode_id"], np.asarray(episodes["episode_id"], np.int64))
+    if not finished.all():  # a recorder stopped the run: drop the unfinished episodes
+        step_cols = {k: v[finished] for k, v in step_cols.items()}
+    return LoopResult(steps=step_cols, episodes=_columns(episodes, EPISODE_DTYPES))
+
+
+def _columns(rows: dict[str, list], dtypes: dict[str, Any]) -> dict[str, np.ndarray]:
+    return {k: np.asarray(v, dtype=dtypes[k]) for k, v in rows.items()}

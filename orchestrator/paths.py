@@ -1,0 +1,97 @@
+"""Where everything of a study lives: the one definition of its folders and file names."""
+
+from __future__ import annotations
+
+import json
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+from core.atomic import atomic_write
+
+STAGES = ("train", "epinet", "thresholds", "evaluate", "report")
+CONFIG_FILE = "config.json"
+DONE_FILE = "_DONE"
+CHECKPOINTS_FILE = "checkpoints.json"  # in a Tune training experiment's folder
+CURVES_FILE = "learning_curves.parquet"  # likewise
+
+
+@dataclass(frozen=True)
+class StudyPaths:
+    """A study folder: `<storage>/<study>/`, one sub-folder per stage."""
+
+    root: Path
+
+    def __post_init__(self) -> None:
+        object.__setattr__(self, "root", Path(self.root))
+
+    # ---------------------------------------------------------------- stages
+    def stage(self, name: str) -> Path:
+        """The folder of one stage."""
+        if name not in STAGES:
+            raise ValueError(f"unknown stage {name!r}; stages are {list(STAGES)}")
+        return self.root / name
+
+    def done(self, name: str) -> bool:
+        """Whether the stage finished (its marker exists)."""
+        return (self.stage(name) / DONE_FILE).exists()
+
+    def mark_done(self, name: str, info: dict[str, Any]) -> None:
+        """Write the stage's completion marker atomically."""
+        text = json.dumps(info, indent=2, sort_keys=True, default=str)
+        atomic_write(self.stage(name) / DONE_FILE, text)
+
+    def info(self, name: str) -> dict[str, Any]:
+        """The completion marker's contents ({} while not done)."""
+        path = self.stage(name) / DONE_FILE
+        return json.loads(path.read_text()) if path.exists() else {}
+
+    # ---------------------------------------------------------------- files
+    @property
+    def config(self) -> Path:
+        """The resolved config of the study."""
+        return self.root / CONFIG_FILE
+
+    @property
+    def checkpoints(self) -> Path:
+        """Train stage: trial name -> checkpoint (JSON)."""
+        return self.stage("train") / CHECKPOINTS_FILE
+
+    @property
+    def learning_curves(self) -> Path:
+        """Train stage: per-iteration metrics of every trial."""
+        return self.stage("train") / CURVES_FILE
+
+    def epinet_params(self, agent: str) -> Path:
+        """Epinet stage: one agent's fitted epinet."""
+        return self.stage("epinet") / f"{agent}.npz"
+
+    @property
+    def validation_data(self) -> Path:
+        """Thresholds stage: the validation `steps`/`episodes` datasets."""
+        return self.stage("thresholds") / "data"
+
+    @property
+    def threshold_grid(self) -> Path:
+        """Thresholds stage: every validation arm's row (and which ones were chosen)."""
+        return self.stage("thresholds") / "thresholds.parquet"
+
+    @property
+    def selected(self) -> Path:
+        """Thresholds stage: the chosen arm of each method (JSON)."""
+        return self.stage("thresholds") / "selected.json"
+
+    @property
+    def test_data(self) -> Path:
+        """Evaluate stage: the test `steps`/`episodes` datasets."""
+        return self.stage("evaluate")
+
+    @property
+    def report_md(self) -> Path:
+        """Report stage: the report."""
+        return self.stage("report") / "report.md"
+
+    @property
+    def metrics(self) -> Path:
+        """Report stage: every metric of every arm, with CIs."""
+        return self.stage("report") / "metrics.parquet"
