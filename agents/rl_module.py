@@ -9,7 +9,7 @@ exactly the hidden states the env runner used.
 
 from __future__ import annotations
 
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from typing import Any
 
 import numpy as np
@@ -62,7 +62,14 @@ class PPOGRUModule(TorchRLModule, ValueFunctionAPI):
 
     @override(TorchRLModule)
     def setup(self) -> None:
-        self.module_config = ModuleConfig.from_model_config(self.model_config)
+        config = ModuleConfig.from_model_config(self.model_config)
+        # Resolve compute_dtype "auto" once, in the process that builds the module (a trial's
+        # learner), and keep the result in `model_config`: RLlib pickles that attribute as the
+        # constructor kwargs of every checkpoint (`RLModule.get_ctor_args_and_kwargs`), so a
+        # module or Policy loaded later runs in the dtype it trained in, whatever the CPU.
+        self.module_config = replace(config, network=config.network.resolved())
+        dtype = self.module_config.network.compute_dtype
+        self.model_config = {**dict(self.model_config or {}), "compute_dtype": dtype}
         self.net = PPOGRUNet(self.module_config.network)
 
     @override(TorchRLModule)
@@ -105,4 +112,4 @@ class PPOGRUModule(TorchRLModule, ValueFunctionAPI):
         if embeddings is None:
             _, values, _, _ = self._unroll(batch, batch.get(GRU_RESET))
             return values
-        return self.net.critic(embeddings).squeeze(-1)
+        return self.net.value(embeddings)

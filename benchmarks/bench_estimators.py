@@ -3,9 +3,10 @@
 .venv/bin/python benchmarks/bench_estimators.py [--members 5] [--steps 50000] [--epochs 100]
 
 Per step at batch 1 and 64: the base policy's own forward (the baseline), each estimator's
-`score` (the ensemble batched and as K sequential forwards), then stage 2 at paper scale: the
-frozen base policy's rollout and the epinet fit. Untrained networks: the cost does not depend
-on the weights. torch runs on one thread (two threads contend on a shared 2-core machine).
+`score` (the ensemble as one K-member forward, `agents.MemberBatch`, and as K sequential
+`Policy.step`s), then stage 2 at paper scale: the frozen base policy's rollout and the epinet
+fit. Untrained networks: the cost does not depend on the weights. torch runs on one thread
+(two threads contend on a shared 2-core machine).
 """
 
 from __future__ import annotations
@@ -18,15 +19,22 @@ import numpy as np
 import torch
 
 from agents import Policy, PPOGRUNet
+from core.estimator_data import collect_features
+from core.rollout import LoopConfig
 from envs import HazardGridEnv
-from estimators import EnsembleConfig, EnsembleEstimator, EntropyEstimator, RandomEstimator
+from envs.spec import EnvSpec
+from estimators import (
+    EnsembleConfig,
+    EnsembleEstimator,
+    EntropyEstimator,
+    RandomEstimator,
+    StepContext,
+)
 from estimators.epinet import (
     EpinetConfig,
     EpinetEstimator,
     EpinetNetworkConfig,
     EpinetTrainConfig,
-    RolloutConfig,
-    collect_rollout,
     fit,
     initial_params,
 )
@@ -89,6 +97,7 @@ def main() -> None:
         obs = observations(batch)
         state = base.initial_state(batch)
         out = base.step(obs, state)
+        context = StepContext.first_steps(np.arange(batch))
         rows.setdefault("base policy step (baseline)", []).append(
             per_call(lambda: base.step(obs, state), args.repeats, inner)  # noqa: B023
         )
@@ -103,10 +112,14 @@ def main() -> None:
             est.reset(batch)
             if name.startswith("epinet"):
                 t0 = time.perf_counter()
-                est.score(obs, out)
+                est.score(obs, out, context)
                 compile_s[batch] = time.perf_counter() - t0
             rows.setdefault(name, []).append(
-                per_call(lambda est=est: est.score(obs, out), args.repeats, inner)  # noqa: B023
+                per_call(
+                    lambda est=est: est.score(obs, out, context),  # noqa: B023
+                    args.repeats,
+                    inner,
+                )
             )
     for name, cells in rows.items():
         text = "".join(f"{1e3 * med:10.3f} / {1e3 * low:6.3f} ms" for med, low in cells)
@@ -131,11 +144,12 @@ def main() -> None:
     )
 
     t0 = time.perf_counter()
-    data = collect_rollout(base, RolloutConfig(n_steps=args.steps))
+    seeds = range(args.steps)  # every episode lasts at least one step
+    data = collect_features(base, args.steps, seeds, LoopConfig(batch_size=32), EnvSpec())
     rollout_s = time.perf_counter() - t0
     print(
         f"epinet data: {args.steps} rollout steps of the base policy (32 envs) in {rollout_s:.1f} s"
-        f" ({args.steps / rollout_s:.0f} steps/s, {len(data.episode_seeds)} episodes)"
+        f" ({args.steps / rollout_s:.0f} steps/s, {len(np.unique(data.episode_seed))} episodes)"
     )
     train = EpinetTrainConfig(epochs=args.epochs)
     result = fit(data.features, data.entropy, EpinetNetworkConfig(), train)

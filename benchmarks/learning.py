@@ -49,6 +49,15 @@ def scripted_success(name: str, seeds: np.ndarray) -> np.ndarray:
     return np.array(wins)
 
 
+def agent_success(
+    policy: Policy, seeds: np.ndarray, greedy: bool = False
+) -> tuple[np.ndarray, np.ndarray]:
+    """Per-episode success and length of the agent alone (rollout loop), in seed order."""
+    result = run_episodes(policy, None, seeds.tolist(), np.inf, LoopConfig(greedy=greedy))
+    order = np.argsort(result.episodes["seed"])
+    return result.episodes["success"][order], result.episodes["length"][order]
+
+
 def line(label: str, success: np.ndarray, blocked: np.ndarray) -> str:
     """One row: overall, blocked and unblocked success rates."""
     return (
@@ -82,9 +91,7 @@ def main() -> None:
         policy = Policy.from_checkpoint(ckpt)
         for greedy in (False, True):
             t0 = time.perf_counter()
-            result = run_episodes(policy, None, seeds.tolist(), np.inf, LoopConfig(greedy=greedy))
-            order = np.argsort(result.episodes["seed"])
-            success = result.episodes["success"][order]
+            success, _ = agent_success(policy, seeds, greedy)
             label = f"{ckpt.parent.name}/{ckpt.name} ({'greedy' if greedy else 'sampled'})"
             print(line(label, success, blocked) + f"  [{time.perf_counter() - t0:.1f} s]")
 

@@ -32,11 +32,10 @@ from typing import Any
 import numpy as np
 import pandas as pd
 import yaml
-from learning import TEST_SEED_START, blocked_mask, scripted_success
+from learning import TEST_SEED_START, agent_success, blocked_mask, scripted_success
 from pydantic import ValidationError
 
 from agents.policy import Policy
-from core.rollout import LoopConfig, run_episodes
 from orchestrator.cli import load_config
 from orchestrator.config import TrainConfig
 from orchestrator.ray_session import ray_session
@@ -87,16 +86,12 @@ def check_shared(variants: dict[str, TrainConfig]) -> TrainConfig:
 
 def score(checkpoint: Path, seeds: np.ndarray, blocked: np.ndarray) -> dict[str, float]:
     """Sampled-action success overall, on blocked and on clear layouts, and mean length."""
-    result = run_episodes(
-        Policy.from_checkpoint(checkpoint), None, seeds.tolist(), np.inf, LoopConfig()
-    )
-    order = np.argsort(result.episodes["seed"])
-    success = np.asarray(result.episodes["success"])[order]
+    success, length = agent_success(Policy.from_checkpoint(checkpoint), seeds)
     return {
         "success": float(success.mean()),
         "blocked": float(success[blocked].mean()),
         "clear": float(success[~blocked].mean()),
-        "length": float(np.asarray(result.episodes["length"]).mean()),
+        "length": float(length.mean()),
     }
 
 

@@ -1,7 +1,8 @@
-"""PPO-GRU network: the paper's shapes, the hand-unrolled GRU, resets, pooling, bf16."""
+"""PPO-GRU network: the paper's shapes, the hand-unrolled GRU, resets, pooling, bf16, members."""
 
 from __future__ import annotations
 
+import dataclasses
 from pathlib import Path
 
 import pytest
@@ -12,9 +13,13 @@ from agents.network import (
     PPOGRUNet,
     adaptive_pool_matrix,
     cpu_has_bf16,
+    forward_members,
     gru_unroll,
     resolve_compute_dtype,
+    stack_members,
 )
+
+SMALL = NetworkConfig(conv_channels=(8, 16), gru_hidden=32, head_hidden=16)
 
 
 @pytest.fixture(scope="module")
@@ -45,8 +50,40 @@ def test_paper_architecture_and_shapes(net):
     assert 4.0e6 < sum(p.numel() for p in net.parameters()) < 4.5e6
 
 
+def test_parameter_names_shapes_and_order_are_the_checkpoints(net):
+    # Checkpoints hold this state_dict; the registration order is also the initialisation order.
+    gru = [
+        (f"gru.{kind}_{part}_l{k}", shape)
+        for k, i in ((0, 1024), (1, 512))
+        for kind, part, shape in (
+            ("weight", "ih", (1536, i)),
+            ("weight", "hh", (1536, 512)),
+            ("bias", "ih", (1536,)),
+            ("bias", "hh", (1536,)),
+        )
+    ]
+    heads = [
+        (f"{head}.{i}.{kind}", shape)
+        for head, out in (("actor", 3), ("critic", 1))
+        for i, size in ((0, (256, 512)), (2, (out, 256)))
+        for kind, shape in (("weight", size), ("bias", size[:1]))
+    ]
+    expected = [
+        ("encoder.0.weight", (32, 3, 3, 3)),
+        ("encoder.0.bias", (32,)),
+        ("encoder.2.weight", (64, 32, 3, 3)),
+        ("encoder.2.bias", (64,)),
+        *gru,
+        *heads,
+    ]
+    assert [(k, tuple(v.shape)) for k, v in net.state_dict().items()] == expected
+    torch.manual_seed(0)
+    again = PPOGRUNet().state_dict()
+    assert all(torch.equal(again[k], v) for k, v in net.state_dict().items())
+
+
 def test_hand_unrolled_gru_equals_torch_gru(net):
-    x = net.encode(obs_batch(3, 7))
+    x = torch.rand(3, 7, 1024)
     h0 = torch.randn(3, 2, 512)
     ref_out, ref_h = net.gru(x, h0.transpose(0, 1).contiguous())
     out, h = gru_unroll(x, h0, net.gru_weights())
@@ -85,6 +122,79 @@ def test_stacked_members_unroll_like_each_member(net):
         torch.testing.assert_close(h[k], ref_h, atol=1e-5, rtol=1e-5)
 
 
+def reference_forward(net: PPOGRUNet, obs, state, reset):
+    """The network as plain torch modules (nn.Conv2d, nn.Linear): what one agent must compute."""
+    bf16 = net.config.compute_dtype == "bfloat16"
+    with torch.autocast("cpu", dtype=torch.bfloat16, enabled=bf16):
+        x = obs.reshape(-1, 5, 5, 3).float() * net.obs_scale
+        x = net.encoder(x.permute(0, 3, 1, 2))
+        x = torch.matmul(x.flatten(2), net.pool_matrix.to(x.dtype)).reshape(*obs.shape[:2], -1)
+    keep = 1.0 - reset.float()
+    low = torch.bfloat16 if bf16 else None
+    features, h = gru_unroll(x.float(), state, net.gru_weights(), keep, low)
+    return net.actor(features), net.critic(features).squeeze(-1), features, h
+
+
+@pytest.mark.parametrize("dtype", ["float32", "bfloat16"])
+def test_one_agent_computes_the_plain_modules_bit_for_bit(dtype):
+    # K = 1 must train exactly as the modules would: same outputs and gradients to the bit.
+    torch.manual_seed(5)
+    net = PPOGRUNet(NetworkConfig(compute_dtype=dtype))
+    obs = obs_batch(6, 8, seed=5)
+    reset = torch.rand(6, 8) < 0.2
+    state = torch.randn(6, 2, 512) * 0.5
+    weights = [torch.randn(s) for s in ((6, 8, 3), (6, 8), (6, 8, 512), (6, 2, 512))]
+    results = []
+    for fn in (net, lambda *a: reference_forward(net, *a)):
+        net.zero_grad()
+        outs = fn(obs, state, reset)
+        sum((o * w).sum() for o, w in zip(outs, weights, strict=True)).backward()
+        results.append((outs, [p.grad.clone() for p in net.parameters()]))
+    (got, got_grads), (want, want_grads) = results
+    assert all(torch.equal(a, b) for a, b in zip(got, want, strict=True))
+    assert all(torch.equal(a, b) for a, b in zip(got_grads, want_grads, strict=True))
+    features = torch.randn(4, 512)
+    assert torch.equal(net.value(features), net.critic(features).squeeze(-1))
+
+
+@pytest.mark.parametrize("dtype", ["float32", "bfloat16"])
+def test_stacked_members_forward_like_each_member(dtype):
+    config = NetworkConfig(
+        conv_channels=(8, 16), gru_hidden=32, head_hidden=16, compute_dtype=dtype
+    )
+    torch.manual_seed(2)
+    nets = [PPOGRUNet(config) for _ in range(3)]
+    params = stack_members(nets)
+    assert params.members == 3 and params.conv2_weight.shape == (48, 8, 3, 3)
+    obs = obs_batch(5, 6, seed=3)
+    reset = torch.rand(5, 6) < 0.3
+    state = torch.randn(3, 5, 2, 32)
+    with torch.no_grad():
+        got = forward_members(params, obs, state, 1.0 - reset.float())
+        for k, net in enumerate(nets):
+            want = net(obs, state[k], reset)
+            for a, b in zip(got, want, strict=True):
+                if dtype == "float32":
+                    torch.testing.assert_close(a[k], b, atol=1e-5, rtol=1e-5)
+                else:  # bf16 products: the batched and plain kernels round differently
+                    assert (a[k] - b).abs().max() < 0.02 * (b.abs().max() + 1e-3) + 1e-3
+    assert [o.shape for o in got] == [(3, 5, 6, 3), (3, 5, 6), (3, 5, 6, 32), (3, 5, 2, 32)]
+
+
+def test_stacking_needs_one_config_and_a_matching_state():
+    torch.manual_seed(0)
+    with pytest.raises(ValueError, match="at least one"):
+        stack_members([])
+    with pytest.raises(ValueError, match="member 1 has config"):
+        stack_members([PPOGRUNet(SMALL), PPOGRUNet()])
+    bf16 = dataclasses.replace(SMALL, compute_dtype="bfloat16")
+    with pytest.raises(ValueError, match="member 1 has config"):
+        stack_members([PPOGRUNet(SMALL), PPOGRUNet(bf16)])
+    params = stack_members([PPOGRUNet(SMALL), PPOGRUNet(SMALL)])
+    with pytest.raises(ValueError, match="state must have shape"):
+        forward_members(params, obs_batch(2, 1), torch.zeros(2, 2, 32))
+
+
 @pytest.mark.parametrize(("size", "out"), [((5, 5), 4), ((7, 7), 3), ((5, 5), 5), ((6, 4), 2)])
 def test_pool_matrix_equals_adaptive_avg_pool(size, out):
     x = torch.randn(2, 8, *size)
@@ -111,10 +221,17 @@ def test_auto_compute_dtype_follows_the_cpu():
         assert cpu_has_bf16() == bool(flags & {"avx512_bf16", "amx_tile"})
     expected = "bfloat16" if cpu_has_bf16() else "float32"
     assert resolve_compute_dtype("auto") == expected
-    assert PPOGRUNet(NetworkConfig(compute_dtype="auto")).compute_dtype == expected
-    assert PPOGRUNet(NetworkConfig(compute_dtype="bfloat16")).compute_dtype == "bfloat16"
+    assert NetworkConfig(compute_dtype="auto").resolved().compute_dtype == expected
+    assert NetworkConfig(compute_dtype="bfloat16").resolved().compute_dtype == "bfloat16"
     with pytest.raises(ValueError, match="compute_dtype"):
         resolve_compute_dtype("fp8")
+
+
+def test_a_network_runs_only_a_resolved_dtype():
+    # "auto" is resolved once where the agent trains (PPOGRUModule.setup), never by the network.
+    with pytest.raises(ValueError, match="resolve it first"):
+        PPOGRUNet(NetworkConfig(compute_dtype="auto"))
+    assert PPOGRUNet(NetworkConfig(compute_dtype="bfloat16")).config.compute_dtype == "bfloat16"
 
 
 def test_config_is_validated():

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import pickle
 from pathlib import Path
 
 import numpy as np
@@ -9,7 +10,8 @@ import pytest
 import torch
 from ray.rllib.core.columns import Columns
 
-from agents.policy import CheckpointError, Policy
+from agents.network import NetworkConfig
+from agents.policy import CheckpointError, MemberBatch, Policy
 from agents.rl_module import GRU_RESET, ModuleConfig, PPOGRUModule
 from envs import HazardGridEnv
 
@@ -118,3 +120,47 @@ def test_policy_rejects_wrong_shapes_and_resets_rows():
         policy.step(np.zeros((2, 5, 5, 3), np.uint8), state)
     reset = policy.reset_state(state, np.array([True, False, True]))
     assert reset[0].abs().sum() == 0 and reset[2].abs().sum() == 0 and (reset[1] == 1).all()
+
+
+def test_auto_dtype_is_resolved_once_and_saved_with_the_checkpoint(tmp_path, monkeypatch):
+    from ray.rllib.core.rl_module.multi_rl_module import MultiRLModuleSpec
+    from ray.rllib.core.rl_module.rl_module import RLModuleSpec
+
+    # The training machine has bf16 units: "auto" resolves to bfloat16 there.
+    monkeypatch.setattr("agents.network.cpu_has_bf16", lambda: True)
+    small = NetworkConfig(conv_channels=(8, 16), gru_hidden=32, head_hidden=16)
+    model_config = ModuleConfig(network=small).to_model_config() | {"compute_dtype": "auto"}
+    env = HazardGridEnv()
+    spec = RLModuleSpec(
+        module_class=PPOGRUModule,
+        observation_space=env.observation_space,
+        action_space=env.action_space,
+        model_config=model_config,
+    )
+    # The learner's layout: a MultiRLModule whose sub-module checkpoints itself.
+    multi = MultiRLModuleSpec(rl_module_specs={"default_policy": spec}).build()
+    module = multi["default_policy"]
+    assert module.net.config.compute_dtype == "bfloat16"
+    assert module.model_config["compute_dtype"] == "bfloat16"
+    assert model_config["compute_dtype"] == "auto"  # the caller's dict is left alone
+    multi.save_to_path(tmp_path / "rl_module")
+    stored = tmp_path / "rl_module" / "default_policy"
+    with (stored / "class_and_ctor_args.pkl").open("rb") as f:
+        ctor_kwargs = pickle.load(f)["ctor_args_and_kwargs"][1]
+    assert ctor_kwargs["model_config"]["compute_dtype"] == "bfloat16"
+    # Loaded where "auto" would mean float32: the stored dtype wins, nothing is re-resolved.
+    monkeypatch.setattr("agents.network.cpu_has_bf16", lambda: False)
+    policy = Policy.from_checkpoint(tmp_path / "rl_module")
+    assert policy.config.compute_dtype == "bfloat16"
+    assert MemberBatch.from_checkpoints([stored, stored]).config.compute_dtype == "bfloat16"
+    obs = np.zeros((2, 5, 5, 3), np.uint8)
+    ref = module.forward_inference(
+        {
+            Columns.OBS: torch.from_numpy(obs)[:, None],
+            Columns.STATE_IN: {"h": torch.zeros(2, 2, 32)},
+        }
+    )
+    np.testing.assert_array_equal(
+        policy.step(obs, policy.initial_state(2)).logits,
+        ref[Columns.ACTION_DIST_INPUTS][:, 0].detach().numpy(),
+    )

@@ -1,4 +1,8 @@
-"""Deep ensemble: eq. 3 by hand, the log-softmax variant, batched == sequential members."""
+"""Deep ensemble: eq. 3 by hand, the log-softmax variant, batched == sequential members.
+
+The batched members are the agents' own K-member forward (`agents.MemberBatch`); its pooling is
+the network's pooling matrix, so batched and sequential agree to float32 rounding.
+"""
 
 from __future__ import annotations
 
@@ -8,17 +12,23 @@ import numpy as np
 import pytest
 import torch
 
-from agents import NetworkConfig, Policy, PPOGRUNet
+from agents import MemberBatch, NetworkConfig, Policy, PPOGRUNet
 from estimators import (
     EnsembleConfig,
     EnsembleEstimator,
     EstimatorError,
     StageOutputs,
+    StepContext,
     build_estimator,
     ensemble_score,
     logit_variance,
 )
 from tests.estimators.helpers import env_observations, fake_step_out
+
+
+def first_steps(b: int) -> StepContext:
+    """A step context for `b` envs (the ensemble's scores do not read it)."""
+    return StepContext.first_steps(np.arange(b))
 
 
 def make_members(k: int, config: NetworkConfig | None = None, seed: int = 0) -> list[Policy]:
@@ -101,6 +111,39 @@ def test_batched_members_equal_sequential_and_full_sequence_forwards(config):
     np.testing.assert_allclose(batched.state.numpy(), sequential.state.numpy(), atol=1e-6)
 
 
+def test_one_stacked_member_steps_exactly_like_policy_step():
+    # K = 1 of the batched forward is the single agent's forward, bit for bit.
+    (member,) = make_members(1, NetworkConfig(gru_hidden=64, head_hidden=32), seed=4)
+    batch = MemberBatch([member.net])
+    obs, starts = env_observations(n_envs=3, n_steps=6, seed=4)
+    state, single = batch.initial_state(3), member.initial_state(3)
+    for t in range(obs.shape[0]):
+        state = batch.reset_state(state, starts[t])
+        single = member.reset_state(single, starts[t])
+        logits, state = batch.step(obs[t], state)
+        out = member.step(obs[t], single)
+        single = out.state
+        np.testing.assert_array_equal(logits[0], out.logits)
+        assert torch.equal(state[0], single)
+
+
+def test_members_run_in_their_stored_dtype():
+    config = NetworkConfig(gru_hidden=64, head_hidden=32, compute_dtype="bfloat16")
+    members = make_members(2, config)
+    obs, _ = env_observations(n_envs=3, n_steps=3, seed=5)
+    batched = EnsembleEstimator(members, EnsembleConfig(batched=True))
+    sequential = EnsembleEstimator(members, EnsembleConfig(batched=False))
+    assert batched.batch.config.compute_dtype == "bfloat16"
+    float32 = EnsembleEstimator(make_members(2, NetworkConfig(gru_hidden=64, head_hidden=32)))
+    for est in (batched, sequential, float32):
+        est.reset(3)
+    for o in obs:
+        got_b, got_s, got_f = (est.member_logits(o) for est in (batched, sequential, float32))
+        assert got_b.dtype == np.float32
+        np.testing.assert_allclose(got_b, got_s, atol=2e-2)  # bf16 products round per kernel
+        assert not np.array_equal(got_b, got_f)  # the bf16 members really ran in bf16
+
+
 def test_members_disagree_and_scores_follow_eq3():
     members = make_members(3)
     obs, _ = env_observations(n_envs=2, n_steps=3, seed=1)
@@ -110,7 +153,7 @@ def test_members_disagree_and_scores_follow_eq3():
     twin.reset(2)
     for t in range(3):
         logits = twin.member_logits(obs[t])
-        scores = est.score(obs[t], fake_step_out(np.zeros((2, 3))))
+        scores = est.score(obs[t], fake_step_out(np.zeros((2, 3))), first_steps(2))
         assert scores.shape == (2,) and scores.dtype == np.float64
         assert (scores > 0).all()
         np.testing.assert_allclose(scores, logit_variance(logits), rtol=1e-12)
@@ -142,7 +185,8 @@ def test_deterministic_and_reset_restarts_the_run():
     runs = []
     for est in (a, b, a):
         est.reset(2)
-        runs.append(np.stack([est.score(o, fake_step_out(np.zeros((2, 3)))) for o in obs]))
+        step = fake_step_out(np.zeros((2, 3)))
+        runs.append(np.stack([est.score(o, step, first_steps(2)) for o in obs]))
     np.testing.assert_array_equal(runs[0], runs[1])
     np.testing.assert_array_equal(runs[0], runs[2])
 
@@ -176,5 +220,8 @@ def test_built_by_name_from_real_checkpoints(member_checkpoints):
     step = fake_step_out(np.zeros((2, 3)))
     for o in obs:
         logits = twin.member_logits(o)
-        np.testing.assert_allclose(est.score(o, step), logit_variance(logits), rtol=1e-5)
-        np.testing.assert_allclose(lp.score(o, step), ensemble_score(logits, "logprob"), rtol=1e-5)
+        context = first_steps(2)
+        np.testing.assert_allclose(est.score(o, step, context), logit_variance(logits), rtol=1e-5)
+        np.testing.assert_allclose(
+            lp.score(o, step, context), ensemble_score(logits, "logprob"), rtol=1e-5
+        )
