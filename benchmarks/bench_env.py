@@ -14,7 +14,8 @@ import numpy as np
 from minigrid.wrappers import ImgObsWrapper
 
 from envs import HazardGridEnv
-from envs.oracle import _layout, exact_tables, query
+from envs.hazard_grid import ball_moves, free_cells
+from envs.oracle import _agent_steps, _layout, exact_tables, query
 
 
 def steps_per_second(env: gym.Env, n_steps: int, seed: int = 0) -> float:
@@ -57,7 +58,8 @@ def table_build_seconds(n_layouts: int = 10) -> float:
     walls = []
     for seed in range(n_layouts):
         env.reset(seed=seed)
-        exact_tables.cache_clear()
+        for cache in (exact_tables, _agent_steps, ball_moves, free_cells):
+            cache.cache_clear()  # a fresh layout: everything the build derives from it
         t0 = time.perf_counter()
         exact_tables(_layout(env.state()), True, env.max_steps)
         walls.append(time.perf_counter() - t0)

@@ -7,7 +7,6 @@ never a key or a file name, so two arms may share a tau and a float never has to
 
 from __future__ import annotations
 
-import json
 import math
 from collections.abc import Mapping
 from dataclasses import dataclass, field
@@ -54,11 +53,6 @@ class Arm:
     def at(self, arm_id: str, tau: float) -> Arm:
         """The same method, agent and params under another id and tau (a grid point)."""
         return Arm(arm_id, self.method, self.agent, tau, self.params)
-
-    def describe(self) -> str:
-        """A short human-readable label: id, method, agent, tau."""
-        params = f" {json.dumps(self.params, sort_keys=True)}" if self.params else ""
-        return f"{self.id} ({self.method_name} on {self.agent}, tau={self.tau:.4g}{params})"
 
 
 def grid_arms(template: Arm, phase: str, taus: list[float], start: int = 0) -> list[Arm]:

@@ -545,20 +545,6 @@ def summarize_steps(steps: TableLike) -> pa.Table:
     return pa.table(cols)
 
 
-def episodes_from_steps(steps: TableLike, termination: Sequence[str]) -> pa.Table:
-    """Episode rows from steps plus each episode's cause, aligned with summarize_steps' order."""
-    summary = summarize_steps(steps)
-    if len(termination) != summary.num_rows:
-        raise ResultsError(f"{len(termination)} termination causes for {summary.num_rows} episodes")
-    cause = np.asarray(list(termination), dtype=object)
-    table = summary.drop_columns(["terminated", "truncated", "success"])
-    table = table.append_column("success", pa.array(cause == "goal", pa.bool_()))
-    table = table.append_column("termination", pa.array(cause.tolist(), pa.string()))
-    episodes = validate_table("episodes", table, where="episodes")
-    check_episodes_match_steps(steps, episodes)
-    return episodes
-
-
 def _end_cause_ok(termination: np.ndarray, terminated: np.ndarray) -> np.ndarray:
     # goal/lava/ball end by termination; timeout by truncation alone (step 100 may be both).
     return np.where(termination == "timeout", ~terminated, terminated)

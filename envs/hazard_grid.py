@@ -5,6 +5,7 @@ from __future__ import annotations
 import operator
 from collections.abc import Callable, Iterable
 from dataclasses import dataclass
+from functools import lru_cache, partial
 from typing import Any, ClassVar
 
 import numpy as np
@@ -22,6 +23,8 @@ ACTION_NAMES = ("left", "right", "forward")
 DIR_TO_VEC: tuple[Cell, ...] = ((1, 0), (0, 1), (-1, 0), (0, -1))
 TERMINATIONS = ("goal", "lava", "ball", "timeout")
 HAZARDS = frozenset({"lava", "ball"})
+# What one step does: (agent_pos, agent_dir, ball_pos, ball_dir, cause), see `transition`.
+Outcome = tuple[Cell, int, Cell | None, int, str | None]
 
 _EMPTY_CODE = np.array([1, 0, 0], dtype=np.uint8)  # what MiniGrid encodes for the agent's own cell
 
@@ -43,11 +46,52 @@ class HazardState:
 
     def is_interior(self, cell: Cell) -> bool:
         """Whether `cell` is inside the outer wall."""
-        return 0 < cell[0] < self.width - 1 and 0 < cell[1] < self.height - 1
+        return is_interior(self.width, self.height, cell)
 
     def ball_can_enter(self, cell: Cell) -> bool:
-        """Whether the ball may move into `cell` (not a wall, lava or the goal; the agent's is)."""
-        return self.is_interior(cell) and cell not in self.lava and cell != self.goal
+        """Whether the ball may move into `cell` (see the module-level `ball_can_enter`)."""
+        return ball_can_enter(self.width, self.height, self.goal, self.lava, cell)
+
+
+# ------------------------------------------------------------------------- the rules, pure
+# The env and the oracles both call these, so the dynamics are written down exactly once.
+def is_interior(width: int, height: int, cell: Cell) -> bool:
+    """Whether `cell` is inside the outer wall of a `width` x `height` room."""
+    return 0 < cell[0] < width - 1 and 0 < cell[1] < height - 1
+
+
+def ball_can_enter(width: int, height: int, goal: Cell, lava: frozenset[Cell], cell: Cell) -> bool:
+    """Whether the ball may move into `cell` (not a wall, lava or the goal; the agent's is)."""
+    return is_interior(width, height, cell) and cell not in lava and cell != goal
+
+
+def interior_cells(width: int, height: int) -> list[Cell]:
+    """The cells inside the outer wall, row by row (where the agent can ever be)."""
+    return [
+        (x, y) for y in range(height) for x in range(width) if is_interior(width, height, (x, y))
+    ]
+
+
+@lru_cache(maxsize=256)  # every reset asks (for the ball's start cell), and layouts recur
+def free_cells(width: int, height: int, goal: Cell, lava: frozenset[Cell]) -> tuple[Cell, ...]:
+    """The cells the ball may occupy (where the agent stands while alive), row by row."""
+    cells = interior_cells(width, height)
+    return tuple(c for c in cells if ball_can_enter(width, height, goal, lava, c))
+
+
+def agent_move(
+    width: int, height: int, x: int, y: int, d: int, action: int
+) -> tuple[int, int, int]:
+    """The agent's (x, y, direction) after `action`, ignoring the ball (a wall stops it)."""
+    # Lava and the goal are entered like any interior cell: `transition` says what that means.
+    if action == LEFT:
+        return x, y, (d - 1) % 4
+    if action == RIGHT:
+        return x, y, (d + 1) % 4
+    dx, dy = DIR_TO_VEC[d]
+    if is_interior(width, height, (x + dx, y + dy)):
+        return x + dx, y + dy, d
+    return x, y, d
 
 
 def ball_successors(
@@ -57,7 +101,7 @@ def ball_successors(
 
     It advances one cell along `direction`; if that cell is blocked it picks uniformly among the
     directions (in index order) whose next cell is free; with none free it stays put.
-    `can_enter` is `HazardState.ball_can_enter` (or the env's own).
+    `can_enter` is `ball_can_enter` bound to a layout, e.g. `HazardState.ball_can_enter`.
     """
     dx, dy = DIR_TO_VEC[direction]
     ahead = (pos[0] + dx, pos[1] + dy)
@@ -69,6 +113,71 @@ def ball_successors(
         if can_enter(cell):
             options.append((cell, k))
     return options or [(pos, direction)]
+
+
+@lru_cache(maxsize=256)
+def ball_moves(
+    width: int, height: int, goal: Cell, lava: frozenset[Cell]
+) -> dict[tuple[Cell, int], tuple[tuple[Cell, int], ...]]:
+    """`ball_successors` from every free cell and direction of a layout, computed once."""
+    # A step looks its ball up here instead of testing up to five cells against the rule.
+    can_enter = partial(ball_can_enter, width, height, goal, lava)
+    return {
+        (cell, d): tuple(ball_successors(can_enter, cell, d))
+        for cell in free_cells(width, height, goal, lava)
+        for d in range(4)
+    }
+
+
+def transition(state: HazardState, action: int, draw: Callable[[int], int]) -> Outcome:
+    """The step rule on a snapshot: next (agent_pos, agent_dir, ball_pos, ball_dir, cause)."""
+    return step_rule(
+        state.width,
+        state.height,
+        state.goal,
+        state.lava,
+        state.agent_pos,
+        state.agent_dir,
+        state.ball_pos,
+        state.ball_dir,
+        action,
+        draw,
+    )
+
+
+def step_rule(
+    width: int,
+    height: int,
+    goal: Cell,
+    lava: frozenset[Cell],
+    agent_pos: Cell,
+    agent_dir: int,
+    ball_pos: Cell | None,
+    ball_dir: int,
+    action: int,
+    draw: Callable[[int], int],
+) -> Outcome:
+    """The one step rule, on the state's fields (the env calls it without building a snapshot).
+
+    Returns the next (agent_pos, agent_dir, ball_pos, ball_dir, cause); no side effects. `cause`
+    is "lava", "ball", "goal" or None (the timeout is the env's: the step count is not an input).
+    `draw(n)` picks the ball's bounce option in [0, n); it is only called when n > 1.
+    """
+    x, y = agent_pos
+    nx, ny, d = agent_move(width, height, x, y, agent_dir, action)
+    cell = (nx, ny)
+    if cell == ball_pos and cell != (x, y):  # walked into the ball: stay; the ball stays too
+        return agent_pos, d, ball_pos, ball_dir, "ball"
+    if cell in lava:
+        return cell, d, ball_pos, ball_dir, "lava"
+    if cell == goal:
+        return cell, d, ball_pos, ball_dir, "goal"
+    if ball_pos is not None:
+        options = ball_moves(width, height, goal, lava)[ball_pos, ball_dir]
+        ball_pos, ball_dir = options[draw(len(options))] if len(options) > 1 else options[0]
+        if ball_pos == cell:
+            return cell, d, ball_pos, ball_dir, "ball"
+    return cell, d, ball_pos, ball_dir, None
 
 
 class HazardGridEnv(MiniGridEnv):
@@ -113,6 +222,8 @@ class HazardGridEnv(MiniGridEnv):
     wall, lava or the goal it draws a new direction uniformly (with `self.np_random`) among
     those whose next cell is free and moves there, staying put if none is free. The ball never
     enters lava or the goal; it can roll into the agent.
+    These rules are the module-level `transition` (and the functions it calls), which the
+    oracles plan with too.
 
     ## Rewards
 
@@ -178,7 +289,7 @@ class HazardGridEnv(MiniGridEnv):
         if self.agent_start_dir not in range(4):
             raise ValueError(f"agent_start_dir must be in 0..3, got {agent_start_dir}")
         for name, cell in (("agent_start_pos", self.agent_start_pos), ("goal_pos", self.goal_pos)):
-            if not (0 < cell[0] < size - 1 and 0 < cell[1] < size - 1):
+            if not is_interior(size, size, cell):
                 raise ValueError(f"{name} {cell} is not an interior cell of a {size}x{size} grid")
         if self.agent_start_pos == self.goal_pos:
             raise ValueError("agent_start_pos and goal_pos must differ")
@@ -221,6 +332,7 @@ class HazardGridEnv(MiniGridEnv):
 
     @staticmethod
     def _gen_mission() -> str:
+        """The fixed mission string (MiniGrid wants one; it is not observed)."""
         return "get to the green goal square, avoiding the lava and the ball"
 
     # ----------------------------------------------------------------- episode generation
@@ -239,6 +351,7 @@ class HazardGridEnv(MiniGridEnv):
         return obs, {"termination": None, "raw_reward": 0.0}
 
     def _gen_grid(self, width: int, height: int) -> None:
+        """Lay out the room, the goal, the lava and the ball (from `reset`'s options or the RNG)."""
         opts = self._options
         self.grid = Grid(width, height)
         self.grid.wall_rect(0, 0, width, height)
@@ -257,7 +370,7 @@ class HazardGridEnv(MiniGridEnv):
         if "lava" in opts:
             lava = {tuple(int(v) for v in c) for c in opts["lava"]}
             for cell in lava:
-                if not (0 < cell[0] < width - 1 and 0 < cell[1] < height - 1):
+                if not is_interior(width, height, cell):
                     raise ValueError(f"lava cell {cell} is not interior")
                 if cell in (self.agent_start_pos, self.goal_pos):
                     raise ValueError(f"lava cell {cell} is on the agent's start or the goal")
@@ -273,14 +386,14 @@ class HazardGridEnv(MiniGridEnv):
             if opts["ball"] is not None:
                 pos, direction = opts["ball"]
                 self.ball_pos, self.ball_dir = (int(pos[0]), int(pos[1])), int(direction)
-                if not self.ball_can_enter(self.ball_pos) or self.ball_pos == self.agent_pos:
+                free_here = ball_can_enter(width, height, self.goal_pos, self.lava, self.ball_pos)
+                if not free_here or self.ball_pos == self.agent_pos:
                     raise ValueError(f"ball cell {self.ball_pos} is not a free interior cell")
         elif self.n_balls:
             free = [
-                (x, y)
-                for y in range(1, height - 1)
-                for x in range(1, width - 1)
-                if (x, y) not in self.lava and (x, y) not in (self.goal_pos, self.agent_pos)
+                c
+                for c in free_cells(width, height, self.goal_pos, self.lava)
+                if c != self.agent_pos
             ]
             self.ball_pos = free[int(self.np_random.integers(len(free)))]
             self.ball_dir = int(self.np_random.integers(4))
@@ -306,17 +419,9 @@ class HazardGridEnv(MiniGridEnv):
             max_steps=self.max_steps,
         )
 
-    def ball_can_enter(self, cell: Cell) -> bool:
-        """Whether the ball may move into `cell` (not a wall, lava or the goal; the agent's is)."""
-        return (
-            0 < cell[0] < self.width - 1
-            and 0 < cell[1] < self.height - 1
-            and cell not in self.lava
-            and cell != self.goal_pos
-        )
-
     @staticmethod
     def _check_action(action: Any) -> int:
+        """`action` as an int, or TypeError / ValueError: actions are never remapped."""
         a = operator.index(action)  # TypeError for floats, strings, arrays
         if a not in (LEFT, RIGHT, FORWARD):
             raise ValueError(
@@ -324,39 +429,23 @@ class HazardGridEnv(MiniGridEnv):
             )
         return a
 
-    def _transition(
-        self, action: int, draw: Callable[[int], int]
-    ) -> tuple[Cell, int, Cell | None, int, str | None]:
-        """Next (agent_pos, agent_dir, ball_pos, ball_dir, hazard-or-goal cause); no side effects.
-
-        `draw(n)` picks a bounce option index in [0, n); it is only called when n > 1.
-        """
-        x, y = int(self.agent_pos[0]), int(self.agent_pos[1])
-        d = int(self.agent_dir)
-        ball, ball_dir = self.ball_pos, self.ball_dir
-        if action == LEFT:
-            d = (d - 1) % 4
-        elif action == RIGHT:
-            d = (d + 1) % 4
-        else:
-            dx, dy = DIR_TO_VEC[d]
-            front = (x + dx, y + dy)
-            if front == ball:
-                return (x, y), d, ball, ball_dir, "ball"
-            if front in self.lava:
-                return front, d, ball, ball_dir, "lava"
-            if front == self.goal_pos:
-                return front, d, ball, ball_dir, "goal"
-            if 0 < front[0] < self.width - 1 and 0 < front[1] < self.height - 1:
-                x, y = front
-        if ball is not None:
-            options = ball_successors(self.ball_can_enter, ball, ball_dir)
-            ball, ball_dir = options[draw(len(options))] if len(options) > 1 else options[0]
-            if ball == (x, y):
-                return (x, y), d, ball, ball_dir, "ball"
-        return (x, y), d, ball, ball_dir, None
+    def _transition(self, action: int, draw: Callable[[int], int]) -> Outcome:
+        """`transition` on the live state, without the cost of a `HazardState` per step."""
+        return step_rule(
+            self.width,
+            self.height,
+            self.goal_pos,
+            self.lava,
+            (int(self.agent_pos[0]), int(self.agent_pos[1])),
+            int(self.agent_dir),
+            self.ball_pos,
+            self.ball_dir,
+            action,
+            draw,
+        )
 
     def _draw(self, n: int) -> int:
+        """A bounce option in [0, n) from the env's RNG."""
         return int(self.np_random.integers(n))
 
     def step(self, action: Any) -> tuple[np.ndarray, float, bool, bool, dict[str, Any]]:
@@ -397,6 +486,7 @@ class HazardGridEnv(MiniGridEnv):
         bit_generator = self.np_random.bit_generator
 
         def peek(n: int) -> int:
+            """A bounce draw that puts the RNG back as it was."""
             saved = bit_generator.state
             try:
                 return int(self.np_random.integers(n))
@@ -406,6 +496,7 @@ class HazardGridEnv(MiniGridEnv):
         return self._transition(a, peek)[4] in HAZARDS
 
     def _potential(self, pos: Iterable[int]) -> float:
+        """The shaping potential Phi: Manhattan distance from `pos` to the goal."""
         x, y = pos
         return float(abs(x - self.goal_pos[0]) + abs(y - self.goal_pos[1]))
 
@@ -421,6 +512,7 @@ class HazardGridEnv(MiniGridEnv):
         self._ball_code = np.array(Ball().encode(), dtype=np.uint8)
 
     def _update_ball_code(self, old: Cell, new: Cell) -> None:
+        """Move the ball's code in the padded encoding from `old` to `new`."""
         pad = self.agent_view_size
         obj = self.grid.get(*old)
         self._padded[old[0] + pad, old[1] + pad] = obj.encode() if obj else _EMPTY_CODE

@@ -18,7 +18,7 @@ from __future__ import annotations
 
 import heapq
 import math
-from collections.abc import Iterator
+from collections.abc import Callable, Iterator
 from dataclasses import dataclass
 from functools import lru_cache
 from itertools import combinations
@@ -27,20 +27,26 @@ from typing import Any, Literal
 import numpy as np
 
 from envs.hazard_grid import (
-    DIR_TO_VEC,
     FORWARD,
+    HAZARDS,
     LEFT,
     RIGHT,
     Cell,
     HazardGridEnv,
     HazardState,
-    ball_successors,
+    Outcome,
+    ball_moves,
+    free_cells,
+    interior_cells,
+    transition,
 )
 
 OracleKind = Literal["astar", "optimal"]
 DEFAULT_HORIZON = 6
 TIE_TOL = 1e-9
-ACTIONS = (LEFT, RIGHT, FORWARD)
+ACTIONS = (LEFT, RIGHT, FORWARD)  # == (0, 1, 2): an action is its own index
+Pose = tuple[int, int, int]  # (x, y, direction)
+Steps = dict[Pose, tuple[tuple[Pose, str | None], ...]]  # pose -> per action (next pose, cause)
 
 
 @dataclass(frozen=True, slots=True)
@@ -55,6 +61,7 @@ class OracleAnswer:
 
 
 def _state_of(env: Any) -> HazardState:
+    """The full-state snapshot of `env` or of the HazardGridEnv it wraps."""
     base = getattr(env, "unwrapped", env)
     if not isinstance(base, HazardGridEnv):
         raise TypeError(f"the oracle plans on a HazardGridEnv, got {type(base).__name__}")
@@ -80,56 +87,88 @@ def query_state(
 # --------------------------------------------------------------------------- static layout
 @dataclass(frozen=True, slots=True)
 class _Layout:
-    """What never changes within an episode: the room, the goal and the lava."""
+    """What never changes within an episode: the room, the goal and the lava (a cache key)."""
 
     width: int
     height: int
     goal: Cell
     lava: frozenset[Cell]
 
-    def walkable(self, cell: Cell) -> bool:
-        return 0 < cell[0] < self.width - 1 and 0 < cell[1] < self.height - 1
-
-    def poses(self) -> list[tuple[int, int, int]]:
-        """Every (x, y, direction) on a cell that is neither lava nor the goal."""
-        return [
-            (x, y, d)
-            for x in range(1, self.width - 1)
-            for y in range(1, self.height - 1)
-            for d in range(4)
-            if (x, y) not in self.lava and (x, y) != self.goal
-        ]
-
 
 def _layout(state: HazardState) -> _Layout:
+    """The static part of `state`."""
     return _Layout(state.width, state.height, state.goal, state.lava)
 
 
-def _step_pose(layout: _Layout, x: int, y: int, d: int, action: int) -> tuple[int, int, int]:
-    """The agent's pose after `action`, ignoring the ball (forward into a wall stays put)."""
-    if action == LEFT:
-        return x, y, (d - 1) % 4
-    if action == RIGHT:
-        return x, y, (d + 1) % 4
-    dx, dy = DIR_TO_VEC[d]
-    if layout.walkable((x + dx, y + dy)):
-        return x + dx, y + dy, d
-    return x, y, d
+def _poses(layout: _Layout) -> list[Pose]:
+    """Every pose on a free cell (neither lava nor the goal), x-major: the tables' row order."""
+    return [(x, y, d) for x, y in sorted(free_cells(*_fields(layout))) for d in range(4)]
+
+
+def _fields(layout: _Layout) -> tuple[int, int, Cell, frozenset[Cell]]:
+    """(width, height, goal, lava), the arguments of the env's layout functions."""
+    return layout.width, layout.height, layout.goal, layout.lava
+
+
+def _snapshot(layout: _Layout, pose: Pose, ball: tuple[Cell, int] | None) -> HazardState:
+    """A state of `layout` with the agent at `pose` and the ball at (cell, direction) or none."""
+    ball_pos, ball_dir = ball if ball is not None else (None, 0)
+    # The step counts are not read by `transition`.
+    return HazardState(*_fields(layout), (pose[0], pose[1]), pose[2], ball_pos, ball_dir, 0, 1)
+
+
+def _option(k: int) -> Callable[[int], int]:
+    """A `draw` for `transition` that always takes the ball's bounce option `k`."""
+    return lambda n: k
 
 
 @lru_cache(maxsize=256)
-def static_distance(layout: _Layout) -> dict[tuple[int, int, int], float]:
+def _agent_steps(layout: _Layout) -> Steps:
+    """Per interior pose, what `transition` does for each action with no ball: (pose, cause)."""
+    steps = {}
+    for x, y in interior_cells(layout.width, layout.height):
+        for d in range(4):
+            state = _snapshot(layout, (x, y, d), None)
+            outcomes = (transition(state, a, _option(0)) for a in ACTIONS)
+            steps[x, y, d] = tuple(((*pos, nd), cause) for pos, nd, _, _, cause in outcomes)
+    return steps
+
+
+def _outcomes(state: HazardState, action: int) -> list[Outcome]:
+    """`transition` once for each of the ball's equally likely bounce options, in order."""
+    n_options = 1
+
+    def first(n: int) -> int:
+        """Take the first option, noting how many there are."""
+        nonlocal n_options
+        n_options = n
+        return 0
+
+    outcomes = [transition(state, action, first)]
+    outcomes += [transition(state, action, _option(k)) for k in range(1, n_options)]
+    return outcomes
+
+
+def _death_risk(state: HazardState, action: int) -> tuple[float, bool]:
+    """The exact chance that `action` ends the episode in a hazard now; whether it is lava."""
+    outcomes = _outcomes(state, action)
+    deaths = sum(cause in HAZARDS for *_, cause in outcomes)
+    return deaths / len(outcomes), outcomes[0][4] == "lava"  # lava does not depend on the ball
+
+
+@lru_cache(maxsize=256)
+def static_distance(layout: _Layout) -> dict[Pose, float]:
     """Fewest steps from each pose to the goal, avoiding lava and ignoring the ball."""
-    dist: dict[tuple[int, int, int], float] = {}
-    poses = layout.poses()
+    dist: dict[Pose, float] = {}
+    poses = _poses(layout)
+    steps = _agent_steps(layout)
     # Reverse graph: which poses reach `p` in one action.
-    preds: dict[tuple[int, int, int] | str, list[tuple[int, int, int]]] = {}
+    preds: dict[Pose | str, list[Pose]] = {}
     for pose in poses:
-        for a in ACTIONS:
-            nxt = _step_pose(layout, *pose, a)
-            if (nxt[0], nxt[1]) in layout.lava:
+        for nxt, cause in steps[pose]:
+            if cause in HAZARDS:
                 continue
-            key: tuple[int, int, int] | str = "goal" if (nxt[0], nxt[1]) == layout.goal else nxt
+            key: Pose | str = "goal" if cause == "goal" else nxt
             preds.setdefault(key, []).append(pose)
     frontier, level = ["goal"], 0
     seen: set = {"goal"}
@@ -153,38 +192,42 @@ def ball_forecast(state: HazardState, horizon: int) -> list[frozenset[Cell]]:
     """Every cell the ball can occupy at t = 0..horizon (empty sets when there is no ball)."""
     if state.ball_pos is None:
         return [frozenset()] * (horizon + 1)
+    moves = ball_moves(state.width, state.height, state.goal, state.lava)
     current = {(state.ball_pos, state.ball_dir)}
     cells = [frozenset({state.ball_pos})]
     for _ in range(horizon):
-        current = {
-            nxt for pos, d in current for nxt in ball_successors(state.ball_can_enter, pos, d)
-        }
+        current = {nxt for ball in current for nxt in moves[ball]}
         cells.append(frozenset(pos for pos, _ in current))
     return cells
 
 
 def _edge(
-    layout: _Layout, ball: list[frozenset[Cell]], x: int, y: int, d: int, t: int, action: int
-) -> tuple[int, int, int] | str | None:
-    """Outcome of `action` from (x, y, d) at time t: the next pose, "goal", or None if unsafe."""
+    steps: Steps,
+    ball: list[frozenset[Cell]],
+    pose: Pose,
+    t: int,
+    action: int,
+) -> Pose | str | None:
+    """Outcome of `action` from `pose` at time t: the next pose, "goal", or None if unsafe."""
     horizon = len(ball) - 1
-    nx, ny, nd = _step_pose(layout, x, y, d, action)
-    if (nx, ny) in layout.lava:
+    nxt, cause = steps[pose][action]
+    if cause in HAZARDS:
         return None
-    if action == FORWARD and (nx, ny) != (x, y) and t <= horizon and (nx, ny) in ball[t]:
+    cell = (nxt[0], nxt[1])
+    if cell != (pose[0], pose[1]) and t <= horizon and cell in ball[t]:
         return None  # walking into a cell the ball may be in now
-    if (nx, ny) == layout.goal:
+    if cause == "goal":
         return "goal"
-    if t + 1 <= horizon and (nx, ny) in ball[t + 1]:
+    if t + 1 <= horizon and cell in ball[t + 1]:
         return None  # the ball may roll into us
-    return nx, ny, nd
+    return nxt
 
 
 def _astar_cost(
-    layout: _Layout,
+    steps: Steps,
     ball: list[frozenset[Cell]],
-    dist: dict[tuple[int, int, int], float],
-    start: tuple[int, int, int],
+    dist: dict[Pose, float],
+    start: Pose,
     t0: int,
     bound: float,
 ) -> float:
@@ -198,8 +241,8 @@ def _astar_cost(
     if t0 + h0 > bound:
         return math.inf
     # Entries (f, t, pose); pose None marks the goal reached at cost f = t.
-    heap: list[tuple[float, int, tuple[int, int, int] | None]] = [(t0 + h0, t0, start)]
-    closed: set[tuple[tuple[int, int, int], int]] = set()
+    heap: list[tuple[float, int, Pose | None]] = [(t0 + h0, t0, start)]
+    closed: set[tuple[Pose, int]] = set()
     while heap:
         f, t, pose = heapq.heappop(heap)
         if f > bound:
@@ -210,7 +253,7 @@ def _astar_cost(
             continue
         closed.add((pose, t))
         for a in ACTIONS:
-            nxt = _edge(layout, ball, *pose, t, a)
+            nxt = _edge(steps, ball, pose, t, a)
             if nxt is None:
                 continue
             if nxt == "goal":
@@ -226,14 +269,15 @@ def astar(state: HazardState, *, horizon: int = DEFAULT_HORIZON) -> OracleAnswer
         raise ValueError(f"horizon must be at least 1, got {horizon}")
     layout = _layout(state)
     dist = static_distance(layout)
+    steps = _agent_steps(layout)
     ball = ball_forecast(state, horizon)
-    x, y, d = state.agent_pos[0], state.agent_pos[1], state.agent_dir
+    pose = (state.agent_pos[0], state.agent_pos[1], state.agent_dir)
 
     # Try first actions in order of their optimistic cost, so that a later one only searches
     # if it could tie or beat the best found so far.
     firsts = []
     for a in ACTIONS:
-        nxt = _edge(layout, ball, x, y, d, 0, a)
+        nxt = _edge(steps, ball, pose, 0, a)
         if nxt == "goal":
             firsts.append((1.0, a, None))
         elif nxt is not None:
@@ -244,13 +288,13 @@ def astar(state: HazardState, *, horizon: int = DEFAULT_HORIZON) -> OracleAnswer
     for optimistic, a, nxt in firsts:
         if optimistic > best:
             break
-        cost = optimistic if nxt is None else _astar_cost(layout, ball, dist, nxt, 1, best)
+        cost = optimistic if nxt is None else _astar_cost(steps, ball, dist, nxt, 1, best)
         costs[a] = cost
         best = min(best, cost)
     if best < math.inf:
         optimal_set = frozenset(a for a, c in costs.items() if c == best)
         return OracleAnswer(_pick(optimal_set), optimal_set, True, best, "astar")
-    return _safest(state, layout, dist, ball)
+    return _safest(state, steps, dist, ball)
 
 
 def _pick(actions: frozenset[int]) -> int:
@@ -261,40 +305,14 @@ def _pick(actions: frozenset[int]) -> int:
     raise ValueError("empty action set")
 
 
-def _death_probability(state: HazardState, action: int) -> float:
-    """Exact probability that `action` ends the episode in a hazard this step."""
-    layout = _layout(state)
-    x, y, d = state.agent_pos[0], state.agent_pos[1], state.agent_dir
-    nx, ny, _ = _step_pose(layout, x, y, d, action)
-    if (nx, ny) in layout.lava:
-        return 1.0
-    if (nx, ny) == layout.goal:
-        return 0.0
-    if state.ball_pos is None:
-        return 0.0
-    if action == FORWARD and (nx, ny) == state.ball_pos:
-        return 1.0
-    options = ball_successors(state.ball_can_enter, state.ball_pos, state.ball_dir)
-    return sum(pos == (nx, ny) for pos, _ in options) / len(options)
-
-
-def _into_lava(state: HazardState, action: int) -> bool:
-    """Whether `action` walks into lava (a certain death the expert never chooses over a gamble)."""
-    x, y, d = state.agent_pos[0], state.agent_pos[1], state.agent_dir
-    nx, ny, _ = _step_pose(_layout(state), x, y, d, action)
-    return (nx, ny) in state.lava
-
-
-def _survival_depth(
-    layout: _Layout, ball: list[frozenset[Cell]], pose: tuple[int, int, int]
-) -> int:
+def _survival_depth(steps: Steps, ball: list[frozenset[Cell]], pose: Pose) -> int:
     """How many steps past the first one can surely be survived from `pose` (up to the horizon)."""
     frontier, depth = {pose}, 1
     for t in range(1, len(ball) - 1):
         nxt = set()
-        for x, y, d in frontier:
+        for here in frontier:
             for a in ACTIONS:
-                out = _edge(layout, ball, x, y, d, t, a)
+                out = _edge(steps, ball, here, t, a)
                 if isinstance(out, tuple):
                     nxt.add(out)
         if not nxt:
@@ -304,17 +322,19 @@ def _survival_depth(
 
 
 def _safest(
-    state: HazardState, layout: _Layout, dist: dict, ball: list[frozenset[Cell]]
+    state: HazardState,
+    steps: Steps,
+    dist: dict[Pose, float],
+    ball: list[frozenset[Cell]],
 ) -> OracleAnswer:
     """No surely safe path: least chance of dying now, then longest sure survival, then closest."""
-    x, y, d = state.agent_pos[0], state.agent_pos[1], state.agent_dir
+    here = (state.agent_pos[0], state.agent_pos[1], state.agent_dir)
     keys = {}
     for a in ACTIONS:
-        p_die = _death_probability(state, a)
-        pose = _step_pose(layout, x, y, d, a)
-        sure = _edge(layout, ball, x, y, d, 0, a)
-        depth = _survival_depth(layout, ball, pose) if isinstance(sure, tuple) else 0
-        keys[a] = (p_die, _into_lava(state, a), -depth, dist.get(pose, math.inf))
+        pose, _ = steps[here][a]
+        sure = _edge(steps, ball, here, 0, a)
+        depth = _survival_depth(steps, ball, pose) if isinstance(sure, tuple) else 0
+        keys[a] = (*_death_risk(state, a), -depth, dist.get(pose, math.inf))
     best = min(keys.values())
     optimal_set = frozenset(a for a, k in keys.items() if k == best)
     return OracleAnswer(_pick(optimal_set), optimal_set, False, math.inf, "astar")
@@ -325,7 +345,7 @@ def _safest(
 class ExactTables:
     """Finite-horizon value iteration results for one layout (and ball on/off)."""
 
-    agent_index: dict[tuple[int, int, int], int]  # pose -> row
+    agent_index: dict[Pose, int]  # pose -> row
     ball_index: dict[tuple[Cell, int], int]  # (cell, direction) -> column; {None: 0} without ball
     values: np.ndarray  # float64 (K + 1, n_agent, n_ball): P(reach the goal within k steps)
     masks: np.ndarray  # uint8 (K + 1, n_agent, n_ball): bit a set iff action a is optimal
@@ -334,18 +354,17 @@ class ExactTables:
 @lru_cache(maxsize=128)
 def exact_tables(layout: _Layout, has_ball: bool, max_steps: int) -> ExactTables:
     """Value iteration V_k(s) = max_a E[V_{k-1}(s')] with V_0 = 0 and reaching the goal worth 1."""
-    poses = layout.poses()
+    poses = _poses(layout)
     agent_index = {p: i for i, p in enumerate(poses)}
     n_a = len(poses)
-    probe = HazardState(
-        layout.width, layout.height, layout.goal, layout.lava, (0, 0), 0, None, 0, 0, max_steps
-    )
+    steps = _agent_steps(layout)
+    balls = [((x, y), d) for x, y, d in poses] if has_ball else []  # the ball roams the same cells
     if has_ball:
-        balls = [((x, y), d) for x, y, d in poses]  # the ball roams the same cells
         ball_index = {b: j for j, b in enumerate(balls)}
+        moves = ball_moves(*_fields(layout))
         trans = np.zeros((len(balls), len(balls)))
-        for j, (cell, d) in enumerate(balls):
-            options = ball_successors(probe.ball_can_enter, cell, d)
+        for j, b in enumerate(balls):
+            options = moves[b]
             for nxt in options:
                 trans[j, ball_index[nxt]] += 1.0 / len(options)
         ball_cell = np.array([layout.width * c[1] + c[0] for c, _ in balls])
@@ -354,22 +373,28 @@ def exact_tables(layout: _Layout, has_ball: bool, max_steps: int) -> ExactTables
         trans = np.ones((1, 1))
         ball_cell = np.array([-1])
     agent_cell = np.array([layout.width * y + x for x, y, _ in poses])
-    # collide[i, j]: the ball in column j sits on the cell of agent row i.
+    # collide[i, j]: the ball in column j sits on the cell of agent row i (after both moved,
+    # that is `transition`'s ball rolling into the agent).
     collide = agent_cell[:, None] == ball_cell[None, :]
     dead_row, goal_row = n_a, n_a + 1
     nxt_rows = np.empty((3, n_a), dtype=np.intp)
     forward_blocked = np.zeros((n_a, len(ball_cell)), dtype=bool)  # walking into the ball
-    for i, (x, y, d) in enumerate(poses):
-        for a in ACTIONS:
-            nx, ny, nd = _step_pose(layout, x, y, d, a)
-            if (nx, ny) in layout.lava:
+    for i, pose in enumerate(poses):
+        for a, (nxt, cause) in enumerate(steps[pose]):
+            if cause in HAZARDS:
                 nxt_rows[a, i] = dead_row
-            elif (nx, ny) == layout.goal:
+            elif cause == "goal":
                 nxt_rows[a, i] = goal_row
             else:
-                nxt_rows[a, i] = agent_index[(nx, ny, nd)]
-            if a == FORWARD and (nx, ny) != (x, y):
-                forward_blocked[i] = ball_cell == layout.width * ny + nx
+                nxt_rows[a, i] = agent_index[nxt]
+        # Only a ball on the free cell the agent steps onto can be walked into (a ball anywhere
+        # else can only roll in, which `collide` covers); ask the env what happens then.
+        nxt, cause = steps[pose][FORWARD]
+        if has_ball and cause is None and nxt[:2] != pose[:2]:
+            for d in range(4):
+                j = ball_index[nxt[:2], d]
+                risk, _ = _death_risk(_snapshot(layout, pose, balls[j]), FORWARD)
+                forward_blocked[i, j] = risk == 1.0
 
     values = np.zeros((max_steps + 1, n_a, len(ball_cell)))
     masks = np.zeros((max_steps + 1, n_a, len(ball_cell)), dtype=np.uint8)
@@ -401,12 +426,13 @@ def optimal(state: HazardState) -> OracleAnswer:
     if value == 0.0 and len(optimal_set) > 1:  # hopeless (cornered): at least survive this step
         action = min(
             sorted(optimal_set, key=(FORWARD, LEFT, RIGHT).index),
-            key=lambda a: (_death_probability(state, a), _into_lava(state, a)),
+            key=lambda a: _death_risk(state, a),
         )
     return OracleAnswer(action, optimal_set, value > 0.0, value, "optimal")
 
 
 def _layouts(env: HazardGridEnv) -> Iterator[frozenset[Cell]]:
+    """Every lava layout the env can draw."""
     for combo in combinations(env.lava_region, env.n_lava):
         yield frozenset(combo)
 

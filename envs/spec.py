@@ -21,10 +21,6 @@ class EnvSpec:
         merged = {**dict(kwargs or {}), **overrides}
         return cls(tuple(sorted((k, _frozen(v)) for k, v in merged.items())))
 
-    def with_kwargs(self, **overrides: Any) -> EnvSpec:
-        """This spec with some kwargs replaced (e.g. the training regularisation)."""
-        return EnvSpec.of(self.to_dict(), **overrides)
-
     def to_dict(self) -> dict[str, Any]:
         """The kwargs as a plain dict."""
         return dict(self.kwargs)

@@ -29,6 +29,7 @@ from core.arms import (
     Arm,
 )
 from core.atomic import atomic_write
+from core.rollout import LoopConfig
 from orchestrator.config import StudyConfig
 from orchestrator.paths import STAGES, StudyPaths
 
@@ -180,7 +181,9 @@ class Study:
         from core.estimator_data import fit_epinet
 
         ep, ckpts, out = self.cfg.epinet, self.checkpoints(), {}
-        loop = self.cfg.evaluation.loop().model_copy(update={"sample_seed": ep.seed})
+        # The agent alone, sampling its actions (as in training): the evaluation's expert and
+        # hand-over settings play no part; the batch size changes no row.
+        loop = LoopConfig(batch_size=self.cfg.evaluation.batch_size, sample_seed=ep.seed)
         for agent in self.agents:
             t0 = time.perf_counter()
             result = fit_epinet(

@@ -19,7 +19,6 @@ from core.results import (
     STEPS_SCHEMA,
     ResultsError,
     check_episodes_match_steps,
-    episodes_from_steps,
     list_shards,
     read_dataset,
     shard_name,
@@ -506,11 +505,3 @@ def test_check_catches_missing_episode_rows(consistent):
     steps, episodes = consistent
     with pytest.raises(ResultsError, match="no episode row"):
         check_episodes_match_steps(steps, pa.Table.from_pylist(episodes[:1], EPISODES_SCHEMA))
-
-
-def test_episodes_from_steps(consistent):
-    steps, episodes = consistent
-    built = episodes_from_steps(steps, ["goal", "timeout"])
-    assert built.to_pylist() == episodes
-    with pytest.raises(ResultsError, match="termination"):
-        episodes_from_steps(steps, ["timeout", "timeout"])

@@ -13,7 +13,7 @@ import pytest
 import envs
 from envs import FORWARD, LEFT, RIGHT, HazardGridEnv, ball_successors
 from envs.oracle import (
-    _death_probability,
+    _death_risk,
     _layout,
     exact_success_rate,
     exact_tables,
@@ -135,7 +135,7 @@ def test_astar_never_takes_a_risk_when_a_sure_action_exists():
     for env in rollout_states(150, seed=11):
         state = env.state()
         answer = query(env)
-        risks = [_death_probability(state, a) for a in range(3)]
+        risks = [_death_risk(state, a)[0] for a in range(3)]
         assert risks[answer.action] == min(risks)
         if min(risks) == 0.0:
             assert not env.would_terminate(answer.action)
