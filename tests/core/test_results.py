@@ -367,32 +367,22 @@ def test_truncated_shard_is_named(tmp_path, keep):
     assert str(bad) in str(err.value)
 
 
-def test_file_with_extra_column_is_named(tmp_path, two_episodes):
-    body = body_without_partition(steps_table(two_episodes))
-    body = body.append_column("note", pa.array(["x"] * body.num_rows))
+@pytest.mark.parametrize(
+    ("change", "match"),
+    [
+        (lambda b: b.append_column("note", pa.array(["x"] * b.num_rows)), "note"),  # extra
+        (lambda b: b.drop_columns(["queried"]), "queried"),  # missing
+        (  # a wider integer type than the schema's
+            lambda b: b.set_column(b.schema.get_field_index("t"), "t", b["t"].cast(pa.int64())),
+            r"'t'.*int64",
+        ),
+    ],
+)
+def test_a_file_off_the_schema_is_named(tmp_path, two_episodes, change, match):
+    body = change(body_without_partition(steps_table(two_episodes)))
     path = tmp_path / "steps/arm=epinet/split=test/x.parquet"
     write_raw(path, body, GOOD_META)
-    with pytest.raises(ResultsError, match="note") as err:
-        read_dataset(tmp_path, "steps")
-    assert str(path) in str(err.value)
-
-
-def test_file_with_missing_column_is_named(tmp_path, two_episodes):
-    body = body_without_partition(steps_table(two_episodes)).drop_columns(["queried"])
-    path = tmp_path / "steps/arm=epinet/split=test/x.parquet"
-    write_raw(path, body, GOOD_META)
-    with pytest.raises(ResultsError, match="queried") as err:
-        read_dataset(tmp_path, "steps")
-    assert str(path) in str(err.value)
-
-
-def test_file_with_int64_column_is_named(tmp_path, two_episodes):
-    body = body_without_partition(steps_table(two_episodes))
-    i = body.schema.get_field_index("t")
-    body = body.set_column(i, "t", body["t"].cast(pa.int64()))
-    path = tmp_path / "steps/arm=epinet/split=test/x.parquet"
-    write_raw(path, body, GOOD_META)
-    with pytest.raises(ResultsError, match=r"'t'.*int64") as err:
+    with pytest.raises(ResultsError, match=match) as err:
         read_dataset(tmp_path, "steps")
     assert str(path) in str(err.value)
 
