@@ -8,43 +8,127 @@ from __future__ import annotations
 
 import argparse
 import collections
+import io
 import json
+import os
+import select
 import sys
 import time
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
 from pathlib import Path
 from typing import Any
 
+import yaml
+
 EXIT_FAILED, EXIT_USAGE = 1, 2
+EXIT_PIPE = 128 + 13  # as if killed by SIGPIPE: what a shell reports for `yes` in `yes | head`
+MAX_ERROR_LINES = 50  # a config with thousands of problems needs its first few fixed first
 
 
 class ConfigError(ValueError):
     """A config file that cannot be read or does not validate (the message names the fields)."""
 
 
+class _UniqueKeyLoader(yaml.SafeLoader):
+    """`yaml.safe_load`'s loader (the same tags and types) that refuses a key given twice."""
+
+    def __init__(self, stream: Any) -> None:
+        super().__init__(stream)
+        self._checked: set[int] = set()  # ids of the mapping nodes whose keys were checked
+
+    def flatten_mapping(self, node: yaml.MappingNode) -> None:
+        """Check the keys as written, then expand merge keys (`<<: *base`) as usual."""
+        # Every mapping (merge sources too) comes here before its merges are expanded, so a
+        # merged key that the mapping itself overrides (YAML's rule) is no repeat; once only,
+        # as an expanded mapping does repeat its merged keys.
+        if id(node) not in self._checked:
+            self._checked.add(id(node))
+            self._check_unique_keys(node)
+        super().flatten_mapping(node)
+
+    def _check_unique_keys(self, node: yaml.MappingNode) -> None:
+        """Raise naming the key and both lines if `node` gives a key twice."""
+        from orchestrator.config import short_repr
+
+        first_line: dict[Any, int] = {}
+        for key_node, _ in node.value:
+            if key_node.tag == "tag:yaml.org,2002:merge":
+                continue
+            key = self.construct_object(key_node)
+            try:
+                repeated = key in first_line
+            except TypeError:
+                continue  # an unhashable key: the base class refuses it
+            if repeated:
+                first = first_line[key] + 1  # marks count lines from 0
+                raise yaml.constructor.ConstructorError(
+                    "while constructing a mapping",
+                    node.start_mark,
+                    f"found key {short_repr(key, 80)} twice (first on line {first})",
+                    key_node.start_mark,
+                )
+            first_line[key] = key_node.start_mark.line
+
+
+def _read_yaml(path: Path) -> Any:
+    """The one YAML document of `path`, read as `yaml.safe_load` does but refusing repeated keys;
+    every problem is a ConfigError that names the file."""
+    from orchestrator.config import short_text
+
+    if path.is_dir():
+        raise ConfigError(f"{path}: is a directory, not a config file")
+    if not path.exists():
+        raise ConfigError(f"{path}: no such config file")
+    if not path.is_file():
+        raise ConfigError(f"{path}: not a regular file")
+    try:
+        raw = path.read_bytes()
+    except OSError as err:
+        raise ConfigError(f"{path}: cannot be read: {err.strerror}") from err
+    try:
+        text = raw.decode("utf-8")
+    except UnicodeDecodeError as err:
+        raise ConfigError(
+            f"{path}: not UTF-8 text (byte 0x{raw[err.start]:02x} at offset {err.start}); a "
+            "study config is a UTF-8 YAML file"
+        ) from err
+    stream = io.StringIO(text)
+    stream.name = str(path)  # YAML's error marks then name the file
+    try:
+        loader = _UniqueKeyLoader(stream)
+        try:
+            return loader.get_single_data()
+        finally:
+            loader.dispose()
+    except yaml.YAMLError as err:
+        raise ConfigError(f"{path}: not valid YAML: {short_text(str(err), 1000)}") from err
+    except RecursionError as err:
+        raise ConfigError(f"{path}: not valid YAML: nested too deeply") from err
+    except ValueError as err:  # a scalar Python refuses: an int of over 4300 digits, a bad date
+        raise ConfigError(f"{path}: not valid YAML: {short_text(str(err))}") from err
+
+
 def load_config(path: str | Path) -> Any:
     """Read and validate a study YAML; every problem names the file and the field path."""
-    import yaml
     from pydantic import ValidationError
 
-    from orchestrator.config import StudyConfig
+    from orchestrator.config import StudyConfig, short_text
 
     path = Path(path)
-    if not path.is_file():
-        raise ConfigError(f"{path}: no such config file")
-    try:
-        data = yaml.safe_load(path.read_text())
-    except yaml.YAMLError as err:
-        raise ConfigError(f"{path}: not valid YAML: {err}") from err
+    data = _read_yaml(path)
     if not isinstance(data, dict):
         raise ConfigError(f"{path}: the top level must be a mapping of config sections")
     try:
         return StudyConfig.model_validate(data)
     except ValidationError as err:
+        errors = err.errors(include_url=False, include_input=False)
         lines = []
-        for e in err.errors():
-            where = ".".join(str(p) for p in e["loc"]) or "(top level)"
-            lines.append(f"{path}: {where}: {e['msg']}")
+        for e in errors[:MAX_ERROR_LINES]:
+            # Keys come from the file and other modules' validators may quote values: cut both.
+            where = ".".join(short_text(str(p), 60) for p in e["loc"]) or "(top level)"
+            lines.append(f"{path}: {where}: {short_text(e['msg'], 500)}")
+        if len(errors) > MAX_ERROR_LINES:
+            lines.append(f"{path}: ... and {len(errors) - MAX_ERROR_LINES} more problems")
         raise ConfigError("\n".join(lines)) from err
 
 
@@ -105,19 +189,28 @@ def _report(args: argparse.Namespace) -> int:
 
 def _status(args: argparse.Namespace) -> int:
     from core import results
+    from orchestrator.lock import describe, holder_alive, read_holder
     from orchestrator.paths import STAGES, StudyPaths
     from orchestrator.study import load_study_config
 
-    root = Path(args.study_dir)
+    root = Path(args.study_dir).expanduser().resolve()
     cfg = load_study_config(root)
     paths = StudyPaths(root)
-    print(f"study {cfg.study} in {root}")
+    holder = read_holder(root)
+    alive = None if holder is None else holder_alive(holder)
+    if holder is not None and alive is not False:
+        where = "" if alive else " (on another host: cannot check that it still runs)"
+        print(f"study {cfg.study} in {root}: running, {describe(holder)}{where}")
+        unfinished = "running or not finished"
+    else:
+        print(f"study {cfg.study} in {root}: not running")
+        unfinished = "interrupted: rerun `hilq run` to resume"
     for stage in STAGES:
         if paths.done(stage):
             info = paths.info(stage)
             print(f"  {stage:10s} done     ({info.get('wall_s', float('nan')):.0f} s)")
         elif paths.stage(stage).exists():
-            print(f"  {stage:10s} started  (not finished: rerun `hilq run` to resume)")
+            print(f"  {stage:10s} started  ({unfinished})")
         else:
             print(f"  {stage:10s} pending")
     shards = (
@@ -161,11 +254,19 @@ def _demo(args: argparse.Namespace) -> int:
     return 0
 
 
-def _positive(text: str) -> int:
-    value = int(text)
-    if value < 1:
-        raise argparse.ArgumentTypeError("must be at least 1")
-    return value
+def _int_at_least(low: int) -> Callable[[str], int]:
+    """An argparse type: an int of at least `low` (a negative seed would fail mid-run)."""
+
+    def parse(text: str) -> int:
+        try:
+            value = int(text)
+        except ValueError:
+            raise argparse.ArgumentTypeError(f"not an integer: {text!r}") from None
+        if value < low:
+            raise argparse.ArgumentTypeError(f"must be at least {low}, got {value}")
+        return value
+
+    return parse
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -181,9 +282,16 @@ def build_parser() -> argparse.ArgumentParser:
     run = sub.add_parser("run", help="run (or resume) a study end to end")
     run.add_argument("config", help="study YAML, e.g. tune_configs/local.yaml")
     run.add_argument("--address", help="Ray cluster address ('auto', host:port); default local")
-    run.add_argument("--storage", help="override the config's storage folder (S3/NFS on clusters)")
+    run.add_argument(
+        "--storage",
+        help="override the config's storage folder (on a cluster: a shared POSIX path, e.g. NFS)",
+    )
     run.add_argument("--stages", nargs="+", choices=STAGES, help="run only these stages")
-    run.add_argument("--fresh", action="store_true", help="wipe the study folder and start over")
+    run.add_argument(
+        "--fresh",
+        action="store_true",
+        help="move the study folder aside (kept as <name>.replaced-<time>) and start over",
+    )
     run.add_argument(
         "--rerun-from",
         choices=STAGES,
@@ -206,33 +314,74 @@ def build_parser() -> argparse.ArgumentParser:
     status.set_defaults(func=_status)
 
     demo = sub.add_parser("demo", help="run the expert oracle alone on seeded HazardGrid episodes")
-    demo.add_argument("--episodes", type=_positive, default=200, help="number of episodes")
-    demo.add_argument("--seed", type=int, default=0, help="first episode seed")
+    demo.add_argument("--episodes", type=_int_at_least(1), default=200, help="number of episodes")
+    demo.add_argument("--seed", type=_int_at_least(0), default=0, help="first episode seed")
     demo.add_argument("--oracle", choices=("astar", "optimal"), default="astar")
-    demo.add_argument("--show", type=int, default=1, help="print the grid of the first N episodes")
+    demo.add_argument(
+        "--show", type=_int_at_least(0), default=1, help="print the grid of the first N episodes"
+    )
     demo.set_defaults(func=_demo)
     return parser
+
+
+def _stdout_reader_gone() -> bool:
+    """Whether stdout is a pipe whose reader has exited (`hilq validate --explain | head`)."""
+    try:
+        fd = sys.stdout.fileno()
+    except (AttributeError, OSError, ValueError):
+        return False  # not a real file (captured): the pipe that broke is another one
+    if not hasattr(select, "poll"):
+        return True  # no poll (Windows): stdout is by far the likeliest pipe
+    poller = select.poll()
+    poller.register(fd, select.POLLOUT)
+    # Linux flags a pipe without a reader POLLERR, the BSDs POLLHUP; a live one neither.
+    return any(events & (select.POLLERR | select.POLLHUP) for _, events in poller.poll(0))
+
+
+def _quiet_exit_on_closed_stdout() -> int:
+    """Stop without a word, as Unix tools do when their reader leaves."""
+    # Python flushes stdout again at exit, and would print that this flush failed too.
+    devnull = os.open(os.devnull, os.O_WRONLY)
+    os.dup2(devnull, sys.stdout.fileno())
+    os.close(devnull)
+    return EXIT_PIPE
+
+
+def _failed(err: BaseException) -> int:
+    """A failed stage: say which, exit non-zero, keep the traceback."""
+    import traceback
+
+    traceback.print_exception(err)
+    print(f"hilq: failed: {type(err).__name__}: {err}", file=sys.stderr)
+    return EXIT_FAILED
 
 
 def main(argv: Sequence[str] | None = None) -> int:
     """Entry point of the `hilq` console script."""
     from orchestrator.study import StudyError
 
-    args = build_parser().parse_args(argv)
     try:
-        return int(args.func(args))
+        args = build_parser().parse_args(argv)  # inside: `hilq --help | head` breaks a pipe too
+        code = int(args.func(args))
+        sys.stdout.flush()  # a reader that left shows here, not in Python's flush at exit
+        return code
     except ConfigError as err:
         print(f"hilq: invalid config:\n{err}", file=sys.stderr)
         return EXIT_USAGE
     except StudyError as err:
         print(f"hilq: {err}", file=sys.stderr)
         return EXIT_USAGE
-    except KeyboardInterrupt:
-        print("hilq: interrupted; rerun the same command to resume", file=sys.stderr)
-        return 130
-    except Exception as err:  # a failed stage: say which, exit non-zero, keep the traceback
-        import traceback
+    except BrokenPipeError as err:
+        return _quiet_exit_on_closed_stdout() if _stdout_reader_gone() else _failed(err)
+    except KeyboardInterrupt as err:  # SIGINT, SIGTERM, or a stage that Tune stopped early
+        from orchestrator.interrupts import exit_code, signal_name
 
-        traceback.print_exc()
-        print(f"hilq: failed: {type(err).__name__}: {err}", file=sys.stderr)
-        return EXIT_FAILED
+        detail = f": {err}" if str(err) else ""
+        print(
+            f"hilq: interrupted ({signal_name()}){detail}; nothing unfinished was marked done: "
+            "rerun the same command to resume",
+            file=sys.stderr,
+        )
+        return exit_code()
+    except Exception as err:
+        return _failed(err)

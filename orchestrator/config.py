@@ -9,20 +9,78 @@ stage's settings are this module's.
 from __future__ import annotations
 
 import math
-from typing import Any, Literal
+import reprlib
+from typing import Annotated, Any, Literal
 
-from pydantic import BaseModel, ConfigDict, Field, field_validator, model_validator
+from pydantic import AfterValidator, BaseModel, ConfigDict, Field, field_validator, model_validator
 
 from core.rollout import LoopConfig
 from envs.spec import EnvSpec
 from estimators import EstimatorError, known_methods, make_config
 from estimators.epinet import EpinetStageConfig
 
+# Strict: a YAML `true` is no 1 and "5" no 5 (ints still pass as floats); floats are finite, so
+# config.json (json.dumps) never holds the non-standard `Infinity` or `NaN`.
+_STRICT = ConfigDict(extra="forbid", frozen=True, strict=True, allow_inf_nan=False)
+
+MAX_EPISODES = 10_000_000
+MAX_ENV_STEPS = 1_000_000_000
+MAX_DATA_STEPS = 10_000_000
+MAX_MEMBERS = 100
+MAX_TAUS = 1000
+MAX_BOOTSTRAP = 100_000
+# Episode seeds stay below 2**31. The hard limit is int64 (gymnasium's reset(seed=...) takes any
+# int >= 0; the loop's arrays and the Parquet datasets hold seeds as int64); below 2**31 they also
+# suit int32 readers and numpy's legacy seeding (< 2**32), with room for two billion episodes.
+SEED_LIMIT = 2**31
+# Trial seeds are train.seed * 1000 + k, k <= 999 (`training.trial_specs`), and RLlib seeds
+# numpy's global generator, which takes seeds below 2**32 only.
+MAX_TRAIN_SEED = (2**32 - 1000) // 1000
+MAX_ENV_KWARGS_VALUES = 1000  # a few scalars and cells; more is a mistake or a YAML alias bomb
+MAX_ENV_KWARGS_DEPTH = 8
+
+_REPR = reprlib.Repr()
+_REPR.maxlevel, _REPR.maxstring, _REPR.maxother = 3, 60, 60
+_REPR.maxlist = _REPR.maxtuple = _REPR.maxdict = _REPR.maxset = 8
+
+
+def short_text(text: str, limit: int = 200) -> str:
+    """`text` cut to at most `limit` characters (error messages stay readable and small)."""
+    if len(text) <= limit:
+        return text
+    more = f"... ({len(text):_} chars)"
+    return text[: max(limit - len(more), 0)] + more
+
+
+def short_repr(value: Any, limit: int = 200) -> str:
+    """A repr of `value` for an error message, cut without expanding it (YAML aliases share
+    parts, so a small file can hold a value whose full repr takes gigabytes)."""
+    return short_text(_REPR.repr(value), limit)
+
+
+def _at_most(limit: int, why: str) -> AfterValidator:
+    """An upper bound whose error says why it exists (pydantic's `le` message would not)."""
+
+    def check(value: int) -> int:
+        if value > limit:
+            raise ValueError(f"must be at most {limit:_}: {why}")
+        return value
+
+    return AfterValidator(check)
+
+
+Episodes = Annotated[int, _at_most(MAX_EPISODES, "the paper runs 1000 episodes per method")]
+EpisodeSeed = Annotated[
+    int, _at_most(SEED_LIMIT - 1, "episode seeds stay below 2**31 (int32-safe everywhere)")
+]
+# The grid checks its own taus (one message for inf or nan, not one per union member).
+Tau = Annotated[float, Field(allow_inf_nan=True)]
+
 
 class _Strict(BaseModel):
     """Base for every config section: unknown keys are errors, values are immutable."""
 
-    model_config = ConfigDict(extra="forbid", frozen=True)
+    model_config = _STRICT
 
 
 class PPOSettings(_Strict):
@@ -61,9 +119,19 @@ class PPOSettings(_Strict):
 class TrainConfig(_Strict):
     """The train stage: the base agent, K ensemble members and the unregularised ablation."""
 
-    members: int = Field(5, ge=0, description="deep-ensemble members K (the paper's 5)")
-    env_steps: int = Field(300_000, ge=1, description="env steps per trained agent")
-    seed: int = Field(0, ge=0, description="base seed; each trial gets its own seed from it")
+    members: Annotated[
+        int, _at_most(MAX_MEMBERS, "each member is a whole training run (the paper trains 5)")
+    ] = Field(5, ge=0, description="deep-ensemble members K (the paper's 5)")
+    env_steps: Annotated[
+        int, _at_most(MAX_ENV_STEPS, "the paper trains each agent for 300_000 steps")
+    ] = Field(300_000, ge=1, description="env steps per trained agent")
+    seed: Annotated[
+        int,
+        _at_most(
+            MAX_TRAIN_SEED,
+            "trial seeds are seed * 1000 + k (k up to 999) and RLlib takes seeds below 2**32",
+        ),
+    ] = Field(0, ge=0, description="base seed; trial seeds are seed * 1000 + k, below 2**32")
     train_unregularized: bool = Field(
         True, description="also train the unregularised base (the paper's Table 2 ablation)"
     )
@@ -95,26 +163,32 @@ class TrainConfig(_Strict):
     def _env_kwargs_build(cls, value: dict[str, Any]) -> dict[str, Any]:
         if "random_start_dir_prob" in value:
             raise ValueError("set random_start_dir_prob as train.random_start_dir_prob")
+        _check_plain_values(value)  # before EnvSpec copies (expands) every nested list
         try:
             EnvSpec.of(value).make()
-        except (TypeError, ValueError) as err:
-            raise ValueError(f"HazardGridEnv rejects {value}: {err}") from err
+        # MiniGrid asserts some types; an absurd size fails to allocate (Overflow/MemoryError).
+        except (TypeError, ValueError, AssertionError, OverflowError, MemoryError) as err:
+            raise ValueError(
+                f"HazardGridEnv rejects {short_repr(value)}: {short_text(str(err))}"
+            ) from err
         return value
 
 
 class SeedRanges(_Strict):
     """Disjoint episode-seed ranges, fixed by the config (validation and test never overlap)."""
 
-    epinet_data: int = Field(100_000, ge=0, description="first seed of the epinet's rollouts")
-    validation: int = Field(500_000, ge=0, description="first seed of validation episodes")
-    test: int = Field(1_000_000, ge=0, description="first seed of test episodes")
+    epinet_data: EpisodeSeed = Field(
+        100_000, ge=0, description="first seed of the epinet's rollouts"
+    )
+    validation: EpisodeSeed = Field(500_000, ge=0, description="first seed of validation episodes")
+    test: EpisodeSeed = Field(1_000_000, ge=0, description="first seed of test episodes")
 
 
 class ThresholdStage(_Strict):
     """The thresholds stage: a Tune grid over tau per method on validation episodes."""
 
-    episodes: int = Field(300, ge=1, description="validation episodes per (method, tau)")
-    grids: dict[str, list[float] | Literal["auto"]] = Field(
+    episodes: Episodes = Field(300, ge=1, description="validation episodes per (method, tau)")
+    grids: dict[str, list[Tau] | Literal["auto"]] = Field(
         default_factory=dict,
         description="tau grid per method, or auto: from a pilot's scores (random is calibrated)",
     )
@@ -137,13 +211,25 @@ class ThresholdStage(_Strict):
         for method, taus in grids.items():
             if taus == "auto":
                 continue
+            name = short_repr(method, 80)
             if not taus:
-                raise ValueError(f"the tau grid of {method!r} is empty")
+                raise ValueError(f"the tau grid of {name} is empty")
+            if len(taus) > MAX_TAUS:
+                raise ValueError(
+                    f"the tau grid of {name} has {len(taus)} taus, at most {MAX_TAUS} (each one "
+                    "is a Tune trial over thresholds.episodes)"
+                )
             if any(not math.isfinite(t) for t in taus):
-                raise ValueError(f"the tau grid of {method!r} has a non-finite value")
+                raise ValueError(f"the tau grid of {name} has a non-finite value")
             if len(set(taus)) != len(taus):
-                raise ValueError(f"the tau grid of {method!r} repeats a value")
+                raise ValueError(f"the tau grid of {name} repeats a value")
         return grids
+
+    @field_validator("query_band", mode="before")
+    @classmethod
+    def _band_from_list(cls, band: Any) -> Any:
+        """YAML and config.json give a list; strict mode takes only a tuple for a tuple."""
+        return tuple(band) if isinstance(band, list) else band
 
     @field_validator("query_band")
     @classmethod
@@ -156,8 +242,10 @@ class ThresholdStage(_Strict):
 class EvaluationStage(LoopConfig):
     """The evaluate stage: the rollout loop's settings (shared with thresholds) and sharding."""
 
-    episodes: int = Field(1000, ge=1, description="test episodes per method (paper: 1000)")
-    shard_episodes: int = Field(100, ge=1, description="episodes per result shard")
+    model_config = _STRICT  # LoopConfig's own fields too: strict, finite
+
+    episodes: Episodes = Field(1000, ge=1, description="test episodes per method (paper: 1000)")
+    shard_episodes: Episodes = Field(100, ge=1, description="episodes per result shard")
     num_actors: int = Field(2, ge=1, description="Ray evaluation actors")
 
     def loop(self) -> LoopConfig:
@@ -168,14 +256,23 @@ class EvaluationStage(LoopConfig):
 class ReportStage(_Strict):
     """The report stage."""
 
-    bootstrap: int = Field(2000, ge=0, description="bootstrap resamples for 95% CIs")
-    seed: int = Field(0, ge=0, description="bootstrap seed")
+    bootstrap: Annotated[
+        int,
+        _at_most(MAX_BOOTSTRAP, "the bootstrap holds a resamples x episodes matrix (paper: 2000)"),
+    ] = Field(2000, ge=0, description="bootstrap resamples for 95% CIs")
+    seed: Annotated[int, _at_most(SEED_LIMIT - 1, "seeds stay below 2**31")] = Field(
+        0, ge=0, description="bootstrap seed"
+    )
 
 
 class StudyConfig(_Strict):
     """One whole study: train -> epinet -> thresholds -> evaluate -> report."""
 
-    study: str = Field(pattern=r"^[A-Za-z0-9][A-Za-z0-9_.-]*$", description="study name")
+    study: str = Field(
+        pattern=r"^[A-Za-z0-9][A-Za-z0-9_.-]*$",
+        max_length=64,  # it names the study's folder and fills a column of every result row
+        description="study name (a folder name: letters, digits, _ . -; at most 64)",
+    )
     storage: str = Field("results", description="folder (or shared path) holding studies")
     num_cpus: int | None = Field(None, ge=1, description="CPUs of the local Ray (default: all)")
     methods: list[str] = Field(
@@ -205,10 +302,23 @@ class StudyConfig(_Strict):
             raise ValueError("methods is empty")
         unknown = [m for m in methods if m not in known_methods()]
         if unknown:
-            raise ValueError(f"unknown methods {unknown}; known: {list(known_methods())}")
+            raise ValueError(
+                f"unknown methods {short_repr(unknown)}; known: {list(known_methods())}"
+            )
         if len(set(methods)) != len(methods):
             raise ValueError("methods lists a method twice")
         return methods
+
+    @field_validator("epinet")
+    @classmethod
+    def _epinet_data_bounded(cls, epinet: EpinetStageConfig) -> EpinetStageConfig:
+        """A bound of the study's (the epinet stage's own config has none)."""
+        if epinet.data_steps > MAX_DATA_STEPS:
+            raise ValueError(
+                f"data_steps must be at most {MAX_DATA_STEPS:_}: the rollout data is held in "
+                "memory, about 2 KiB a step (the paper uses 50_000)"
+            )
+        return epinet
 
     @model_validator(mode="after")
     def _consistent(self) -> StudyConfig:
@@ -218,11 +328,11 @@ class StudyConfig(_Strict):
             raise ValueError(f"thresholds.grids has no tau grid for {missing}")
         extra = [m for m in self.thresholds.grids if m not in self.methods]
         if extra:
-            raise ValueError(f"thresholds.grids names methods not in methods: {extra}")
+            raise ValueError(f"thresholds.grids names methods not in methods: {short_repr(extra)}")
         if "random" in self.methods and self.thresholds.random_matches not in tuned:
             raise ValueError(
-                f"thresholds.random_matches={self.thresholds.random_matches!r} is not a tuned "
-                f"method ({tuned})"
+                f"thresholds.random_matches={short_repr(self.thresholds.random_matches)} is not "
+                f"a tuned method ({tuned})"
             )
         _check_estimator_configs(self.estimators)
         if any(m.startswith("ensemble") for m in self.methods) and self.train.members < 2:
@@ -233,6 +343,12 @@ class StudyConfig(_Strict):
             "validation": (s.validation, s.validation + self.thresholds.episodes),
             "test": (s.test, s.test + n),
         }
+        for name, (a0, a1) in spans.items():
+            if a1 > SEED_LIMIT:
+                raise ValueError(
+                    f"seed range {name} [{a0}, {a1}) ends past 2**31: episode seeds stay below "
+                    f"{SEED_LIMIT} (lower seeds.{name} or its episode count)"
+                )
         names = list(spans)
         for i, a in enumerate(names):
             for b in names[i + 1 :]:
@@ -251,8 +367,34 @@ def _check_estimator_configs(configs: dict[str, dict[str, Any]]) -> None:
     """Let each method's own config class judge its section (unknown keys, types, ranges)."""
     for method, config in configs.items():
         if method not in known_methods():
-            raise ValueError(f"estimators.{method}: unknown method; known: {list(known_methods())}")
+            raise ValueError(
+                f"estimators.{short_text(method, 80)}: unknown method; known: "
+                f"{list(known_methods())}"
+            )
         try:
             make_config(method, config)
         except EstimatorError as err:
-            raise ValueError(f"estimators.{method}: {err}") from err
+            raise ValueError(f"estimators.{method}: {short_text(str(err))}") from err
+
+
+def _check_plain_values(kwargs: dict[str, Any]) -> None:
+    """Env kwargs are a few plain values: finite floats, bounded in number and depth (walked
+    without expanding what YAML aliases share)."""
+    todo = [(key, value, 0) for key, value in kwargs.items()]
+    seen = 0
+    while todo:
+        key, value, depth = todo.pop()
+        seen += 1
+        where = f"env_kwargs.{short_text(str(key), 60)}"
+        if seen > MAX_ENV_KWARGS_VALUES:
+            raise ValueError(
+                f"env_kwargs holds more than {MAX_ENV_KWARGS_VALUES} values (a YAML alias bomb?)"
+            )
+        if depth > MAX_ENV_KWARGS_DEPTH:
+            raise ValueError(f"{where} is nested more than {MAX_ENV_KWARGS_DEPTH} deep")
+        if isinstance(value, float) and not math.isfinite(value):
+            raise ValueError(f"{where} is not finite ({value})")
+        if isinstance(value, dict):
+            todo += [(key, v, depth + 1) for v in value.values()]
+        elif isinstance(value, list | tuple):
+            todo += [(key, v, depth + 1) for v in value]

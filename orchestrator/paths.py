@@ -16,6 +16,10 @@ CHECKPOINTS_FILE = "checkpoints.json"  # in a Tune training experiment's folder
 CURVES_FILE = "learning_curves.parquet"  # likewise
 
 
+class StudyError(RuntimeError):
+    """A study cannot run as asked (changed config, missing stage, locked or bad folder)."""
+
+
 @dataclass(frozen=True)
 class StudyPaths:
     """A study folder: `<storage>/<study>/`, one sub-folder per stage."""

@@ -13,6 +13,8 @@ import contextlib
 import difflib
 import json
 import math
+import os
+import re
 import shutil
 import time
 from collections.abc import Callable, Sequence
@@ -31,7 +33,9 @@ from core.arms import (
 from core.atomic import atomic_write
 from core.rollout import LoopConfig
 from orchestrator.config import StudyConfig
-from orchestrator.paths import STAGES, StudyPaths
+from orchestrator.interrupts import terminate_as_interrupt
+from orchestrator.lock import study_lock
+from orchestrator.paths import STAGES, StudyError, StudyPaths
 
 NEEDS = {
     "train": (),
@@ -41,10 +45,6 @@ NEEDS = {
     "report": ("evaluate",),
 }
 RUNTIME_KEYS = ("storage", "num_cpus")  # where and how fast, not what: not part of the identity
-
-
-class StudyError(RuntimeError):
-    """A study cannot run as asked (changed config, missing stage, failed stage)."""
 
 
 def identity(cfg: StudyConfig) -> dict[str, Any]:
@@ -84,36 +84,91 @@ def first_affected_stage(old: dict[str, Any], new: dict[str, Any]) -> str | None
     return min(stages, key=STAGES.index) if stages else None
 
 
-def prepare_folder(
-    cfg: StudyConfig, root: Path, fresh: bool, rerun_from: str | None = None
-) -> None:
-    """Create (or check, or with `fresh` wipe) the study folder and save the resolved config.
-
-    A changed config is refused with a diff, unless `fresh` (start over) or `rerun_from` names a
-    stage no later than the first one the change affects: that stage and the later ones are
-    wiped and rerun, the earlier ones kept.
-    """
+def check_folder(cfg: StudyConfig, root: Path, fresh: bool, rerun_from: str | None) -> None:
+    """Refuse, before anything is touched, a changed config that `fresh`/`rerun_from` do not
+    cover: a change is allowed only from the first stage it affects on."""
     saved = StudyPaths(root).config
-    if fresh and root.exists():
-        shutil.rmtree(root)
-    if saved.exists():
+    if fresh or not saved.exists():
+        return
+    try:
         old = json.loads(saved.read_text())
-        old_identity = {k: v for k, v in old.items() if k not in RUNTIME_KEYS}
-        first = first_affected_stage(old_identity, identity(cfg))
-        if first is not None and (
-            rerun_from is None or STAGES.index(rerun_from) > STAGES.index(first)
-        ):
-            diff = config_diff(old_identity, identity(cfg))
-            raise StudyError(
-                f"{root} holds a study run with a different config; the change affects stage "
-                f"{first!r} and later: rerun with --rerun-from {first} to keep the stages before "
-                f"it, or --fresh to start over (or use another study name):\n{diff}"
-            )
+    except (json.JSONDecodeError, UnicodeDecodeError) as err:
+        raise StudyError(f"{saved} is corrupt ({err}); --fresh moves the study aside") from None
+    old_identity = {k: v for k, v in old.items() if k not in RUNTIME_KEYS}
+    first = first_affected_stage(old_identity, identity(cfg))
+    if first is not None and (rerun_from is None or STAGES.index(rerun_from) > STAGES.index(first)):
+        diff = config_diff(old_identity, identity(cfg))
+        raise StudyError(
+            f"{root} holds a study run with a different config; the change affects stage "
+            f"{first!r} and later: rerun with --rerun-from {first} to keep the stages before "
+            f"it, or --fresh to start over (or use another study name):\n{diff}"
+        )
+
+
+def planned_done(paths: StudyPaths, fresh: bool, rerun_from: str | None) -> set[str]:
+    """The stages that will count as done once `fresh` / `rerun_from` are applied."""
+    if fresh:
+        return set()
+    keep = STAGES[: STAGES.index(rerun_from)] if rerun_from else STAGES
+    return {s for s in keep if paths.done(s)}
+
+
+def move_aside(root: Path) -> Path:
+    """Rename a study folder to `<name>.replaced-<timestamp>` beside it; returns the new path."""
+    stamp = time.strftime("%Y%m%d-%H%M%S")
+    target = root.with_name(f"{root.name}.replaced-{stamp}")
+    n = 1
+    while target.exists():
+        n += 1
+        target = root.with_name(f"{root.name}.replaced-{stamp}-{n}")
+    root.rename(target)
+    return target
+
+
+def prepare_folder(
+    cfg: StudyConfig,
+    root: Path,
+    fresh: bool,
+    rerun_from: str | None = None,
+    progress: Callable[[str], None] = print,
+) -> None:
+    """Check, then create (or with `fresh` move aside and recreate) the study folder, and save
+    the resolved config.
+
+    A changed config is refused with a diff before anything is touched, unless `fresh` (start
+    over; the old folder is kept as `<name>.replaced-<time>`) or `rerun_from` names a stage no
+    later than the first one the change affects: that stage and the later ones are wiped and
+    rerun, the earlier ones kept.
+    """
+    check_folder(cfg, root, fresh, rerun_from)
+    if fresh and root.exists():
+        progress(f"study: --fresh: the previous {root.name} is kept as {move_aside(root)}")
     if rerun_from is not None:
         for stage in STAGES[STAGES.index(rerun_from) :]:
             if (root / stage).exists():
                 shutil.rmtree(root / stage)
-    atomic_write(saved, json.dumps(cfg.model_dump(mode="json"), indent=2, sort_keys=True))
+    text = json.dumps(cfg.model_dump(mode="json"), indent=2, sort_keys=True)
+    atomic_write(StudyPaths(root).config, text)
+
+
+_URI = re.compile(r"^[A-Za-z][A-Za-z0-9+.-]*://")
+
+
+def resolve_storage(storage: str) -> Path:
+    """The absolute storage folder (`~` expanded), or a clear refusal: remote URIs, files and
+    folders this process cannot write."""
+    if _URI.match(storage):
+        raise StudyError(
+            f"storage {storage!r}: remote URIs are not supported; mount shared storage (NFS, EFS, "
+            "Filestore) at the same path on every node and give that path"
+        )
+    path = Path(storage).expanduser().resolve()  # Tune wants absolute paths
+    if path.exists() and not path.is_dir():
+        raise StudyError(f"storage {path} is a file, not a folder")
+    existing = next(p for p in (path, *path.parents) if p.exists())
+    if not os.access(existing, os.W_OK | os.X_OK):
+        raise StudyError(f"storage {path}: {existing} is not writable by this user")
+    return path
 
 
 def load_study_config(root: Path) -> StudyConfig:
@@ -296,29 +351,50 @@ def run_study(
     rerun_from: str | None = None,
     progress: Callable[[str], None] = print,
 ) -> Path:
-    """Run (or resume) the study; returns its folder."""
-    from orchestrator.ray_session import ray_session
+    """Run (or resume) the study, holding its lock; returns its folder.
 
-    root = (Path(storage or cfg.storage) / cfg.study).resolve()  # Tune wants absolute paths
+    Every check that can refuse (stages, storage, the lock, a changed config, missing earlier
+    stages) runs before anything in the folder is moved, deleted or written.
+    """
     wanted = list(stages or STAGES)
     unknown = [s for s in wanted if s not in STAGES]
     if unknown:
         raise StudyError(f"unknown stages {unknown}; stages are {list(STAGES)}")
     if rerun_from is not None and rerun_from not in STAGES:
         raise StudyError(f"unknown stage {rerun_from!r}; stages are {list(STAGES)}")
-    prepare_folder(cfg, root, fresh, rerun_from)
+    root = resolve_storage(storage or cfg.storage) / cfg.study
+    with study_lock(root):  # StudyLocked (a usage error) if another driver holds it
+        return _run_locked(cfg, root, address, wanted, fresh, rerun_from, progress)
+
+
+def _run_locked(
+    cfg: StudyConfig,
+    root: Path,
+    address: str | None,
+    wanted: list[str],
+    fresh: bool,
+    rerun_from: str | None,
+    progress: Callable[[str], None],
+) -> Path:
+    """`run_study` once the lock is held: every check first, then the folder, then the stages."""
+    from orchestrator.ray_session import ray_session
+
+    paths = StudyPaths(root)
+    check_folder(cfg, root, fresh, rerun_from)
+    done = planned_done(paths, fresh, rerun_from)
+    todo = [s for s in STAGES if s in wanted and (s == "report" or s not in done)]
+    for stage in todo:
+        missing = [n for n in NEEDS[stage] if n not in done and n not in todo]
+        if missing:
+            raise StudyError(f"stage {stage} needs {missing} first (run them, or all stages)")
+    prepare_folder(cfg, root, fresh, rerun_from, progress)
     study = Study(cfg, root, progress)
-    todo = [s for s in STAGES if s in wanted and (s == "report" or not study.paths.done(s))]
     for stage in STAGES:
         if stage in wanted and stage not in todo:
             progress(f"stage {stage}: already done, skipped")
-    for stage in todo:
-        missing = [n for n in NEEDS[stage] if not study.paths.done(n) and n not in todo]
-        if missing:
-            raise StudyError(f"stage {stage} needs {missing} first (run them, or all stages)")
     needs_ray = any(s in ("train", "thresholds", "evaluate") for s in todo)
     session = ray_session(address, cfg.num_cpus) if needs_ray else contextlib.nullcontext()
-    with session:
+    with session, terminate_as_interrupt():  # after ray.init, which sets its own SIGTERM exit
         for stage in todo:
             t0 = time.perf_counter()
             progress(f"stage {stage}: running")

@@ -40,6 +40,7 @@ from core.atomic import atomic_write
 from core.rollout import LoopConfig
 from envs.spec import EnvSpec
 from orchestrator.evaluation import Artifacts, EvalWorker, make_shards, shard_done, write_result
+from orchestrator.interrupts import Interrupted
 
 AUTO = "auto"
 SPLIT = "validation"
@@ -174,6 +175,13 @@ def run_grid(points_: Sequence[GridPoint], validation: Validation, name: str) ->
     failed = [str(r.config["arm"]) for r in grid if r.error is not None]
     if failed:
         raise ThresholdError(f"threshold trials failed for {sorted(failed)}")
+    unfinished = [
+        str(r.config["arm"])
+        for r in grid
+        if (r.metrics or {}).get("n_episodes", 0) < validation.n_episodes
+    ]
+    if unfinished:  # Tune returns normally after its first SIGINT: never take that for done
+        raise Interrupted(f"the {name} grid stopped before arms {sorted(unfinished)} finished")
     return pd.DataFrame([grid_row(validation.root, p) for p in points_])
 
 

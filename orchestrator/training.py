@@ -26,6 +26,7 @@ from agents.rl_module import ModuleConfig, PPOGRUModule
 from core.atomic import atomic_write
 from envs.spec import EnvSpec
 from orchestrator.config import TrainConfig
+from orchestrator.interrupts import Interrupted
 from orchestrator.paths import CHECKPOINTS_FILE, CURVES_FILE
 
 ENV_NAME = "hilq_hazard_grid"
@@ -289,6 +290,16 @@ def run_training(
     if failed:
         raise TrainingError(
             f"training trials failed: {', '.join(sorted(failed))} (see {experiment})"
+        )
+    short = [
+        f"{r.config['env_config'][TRIAL_KEY]} at {int((r.metrics or {}).get(STEPS_KEY, 0))}"
+        for r in results
+        if (r.metrics or {}).get(STEPS_KEY, 0) < cfg.env_steps
+    ]
+    if short:  # Tune returns normally after its first SIGINT: never take that for done
+        raise Interrupted(
+            f"training stopped before its budget of {cfg.env_steps} env steps "
+            f"({', '.join(sorted(short))}); the Tune experiment in {experiment} resumes"
         )
     checkpoints: dict[str, Path] = {}
     curves = []

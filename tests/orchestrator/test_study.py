@@ -237,3 +237,58 @@ def test_killing_the_driver_mid_study_then_rerunning_completes_without_duplicate
     assert not keys.duplicated().any()
     n = yaml.safe_load((ROOT / "tune_configs" / "smoke.yaml").read_text())["evaluation"]["episodes"]
     assert (episodes.groupby("arm").size() == n).all()
+
+
+def run_and_signal(storage: Path, ready, sig: int, timeout: float = 600):
+    """Start a smoke study, send `sig` once `ready()` holds, and return (exit code, output)."""
+    import time
+
+    args = ["run", "tune_configs/smoke.yaml", "--storage", str(storage)]
+    proc = subprocess.Popen(
+        [sys.executable, "-m", "orchestrator", *args],
+        cwd=ROOT,
+        stdout=subprocess.PIPE,
+        stderr=subprocess.STDOUT,
+        text=True,
+    )
+    deadline = time.time() + timeout
+    while proc.poll() is None and not ready() and time.time() < deadline:
+        time.sleep(0.2)
+    assert proc.poll() is None, "the stage finished before the signal could be sent"
+    proc.send_signal(sig)
+    out, _ = proc.communicate(timeout=timeout)
+    return proc.returncode, out
+
+
+def test_sigint_and_sigterm_in_each_stage_mark_nothing_done_and_the_rerun_finishes(tmp_path):
+    import signal
+
+    root = tmp_path / "smoke"
+    paths = StudyPaths(root)
+
+    def shards(folder: Path) -> int:
+        return len(list(folder.glob("steps/*/*/*.parquet")))
+
+    # Training: Tune stops its trials and returns normally; the stage must not count as done.
+    code, out = run_and_signal(
+        tmp_path, lambda: bool(list((root / "train").glob("*/checkpoint_*"))), signal.SIGINT
+    )
+    assert code == 130, out[-3000:]
+    assert not paths.done("train") and "stopped before its budget" in out
+    assert "rerun the same command to resume" in out
+    # The threshold grid, stopped by SIGTERM (what a scheduler sends): exit 143.
+    code, out = run_and_signal(tmp_path, lambda: shards(paths.validation_data) > 0, signal.SIGTERM)
+    assert code == 143, out[-3000:]
+    assert paths.done("train") and paths.done("epinet") and not paths.done("thresholds")
+    # Evaluation, stopped by SIGINT between shards.
+    code, out = run_and_signal(tmp_path, lambda: shards(paths.test_data) > 0, signal.SIGINT)
+    assert code == 130, out[-3000:]
+    assert paths.done("thresholds") and not paths.done("evaluate")
+    # The rerun resumes and finishes, with every test episode exactly once.
+    run = hilq("run", "tune_configs/smoke.yaml", "--storage", str(tmp_path))
+    assert run.returncode == 0, run.stdout[-3000:] + run.stderr[-3000:]
+    assert "stage train: already done, skipped" in run.stdout
+    episodes = results.read_dataset(paths.test_data, "episodes").to_pandas()
+    assert not episodes[["arm", "episode_id"]].duplicated().any()
+    n = yaml.safe_load((ROOT / "tune_configs" / "smoke.yaml").read_text())["evaluation"]["episodes"]
+    assert (episodes.groupby("arm").size() == n).all()

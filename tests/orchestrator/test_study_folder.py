@@ -3,6 +3,8 @@
 from __future__ import annotations
 
 import json
+import os
+import socket
 from pathlib import Path
 
 import pytest
@@ -72,3 +74,98 @@ def test_the_epinet_stage_honours_the_env_kwargs(artifacts, tmp_path):
     for agent in info:
         meta = load_params(study.paths.epinet_params(agent)).meta
         assert meta["env"] == {"n_balls": 0} and meta["data_steps"] == 256
+
+
+SMOKE = str(ROOT / "tune_configs" / "smoke.yaml")
+
+
+def snapshot(folder: Path) -> dict[str, bytes]:
+    """Every file below `folder` with its bytes."""
+    return {str(p.relative_to(folder)): p.read_bytes() for p in folder.rglob("*") if p.is_file()}
+
+
+def populated_study(storage: Path) -> Path:
+    """A smoke study folder whose first three stages are marked done (with a stand-in file)."""
+    root = storage / "smoke"
+    prepare_folder(smoke(), root, fresh=False, progress=lambda _: None)
+    populate(root)
+    (root / "train" / "agent.bin").write_bytes(b"trained weights")
+    return root
+
+
+@pytest.mark.parametrize(
+    "flags",
+    [
+        ["--fresh", "--stages", "report"],
+        ["--rerun-from", "epinet", "--stages", "report"],
+        ["--rerun-from", "thresholds", "--stages", "evaluate"],
+    ],
+)
+def test_a_refused_command_touches_nothing(tmp_path, capsys, flags):
+    from orchestrator.cli import main
+
+    root = populated_study(tmp_path)
+    before = snapshot(root)
+    assert main(["run", SMOKE, "--storage", str(tmp_path), *flags]) == 2
+    assert "needs" in capsys.readouterr().err
+    assert snapshot(root) == before
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["smoke"]  # no lock left behind
+
+
+def test_fresh_moves_the_old_study_aside(tmp_path):
+    root = populated_study(tmp_path)
+    said = []
+    prepare_folder(smoke(), root, fresh=True, progress=said.append)
+    (kept,) = tmp_path.glob("smoke.replaced-*")
+    assert (kept / "train" / "agent.bin").read_bytes() == b"trained weights"
+    assert str(kept) in said[0]
+    assert not StudyPaths(root).done("train") and StudyPaths(root).config.exists()
+
+
+def test_a_second_driver_is_refused_and_a_stale_lock_is_taken_over(tmp_path, capsys):
+    import subprocess
+    import sys
+
+    from orchestrator.cli import main
+    from orchestrator.lock import lock_path, study_lock
+
+    root = populated_study(tmp_path)
+    with study_lock(root):
+        assert main(["run", SMOKE, "--storage", str(tmp_path), "--stages", "report"]) == 2
+        err = capsys.readouterr().err
+        assert "in use by another hilq run" in err and f"pid {os.getpid()}" in err
+        assert main(["status", str(root)]) == 0
+        assert f"running, pid {os.getpid()}" in capsys.readouterr().out
+    assert not lock_path(root).exists()
+    assert main(["status", str(root)]) == 0
+    assert "not running" in capsys.readouterr().out
+    # A lock left by a driver that died (SIGKILL, power loss) is stale: taken over.
+    dead = subprocess.Popen([sys.executable, "-c", "pass"])
+    dead.wait()
+    lock_path(root).write_text(json.dumps({"host": socket.gethostname(), "pid": dead.pid}))
+    with study_lock(root):
+        assert json.loads(lock_path(root).read_text())["pid"] == os.getpid()
+
+
+@pytest.mark.parametrize(
+    ("storage", "message"),
+    [("s3://bucket/prefix", "remote URIs are not supported"), ("FILE", "is a file")],
+)
+def test_bad_storage_is_refused(tmp_path, capsys, storage, message):
+    from orchestrator.cli import main
+
+    (tmp_path / "FILE").write_text("x")
+    storage = str(tmp_path / "FILE") if storage == "FILE" else storage
+    assert main(["run", SMOKE, "--storage", storage, "--stages", "report"]) == 2
+    assert message in capsys.readouterr().err
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["FILE"]
+
+
+def test_storage_expands_the_home_folder(tmp_path, monkeypatch, capsys):
+    from orchestrator.cli import main
+
+    monkeypatch.setenv("HOME", str(tmp_path / "home"))
+    monkeypatch.chdir(tmp_path)
+    assert main(["run", SMOKE, "--storage", "~/studies", "--stages", "report"]) == 2
+    assert "needs" in capsys.readouterr().err
+    assert (tmp_path / "home" / "studies").is_dir() and not (tmp_path / "~").exists()
