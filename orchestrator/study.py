@@ -33,7 +33,7 @@ from core.arms import (
 from core.atomic import atomic_write
 from core.rollout import LoopConfig
 from orchestrator.config import StudyConfig
-from orchestrator.interrupts import terminate_as_interrupt
+from orchestrator.interrupts import check, handle_signals
 from orchestrator.lock import study_lock
 from orchestrator.paths import STAGES, StudyError, StudyPaths
 
@@ -394,12 +394,13 @@ def _run_locked(
             progress(f"stage {stage}: already done, skipped")
     needs_ray = any(s in ("train", "thresholds", "evaluate") for s in todo)
     session = ray_session(address, cfg.num_cpus) if needs_ray else contextlib.nullcontext()
-    with session, terminate_as_interrupt():  # after ray.init, which sets its own SIGTERM exit
+    with session, handle_signals():  # after ray.init, which sets its own SIGTERM exit
         for stage in todo:
             t0 = time.perf_counter()
             progress(f"stage {stage}: running")
             info = getattr(study, f"run_{stage}")()
             wall = time.perf_counter() - t0
+            check(f"stage {stage}")  # a signal during the stage: never mark it done
             study.paths.mark_done(stage, {"wall_s": wall, "finished": time.time(), **info})
             progress(f"stage {stage}: done in {wall:.1f} s")
     return root

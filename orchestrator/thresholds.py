@@ -40,7 +40,7 @@ from core.atomic import atomic_write
 from core.rollout import LoopConfig
 from envs.spec import EnvSpec
 from orchestrator.evaluation import Artifacts, EvalWorker, make_shards, shard_done, write_result
-from orchestrator.interrupts import Interrupted
+from orchestrator.interrupts import Interrupted, tune_fit
 
 AUTO = "auto"
 SPLIT = "validation"
@@ -171,17 +171,18 @@ def run_grid(points_: Sequence[GridPoint], validation: Validation, name: str) ->
         ),
     )
     with legacy_tune_output():
-        grid = tuner.fit()
-    failed = [str(r.config["arm"]) for r in grid if r.error is not None]
+        grid = tune_fit(tuner)
+
+    def arm_of(result: Any) -> str:
+        return str(result.config["arm"]) if result.config else "(not started)"
+
+    failed = [arm_of(r) for r in grid if r.error is not None]
     if failed:
         raise ThresholdError(f"threshold trials failed for {sorted(failed)}")
-    unfinished = [
-        str(r.config["arm"])
-        for r in grid
-        if (r.metrics or {}).get("n_episodes", 0) < validation.n_episodes
-    ]
+    done = (r for r in grid if (r.metrics or {}).get("n_episodes", 0) >= validation.n_episodes)
+    unfinished = len(points_) - sum(1 for _ in done)
     if unfinished:  # Tune returns normally after its first SIGINT: never take that for done
-        raise Interrupted(f"the {name} grid stopped before arms {sorted(unfinished)} finished")
+        raise Interrupted(f"the {name} grid stopped with {unfinished} of {len(points_)} arms unrun")
     return pd.DataFrame([grid_row(validation.root, p) for p in points_])
 
 

@@ -26,7 +26,7 @@ from agents.rl_module import ModuleConfig, PPOGRUModule
 from core.atomic import atomic_write
 from envs.spec import EnvSpec
 from orchestrator.config import TrainConfig
-from orchestrator.interrupts import Interrupted
+from orchestrator.interrupts import Interrupted, tune_fit
 from orchestrator.paths import CHECKPOINTS_FILE, CURVES_FILE
 
 ENV_NAME = "hilq_hazard_grid"
@@ -221,6 +221,18 @@ def legacy_tune_output() -> Iterator[None]:
             os.environ["RAY_AIR_NEW_OUTPUT"] = before
 
 
+def _trial_of(result: Any) -> str:
+    """A Tune result's trial name ("not started" when the trial never ran)."""
+    return str(result.config["env_config"][TRIAL_KEY]) if result.config else "(not started)"
+
+
+def _steps_of(result: Any) -> int:
+    """The env steps a trial reached by its last report (0 when it never reported)."""
+    metrics = result.metrics or {}
+    section, key = STEPS_KEY.split("/")  # Tune hands results back nested
+    return int(metrics.get(section, {}).get(key, metrics.get(STEPS_KEY, 0)))
+
+
 def _resolve_trainable():
     from ray.rllib.algorithms.ppo import PPO
 
@@ -281,21 +293,13 @@ def run_training(
             ),
         )
     with legacy_tune_output():
-        results = tuner.fit()
-    failed = [
-        str(r.config["env_config"][TRIAL_KEY]) if r.config else "?"
-        for r in results
-        if r.error is not None
-    ]
+        results = tune_fit(tuner)
+    failed = [_trial_of(r) for r in results if r.error is not None]
     if failed:
         raise TrainingError(
             f"training trials failed: {', '.join(sorted(failed))} (see {experiment})"
         )
-    short = [
-        f"{r.config['env_config'][TRIAL_KEY]} at {int((r.metrics or {}).get(STEPS_KEY, 0))}"
-        for r in results
-        if (r.metrics or {}).get(STEPS_KEY, 0) < cfg.env_steps
-    ]
+    short = [f"{_trial_of(r)} at {_steps_of(r)}" for r in results if _steps_of(r) < cfg.env_steps]
     if short:  # Tune returns normally after its first SIGINT: never take that for done
         raise Interrupted(
             f"training stopped before its budget of {cfg.env_steps} env steps "
