@@ -192,8 +192,10 @@ class Study:
         return [BASE_AGENT, *([UNREG_AGENT] if self.cfg.train.train_unregularized else [])]
 
     def checkpoints(self) -> dict[str, str]:
-        """Train-stage output: trial name -> checkpoint path."""
-        return json.loads(self.paths.checkpoints.read_text())
+        """Train-stage output: trial name -> checkpoint path (under this study folder)."""
+        from orchestrator.training import read_checkpoints
+
+        return {k: str(v) for k, v in read_checkpoints(self.paths.stage("train")).items()}
 
     def artifacts(self):
         """What evaluation workers load."""

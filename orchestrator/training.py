@@ -221,6 +221,21 @@ def legacy_tune_output() -> Iterator[None]:
             os.environ["RAY_AIR_NEW_OUTPUT"] = before
 
 
+def checkpoints_json(experiment: Path, checkpoints: Mapping[str, Path]) -> str:
+    """The checkpoints file: paths relative to the experiment folder, so that a study folder
+    can be moved or copied (to another machine) and still resume and report."""
+    rel = {
+        k: os.path.relpath(Path(v).resolve(), experiment.resolve()) for k, v in checkpoints.items()
+    }
+    return json.dumps(rel, indent=2)
+
+
+def read_checkpoints(experiment: Path) -> dict[str, Path]:
+    """The checkpoints file, as absolute paths under the experiment folder wherever it is now."""
+    data = json.loads((experiment / CHECKPOINTS_FILE).read_text())
+    return {k: (experiment / v).resolve() for k, v in data.items()}
+
+
 def _trial_of(result: Any) -> str:
     """A Tune result's trial name ("not started" when the trial never ran)."""
     return str(result.config["env_config"][TRIAL_KEY]) if result.config else "(not started)"
@@ -315,8 +330,7 @@ def run_training(
         curves.append(learning_curve(trial, result.metrics_dataframe))
     order = [s.name for s in specs]
     checkpoints = {k: checkpoints[k] for k in order}
-    text = json.dumps({k: str(v) for k, v in checkpoints.items()}, indent=2)
-    atomic_write(experiment / CHECKPOINTS_FILE, text)
+    atomic_write(experiment / CHECKPOINTS_FILE, checkpoints_json(experiment, checkpoints))
     table = pd.concat(curves, ignore_index=True)
     atomic_write(experiment / CURVES_FILE, lambda f: table.to_parquet(f, index=False))
     return checkpoints

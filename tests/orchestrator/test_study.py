@@ -99,6 +99,30 @@ def test_report_numbers_equal_metrics_on_the_datasets(smoke):
     assert re.search(rf"Agent alone \| {re.escape(fmt('success_rate', agent.value))}", text)
 
 
+def test_a_study_folder_moved_elsewhere_still_resumes_and_reports(smoke, tmp_path):
+    import shutil
+
+    root, _ = smoke
+    moved = tmp_path / "elsewhere" / "smoke"
+    shutil.copytree(root, moved, symlinks=True)
+    ckpts = json.loads((moved / "train" / "checkpoints.json").read_text())
+    assert ckpts and not any(Path(p).is_absolute() for p in ckpts.values())
+    from orchestrator.cli import load_config
+    from orchestrator.study import Study
+
+    study = Study(load_config(ROOT / "tune_configs" / "smoke.yaml"), moved)
+    artifacts = study.artifacts()
+    for path in [*artifacts.agents.values(), *artifacts.members, *artifacts.epinets.values()]:
+        assert Path(path).is_relative_to(moved) and Path(path).exists(), path
+    run = hilq("run", "tune_configs/smoke.yaml", "--storage", str(moved.parent))
+    assert run.returncode == 0, run.stderr[-2000:]
+    for stage in ("train", "epinet", "thresholds", "evaluate"):
+        assert f"stage {stage}: already done, skipped" in run.stdout
+    assert (moved / "report" / "report.md").read_text() == (
+        root / "report" / "report.md"
+    ).read_text()
+
+
 def test_rerun_skips_finished_stages_and_report_is_identical(smoke):
     root, _ = smoke
     before = (root / "report" / "report.md").read_text()

@@ -68,7 +68,7 @@ def test_the_epinet_stage_honours_the_env_kwargs(artifacts, tmp_path):
     cfg = smoke(train={"env_kwargs": {"n_balls": 0}}, epinet={"data_steps": 256, "epochs": 1})
     study = Study(cfg, tmp_path, progress=lambda _: None)
     study.paths.checkpoints.parent.mkdir(parents=True)
-    study.paths.checkpoints.write_text(json.dumps(dict(artifacts.agents)))
+    study.paths.checkpoints.write_text(json.dumps(dict(artifacts.agents)))  # absolute: allowed
     info = study.run_epinet()
     assert set(info) == {"base", "base_unregularized"}
     for agent in info:

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import json
 import time
+from pathlib import Path
 
 import pandas as pd
 import pytest
@@ -22,6 +23,7 @@ from orchestrator.training import (
     build_ppo_config,
     make_env,
     param_space,
+    read_checkpoints,
     run_training,
     trial_specs,
 )
@@ -121,6 +123,9 @@ def test_tune_trains_trials_with_loadable_checkpoints_and_resumes(ray_local, tmp
         assert out.logits.shape == (1, 3)
     manifest = json.loads((tmp_path / "train" / CHECKPOINTS_FILE).read_text())
     assert set(manifest) == {"base", "member_0"}
+    # relative to the experiment folder, so the study folder can move
+    assert not any(Path(p).is_absolute() for p in manifest.values())
+    assert read_checkpoints(tmp_path / "train") == {k: Path(v) for k, v in checkpoints.items()}
     curves = pd.read_parquet(tmp_path / "train" / CURVES_FILE)
     assert set(curves["trial"]) == {"base", "member_0"}
     assert (curves.groupby("trial")["env_steps"].max() >= cfg.env_steps).all()
