@@ -178,23 +178,25 @@ def _validate(args: argparse.Namespace) -> int:
 
 
 def _report(args: argparse.Namespace) -> int:
-    from orchestrator.report import write_report
-    from orchestrator.study import load_study_config
+    from orchestrator.report import StudyDataError, read_study_config, write_report
 
     root = Path(args.study_dir)
-    path = write_report(root, load_study_config(root))
+    cfg = read_study_config(root)
+    try:
+        path = write_report(root, cfg)
+    except StudyDataError as err:  # corrupt or foreign data: exit 2, the file and the reason
+        raise StudyDataError(f"no report written: {err}") from err
     print(f"hilq: report written to {path}")
     return 0
 
 
 def _status(args: argparse.Namespace) -> int:
-    from core import results
     from orchestrator.lock import describe, holder_alive, read_holder
-    from orchestrator.paths import STAGES, StudyPaths
-    from orchestrator.study import load_study_config
+    from orchestrator.paths import DONE_FILE, STAGES, StudyError, StudyPaths
+    from orchestrator.report import check_shards, read_marker, read_study_config
 
     root = Path(args.study_dir).expanduser().resolve()
-    cfg = load_study_config(root)
+    cfg = read_study_config(root)
     paths = StudyPaths(root)
     holder = read_holder(root)
     alive = None if holder is None else holder_alive(holder)
@@ -205,21 +207,42 @@ def _status(args: argparse.Namespace) -> int:
     else:
         print(f"study {cfg.study} in {root}: not running")
         unfinished = "interrupted: rerun `hilq run` to resume"
+    # Every shard is read and validated, so a stage whose data went bad is not just "done".
+    checks = {
+        "thresholds": ("validation", check_shards(paths.validation_data)),
+        "evaluate": ("evaluation", check_shards(paths.test_data)),
+    }
+    corrupt = 0
     for stage in STAGES:
-        if paths.done(stage):
-            info = paths.info(stage)
-            print(f"  {stage:10s} done     ({info.get('wall_s', float('nan')):.0f} s)")
+        marker = paths.stage(stage) / DONE_FILE
+        if marker.exists():
+            try:
+                info = read_marker(marker)
+            except StudyError as err:
+                print(f"  {stage:10s} {err}")
+                corrupt += 1
+                continue
+            wall = info.get("wall_s")
+            wall = wall if isinstance(wall, int | float) else float("nan")
+            n_bad = len(checks[stage][1].bad) if stage in checks else 0
+            warn = f", but {n_bad} corrupt shard(s) (below)" if n_bad else ""
+            print(f"  {stage:10s} done     ({wall:.0f} s){warn}")
         elif paths.stage(stage).exists():
             print(f"  {stage:10s} started  ({unfinished})")
         else:
             print(f"  {stage:10s} pending")
-    shards = (
-        results.list_shards(paths.test_data, "steps")
-        if (paths.test_data / "steps").is_dir()
-        else []
-    )
-    if shards:
-        print(f"  evaluation shards written: {len(shards)}")
+    for label, check in checks.values():
+        if not check.total:
+            continue
+        counts = " + ".join(f"{n} {kind}" for kind, n in check.found.items())
+        good = check.total - len(check.bad)
+        print(f"  {label} shards written: {counts}: {good} valid, {len(check.bad)} corrupt")
+        for problem in check.bad:
+            print(f"    corrupt: {problem}")
+        corrupt += len(check.bad)
+    if corrupt:
+        print(f"hilq: {root}: {corrupt} corrupt file(s), listed above", file=sys.stderr)
+        return EXIT_USAGE
     return 0
 
 

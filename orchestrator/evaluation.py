@@ -8,6 +8,7 @@ so a retried shard overwrites and a rerun skips the shards already written.
 
 from __future__ import annotations
 
+import collections
 import json
 import os
 import time
@@ -147,11 +148,19 @@ class EvalWorker:
             "arm": shard.arm.id,
             "shard": shard.name,
             "pid": os.getpid(),
+            "node": _node_id(),
             "episodes": out.n_episodes,
             "steps": len(out.steps["t"]),
             "success": int(out.episodes["success"].sum()),
             "seconds": time.perf_counter() - t0,
         }
+
+
+def _node_id() -> str:
+    """The Ray node this process runs on (short id), or "local" outside Ray."""
+    import ray
+
+    return ray.get_runtime_context().get_node_id()[:8] if ray.is_initialized() else "local"
 
 
 def write_result(root: Path, study: str, shard: Shard, out: LoopResult) -> None:
@@ -196,13 +205,14 @@ def evaluate(
 ) -> dict[str, Any]:
     """Run every shard not yet on disk on `num_actors` Ray actors; raise if any fails for good.
 
-    `worker_args` are `EvalWorker`'s (artifacts, loop, env spec, study, root). An actor that
-    dies is restarted (up to `max_retries` times) and its in-flight shard is retried; shard
-    writes are atomic renames, so a retry overwrites and never duplicates. `on_shard` sees
-    each finished shard's summary (arm, shard, pid, episodes, steps, successes, seconds).
+    `worker_args` are `EvalWorker`'s (artifacts, loop, env spec, study, root). A shard whose
+    task fails (its actor died, or its node was lost: "may or may not have been executed") is
+    submitted again, up to `max_retries` times, to a restarted or a new actor; shard writes
+    are atomic renames of deterministic names, so a retry overwrites and never duplicates.
+    `on_shard` sees each finished shard's summary (arm, shard, pid, node, episodes, steps,
+    successes, seconds).
     """
     import ray
-    from ray.util import ActorPool
 
     root = Path(worker_args[-1])
     todo = [s for s in shards if not shard_done(root, s)]
@@ -216,15 +226,30 @@ def evaluate(
         EvalWorker
     )
     actors = [Actor.remote(*worker_args) for _ in range(max(1, min(num_actors, len(todo))))]
-    pool = ActorPool(actors)
+    queue, idle = collections.deque(todo), list(range(len(actors)))
+    pending: dict[Any, tuple[Shard, int]] = {}  # task -> (shard, actor slot)
+    attempts: collections.Counter[tuple[str, str]] = collections.Counter()
     t0, done_eps, failures = time.perf_counter(), 0, []
-    for shard in todo:
-        pool.submit(lambda a, s: a.run_and_write.remote(s), shard)
-    while pool.has_next():
+    while queue or pending:
+        while queue and idle:
+            shard, slot = queue.popleft(), idle.pop()
+            pending[actors[slot].run_and_write.remote(shard)] = (shard, slot)
+        (ready,), _ = ray.wait(list(pending), num_returns=1)
+        shard, slot = pending.pop(ready)
+        idle.append(slot)
         try:
-            summary = pool.get_next_unordered()
+            summary = ray.get(ready)
         except ray.exceptions.RayError as err:
-            failures.append(str(err).splitlines()[0])
+            key = (shard.arm.id, shard.name)
+            attempts[key] += 1
+            reason = str(err).splitlines()[0]
+            if attempts[key] > max_retries:
+                failures.append(f"{shard.arm.id}/{shard.name}: {reason}")
+                continue
+            progress(f"evaluate: {shard.arm.id}/{shard.name} failed ({reason}); retrying")
+            if isinstance(err, ray.exceptions.ActorDiedError):  # gone for good: a new one
+                actors[slot] = Actor.remote(*worker_args)
+            queue.append(shard)
             continue
         done_eps += summary["episodes"]
         if on_shard is not None:
@@ -233,7 +258,7 @@ def evaluate(
         progress(
             f"evaluate: {done_eps}/{total} episodes ({rate:.1f} episodes/s), "
             f"last shard {summary['arm']}: {summary.get('success', 0)}/{summary['episodes']} "
-            "successes"
+            f"successes (node {summary.get('node', '?')})"
         )
     for actor in actors:
         ray.kill(actor)

@@ -37,8 +37,8 @@ class StudyPaths:
         return self.root / name
 
     def done(self, name: str) -> bool:
-        """Whether the stage finished (its marker exists)."""
-        return (self.stage(name) / DONE_FILE).exists()
+        """Whether the stage finished: its marker exists and reads back (a torn one does not)."""
+        return bool(self.info(name))
 
     def mark_done(self, name: str, info: dict[str, Any]) -> None:
         """Write the stage's completion marker atomically."""
@@ -46,9 +46,12 @@ class StudyPaths:
         atomic_write(self.stage(name) / DONE_FILE, text)
 
     def info(self, name: str) -> dict[str, Any]:
-        """The completion marker's contents ({} while not done)."""
-        path = self.stage(name) / DONE_FILE
-        return json.loads(path.read_text()) if path.exists() else {}
+        """The completion marker's contents ({} while not done, or if it is corrupt)."""
+        try:
+            info = json.loads((self.stage(name) / DONE_FILE).read_text())
+        except (FileNotFoundError, json.JSONDecodeError, UnicodeDecodeError):
+            return {}
+        return info if isinstance(info, dict) and info else {}
 
     # ---------------------------------------------------------------- files
     @property

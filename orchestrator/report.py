@@ -4,22 +4,47 @@ Every number in `report.md` comes from `core.metrics` applied to the study's dat
 (`evaluate/` for the test split, `thresholds/` for the validation grid), and is also saved in
 `metrics.parquet`; `hilq report STUDY_DIR` regenerates the same files from the same rows. Rows
 and metrics are keyed by arm id (`core.arms`): a method's test arm has the method's name.
+
+The report is written into a hidden sibling folder and swapped into place only once complete, so
+a report that fails (corrupt or foreign data: `StudyDataError`, naming the file) leaves the
+previous one as it was. The checks that `hilq status` runs on a study's files live here too.
 """
 
 from __future__ import annotations
 
+import json
 import math
+import os
+import shutil
+import uuid
+from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
 import numpy as np
 import pandas as pd
+import pyarrow as pa
 
 from core import metrics, results
 from core.arms import AGENT_ALONE, ORACLE_ALONE, UNREG_ALONE, UNREG_EPINET
-from core.atomic import atomic_write
-from orchestrator.config import StudyConfig
-from orchestrator.paths import StudyPaths
+from core.atomic import atomic_write, fsync_dir
+from orchestrator.config import StudyConfig, short_text
+from orchestrator.paths import DONE_FILE, StudyError, StudyPaths
+
+MAX_CONFIG_ERRORS = 10  # a foreign config.json fails on every field: the first few say enough
+# What the report reads from the two optional tables (a foreign file lacks some).
+GRID_COLUMNS = (
+    "name",
+    "arm",
+    "tau",
+    "phase",
+    "selected",
+    "queries_per_episode",
+    "querying_accuracy",
+    "success_rate",
+    "terminal_avoidance",
+)
+CURVE_COLUMNS = ("trial", "env_steps", "success_rate", "return_mean")
 
 # The paper's own figures (Table 1 and Table 2), printed beside ours for reference.
 PAPER_TABLE1 = {
@@ -69,6 +94,127 @@ METHOD_LABELS = {
 RATE_METRICS = {"queries_per_episode"}  # printed as numbers, not percentages
 
 
+class StudyDataError(StudyError):
+    """A study file that is corrupt or foreign (the message names the file and the reason)."""
+
+
+# ---------------------------------------------------------------------------------------------
+# Reading a study's files, every problem a StudyDataError
+
+
+def read_study_config(root: Path) -> StudyConfig:
+    """The config saved in a study folder; a missing, corrupt or foreign one names the file."""
+    from pydantic import ValidationError
+
+    path = StudyPaths(root).config
+    if not path.exists():
+        raise StudyError(f"{root} is not a study folder (no {path.name})")
+    try:
+        data = json.loads(path.read_text(encoding="utf-8"))
+    except OSError as err:
+        raise StudyDataError(f"{path}: cannot be read: {err.strerror or err}") from err
+    except (ValueError, RecursionError) as err:  # JSONDecodeError and UnicodeDecodeError
+        why = "empty file" if not path.stat().st_size else short_text(str(err))
+        raise StudyDataError(f"{path}: corrupt study config (not JSON: {why})") from err
+    if not isinstance(data, dict):
+        raise StudyDataError(f"{path}: corrupt study config (not a JSON object)")
+    try:
+        return StudyConfig.model_validate(data)
+    except ValidationError as err:
+        errors = err.errors(include_url=False, include_input=False)
+        lines = [f"{path}: not a valid study config:"]
+        for e in errors[:MAX_CONFIG_ERRORS]:
+            where = ".".join(short_text(str(p), 60) for p in e["loc"]) or "(top level)"
+            lines.append(f"  {where}: {short_text(e['msg'], 300)}")
+        if len(errors) > MAX_CONFIG_ERRORS:
+            lines.append(f"  ... and {len(errors) - MAX_CONFIG_ERRORS} more problems")
+        raise StudyDataError("\n".join(lines)) from err
+
+
+def read_marker(path: Path) -> dict[str, Any]:
+    """A stage's `_DONE` marker; an unreadable one is "corrupt marker: <path> (<why>)"."""
+    try:
+        text = path.read_text(encoding="utf-8")
+        info = json.loads(text)
+    except OSError as err:
+        raise StudyDataError(f"corrupt marker: {path} ({err.strerror or err})") from err
+    except (ValueError, RecursionError) as err:  # JSONDecodeError and UnicodeDecodeError
+        why = "empty file" if not path.stat().st_size else f"not JSON: {short_text(str(err))}"
+        raise StudyDataError(f"corrupt marker: {path} ({why})") from err
+    if not isinstance(info, dict):
+        raise StudyDataError(f"corrupt marker: {path} (not a JSON object)")
+    return info
+
+
+@dataclass
+class ShardCheck:
+    """Every entry of one folder's `steps`/`episodes` datasets, each checked on its own."""
+
+    found: dict[str, int] = field(default_factory=dict)  # kind -> entries seen
+    bad: list[str] = field(default_factory=list)  # one message per bad entry, naming it
+
+    @property
+    def total(self) -> int:
+        """How many entries were checked."""
+        return sum(self.found.values())
+
+
+def _visible(folder: Path) -> list[Path]:
+    # As core.results: hidden entries are in-flight or abandoned temporary files, never shards.
+    return sorted(p for p in folder.iterdir() if not p.name.startswith("."))
+
+
+def _partition_entries(base: Path, bad: list[str]) -> list[Path]:
+    """The candidate shard files under `<base>/arm=*/split=*/`; stray entries go to `bad`."""
+    files: list[Path] = []
+    for a_dir in _visible(base):
+        if not (a_dir.is_dir() and a_dir.name.startswith("arm=")):
+            bad.append(f"{a_dir}: not an 'arm=...' partition folder")
+            continue
+        for s_dir in _visible(a_dir):
+            split = s_dir.name.removeprefix("split=")
+            if not (s_dir.is_dir() and s_dir.name.startswith("split=")):
+                bad.append(f"{s_dir}: not a 'split=...' partition folder")
+            elif split not in results.SPLITS:
+                bad.append(f"{s_dir}: split {split!r} not in {results.SPLITS}")
+            else:
+                files += _visible(s_dir)
+    return files
+
+
+def check_shards(data: Path) -> ShardCheck:
+    """Validate every shard of the datasets under `data` with `core.results.read_shard`.
+
+    Unlike `read_dataset`, which stops at the first problem, this goes on and lists them all.
+    """
+    check = ShardCheck()
+    for kind in results.KINDS:
+        base = data / kind
+        if not base.exists():
+            continue
+        if not base.is_dir():
+            check.found[kind] = 1
+            check.bad.append(f"{base}: not a folder")
+            continue
+        bad: list[str] = []  # stray folders first, then the shards that fail
+        try:
+            files = _partition_entries(base, bad)
+        except OSError as err:
+            files, bad = [], [*bad, f"{base}: cannot be listed: {err.strerror or err}"]
+        check.found[kind] = len(bad) + len(files)
+        for f in files:
+            if not (f.is_file() and f.suffix == ".parquet"):
+                bad.append(f"{f}: not a .parquet shard file")
+                continue
+            try:
+                results.read_shard(f, kind)
+            except (results.ResultsError, pa.ArrowException, OSError) as err:
+                # read_shard's messages name the file; a bare OSError may not.
+                bad.append(str(err) if str(f) in str(err) else f"{f}: {err}")
+        check.bad += bad
+    return check
+
+
 def fmt(metric: str, value: float) -> str:
     """One value as the report prints it."""
     if value is None or (isinstance(value, float) and math.isnan(value)):
@@ -92,14 +238,61 @@ def _table(header: list[str], rows: list[list[str]]) -> str:
     return "\n".join(lines)
 
 
-def compute_metrics(root: Path, cfg: StudyConfig) -> pd.DataFrame:
+def read_test_data(root: Path, cfg: StudyConfig) -> tuple[pa.Table, pa.Table]:
+    """The test `steps` and `episodes` of a finished evaluation, each shard validated, read once
+    (the tables and figures all use these rows); any problem names the file."""
+    paths = StudyPaths(root)
+    marker = paths.stage("evaluate") / DONE_FILE
+    if not marker.exists():
+        # Its datasets may be partial: a report of them would look complete and not be.
+        raise StudyDataError(
+            f"{root}: the evaluate stage is not done (no {marker}): `hilq run` finishes it"
+        )
+    read_marker(marker)
+    data = paths.test_data
+    try:
+        steps = results.read_dataset(data, "steps", split="test")
+        episodes = results.read_dataset(data, "episodes", split="test")
+    except results.ResultsError as err:
+        raise StudyDataError(str(err)) from err
+    if steps.num_rows == 0:
+        raise StudyDataError(f"{data}: no test episodes in the steps dataset")
+    for kind, table in (("steps", steps), ("episodes", episodes)):
+        foreign = sorted(set(table.column("study").to_pylist()) - {cfg.study})
+        if foreign:
+            raise StudyDataError(_foreign_study_shard(data, kind, cfg.study, foreign))
+    try:
+        results.check_episodes_match_steps(steps, episodes)
+    except results.ResultsError as err:
+        raise StudyDataError(f"{data}: the steps and episodes datasets disagree: {err}") from err
+    return steps, episodes
+
+
+def _foreign_study_shard(data: Path, kind: str, study: str, foreign: list[str]) -> str:
+    """The message for rows of another study: names the first shard that holds them."""
+    for path in results.list_shards(data, kind, split="test"):
+        studies = set(results.read_shard(path, kind).column("study").to_pylist())
+        if studies - {study}:
+            return f"{path}: rows of study {sorted(studies - {study})}, not of {study!r}"
+    return f"{data / kind}: rows of study {foreign}, not of {study!r}"
+
+
+def read_optional_table(path: Path, columns: tuple[str, ...]) -> pd.DataFrame | None:
+    """A stage's optional Parquet table (None when absent); unreadable or foreign names it."""
+    if not path.exists():
+        return None
+    try:
+        frame = pd.read_parquet(path)
+    except (pa.ArrowException, OSError, ValueError) as err:
+        raise StudyDataError(f"{path}: unreadable Parquet file: {short_text(str(err))}") from err
+    missing = [c for c in columns if c not in frame.columns]
+    if missing:
+        raise StudyDataError(f"{path}: foreign file (missing column(s) {missing})")
+    return frame
+
+
+def compute_metrics(steps: pd.DataFrame, episodes: pd.DataFrame, cfg: StudyConfig) -> pd.DataFrame:
     """The test-split summary of every arm (one row per arm and metric), from the rows."""
-    data = StudyPaths(root).test_data
-    steps = results.read_dataset(data, "steps", split="test").to_pandas()
-    episodes = results.read_dataset(data, "episodes", split="test").to_pandas()
-    results.check_episodes_match_steps(
-        results.validate_table("steps", steps), results.validate_table("episodes", episodes)
-    )
     return metrics.summary_table(
         steps, episodes, n_resamples=cfg.report.bootstrap, seed=cfg.report.seed
     )
@@ -182,12 +375,10 @@ def ranking_table(summary: pd.DataFrame, methods: list[str]) -> str:
     return _table(header, rows)
 
 
-def thresholds_table(root: Path) -> str:
+def thresholds_table(grid: pd.DataFrame | None) -> str:
     """The chosen tau of each method with its validation query rate and accuracy."""
-    path = StudyPaths(root).threshold_grid
-    if not path.exists():
+    if grid is None:
         return "(no thresholds stage output)"
-    grid = pd.read_parquet(path)
     chosen = grid[grid["selected"]]
     rows = [
         [
@@ -204,10 +395,8 @@ def thresholds_table(root: Path) -> str:
     return _table([*header, "from"], rows)
 
 
-def rescue_table(root: Path, methods: list[str]) -> str:
+def rescue_table(episodes: pd.DataFrame, methods: list[str]) -> str:
     """Beyond the paper: of the episodes where a query avoided a terminal action, how many won?"""
-    data = StudyPaths(root).test_data
-    episodes = results.read_dataset(data, "episodes", split="test").to_pandas()
     rows = []
     for m in methods:
         e = episodes[episodes["arm"] == m]
@@ -220,30 +409,44 @@ def rescue_table(root: Path, methods: list[str]) -> str:
     )
 
 
-def write_figures(root: Path, out: Path, methods: list[str]) -> list[str]:
+def _save(fig: Any, path: Path) -> None:
+    """Publish one figure as PNG, like every other file of the report."""
+    import matplotlib.pyplot as plt
+
+    try:
+        atomic_write(path, lambda f: fig.savefig(f, format="png", dpi=110))
+    finally:
+        plt.close(fig)  # pyplot keeps every open figure alive, a failed one too
+
+
+def write_figures(
+    out: Path,
+    steps: pd.DataFrame,
+    grid: pd.DataFrame | None,
+    curves: pd.DataFrame | None,
+    methods: list[str],
+) -> list[str]:
     """Uncertainty histograms, success/avoidance vs query rate, learning curves (PNG)."""
     import matplotlib
 
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    made, paths = [], StudyPaths(root)
-    steps = results.read_dataset(paths.test_data, "steps", split="test").to_pandas()
-    fig, axes = plt.subplots(1, len(methods), figsize=(4 * len(methods), 3.2), squeeze=False)
-    for ax, m in zip(axes[0], methods, strict=True):
-        s = steps.loc[steps["arm"] == m, "score"].to_numpy()
-        s = s[np.isfinite(s)]
-        ax.hist(s, bins=10, color="tab:blue")
-        ax.set_title(f"{METHOD_LABELS.get(m, m)} (n={len(s)})")
-        ax.set_xlabel("uncertainty score")
-    axes[0][0].set_ylabel("steps")
-    fig.tight_layout()
-    fig.savefig(out / "uncertainty_histograms.png", dpi=110)
-    plt.close(fig)
-    made.append("uncertainty_histograms.png")
+    made = []
+    if methods:  # a study whose test rows hold no method arm (only references) has no scores
+        fig, axes = plt.subplots(1, len(methods), figsize=(4 * len(methods), 3.2), squeeze=False)
+        for ax, m in zip(axes[0], methods, strict=True):
+            s = steps.loc[steps["arm"] == m, "score"].to_numpy()
+            s = s[np.isfinite(s)]
+            ax.hist(s, bins=10, color="tab:blue")
+            ax.set_title(f"{METHOD_LABELS.get(m, m)} (n={len(s)})")
+            ax.set_xlabel("uncertainty score")
+        axes[0][0].set_ylabel("steps")
+        fig.tight_layout()
+        _save(fig, out / "uncertainty_histograms.png")
+        made.append("uncertainty_histograms.png")
 
-    if paths.threshold_grid.exists():
-        grid = pd.read_parquet(paths.threshold_grid)
+    if grid is not None:
         fig, axes = plt.subplots(1, 2, figsize=(10, 3.6))
         for m, g in grid[grid["phase"].isin(["grid", "refine"])].groupby("name"):
             g = g.sort_values("queries_per_episode")
@@ -256,12 +459,10 @@ def write_figures(root: Path, out: Path, methods: list[str]) -> list[str]:
             ax.set_xscale("symlog", linthresh=0.1)
         axes[0].legend(fontsize=7)
         fig.tight_layout()
-        fig.savefig(out / "tau_sweep.png", dpi=110)
-        plt.close(fig)
+        _save(fig, out / "tau_sweep.png")
         made.append("tau_sweep.png")
 
-    if paths.learning_curves.exists():
-        curves = pd.read_parquet(paths.learning_curves)
+    if curves is not None:
         fig, axes = plt.subplots(1, 2, figsize=(10, 3.6))
         for trial, c in curves.groupby("trial"):
             axes[0].plot(c["env_steps"], c["success_rate"], label=str(trial))
@@ -272,24 +473,80 @@ def write_figures(root: Path, out: Path, methods: list[str]) -> list[str]:
             ax.set_xlabel("env steps")
         axes[0].legend(fontsize=7)
         fig.tight_layout()
-        fig.savefig(out / "learning_curves.png", dpi=110)
-        plt.close(fig)
+        _save(fig, out / "learning_curves.png")
         made.append("learning_curves.png")
     return made
 
 
+def _sibling(folder: Path, what: str) -> Path:
+    """A hidden name beside `folder`, unique per process and call (as `atomic_write`'s)."""
+    return folder.with_name(f".{folder.name}.{os.getpid()}.{uuid.uuid4().hex}.{what}")
+
+
+def _swap_in(new: Path, final: Path) -> None:
+    """Put the complete folder `new` at `final`: the old one aside, the new one in, old removed."""
+    # POSIX has no atomic exchange of two folders (renameat2 is Linux-only, and not on NFS):
+    # between the two renames `final` is missing for an instant, but never half-written.
+    old = None
+    if final.exists() or final.is_symlink():
+        old = _sibling(final, "old")
+        final.rename(old)
+    try:
+        new.rename(final)
+    except BaseException:
+        if old is not None:
+            old.rename(final)  # the previous report back in place
+        raise
+    fsync_dir(final.parent)
+    if old is not None:
+        if old.is_dir() and not old.is_symlink():
+            shutil.rmtree(old)
+        else:
+            old.unlink()
+
+
 def write_report(root: Path, cfg: StudyConfig) -> Path:
-    """Write `report/report.md`, `report/metrics.parquet` and the figures; returns report.md."""
+    """Write `report/report.md`, `report/metrics.parquet` and the figures; returns report.md.
+
+    Everything is written into a hidden sibling folder first, so a failure (a StudyDataError
+    for corrupt or foreign data) leaves no partial `report/` and keeps the previous one.
+    """
+    paths = StudyPaths(root)
+    final = paths.report_md.parent
+    staging = _sibling(final, "tmp")
+    staging.mkdir(parents=True)
+    try:
+        _write_report_into(staging, root, cfg)
+        marker = final / DONE_FILE
+        if marker.is_file():
+            try:
+                read_marker(marker)
+            except StudyDataError:
+                pass  # a corrupt marker says nothing: not carried over (status says so)
+            else:
+                # The report stage stays done: `hilq report` regenerates its outputs only.
+                atomic_write(staging / DONE_FILE, marker.read_bytes())
+        _swap_in(staging, final)
+    except BaseException:
+        shutil.rmtree(staging, ignore_errors=True)
+        raise
+    return paths.report_md
+
+
+def _write_report_into(out: Path, root: Path, cfg: StudyConfig) -> None:
+    """Every file of the report, into the folder `out`; every input is read before any write."""
     from envs.oracle import exact_success_rate
 
     paths = StudyPaths(root)
-    out = paths.report_md.parent
-    out.mkdir(parents=True, exist_ok=True)
-    summary = compute_metrics(root, cfg)
-    atomic_write(paths.metrics, lambda f: summary.to_parquet(f, index=False))
+    steps_table, episodes_table = read_test_data(root, cfg)
+    grid = read_optional_table(paths.threshold_grid, GRID_COLUMNS)
+    curves = read_optional_table(paths.learning_curves, CURVE_COLUMNS)
+    steps, episodes = steps_table.to_pandas(), episodes_table.to_pandas()
+    summary = compute_metrics(steps, episodes, cfg)
+    atomic_write(out / paths.metrics.name, lambda f: summary.to_parquet(f, index=False))
     present = set(summary["arm"])
     methods = [m for m in cfg.methods if m in present]
-    figures = write_figures(root, out, methods)
+    figures = write_figures(out, steps, grid, curves, methods)
     ceiling = exact_success_rate(**cfg.train.env_kwargs)
     n_test = int(summary.loc[summary.metric == "success_rate", "n_episodes"].max())
     parts: list[str] = [
@@ -322,15 +579,15 @@ def write_report(root: Path, cfg: StudyConfig) -> Path:
         "",
         f"Rule: `{cfg.thresholds.rule}`.",
         "",
-        thresholds_table(root),
+        thresholds_table(grid),
         "",
         "## Beyond the paper: do one-step rescues save the episode?",
         "",
-        rescue_table(root, methods),
+        rescue_table(episodes, methods),
         "",
         "## Figures",
         "",
         *[f"![{name}]({name})" for name in figures],
         "",
     ]
-    return atomic_write(paths.report_md, "\n".join(parts))
+    atomic_write(out / paths.report_md.name, "\n".join(parts))

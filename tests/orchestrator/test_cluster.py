@@ -1,0 +1,82 @@
+"""A real multi-node Ray cluster: a smoke study with --address, and a worker node lost mid-run."""
+
+from __future__ import annotations
+
+import re
+import shutil
+import subprocess
+import sys
+import tempfile
+import threading
+import time
+from pathlib import Path
+
+import pytest
+import yaml
+
+from core import results
+from orchestrator.paths import StudyPaths
+
+ROOT = Path(__file__).resolve().parents[2]
+
+
+@pytest.fixture
+def cluster(monkeypatch):
+    """A head and two worker nodes on this machine (Ray's own test cluster), 1 CPU each."""
+    from ray.cluster_utils import Cluster
+
+    # A private Ray temp root (short: Ray's socket paths), so that nothing touches /tmp/ray,
+    # which another Ray on this machine may use.
+    temp = tempfile.mkdtemp(prefix="hilq-rc-")
+    monkeypatch.setenv("RAY_TMPDIR", temp)
+    store = 200 * 1024 * 1024
+    c = Cluster(initialize_head=True, head_node_args={"num_cpus": 1, "object_store_memory": store})
+    workers = [c.add_node(num_cpus=1, object_store_memory=store) for _ in range(2)]
+    c.wait_for_nodes()
+    try:
+        yield c, workers
+    finally:
+        c.shutdown()
+        shutil.rmtree(temp, ignore_errors=True)
+
+
+def test_a_study_on_three_nodes_survives_losing_a_worker_node(cluster, tmp_path):
+    c, workers = cluster
+    args = ["run", "tune_configs/smoke.yaml", "--address", c.address, "--storage", str(tmp_path)]
+    proc = subprocess.Popen(
+        [sys.executable, "-m", "orchestrator", *args],
+        cwd=ROOT,
+        stdout=subprocess.PIPE,
+        stderr=subprocess.STDOUT,
+        text=True,
+    )
+    lines: list[str] = []
+    reader = threading.Thread(target=lambda: lines.extend(proc.stdout), daemon=True)
+    reader.start()
+    paths = StudyPaths(tmp_path / "smoke")
+    by_id = {w.node_id[:8]: w for w in workers}
+    deadline, killed = time.time() + 600, None
+    while proc.poll() is None and time.time() < deadline:
+        seen = re.findall(r"successes \(node ([0-9a-f]+)\)", "".join(lines))
+        busy = [n for n in seen if n in by_id]
+        if busy:  # a worker node that runs evaluation actors: lose it mid-run, like a dead VM
+            killed = busy[0]
+            c.remove_node(by_id[killed], allow_graceful=False)
+            break
+        time.sleep(0.2)
+    else:
+        pytest.fail("no evaluation shard ran on a worker node:\n" + "".join(lines[-50:]))
+    proc.wait(timeout=600)
+    reader.join(timeout=10)
+    out = "".join(lines)
+    assert proc.returncode == 0, out[-4000:]
+    nodes = re.findall(r"successes \(node ([0-9a-f]+)\)", out)
+    assert len(set(nodes)) >= 2, nodes  # the evaluation actors ran on more than one node
+    after = nodes[nodes.index(killed) + 1 :]
+    assert after and killed not in after[-1:], nodes  # the rest ran elsewhere
+    n = yaml.safe_load((ROOT / "tune_configs" / "smoke.yaml").read_text())["evaluation"]["episodes"]
+    episodes = results.read_dataset(paths.test_data, "episodes").to_pandas()
+    assert not episodes[["arm", "episode_id"]].duplicated().any()
+    assert (episodes.groupby("arm").size() == n).all()
+    steps = results.read_dataset(paths.test_data, "steps")
+    results.check_episodes_match_steps(steps, results.read_dataset(paths.test_data, "episodes"))
