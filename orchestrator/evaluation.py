@@ -207,7 +207,7 @@ def evaluate(
 
     `worker_args` are `EvalWorker`'s (artifacts, loop, env spec, study, root). A shard whose
     task fails (its actor died, or its node was lost: "may or may not have been executed") is
-    submitted again, up to `max_retries` times, to a restarted or a new actor; shard writes
+    submitted again, up to `max_retries` times, to a new actor; shard writes
     are atomic renames of deterministic names, so a retry overwrites and never duplicates.
     `on_shard` sees each finished shard's summary (arm, shard, pid, node, episodes, steps,
     successes, seconds).
@@ -247,8 +247,10 @@ def evaluate(
                 failures.append(f"{shard.arm.id}/{shard.name}: {reason}")
                 continue
             progress(f"evaluate: {shard.arm.id}/{shard.name} failed ({reason}); retrying")
-            if isinstance(err, ray.exceptions.ActorDiedError):  # gone for good: a new one
-                actors[slot] = Actor.remote(*worker_args)
+            # Its actor died, or is unreachable with its node: a new actor, placed on a live
+            # node, takes the slot (waiting for the old one's restart could fail again).
+            ray.kill(actors[slot], no_restart=True)
+            actors[slot] = Actor.remote(*worker_args)
             queue.append(shard)
             continue
         done_eps += summary["episodes"]
