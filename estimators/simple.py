@@ -18,7 +18,7 @@ from estimators.base import (
 class RandomConfig(EstimatorConfig):
     """Seed of the uniform scores (each score is a hash of seed, episode seed and t)."""
 
-    seed: int = Field(0, ge=0)
+    seed: int = Field(0, ge=0, lt=2**31)
 
 
 class RandomEstimator(BaseEstimator):

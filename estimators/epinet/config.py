@@ -2,7 +2,7 @@
 
 from __future__ import annotations
 
-from pydantic import Field, field_validator
+from pydantic import Field, field_validator, model_validator
 
 from estimators.base import EstimatorConfig
 
@@ -29,8 +29,8 @@ class EpinetNetworkConfig(EstimatorConfig):
     @field_validator("torso_hiddens", "train_hiddens", "prior_hiddens")
     @classmethod
     def _positive_sizes(cls, sizes: Sizes) -> Sizes:
-        if any(s < 1 for s in sizes):
-            raise ValueError(f"layer sizes must be positive ints, got {sizes}")
+        if len(sizes) > 64 or any(not 1 <= s <= 1 << 16 for s in sizes):
+            raise ValueError("layer sizes must be at most 64 ints in 1..65536")
         return sizes
 
 
@@ -38,21 +38,31 @@ class EpinetTrainConfig(EstimatorConfig):
     """The fit (defaults: paper 3.5): MSE on the action entropy, Adam, no weight decay."""
 
     learning_rate: float = Field(1e-3, gt=0, allow_inf_nan=False, description="Adam step size")
-    batch_size: int = Field(256, ge=1, description="minibatch size (paper: 256)")
-    epochs: int = Field(100, ge=1, description="training epochs (paper: 100)")
+    batch_size: int = Field(256, ge=1, le=1 << 20, description="minibatch size (paper: 256)")
+    epochs: int = Field(100, ge=1, le=100_000, description="training epochs (paper: 100)")
     index_samples: int = Field(
-        1, ge=1, description="index draws per example per SGD step (the loss averages them)"
+        1, ge=1, le=1024, description="index draws per example per SGD step (the loss averages)"
     )
-    seed: int = Field(0, ge=0, description="seed of the fit and of the data's action sampling")
+    seed: int = Field(
+        0, ge=0, lt=2**31, description="seed of the fit and of the data's action sampling"
+    )
 
 
 class EpinetStageConfig(EpinetTrainConfig):
     """The epinet stage of a study: the frozen agent's rollout data, the network and the fit."""
 
-    data_steps: int = Field(50_000, ge=256, description="env steps of rollout data (paper: 50k)")
+    data_steps: int = Field(
+        50_000, ge=256, le=10_000_000, description="env steps of rollout data (paper: 50k)"
+    )
     network: EpinetNetworkConfig = Field(
         default_factory=EpinetNetworkConfig, description="layer sizes (default: the paper's)"
     )
+
+    @model_validator(mode="after")
+    def _batch_fits(self) -> EpinetStageConfig:
+        if self.batch_size > self.data_steps:
+            raise ValueError(f"batch_size {self.batch_size} exceeds data_steps {self.data_steps}")
+        return self
 
     @field_validator("network", mode="before")
     @classmethod
@@ -74,6 +84,8 @@ class EpinetConfig(EstimatorConfig):
     is a hash of (seed, episode seed, t), so scores do not depend on batching or sharding.
     """
 
-    n_index_samples: int = Field(10, ge=2, description="M (>= 2 for a standard deviation)")
-    index_bank_size: int = Field(1024, ge=1, description="index sets drawn once; 1: fixed M")
-    seed: int = Field(0, ge=0)
+    n_index_samples: int = Field(10, ge=2, le=4096, description="M (>= 2 for a std)")
+    index_bank_size: int = Field(
+        1024, ge=1, le=1 << 20, description="index sets drawn once; 1: fixed M"
+    )
+    seed: int = Field(0, ge=0, lt=2**31)

@@ -107,7 +107,7 @@ def test_cluster_manifests_agree_with_the_pins():
     dockerfile = (ROOT / "docker" / "Dockerfile").read_text()
     assert "FROM rayproject/ray:2.61.0-py311-cpu" in dockerfile
     assert "requirements.lock" in dockerfile
-    job = yaml.safe_load((ROOT / "docker" / "kuberay-rayjob.yaml").read_text())
+    job = next(yaml.safe_load_all((ROOT / "docker" / "kuberay-rayjob.yaml").read_text()))
     assert job["kind"] == "RayJob" and job["spec"]["rayClusterSpec"]["rayVersion"] == "2.61.0"
     entry = job["spec"]["entrypoint"].split()
     assert entry[:3] == ["hilq", "run", "tune_configs/cluster.yaml"]

@@ -284,31 +284,43 @@ def run_and_signal(storage: Path, ready, sig: int, timeout: float = 600):
     return proc.returncode, out
 
 
-def test_sigint_and_sigterm_in_each_stage_mark_nothing_done_and_the_rerun_finishes(tmp_path):
+@pytest.mark.parametrize(
+    "signals",
+    [("SIGINT", "SIGTERM", "SIGINT"), ("SIGTERM", "SIGINT", "SIGTERM")],
+    ids=["int-term-int", "term-int-term"],
+)
+def test_signals_in_each_stage_mark_nothing_done_and_the_rerun_finishes(tmp_path, signals):
+    """Each signal in training (while the second pair of trials runs), in the threshold grid
+    and in evaluation: exit 130 / 143, the stage not done; the rerun retrains no finished
+    trial and writes every test episode exactly once."""
     import signal
 
+    in_train, in_grid, in_eval = (getattr(signal, name) for name in signals)
+    codes = {signal.SIGINT: 130, signal.SIGTERM: 143}
     root = tmp_path / "smoke"
     paths = StudyPaths(root)
+    train = root / "train"
 
     def shards(folder: Path) -> int:
         return len(list(folder.glob("steps/*/*/*.parquet")))
 
-    # Training: Tune stops its trials and returns normally; the stage must not count as done.
-    code, out = run_and_signal(
-        tmp_path, lambda: bool(list((root / "train").glob("*/checkpoint_*"))), signal.SIGINT
-    )
-    assert code == 130, out[-3000:]
-    assert not paths.done("train") and "stopped before its budget" in out
-    assert "rerun the same command to resume" in out
-    # The threshold grid, stopped by SIGTERM (what a scheduler sends): exit 143.
-    code, out = run_and_signal(tmp_path, lambda: shards(paths.validation_data) > 0, signal.SIGTERM)
-    assert code == 143, out[-3000:]
+    def second_pair_started() -> bool:
+        return any(
+            list((train / t).glob("checkpoint_*")) for t in ("member_1", "base_unregularized")
+        )
+
+    code, out = run_and_signal(tmp_path, second_pair_started, in_train)
+    assert code == codes[in_train], out[-3000:]
+    assert not paths.done("train") and "rerun the same command to resume" in out
+    finished = {t: len(pd.read_csv(train / t / "progress.csv")) for t in ("base", "member_0")}
+    code, out = run_and_signal(tmp_path, lambda: shards(paths.validation_data) > 0, in_grid)
+    assert code == codes[in_grid], out[-3000:]
     assert paths.done("train") and paths.done("epinet") and not paths.done("thresholds")
-    # Evaluation, stopped by SIGINT between shards.
-    code, out = run_and_signal(tmp_path, lambda: shards(paths.test_data) > 0, signal.SIGINT)
-    assert code == 130, out[-3000:]
+    # the trials that had finished before the interrupt were not trained again
+    assert {t: len(pd.read_csv(train / t / "progress.csv")) for t in finished} == finished
+    code, out = run_and_signal(tmp_path, lambda: shards(paths.test_data) > 0, in_eval)
+    assert code == codes[in_eval], out[-3000:]
     assert paths.done("thresholds") and not paths.done("evaluate")
-    # The rerun resumes and finishes, with every test episode exactly once.
     run = hilq("run", "tune_configs/smoke.yaml", "--storage", str(tmp_path))
     assert run.returncode == 0, run.stdout[-3000:] + run.stderr[-3000:]
     assert "stage train: already done, skipped" in run.stdout
