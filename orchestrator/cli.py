@@ -112,7 +112,7 @@ def load_config(path: str | Path) -> Any:
     """Read and validate a study YAML; every problem names the file and the field path."""
     from pydantic import ValidationError
 
-    from orchestrator.config import StudyConfig, short_text
+    from orchestrator.config import StudyConfig, error_lines
 
     path = Path(path)
     data = _read_yaml(path)
@@ -121,15 +121,7 @@ def load_config(path: str | Path) -> Any:
     try:
         return StudyConfig.model_validate(data)
     except ValidationError as err:
-        errors = err.errors(include_url=False, include_input=False)
-        lines = []
-        for e in errors[:MAX_ERROR_LINES]:
-            # Keys come from the file and other modules' validators may quote values: cut both.
-            where = ".".join(short_text(str(p), 60) for p in e["loc"]) or "(top level)"
-            lines.append(f"{path}: {where}: {short_text(e['msg'], 500)}")
-        if len(errors) > MAX_ERROR_LINES:
-            lines.append(f"{path}: ... and {len(errors) - MAX_ERROR_LINES} more problems")
-        raise ConfigError("\n".join(lines)) from err
+        raise ConfigError("\n".join(error_lines(err, f"{path}: ", MAX_ERROR_LINES))) from err
 
 
 def explain(model: Any, prefix: str = "") -> list[str]:

@@ -52,6 +52,19 @@ def short_text(text: str, limit: int = 200) -> str:
     return text[: max(limit - len(more), 0)] + more
 
 
+def error_lines(err: Any, prefix: str, limit: int) -> list[str]:
+    """A pydantic ValidationError as at most `limit` lines `<prefix><field>: <reason>` (field
+    paths and reasons cut: keys come from the file, other modules' validators quote values)."""
+    errors = err.errors(include_url=False, include_input=False)
+    lines = []
+    for e in errors[:limit]:
+        where = ".".join(short_text(str(p), 60) for p in e["loc"]) or "(top level)"
+        lines.append(f"{prefix}{where}: {short_text(e['msg'], 500)}")
+    if len(errors) > limit:
+        lines.append(f"{prefix}... and {len(errors) - limit} more problems")
+    return lines
+
+
 def short_repr(value: Any, limit: int = 200) -> str:
     """A repr of `value` for an error message, cut without expanding it (YAML aliases share
     parts, so a small file can hold a value whose full repr takes gigabytes)."""

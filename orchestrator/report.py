@@ -28,7 +28,7 @@ import pyarrow as pa
 from core import metrics, results
 from core.arms import AGENT_ALONE, ORACLE_ALONE, UNREG_ALONE, UNREG_EPINET
 from core.atomic import atomic_write, fsync_dir
-from orchestrator.config import StudyConfig, short_text
+from orchestrator.config import StudyConfig, error_lines, short_text
 from orchestrator.paths import DONE_FILE, StudyError, StudyPaths
 
 MAX_CONFIG_ERRORS = 10  # a foreign config.json fails on every field: the first few say enough
@@ -121,13 +121,7 @@ def read_study_config(root: Path) -> StudyConfig:
     try:
         return StudyConfig.model_validate(data)
     except ValidationError as err:
-        errors = err.errors(include_url=False, include_input=False)
-        lines = [f"{path}: not a valid study config:"]
-        for e in errors[:MAX_CONFIG_ERRORS]:
-            where = ".".join(short_text(str(p), 60) for p in e["loc"]) or "(top level)"
-            lines.append(f"  {where}: {short_text(e['msg'], 300)}")
-        if len(errors) > MAX_CONFIG_ERRORS:
-            lines.append(f"  ... and {len(errors) - MAX_CONFIG_ERRORS} more problems")
+        lines = [f"{path}: not a valid study config:", *error_lines(err, "  ", MAX_CONFIG_ERRORS)]
         raise StudyDataError("\n".join(lines)) from err
 
 

@@ -51,9 +51,7 @@ class EpinetTrainConfig(EstimatorConfig):
 class EpinetStageConfig(EpinetTrainConfig):
     """The epinet stage of a study: the frozen agent's rollout data, the network and the fit."""
 
-    data_steps: int = Field(
-        50_000, ge=256, le=10_000_000, description="env steps of rollout data (paper: 50k)"
-    )
+    data_steps: int = Field(50_000, ge=256, description="env steps of rollout data (paper: 50k)")
     network: EpinetNetworkConfig = Field(
         default_factory=EpinetNetworkConfig, description="layer sizes (default: the paper's)"
     )
