@@ -26,6 +26,22 @@ from core.results import (
 )
 
 
+def key_columns(
+    method: str, split: str, tau: float, episode_id: int, seed: int | None = None
+) -> dict:
+    """The columns that name an episode (its arm id is the method's name; seed = id)."""
+    return {
+        "study": "unit",
+        "arm": method,
+        "method": method,
+        "agent": "base",
+        "split": split,
+        "tau": tau,
+        "episode_id": episode_id,
+        "seed": episode_id if seed is None else seed,
+    }
+
+
 def step_rows(
     episode_id: int,
     length: int,
@@ -45,14 +61,7 @@ def step_rows(
         last = t == length - 1
         rows.append(
             {
-                "study": "unit",
-                "arm": method,
-                "method": method,
-                "agent": "base",
-                "split": split,
-                "tau": tau,
-                "episode_id": episode_id,
-                "seed": episode_id if seed is None else seed,
+                **key_columns(method, split, tau, episode_id, seed),
                 "t": t,
                 "score": 0.1 * t,
                 "queried": t in queried,
@@ -88,14 +97,7 @@ def episode_row(
     tau: float = 0.5,
 ) -> dict:
     return {
-        "study": "unit",
-        "arm": method,
-        "method": method,
-        "agent": "base",
-        "split": split,
-        "tau": tau,
-        "episode_id": episode_id,
-        "seed": episode_id,
+        **key_columns(method, split, tau, episode_id),
         "length": length,
         "return": ret,
         "success": termination == "goal",

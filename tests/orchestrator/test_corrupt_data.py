@@ -29,6 +29,20 @@ SHARDS = ((0, 1), (2, 3))  # episode offsets from the config's first seed, two e
 LENGTH = 3
 
 
+def key(arm: str, episode_id: int, seed: int, split: str) -> dict:
+    """The columns that name an episode of arm `arm` (method = arm id, agent base, tau 0.5)."""
+    return {
+        "study": "smoke",
+        "arm": arm,
+        "method": arm,
+        "agent": "base",
+        "split": split,
+        "tau": 0.5,
+        "episode_id": episode_id,
+        "seed": seed,
+    }
+
+
 def step_rows(arm: str, episode_id: int, seed: int, split: str) -> list[dict]:
     """One complete episode of `LENGTH` steps that ends at the goal, queried at t = 1."""
     rows = []
@@ -36,14 +50,7 @@ def step_rows(arm: str, episode_id: int, seed: int, split: str) -> list[dict]:
         last = t == LENGTH - 1
         rows.append(
             {
-                "study": "smoke",
-                "arm": arm,
-                "method": arm,
-                "agent": "base",
-                "split": split,
-                "tau": 0.5,
-                "episode_id": episode_id,
-                "seed": seed,
+                **key(arm, episode_id, seed, split),
                 "t": t,
                 "score": 0.1 * t + 0.01 * episode_id,
                 "queried": t == 1,
@@ -65,14 +72,7 @@ def step_rows(arm: str, episode_id: int, seed: int, split: str) -> list[dict]:
 def episode_row(arm: str, episode_id: int, seed: int, split: str) -> dict:
     """The episode row that `step_rows` implies."""
     return {
-        "study": "smoke",
-        "arm": arm,
-        "method": arm,
-        "agent": "base",
-        "split": split,
-        "tau": 0.5,
-        "episode_id": episode_id,
-        "seed": seed,
+        **key(arm, episode_id, seed, split),
         "length": LENGTH,
         "return": 0.25 * LENGTH * (LENGTH + 1) / 2,
         "success": True,
