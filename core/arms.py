@@ -12,7 +12,7 @@ from collections.abc import Mapping
 from dataclasses import dataclass, field
 from typing import Any
 
-from core.results import NAME_RE, NO_METHOD
+from core.results import EXPERTS, NAME_RE, NO_METHOD
 
 # The arms every study evaluates beside its methods (their ids, also their rows' `arm`).
 AGENT_ALONE = "agent"
@@ -21,6 +21,7 @@ UNREG_ALONE = "agent_unregularized"
 UNREG_EPINET = "epinet_unregularized"
 BASE_AGENT = "base"
 UNREG_AGENT = "base_unregularized"
+HUMAN_PREFIX = "human-"  # `hilq console` arms: "human-<method>" (a person is the expert)
 
 
 @dataclass(frozen=True)
@@ -29,6 +30,7 @@ class Arm:
 
     `method` None means no estimator (score 0): tau +inf is the agent alone, -inf the expert
     alone. `params` are the estimator's config (the study's `estimators.<method>` section).
+    `expert` is who acts above tau: the study's oracle, or a person (`hilq console`).
     """
 
     id: str
@@ -36,10 +38,13 @@ class Arm:
     agent: str = BASE_AGENT
     tau: float = math.inf
     params: Mapping[str, Any] = field(default_factory=dict, hash=False, compare=False)
+    expert: str = "oracle"
 
     def __post_init__(self) -> None:
         if not NAME_RE.match(self.id):
             raise ValueError(f"arm id {self.id!r} must be letters, digits, _ . + - (a folder name)")
+        if self.expert not in EXPERTS:
+            raise ValueError(f"arm {self.id}: expert {self.expert!r} not in {EXPERTS}")
         object.__setattr__(self, "tau", float(self.tau))
         if math.isnan(self.tau):
             raise ValueError(f"arm {self.id}: tau must be a number or +-inf, not nan")
@@ -52,7 +57,7 @@ class Arm:
 
     def at(self, arm_id: str, tau: float) -> Arm:
         """The same method, agent and params under another id and tau (a grid point)."""
-        return Arm(arm_id, self.method, self.agent, tau, self.params)
+        return Arm(arm_id, self.method, self.agent, tau, self.params, self.expert)
 
 
 def grid_arms(template: Arm, phase: str, taus: list[float], start: int = 0) -> list[Arm]:

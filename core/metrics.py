@@ -93,6 +93,13 @@ def _column(table: TableLike, name: str) -> np.ndarray:
     raise TypeError(f"expected a pyarrow Table or pandas DataFrame, got {type(table).__name__}")
 
 
+def _floats_or_nan(table: TableLike, name: str) -> np.ndarray:
+    """A nullable float column as numpy, nulls as NaN."""
+    if isinstance(table, pa.Table):
+        return table.column(name).to_numpy(zero_copy_only=False).astype(np.float64)
+    return table[name].to_numpy(dtype=np.float64, na_value=np.nan)
+
+
 def _has(table: TableLike, name: str) -> bool:
     names = table.column_names if isinstance(table, pa.Table) else list(table.columns)
     return name in names
@@ -552,3 +559,58 @@ def threshold_table(steps: TableLike) -> pd.DataFrame:
             )
         records.append(record)
     return pd.DataFrame.from_records(records, columns=_THRESHOLD_COLUMNS)
+
+
+EXPERT_COLUMNS: tuple[str, ...] = (
+    "arm",
+    "method",
+    "tau",
+    "n_episodes",
+    "expert_steps",
+    "expert_steps_per_episode",
+    "agreement_with_oracle",
+    "agreement_ci_low",
+    "agreement_ci_high",
+    "median_latency_s",
+)
+
+
+def expert_table(
+    steps: TableLike, *, n_resamples: int = 2000, confidence: float = 0.95, seed: int = 0
+) -> pd.DataFrame:
+    """Per arm, what its expert did: steps it acted, agreement of its actions with the oracle's
+    (shadow) answer on those steps, with an episode-bootstrap CI, and the median answer latency
+    (NaN where no person answered). Used for `hilq console`'s human arms."""
+    records: list[dict[str, object]] = []
+    for group in _groups(steps):
+        rows = group.rows
+        ids, inverse = np.unique(_column(steps, "episode_id")[rows], return_inverse=True)
+        acting = _column(steps, "expert_acting")[rows].astype(bool)
+        agree = acting & (
+            _column(steps, "executed_action")[rows] == _column(steps, "oracle_action")[rows]
+        )
+
+        per_episode = [
+            np.bincount(inverse, weights=mask.astype(np.float64), minlength=ids.size)
+            for mask in (agree, acting)
+        ]
+        rng = np.random.default_rng(seed)
+        counts = bootstrap_counts(ids.size, n_resamples, rng) if n_resamples else None
+        value, lo, hi = _ratio_with_ci(*per_episode, counts, confidence)
+        latency = _floats_or_nan(steps, "answer_latency_s")[rows][acting]
+        latency = latency[~np.isnan(latency)]
+        records.append(
+            {
+                "arm": group.arm,
+                "method": group.method,
+                "tau": group.tau,
+                "n_episodes": int(ids.size),
+                "expert_steps": int(acting.sum()),
+                "expert_steps_per_episode": float(acting.sum() / ids.size),
+                "agreement_with_oracle": value,
+                "agreement_ci_low": lo,
+                "agreement_ci_high": hi,
+                "median_latency_s": float(np.median(latency)) if latency.size else float("nan"),
+            }
+        )
+    return pd.DataFrame.from_records(records, columns=list(EXPERT_COLUMNS))

@@ -23,6 +23,7 @@ from typing import Any, Literal
 import numpy as np
 import pandas as pd
 import pyarrow as pa
+import pyarrow.compute as pc
 import pyarrow.parquet as pq
 
 from core.atomic import atomic_write
@@ -33,17 +34,20 @@ TableLike = pa.Table | pd.DataFrame | Mapping[str, Any]
 SCHEMA_KEY = b"hilq.schema"
 PARTITION_KEY = b"hilq.partition"
 KINDS: tuple[str, ...] = ("steps", "episodes")
-SPLITS: tuple[str, ...] = ("validation", "test")
+# "console": episodes a person played as the expert (`hilq console`), from their own seed range.
+SPLITS: tuple[str, ...] = ("validation", "test", "console")
+EXPERTS: tuple[str, ...] = ("oracle", "human")  # who acts when the agent asks
 TERMINATIONS: tuple[str, ...] = ("goal", "lava", "ball", "timeout")
 PARTITION_COLUMNS: tuple[str, ...] = ("arm", "split")
 # steps/2 added raw_reward (so success is recomputable from steps alone) and expert_acting;
-# steps/3 and episodes/2 key rows by arm id (with method, agent and tau as values).
-SCHEMA_VERSIONS: dict[str, int] = {"steps": 3, "episodes": 2}
+# steps/3 and episodes/2 key rows by arm id (with method, agent and tau as values);
+# steps/4 and episodes/3 add the arm's expert and, in steps, a human's answer latency.
+SCHEMA_VERSIONS: dict[str, int] = {"steps": 4, "episodes": 3}
 NO_METHOD = "none"  # the `method` of arms without an estimator (agent or expert alone)
 
 # Identifies one episode; `seed` is carried along but is not part of the identity.
 EPISODE_KEY: tuple[str, ...] = ("study", "arm", "split", "episode_id")
-ARM_VALUES: tuple[str, ...] = ("method", "agent", "tau")  # one value per arm
+ARM_VALUES: tuple[str, ...] = ("method", "agent", "expert", "tau")  # one value per arm
 SORT_KEYS: dict[str, tuple[str, ...]] = {"steps": (*EPISODE_KEY, "t"), "episodes": EPISODE_KEY}
 
 NAME_RE = re.compile(r"^[A-Za-z0-9][A-Za-z0-9_.+-]*$")  # arm ids and method names: path-safe
@@ -69,6 +73,7 @@ _KEY_FIELDS = [
     ("arm", pa.string()),
     ("method", pa.string()),
     ("agent", pa.string()),
+    ("expert", pa.string()),
     ("split", pa.string()),
     ("tau", pa.float64()),
     ("episode_id", pa.int64()),
@@ -85,6 +90,7 @@ _STEPS_FIELDS = [
     ("agent_would_terminate", pa.bool_()),
     ("executed_action", pa.int8()),
     ("expert_acting", pa.bool_()),  # the executed action is the expert's (a query or handover)
+    ("answer_latency_s", pa.float64()),  # a person's time to answer; null where no person did
     ("reward", pa.float64()),  # shaped, as the env returns it
     ("raw_reward", pa.float64()),  # unshaped: +1 goal, -1 hazard or timeout, else 0
     ("terminated", pa.bool_()),
@@ -105,9 +111,13 @@ def _version_tag(kind: str) -> bytes:
     return f"{kind}/{SCHEMA_VERSIONS[kind]}".encode()
 
 
+# The one column that is not always known; a writer's NaN in it is stored as null.
+NULLABLE: frozenset[str] = frozenset({"answer_latency_s"})
+
+
 def _make_schema(kind: str, fields: list[tuple[str, pa.DataType]]) -> pa.Schema:
-    # Non-nullable: every column is always known, so a null is a writer bug.
-    columns = [pa.field(n, t, nullable=False) for n, t in fields]
+    # Non-nullable (but NULLABLE): every other column is always known, a null is a writer bug.
+    columns = [pa.field(n, t, nullable=n in NULLABLE) for n, t in fields]
     return pa.schema(columns, metadata={SCHEMA_KEY: _version_tag(kind)})
 
 
@@ -211,12 +221,16 @@ def _conform_columns(kind: str, table: pa.Table, expected: pa.Schema, where: str
             # Strings are one logical type in several encodings (pandas gives large_string).
             if f.type == pa.string() and _is_string_like(col.type):
                 col = col.cast(pa.string())
+            elif f.nullable and pa.types.is_null(col.type):  # all unknown (e.g. all None)
+                col = col.cast(f.type)
             else:
                 raise ResultsError(
                     f"{where}: column {f.name!r} has type {col.type}, expected {f.type} "
                     "(no implicit casts)"
                 )
-        if col.null_count:
+        if f.nullable:
+            col = pc.if_else(pc.is_nan(col), pa.scalar(None, f.type), col)
+        elif col.null_count:
             raise ResultsError(f"{where}: column {f.name!r} has {col.null_count} null(s)")
         arrays.append(col)
     return pa.Table.from_arrays(arrays, schema=expected)
@@ -238,7 +252,11 @@ def _check_domains(kind: str, table: pa.Table, where: str) -> None:
         raise ResultsError(f"{where}: split {bad} not in {SPLITS}")
     if np.isnan(_np(table, "tau")).any():
         raise ResultsError(f"{where}: column 'tau' has NaN")
+    bad = sorted(set(np.unique(_np(table, "expert"))) - set(EXPERTS))
+    if bad:
+        raise ResultsError(f"{where}: expert {bad} not in {EXPERTS}")
     if kind == "steps":
+        _check_latency(table, where)
         for name in ("score", "reward"):
             if np.isnan(_np(table, name)).any():
                 raise ResultsError(f"{where}: column {name!r} has NaN")
@@ -257,6 +275,22 @@ def _check_domains(kind: str, table: pa.Table, where: str) -> None:
         if wrong.size:
             key = _describe_key(table, int(wrong[0]), EPISODE_KEY)
             raise ResultsError(f"{where}: episode {key}: success must be termination == 'goal'")
+
+
+def _check_latency(table: pa.Table, where: str) -> None:
+    """A latency exactly on the steps a person acted: >= 0 there, null everywhere else."""
+    latency = _np(table, "answer_latency_s").astype(np.float64)  # nulls read as NaN
+    by_human = (_np(table, "expert") == "human") & _np(table, "expert_acting")
+    problems = [
+        (by_human & ~(latency >= 0), "a person's step has no answer latency (or a negative one)"),
+        (~by_human & ~np.isnan(latency), "an answer latency on a step no person acted on"),
+    ]
+    for mask, what in problems:
+        if mask.any():
+            row = int(np.flatnonzero(mask)[0])
+            raise ResultsError(
+                f"{where}: step {_describe_key(table, row, SORT_KEYS['steps'])}: {what}"
+            )
 
 
 def _sorted(kind: str, table: pa.Table) -> pa.Table:
@@ -459,6 +493,21 @@ def _read_file_schema(path: Path) -> tuple[pq.ParquetFile, pa.Schema]:
         raise ResultsError(f"{path}: unreadable Parquet file: {e}") from e
 
 
+def _add_oracle_expert(body: pa.Table) -> pa.Table:
+    """steps/3, episodes/2 -> this version: every arm then had the oracle as its expert."""
+    body = body.append_column("expert", pa.array(["oracle"] * body.num_rows, pa.string()))
+    if "expert_acting" in body.column_names:  # steps
+        body = body.append_column("answer_latency_s", pa.nulls(body.num_rows, pa.float64()))
+    return body
+
+
+# Files of the previous versions read as this one: (kind, upgrade). Exact, nothing guessed.
+_UPGRADES = {
+    b"steps/3": ("steps", _add_oracle_expert),
+    b"episodes/2": ("episodes", _add_oracle_expert),
+}
+
+
 def read_shard(path: str | os.PathLike[str], kind: str) -> pa.Table:
     """Read and validate one shard file; partition columns come from its folder names."""
     _check_kind(kind)
@@ -469,7 +518,8 @@ def read_shard(path: str | os.PathLike[str], kind: str) -> pa.Table:
     meta = file_schema_.metadata or {}
     if SCHEMA_KEY not in meta:
         raise ResultsError(f"{path}: foreign file (no {SCHEMA_KEY.decode()} schema metadata)")
-    if meta[SCHEMA_KEY] != _version_tag(kind):
+    upgrade = _UPGRADES.get(meta[SCHEMA_KEY])
+    if meta[SCHEMA_KEY] != _version_tag(kind) and (upgrade is None or upgrade[0] != kind):
         raise ResultsError(
             f"{path}: schema {meta[SCHEMA_KEY].decode(errors='replace')!r}, "
             f"expected {_version_tag(kind).decode()!r}"
@@ -484,6 +534,8 @@ def read_shard(path: str | os.PathLike[str], kind: str) -> pa.Table:
     except (pa.ArrowException, OSError) as e:
         raise ResultsError(f"{path}: unreadable Parquet data: {e}") from e
     n = body.num_rows
+    if upgrade is not None:
+        body = upgrade[1](body)
     body = body.append_column("arm", pa.array([arm] * n, pa.string()))
     body = body.append_column("split", pa.array([split] * n, pa.string()))
     return validate_table(kind, body, where=str(path))

@@ -10,6 +10,8 @@ intended action) -> if `score > tau` the expert (an oracle) acts instead and kee
 `handover_steps` steps, after which (optionally) the agent's GRU state is reset; otherwise the
 intended action is executed. At every step, queried or not, the oracle's answer and
 `would_terminate(intended)` are recorded as shadow labels, so that any threshold can be audited.
+An `Expert` (a person at `hilq console`) may take the oracle's place as the one who acts; the
+oracle's answer is then still recorded, as a shadow label the person never sees.
 
 Finished envs are refilled with the next episode seed, so one batched policy call and one
 batched estimator call serve the whole batch. Every random choice derives from the episode's
@@ -59,6 +61,7 @@ STEP_DTYPES: dict[str, Any] = {
     "agent_would_terminate": np.bool_,
     "executed_action": np.int8,
     "expert_acting": np.bool_,
+    "answer_latency_s": np.float64,
     "reward": np.float64,
     "raw_reward": np.float64,
     "terminated": np.bool_,
@@ -85,6 +88,37 @@ class StepBatch:
     out: StepOut  # the policy's step
     context: StepContext  # episode seeds, t and intended actions
     scores: np.ndarray  # float64 [B]
+
+
+@dataclass(frozen=True)
+class ExpertRequest:
+    """What an expert is shown when it must act (never the oracle's answer)."""
+
+    env: Any  # the live HazardGridEnv, to render from (an expert must not step it)
+    obs: np.ndarray  # uint8 [5, 5, 3]: the agent's view
+    episode_id: int
+    seed: int
+    t: int
+    score: float  # the estimator's score of this step
+    tau: float
+    new_query: bool  # the first step of a hand-over (False: the expert keeps control)
+    queries: int  # queries of this episode so far, this one included
+
+
+@dataclass(frozen=True)
+class ExpertAnswer:
+    """An expert's action and how long it took to give it."""
+
+    action: int
+    latency_s: float
+
+
+class Expert(Protocol):
+    """Acts in the agent's place when the agent asks (the oracle's role, taken by a person)."""
+
+    def act(self, request: ExpertRequest) -> ExpertAnswer:
+        """The action to execute now (may block while a person decides)."""
+        ...
 
 
 class Recorder(Protocol):
@@ -135,12 +169,14 @@ def run_episodes(
     *,
     episode_ids: Sequence[int] | None = None,
     recorders: Sequence[Recorder] = (),
+    expert: Expert | None = None,
 ) -> LoopResult:
     """Run one episode per seed and record every step.
 
     With `estimator=None` every score is 0, so `tau=inf` never queries (the agent alone) and
     `tau=-inf` always does (the expert alone). A recorder that asks to stop ends the run at
-    once; episodes still running then are left out of the result.
+    once; episodes still running then are left out of the result. `expert` (default: the
+    oracle, `loop.oracle`) is who acts on the expert's steps.
     """
     from estimators.base import StepContext
 
@@ -192,7 +228,16 @@ def run_episodes(
             queried = bool(scores[b] > tau) and slot.expert_left == 0
             if queried:
                 slot.expert_left = loop.handover_steps
-            executed = answer.action if slot.expert_left > 0 else agent_action
+            executed, latency = agent_action, np.nan
+            if slot.expert_left > 0:
+                executed = answer.action
+                if expert is not None:
+                    request = ExpertRequest(
+                        slot.env, slot.obs, slot.episode_id, slot.seed, slot.t, float(scores[b]),
+                        tau, queried, slot.n_queries + queried,
+                    )  # fmt: skip
+                    given = expert.act(request)
+                    executed, latency = int(given.action), float(given.latency_s)
             expert_acted[b] = slot.expert_left > 0
             slot.expert_left = max(0, slot.expert_left - 1)
             slot.obs, reward, terminated, truncated, info = slot.env.step(executed)
@@ -211,6 +256,7 @@ def run_episodes(
                 ("agent_would_terminate", would_die),
                 ("executed_action", executed),
                 ("expert_acting", expert_acted[b]),
+                ("answer_latency_s", latency),
                 ("reward", reward),
                 ("raw_reward", info["raw_reward"]),
                 ("terminated", terminated),

@@ -1,4 +1,4 @@
-"""The `hilq` command line: run, validate, report, status, demo.
+"""The `hilq` command line: run, validate, report, status, demo, console.
 
 Exit codes: 0 success, 1 a stage failed (a trial, a shard, a selection rule), 2 bad input
 (a config that does not validate, a folder that is not a study, a changed config).
@@ -269,6 +269,35 @@ def _demo(args: argparse.Namespace) -> int:
     return 0
 
 
+def _console(args: argparse.Namespace) -> int:
+    """A person answers the agent's queries in a browser page."""
+    from orchestrator.console.server import serve
+    from orchestrator.console.session import ConsoleSession
+
+    session = ConsoleSession(
+        Path(args.study_dir),
+        args.method,
+        args.episodes,
+        seed_start=args.seed_start,
+        tau=args.tau,
+        arm_id=args.arm,
+    )
+    status = serve(session, args.host, args.port, exit_when_done=args.exit_when_done)
+    print(f"hilq console: {session.message}")
+    return EXIT_FAILED if status == "error" else 0
+
+
+def _float_tau(text: str) -> float:
+    """An argparse type: a float, "inf" or "-inf" (never NaN)."""
+    try:
+        value = float(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"not a number: {text!r}") from None
+    if value != value:
+        raise argparse.ArgumentTypeError("tau cannot be NaN")
+    return value
+
+
 def _int_at_least(low: int) -> Callable[[str], int]:
     """An argparse type: an int of at least `low` (a negative seed would fail mid-run)."""
 
@@ -336,6 +365,38 @@ def build_parser() -> argparse.ArgumentParser:
         "--show", type=_int_at_least(0), default=1, help="print the grid of the first N episodes"
     )
     demo.set_defaults(func=_demo)
+
+    from orchestrator.console.session import DEFAULT_SEED_START
+
+    console = sub.add_parser(
+        "console",
+        help="a person is the expert: answer the agent's queries in a local browser page",
+        description="Serve a page where a person answers the study's agent whenever it queries "
+        "(at the study's chosen tau). Rows go to STUDY_DIR/console/ (arm human-<method>); "
+        "`hilq report` adds a human-expert table.",
+    )
+    console.add_argument("study_dir", help="a study folder whose train/thresholds stages are done")
+    console.add_argument("--method", help="the estimator that decides when to ask (default: the "
+                         "study's first method other than random)")  # fmt: skip
+    console.add_argument("--episodes", type=_int_at_least(1), default=10, help="episodes to play")
+    console.add_argument("--port", type=_int_at_least(1), default=8765, help="port to serve on")
+    console.add_argument(
+        "--host", default="127.0.0.1", help="address to bind (default loopback: only this machine)"
+    )
+    console.add_argument(
+        "--tau", type=_float_tau, help="query threshold (default: the study's chosen one)"
+    )
+    console.add_argument("--arm", help="arm id of the rows (default human-<method>)")
+    console.add_argument(
+        "--seed-start",
+        type=_int_at_least(0),
+        default=DEFAULT_SEED_START,
+        help="first episode seed (must not overlap the study's own seed ranges)",
+    )
+    console.add_argument(
+        "--exit-when-done", action="store_true", help="stop the server after the last episode"
+    )
+    console.set_defaults(func=_console)
     return parser
 
 

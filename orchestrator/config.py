@@ -350,12 +350,7 @@ class StudyConfig(_Strict):
         _check_estimator_configs(self.estimators)
         if any(m.startswith("ensemble") for m in self.methods) and self.train.members < 2:
             raise ValueError("the ensemble methods need train.members >= 2")
-        s, n = self.seeds, self.evaluation.episodes
-        spans = {
-            "epinet_data": (s.epinet_data, s.epinet_data + self.epinet.data_steps),
-            "validation": (s.validation, s.validation + self.thresholds.episodes),
-            "test": (s.test, s.test + n),
-        }
+        spans = self.seed_spans()
         for name, (a0, a1) in spans.items():
             if a1 > SEED_LIMIT:
                 raise ValueError(
@@ -369,6 +364,15 @@ class StudyConfig(_Strict):
                 if a0 < b1 and b0 < a1:
                     raise ValueError(f"seed ranges {a} {spans[a]} and {b} {spans[b]} overlap")
         return self
+
+    def seed_spans(self) -> dict[str, tuple[int, int]]:
+        """The episode seeds each stage uses, as half-open ranges [first, end)."""
+        s, n = self.seeds, self.evaluation.episodes
+        return {
+            "epinet_data": (s.epinet_data, s.epinet_data + self.epinet.data_steps),
+            "validation": (s.validation, s.validation + self.thresholds.episodes),
+            "test": (s.test, s.test + n),
+        }
 
     @property
     def env_spec(self) -> EnvSpec:

@@ -173,6 +173,7 @@ def write_result(root: Path, study: str, shard: Shard, out: LoopResult) -> None:
             "arm": [arm.id] * n,
             "method": [arm.method_name] * n,
             "agent": [arm.agent] * n,
+            "expert": [arm.expert] * n,
             "split": [shard.split] * n,
             "tau": np.full(n, arm.tau),
             **cols,

@@ -94,6 +94,16 @@ class StudyPaths:
         return self.stage("evaluate")
 
     @property
+    def console_data(self) -> Path:
+        """`hilq console`: the human expert's `steps`/`episodes` datasets (not a stage: no rerun
+        removes a person's answers)."""
+        return self.root / "console"
+
+    def console_manifest(self, arm: str) -> Path:
+        """`hilq console`: what one human arm was played against (method, tau, artefacts)."""
+        return self.console_data / f"{arm}.json"
+
+    @property
     def report_md(self) -> Path:
         """Report stage: the report."""
         return self.stage("report") / "report.md"

@@ -91,7 +91,7 @@ METHOD_LABELS = {
     UNREG_ALONE: "Unregularised agent alone",
     UNREG_EPINET: "Unregularised agent + epinet + oracle",
 }
-RATE_METRICS = {"queries_per_episode"}  # printed as numbers, not percentages
+RATE_METRICS = {"queries_per_episode", "expert_steps_per_episode"}  # numbers, not percentages
 
 
 class StudyDataError(StudyError):
@@ -527,6 +527,33 @@ def write_report(root: Path, cfg: StudyConfig) -> Path:
     return paths.report_md
 
 
+def _human_expert_part(
+    root: Path, cfg: StudyConfig, steps: pd.DataFrame, episodes: pd.DataFrame, out: Path
+) -> list[str]:
+    """The human-expert section and `console_metrics.parquet`, if `hilq console` was used."""
+    from orchestrator.console import report_section as rs
+
+    try:
+        console = rs.read_console_data(root, cfg.study)
+    except results.ResultsError as err:
+        raise StudyDataError(str(err)) from err
+    if console is None:
+        return []
+    c_steps, c_episodes = console[0].to_pandas(), console[1].to_pandas()
+    n, seed = cfg.report.bootstrap, cfg.report.seed
+    human = rs.console_metrics(c_steps, c_episodes, n, seed)
+    atomic_write(out / "console_metrics.parquet", lambda f: human.to_parquet(f, index=False))
+    methods = set(c_steps.method)
+    same = steps.arm.isin(methods)
+    oracle = rs.console_metrics(steps[same], episodes[episodes.arm.isin(methods)], n, seed)
+    return [
+        "## A person as the expert (`hilq console`)",
+        "",
+        rs.human_section(root, human, oracle, cell, METHOD_LABELS),
+        "",
+    ]
+
+
 def _write_report_into(out: Path, root: Path, cfg: StudyConfig) -> None:
     """Every file of the report, into the folder `out`; every input is read before any write."""
     from envs.oracle import exact_success_rate
@@ -541,6 +568,7 @@ def _write_report_into(out: Path, root: Path, cfg: StudyConfig) -> None:
     present = set(summary["arm"])
     methods = [m for m in cfg.methods if m in present]
     figures = write_figures(out, steps, grid, curves, methods)
+    human = _human_expert_part(root, cfg, steps, episodes, out)
     ceiling = exact_success_rate(**cfg.train.env_kwargs)
     n_test = int(summary.loc[summary.metric == "success_rate", "n_episodes"].max())
     parts: list[str] = [
@@ -579,6 +607,7 @@ def _write_report_into(out: Path, root: Path, cfg: StudyConfig) -> None:
         "",
         rescue_table(episodes, methods),
         "",
+        *human,
         "## Figures",
         "",
         *[f"![{name}]({name})" for name in figures],

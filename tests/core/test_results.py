@@ -35,6 +35,7 @@ def key_columns(
         "arm": method,
         "method": method,
         "agent": "base",
+        "expert": "oracle",
         "split": split,
         "tau": tau,
         "episode_id": episode_id,
@@ -71,6 +72,7 @@ def step_rows(
                 "agent_would_terminate": t in would,
                 "executed_action": (t + 1) % 3 if t in queried else t % 3,
                 "expert_acting": t in queried,
+                "answer_latency_s": None,
                 "reward": reward * (t + 1),
                 "raw_reward": (-1.0 if timeout else 1.0) if last else 0.0,  # ends at the goal
                 "terminated": last and not timeout,
@@ -117,7 +119,7 @@ def body_without_partition(table: pa.Table) -> pa.Table:
     return table.drop_columns(["arm", "split"])
 
 
-GOOD_META = {SCHEMA_KEY: b"steps/3", PARTITION_KEY: b"arm=epinet/split=test"}
+GOOD_META = {SCHEMA_KEY: b"steps/4", PARTITION_KEY: b"arm=epinet/split=test"}
 
 
 @pytest.fixture
@@ -141,9 +143,9 @@ def test_shard_name_is_zero_padded_and_inclusive():
 
 
 def test_schemas_carry_their_version_and_exact_types():
-    assert STEPS_SCHEMA.metadata[SCHEMA_KEY] == b"steps/3"
+    assert STEPS_SCHEMA.metadata[SCHEMA_KEY] == b"steps/4"
     assert STEPS_SCHEMA.field("raw_reward").type == pa.float64()
-    assert EPISODES_SCHEMA.metadata[SCHEMA_KEY] == b"episodes/2"
+    assert EPISODES_SCHEMA.metadata[SCHEMA_KEY] == b"episodes/3"
     assert STEPS_SCHEMA.field("t").type == pa.int32()
     assert STEPS_SCHEMA.field("agent_action").type == pa.int8()
     assert EPISODES_SCHEMA.field("n_queries").type == pa.int32()
@@ -236,6 +238,7 @@ def test_write_accepts_typed_numpy_columns_and_python_lists(tmp_path):
         "arm": np.array(["epinet"] * n),
         "method": np.array(["epinet"] * n),
         "agent": np.array(["base"] * n),
+        "expert": np.array(["oracle"] * n),
         "split": ["test"] * n,
         "tau": np.full(n, 0.5),
         "episode_id": np.zeros(n, dtype=np.int64),
@@ -249,6 +252,7 @@ def test_write_accepts_typed_numpy_columns_and_python_lists(tmp_path):
         "agent_would_terminate": np.array([False, False]),
         "executed_action": np.array([0, 2], dtype=np.int8),
         "expert_acting": np.array([False, True]),
+        "answer_latency_s": np.full(n, np.nan),
         "reward": np.array([0.0, 2.0]),
         "raw_reward": np.array([0.0, 1.0]),
         "terminated": np.array([False, True]),
@@ -393,7 +397,7 @@ def test_a_file_off_the_schema_is_named(tmp_path, two_episodes, change, match):
     ("meta", "match"),
     [
         ({SCHEMA_KEY: b"steps/2", PARTITION_KEY: b"arm=epinet/split=test"}, "steps/2"),
-        ({SCHEMA_KEY: b"episodes/2", PARTITION_KEY: b"arm=epinet/split=test"}, "episodes"),
+        ({SCHEMA_KEY: b"episodes/3", PARTITION_KEY: b"arm=epinet/split=test"}, "episodes"),
         (None, "foreign"),
     ],
 )
@@ -404,6 +408,50 @@ def test_wrong_version_or_foreign_schema_is_named(tmp_path, two_episodes, meta, 
     with pytest.raises(ResultsError, match=match) as err:
         read_dataset(tmp_path, "steps")
     assert str(path) in str(err.value)
+
+
+def test_a_previous_version_file_reads_as_the_oracle_s_rows(tmp_path, two_episodes):
+    # steps/3 and episodes/2 (before `expert` and `answer_latency_s`): every expert was the oracle.
+    body = body_without_partition(steps_table(two_episodes))
+    old = body.drop_columns(["expert", "answer_latency_s"])
+    path = tmp_path / "steps/arm=epinet/split=test/x.parquet"
+    write_raw(path, old, {**GOOD_META, SCHEMA_KEY: b"steps/3"})
+    back = read_dataset(tmp_path, "steps")
+    assert set(back["expert"].to_pylist()) == {"oracle"}
+    assert np.isnan(back["answer_latency_s"].to_numpy()).all()
+    assert back.drop_columns(["expert", "answer_latency_s"]).equals(
+        read_dataset_like(steps_table(two_episodes)).drop_columns(["expert", "answer_latency_s"])
+    )
+    write_raw(path, old, {**GOOD_META, SCHEMA_KEY: b"episodes/2"})  # the other kind's tag
+    with pytest.raises(ResultsError, match="episodes/2"):
+        read_dataset(tmp_path, "steps")
+
+
+def read_dataset_like(table: pa.Table) -> pa.Table:
+    """A table as `read_dataset` returns it (validated, sorted)."""
+    return results.validate_table("steps", table)
+
+
+@pytest.mark.parametrize(
+    ("expert", "latency", "match"),
+    [
+        ("human", [np.nan, np.nan, np.nan], "no answer latency"),  # a person acted at t = 1
+        ("human", [np.nan, -1.0, np.nan], "no answer latency"),
+        ("oracle", [np.nan, 0.5, np.nan], "no person acted"),
+        ("human", [0.3, 0.5, np.nan], "no person acted"),  # t = 0 was the agent's
+        ("robot", [np.nan, np.nan, np.nan], "expert"),
+    ],
+)
+def test_answer_latencies_sit_exactly_on_a_person_s_steps(expert, latency, match):
+    rows = step_rows(0, 3, queried=(1,))
+    for row, value in zip(rows, latency, strict=True):
+        row["expert"], row["answer_latency_s"] = expert, value
+    with pytest.raises(ResultsError, match=match):
+        results.validate_table("steps", steps_table(rows))
+    for row in rows:
+        row["expert"], row["answer_latency_s"] = "human", np.nan
+    rows[1]["answer_latency_s"] = 0.5
+    assert results.validate_table("steps", steps_table(rows)).num_rows == 3
 
 
 def test_misplaced_shard_is_named(tmp_path, two_episodes):

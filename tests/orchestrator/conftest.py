@@ -8,6 +8,7 @@ import pytest
 import torch
 
 from envs import HazardGridEnv
+from tests.orchestrator.helpers import hilq
 
 
 @pytest.fixture(scope="session")
@@ -17,6 +18,24 @@ def ray_local():
 
     with ray_session(num_cpus=2):
         yield
+
+
+@pytest.fixture(scope="session")
+def smoke_run(tmp_path_factory):
+    """The shipped smoke config, run once per session: (study folder, the `hilq run` result).
+
+    Tests that change the folder (e.g. add console rows) work on a copy of it.
+    """
+    storage = tmp_path_factory.mktemp("studies")
+    run = hilq("run", "tune_configs/smoke.yaml", "--storage", str(storage))
+    assert run.returncode == 0, run.stdout[-3000:] + run.stderr[-3000:]
+    return storage / "smoke", run
+
+
+@pytest.fixture(scope="session")
+def smoke_study(smoke_run) -> Path:
+    """The folder of the session's smoke study (copy it before changing anything in it)."""
+    return smoke_run[0]
 
 
 def save_module(path: Path, seed: int) -> str:

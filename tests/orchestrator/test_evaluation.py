@@ -12,7 +12,7 @@ import pytest
 from agents.policy import sample_actions
 from core import metrics, results
 from core.arms import Arm
-from core.rollout import LoopConfig, run_episodes
+from core.rollout import ExpertAnswer, ExpertRequest, LoopConfig, run_episodes
 from envs import HazardGridEnv
 from envs.oracle import query
 from envs.spec import EnvSpec
@@ -100,6 +100,56 @@ def test_handover_steps_keep_the_expert_in_control(worker):
             if q:
                 assert all(x for _, x in rows[i : i + 3])
                 assert not any(q2 for q2, _ in rows[i + 1 : i + 3])
+
+
+class TurningExpert:
+    """An expert that always turns right and remembers what it was shown (a person's stand-in
+    for the loop: the console's own tests drive the real page)."""
+
+    def __init__(self):
+        self.requests: list[ExpertRequest] = []
+
+    def act(self, request: ExpertRequest) -> ExpertAnswer:
+        self.requests.append(request)
+        return ExpertAnswer(action=1, latency_s=0.25 + request.t)
+
+
+def test_an_expert_in_the_oracle_s_place_acts_and_the_oracle_stays_a_shadow(worker):
+    settings = LoopConfig(batch_size=8, handover_steps=2)
+    policy, estimator = worker.policy("base"), est(worker, "random")
+    expert = TurningExpert()
+    out = run_episodes(policy, estimator, SEEDS[:10], 0.9, settings, expert=expert)
+    steps = out.steps
+    acting = steps["expert_acting"]
+    assert acting.sum() == len(expert.requests) > steps["queried"].sum() > 0
+    assert (steps["executed_action"][acting] == 1).all()
+    np.testing.assert_array_equal(steps["answer_latency_s"][acting], 0.25 + steps["t"][acting])
+    assert np.isnan(steps["answer_latency_s"][~acting]).all()
+    # Each request is the step the rows record: new_query marks a hand-over's first step, and
+    # `queries` counts the episode's queries so far.
+    so_far = np.zeros(len(steps["t"]), dtype=int)
+    for e in np.unique(steps["episode_id"]):
+        rows_e = steps["episode_id"] == e
+        so_far[rows_e] = np.cumsum(steps["queried"][rows_e])
+    recorded = zip(
+        steps["episode_id"][acting],
+        steps["t"][acting],
+        steps["queried"][acting],
+        so_far[acting],
+        strict=True,
+    )
+    asked = sorted((r.episode_id, r.t, r.new_query, r.queries) for r in expert.requests)
+    assert asked == sorted((int(e), int(t), bool(q), int(n)) for e, t, q, n in recorded)
+    # The oracle's labels are those of the states that the expert's actions led to.
+    env = HazardGridEnv()
+    for e in np.unique(steps["episode_id"]):
+        rows_e = steps["episode_id"] == e
+        env.reset(seed=int(steps["seed"][rows_e][0]))
+        for oracle_action, executed in zip(
+            steps["oracle_action"][rows_e], steps["executed_action"][rows_e], strict=True
+        ):
+            assert query(env).action == oracle_action
+            env.step(int(executed))
 
 
 def safe_tau(scores: np.ndarray, quantile: float) -> float:

@@ -15,27 +15,15 @@ import yaml
 from core import metrics, results
 from orchestrator.paths import STAGES, StudyPaths
 from orchestrator.report import fmt
+from tests.orchestrator.helpers import hilq
 
 ROOT = Path(__file__).resolve().parents[2]
 
 
-def hilq(*args: str, timeout: int = 900) -> subprocess.CompletedProcess:
-    return subprocess.run(
-        [sys.executable, "-m", "orchestrator", *args],
-        capture_output=True,
-        text=True,
-        timeout=timeout,
-        cwd=ROOT,
-    )
-
-
-@pytest.fixture(scope="module")
-def smoke(tmp_path_factory):
-    """The shipped smoke config, run once into a temporary storage folder."""
-    storage = tmp_path_factory.mktemp("studies")
-    run = hilq("run", "tune_configs/smoke.yaml", "--storage", str(storage))
-    assert run.returncode == 0, run.stdout[-3000:] + run.stderr[-3000:]
-    return storage / "smoke", run
+@pytest.fixture
+def smoke(smoke_run):
+    """The shipped smoke config's study (run once per session) and its `hilq run` output."""
+    return smoke_run
 
 
 def test_every_stage_ran_and_wrote_its_outputs(smoke):

@@ -1,0 +1,140 @@
+"""The report's human-expert section: `hilq console` rows, recomputed like every other table."""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import numpy as np
+import pandas as pd
+import pyarrow as pa
+
+from core import metrics, results
+from orchestrator.paths import StudyPaths
+
+# Long format, as metrics.parquet: the summary's metrics plus what the expert did.
+EXPERT_METRICS = ("expert_steps_per_episode", "agreement_with_oracle", "median_latency_s")
+
+
+def read_console_data(root: Path, study: str) -> tuple[pa.Table, pa.Table] | None:
+    """The console's `steps` and `episodes` (validated, one study), or None if none were played.
+
+    Raises `results.ResultsError` (naming the file) for corrupt or foreign rows.
+    """
+    data = StudyPaths(root).console_data
+    if not (data / "steps").is_dir():
+        return None
+    steps = results.read_dataset(data, "steps", split="console")
+    episodes = results.read_dataset(data, "episodes", split="console")
+    if steps.num_rows == 0:
+        return None
+    foreign = sorted(set(steps.column("study").to_pylist()) - {study})
+    if foreign:
+        raise results.ResultsError(f"{data}: console rows of study {foreign}, not of {study!r}")
+    results.check_episodes_match_steps(steps, episodes)
+    return steps, episodes
+
+
+def console_metrics(
+    steps: pd.DataFrame, episodes: pd.DataFrame, n_resamples: int, seed: int
+) -> pd.DataFrame:
+    """Every console arm's metrics in metrics.parquet's long format (with the expert's own)."""
+    summary = metrics.summary_table(steps, episodes, n_resamples=n_resamples, seed=seed)
+    experts = metrics.expert_table(steps, n_resamples=n_resamples, seed=seed)
+    rows = []
+    for e in experts.itertuples(index=False):
+        agent = str(steps.loc[steps.arm == e.arm, "agent"].iloc[0])
+        for name in EXPERT_METRICS:
+            value = getattr(e, name)
+            lo, hi = np.nan, np.nan
+            if name == "agreement_with_oracle":
+                lo, hi = e.agreement_ci_low, e.agreement_ci_high
+            n = e.n_episodes if name == "expert_steps_per_episode" else e.expert_steps
+            rows.append([e.arm, e.method, agent, e.tau, name, value, lo, hi, n, e.n_episodes])
+    extra = pd.DataFrame(rows, columns=list(metrics.SUMMARY_COLUMNS))
+    out = pd.concat([summary, extra], ignore_index=True) if rows else summary
+    return out.astype({"tau": "float64", "value": "float64", "n": "int64"})
+
+
+def _stale_arms(root: Path, arms: list[str]) -> list[str]:
+    """Human arms whose manifest names other trained artefacts than the study's current ones."""
+    from orchestrator.console.session import fingerprint
+
+    paths, stale = StudyPaths(root), []
+    for arm in arms:
+        path = paths.console_manifest(arm)
+        try:
+            manifest = json.loads(path.read_text())
+            if manifest["artefacts"] != fingerprint(paths, manifest["stages"]):
+                stale.append(arm)
+        except (OSError, ValueError, KeyError):  # no, or a foreign, manifest: cannot tell
+            stale.append(arm)
+    return stale
+
+
+def human_section(
+    root: Path, console: pd.DataFrame, test: pd.DataFrame, cell, labels: dict[str, str]
+) -> str:
+    """The markdown section: each console arm beside its method with the A* oracle (test)."""
+    by = {(r.arm, r.metric): r for r in console.itertuples(index=False)}
+    by_test = {(r.arm, r.metric): r for r in test.itertuples(index=False)}
+    shown = [
+        "querying_accuracy",
+        "terminal_avoidance",
+        "success_rate",
+        "queries_per_episode",
+        "expert_steps_per_episode",
+        "agreement_with_oracle",
+    ]
+    header = [
+        "Arm",
+        "Expert",
+        "Episodes",
+        "Querying accuracy",
+        "Terminal-state avoidance",
+        "Success rate",
+        "Queries/episode",
+        "Expert steps/episode",
+        "Agreement with A*",
+        "Median answer latency",
+    ]
+    lines, compared = [], set()
+    arms = sorted(console.arm.unique())
+    for arm in arms:
+        method = str(console.loc[console.arm == arm, "method"].iloc[0])
+        n_ep = int(by[(arm, "success_rate")].n_episodes)
+        latency = by[(arm, "median_latency_s")].value
+        lines.append(
+            [f"`{arm}`", "person", str(n_ep)]
+            + [cell(by[(arm, m)]) if (arm, m) in by else "n/a" for m in shown]
+            + [f"{latency:.2f} s" if np.isfinite(latency) else "n/a"]
+        )
+        if (method, "success_rate") in by_test and method not in compared:
+            compared.add(method)
+            n_test = int(by_test[(method, "success_rate")].n_episodes)
+            lines.append(
+                [f"{labels.get(method, method)} (test split)", "A* oracle", str(n_test)]
+                + [cell(by_test[(method, m)]) if (method, m) in by_test else "n/a" for m in shown]
+                + ["-"]
+            )
+    table = ["| " + " | ".join(header) + " |", "|" + "---|" * len(header)]
+    table += ["| " + " | ".join(r) + " |" for r in lines]
+    parts = [
+        "Episodes a person played with `hilq console` (split `console`, seeds of their own): "
+        "the person acted on the queried steps, the A* oracle's answer was recorded as a shadow "
+        "label and never shown. Querying accuracy and terminal-state avoidance judge the agent's "
+        "intended action, so they compare directly with the oracle rows (other episodes); "
+        "success depends on the person's answers. Agreement: the person's action equals A*'s "
+        "single pick (A* may have several optimal actions).",
+        "",
+        "\n".join(table),
+    ]
+    stale = _stale_arms(root, arms)
+    if stale:
+        parts += [
+            "",
+            f"Note: {', '.join(f'`{a}`' for a in stale)}: not played against the study's "
+            "current trained artefacts (a stage was rerun since, or the arm's manifest in "
+            "`console/` is missing).",
+        ]
+    return "\n".join(parts)
