@@ -223,7 +223,8 @@ def _status(args: argparse.Namespace) -> int:
             print(f"  {stage:10s} started  ({unfinished})")
         else:
             print(f"  {stage:10s} pending")
-    for label, check in checks.values():
+    console = ("console (human expert)", check_shards(paths.console_data))
+    for label, check in [*checks.values(), console]:
         if not check.total:
             continue
         counts = " + ".join(f"{n} {kind}" for kind, n in check.found.items())
@@ -282,7 +283,12 @@ def _console(args: argparse.Namespace) -> int:
         tau=args.tau,
         arm_id=args.arm,
     )
-    status = serve(session, args.host, args.port, exit_when_done=args.exit_when_done)
+    try:
+        status = serve(session, args.host, args.port, exit_when_done=args.exit_when_done)
+    except KeyboardInterrupt:  # uvicorn shuts down, then re-raises the signal it caught
+        kept = f"{len(session.written)} of {session.n_episodes} episodes kept"
+        print(f"hilq console: stopped; {kept} in {session.data}", file=sys.stderr)
+        raise
     print(f"hilq console: {session.message}")
     return EXIT_FAILED if status == "error" else 0
 

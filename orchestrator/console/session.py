@@ -35,7 +35,6 @@ from orchestrator.paths import DONE_FILE, StudyError, StudyPaths
 ACTIONS: dict[str, int] = {name: k for k, name in enumerate(ACTION_NAMES)}
 SPLIT = "console"
 DEFAULT_SEED_START = 2_000_000  # above the shipped configs' test seeds (1,000,000 + 1000)
-STATUSES = ("loading", "agent", "query", "done", "closed", "error")
 
 
 class ConsoleError(StudyError):

@@ -231,3 +231,5 @@ def test_the_report_s_human_row_is_recomputed_from_the_console_rows(study):
     assert f"{100 * accuracy:.1f}%" in row and f"{100 * agreement:.1f}%" in row
     assert f"{latency:.2f} s" in row
     assert "Policy entropy (test split)" in section
+    status = hilq("status", str(study), timeout=300)
+    assert "console (human expert) shards written: 2 steps + 2 episodes: 4 valid" in status.stdout
