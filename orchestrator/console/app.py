@@ -3,20 +3,23 @@
 - `GET /`: the page (`page/index.html`; its script and style under `/static/`, no CDN assets).
 - `GET /api/state`: the session's state (`ConsoleSession.state`).
 - `POST /api/answer` `{"query": id, "action": "left" | "right" | "forward"}`: 200, or 409 when
-  the query is not the pending one (answered already, or never asked); 422 for a bad body.
+  the query is not the pending one (answered already, or never asked); 422 for a bad body;
+  403 from another site's page (its `Origin` is not this server's).
 - `WS /ws`: the server sends `{"type": "state", ...}` on connect and on every change; the page
   sends `{"type": "answer", "query": id, "action": ...}` and gets `{"type": "error", ...}` back
-  for an answer that is refused.
+  for an answer that is refused. A connection from another site's page is closed (1008).
 """
 
 from __future__ import annotations
 
 import asyncio
 import json
+from collections.abc import Mapping
 from pathlib import Path
 from typing import Literal
+from urllib.parse import urlsplit
 
-from fastapi import FastAPI, HTTPException, WebSocket, WebSocketDisconnect
+from fastapi import FastAPI, HTTPException, Request, WebSocket, WebSocketDisconnect
 from fastapi.responses import FileResponse
 from fastapi.staticfiles import StaticFiles
 from pydantic import BaseModel, ConfigDict, Field, ValidationError
@@ -54,6 +57,18 @@ def _refusal(session: ConsoleSession, text: str) -> str | None:
     return None
 
 
+def same_origin(headers: Mapping[str, str]) -> bool:
+    """Whether a request comes from this console's own page (or from no page at all).
+
+    A websocket is not bound by CORS: without this check any web site open in the person's
+    browser could connect to 127.0.0.1 and answer the agent's queries.
+    """
+    origin = headers.get("origin")
+    if origin is None:  # not a browser page: curl, scripts, tests
+        return True
+    return urlsplit(origin).netloc == headers.get("host", "")
+
+
 def create_app(session: ConsoleSession) -> FastAPI:
     """The app serving one console session."""
     # No /docs or /redoc: their pages load assets from a CDN, and the console runs offline.
@@ -70,8 +85,10 @@ def create_app(session: ConsoleSession) -> FastAPI:
         return session.state()
 
     @app.post("/api/answer")
-    def answer(body: Answer) -> dict:
+    def answer(body: Answer, request: Request) -> dict:
         """Answer the pending query."""
+        if not same_origin(request.headers):
+            raise HTTPException(status_code=403, detail="answers come from the console's page")
         try:
             session.answer(body.query, body.action)
         except StaleAnswer as err:
@@ -80,6 +97,9 @@ def create_app(session: ConsoleSession) -> FastAPI:
 
     @app.websocket("/ws")
     async def updates(websocket: WebSocket) -> None:
+        if not same_origin(websocket.headers):
+            await websocket.close(code=1008, reason="another site's page")  # policy violation
+            return
         await websocket.accept()
         loop = asyncio.get_running_loop()
         changed = asyncio.Event()

@@ -134,6 +134,26 @@ def test_an_answer_that_is_not_for_the_pending_query_is_refused(study):
     assert session.status in ("closed", "done")
 
 
+def test_another_site_s_page_can_neither_answer_nor_listen(study):
+    from starlette.websockets import WebSocketDisconnect
+
+    session = ConsoleSession(study, "entropy", 1, tau=-math.inf, progress=lambda _: None)
+    with TestClient(create_app(session)) as client:
+        session.start()
+        qid = wait_for(client, lambda s: s["status"] == "query")["query"]["id"]
+        evil = {"origin": "http://evil.example"}
+        reply = client.post("/api/answer", json={"query": qid, "action": "left"}, headers=evil)
+        assert reply.status_code == 403
+        with pytest.raises(WebSocketDisconnect) as closed:
+            with client.websocket_connect("/ws", headers=evil) as ws:
+                ws.receive_json()
+        assert closed.value.code == 1008
+        own = {"origin": "http://testserver"}  # the page's own origin (TestClient's host)
+        reply = client.post("/api/answer", json={"query": qid, "action": "left"}, headers=own)
+        assert reply.status_code == 200
+    session.close()
+
+
 def test_a_closed_console_keeps_finished_episodes_and_a_rerun_continues_after_them(study):
     first = ConsoleSession(study, "entropy", 3, tau=-math.inf, progress=lambda _: None)
     with TestClient(create_app(first)) as client:
