@@ -614,3 +614,23 @@ def expert_table(
             }
         )
     return pd.DataFrame.from_records(records, columns=list(EXPERT_COLUMNS))
+
+
+def paired_difference(
+    a: np.ndarray | Sequence[float],
+    b: np.ndarray | Sequence[float],
+    *,
+    n_resamples: int = 2000,
+    confidence: float = 0.95,
+    seed: int = 0,
+) -> tuple[float, float, float]:
+    """(mean of a - b, ci_low, ci_high) over paired episodes (entry k of both is one episode),
+    with a bootstrap that resamples the pairs."""
+    a, b = np.asarray(a, dtype=np.float64), np.asarray(b, dtype=np.float64)
+    if a.ndim != 1 or a.shape != b.shape or a.size == 0:
+        raise ValueError(
+            f"need two equal-length, non-empty 1-D arrays of paired values: {a.shape}, {b.shape}"
+        )
+    diff = a - b
+    counts = bootstrap_counts(diff.size, n_resamples, np.random.default_rng(seed))
+    return _ratio_with_ci(diff, np.ones(diff.size), counts if n_resamples else None, confidence)

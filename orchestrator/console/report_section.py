@@ -14,6 +14,8 @@ from orchestrator.paths import StudyPaths
 
 # Long format, as metrics.parquet: the summary's metrics plus what the expert did.
 EXPERT_METRICS = ("expert_steps_per_episode", "agreement_with_oracle", "median_latency_s")
+# A human arm's success minus its oracle twin's, on the same episodes (paired bootstrap).
+PAIRED_SUCCESS = "success_minus_oracle_same_episodes"
 
 
 def read_console_data(root: Path, study: str) -> tuple[pa.Table, pa.Table] | None:
@@ -51,9 +53,32 @@ def console_metrics(
                 lo, hi = e.agreement_ci_low, e.agreement_ci_high
             n = e.n_episodes if name == "expert_steps_per_episode" else e.expert_steps
             rows.append([e.arm, e.method, agent, e.tau, name, value, lo, hi, n, e.n_episodes])
+    rows += _paired_rows(steps, episodes, n_resamples, seed)
     extra = pd.DataFrame(rows, columns=list(metrics.SUMMARY_COLUMNS))
     out = pd.concat([summary, extra], ignore_index=True) if rows else summary
     return out.astype({"tau": "float64", "value": "float64", "n": "int64"})
+
+
+def _paired_rows(
+    steps: pd.DataFrame, episodes: pd.DataFrame, n_resamples: int, seed: int
+) -> list[list]:
+    """Success of each human arm minus its oracle twin's, over the episodes both played."""
+    from orchestrator.console.session import TWIN_SUFFIX
+
+    rows = []
+    arms = set(episodes.arm)
+    for arm in sorted(a for a in arms if a + TWIN_SUFFIX in arms):
+        mine = episodes[episodes.arm == arm].set_index("episode_id").success
+        twin = episodes[episodes.arm == arm + TWIN_SUFFIX].set_index("episode_id").success
+        both = mine.index.intersection(twin.index).sort_values()
+        if both.empty:
+            continue
+        value, lo, hi = metrics.paired_difference(
+            mine[both].to_numpy(), twin[both].to_numpy(), n_resamples=n_resamples, seed=seed
+        )
+        f, n = steps[steps.arm == arm].iloc[0], len(both)
+        rows.append([arm, f.method, f.agent, f.tau, PAIRED_SUCCESS, value, lo, hi, n, n])
+    return rows
 
 
 def _stale_arms(root: Path, arms: list[str]) -> list[str]:
@@ -98,8 +123,10 @@ def human_section(
         "Agreement with A*",
         "Median answer latency",
     ]
-    lines, compared = [], set()
-    arms = sorted(console.arm.unique())
+    from orchestrator.console.session import TWIN_SUFFIX
+
+    lines, compared, paired = [], set(), []
+    arms = sorted(a for a in console.arm.unique() if not a.endswith(TWIN_SUFFIX))
     for arm in arms:
         method = str(console.loc[console.arm == arm, "method"].iloc[0])
         n_ep = int(by[(arm, "success_rate")].n_episodes)
@@ -109,6 +136,19 @@ def human_section(
             + [cell(by[(arm, m)]) if (arm, m) in by else "n/a" for m in shown]
             + [f"{latency:.2f} s" if np.isfinite(latency) else "n/a"]
         )
+        twin = arm + TWIN_SUFFIX
+        if (twin, "success_rate") in by:
+            lines.append(
+                ["the same episodes", "A* oracle", str(int(by[(twin, "success_rate")].n_episodes))]
+                + [cell(by[(twin, m)]) if (twin, m) in by else "n/a" for m in shown]
+                + ["-"]
+            )
+        if (arm, PAIRED_SUCCESS) in by:
+            r = by[(arm, PAIRED_SUCCESS)]
+            paired.append(
+                f"- `{arm}`: {100 * r.value:+.1f} points [{100 * r.ci_low:+.1f}, "
+                f"{100 * r.ci_high:+.1f}] over {r.n} episodes"
+            )
         if (method, "success_rate") in by_test and method not in compared:
             compared.add(method)
             n_test = int(by_test[(method, "success_rate")].n_episodes)
@@ -125,10 +165,20 @@ def human_section(
         "label and never shown. Querying accuracy and terminal-state avoidance judge the agent's "
         "intended action, so they compare directly with the oracle rows (other episodes); "
         "success depends on the person's answers. Agreement: the person's action equals A*'s "
-        "single pick (A* may have several optimal actions).",
+        "single pick (A* may have several optimal actions). Under each person's arm: the same "
+        "episodes with A* as the expert.",
         "",
         "\n".join(table),
     ]
+    if paired:
+        parts += [
+            "",
+            "Success with the person minus success with the A* oracle on the same episodes "
+            "(each console episode is replayed with A* as the expert: same seed, agent and tau; "
+            "paired bootstrap 95% CI):",
+            "",
+            *paired,
+        ]
     stale = _stale_arms(root, arms)
     if stale:
         parts += [

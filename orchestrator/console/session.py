@@ -7,6 +7,10 @@ intended action are still recorded on every step, as shadow labels the person ne
 finished episode is written at once as its own shard (`console/.../arm=human-<method>/
 split=console/seeds-S-S`), so closing the console loses at most the episode in progress and a
 rerun continues with the next one.
+
+Each episode is then replayed with the A* oracle as the expert, same seed, same agent, same tau
+(arm `<arm>.oracle`): until the first query the two runs are the same steps, so the report can
+compare the person with A* on the same episodes (paired), not only with the test split.
 """
 
 from __future__ import annotations
@@ -26,7 +30,7 @@ from pathlib import Path
 from typing import Any
 
 from core import results
-from core.arms import HUMAN_PREFIX
+from core.arms import HUMAN_PREFIX, Arm
 from core.atomic import atomic_write
 from core.rollout import ExpertAnswer, ExpertRequest, run_episodes
 from envs.hazard_grid import ACTION_NAMES
@@ -34,6 +38,7 @@ from orchestrator.paths import DONE_FILE, StudyError, StudyPaths
 
 ACTIONS: dict[str, int] = {name: k for k, name in enumerate(ACTION_NAMES)}
 SPLIT = "console"
+TWIN_SUFFIX = ".oracle"  # `<human arm>.oracle`: the same episodes with the A* oracle as expert
 DEFAULT_SEED_START = 2_000_000  # above the shipped configs' test seeds (1,000,000 + 1000)
 
 
@@ -188,6 +193,7 @@ class ConsoleSession:
         except ValueError as err:
             raise ConsoleError(str(err)) from err
         self.arm, self.n_episodes, self.seed_start = arm, episodes, seed_start
+        self.twin = dataclasses.replace(arm, id=arm.id + TWIN_SUFFIX, expert="oracle")
         self.data = paths.console_data
         self.manifest = {
             "arm": arm.id,
@@ -230,10 +236,10 @@ class ConsoleSession:
                 "pass --arm NAME to start another human arm"
             )
 
-    def _shard(self, episode: int):
+    def _shard(self, episode: int, arm: Arm | None = None):
         from orchestrator.evaluation import Shard
 
-        return Shard(self.arm, SPLIT, episode, 1, self.seed_start)
+        return Shard(arm or self.arm, SPLIT, episode, 1, self.seed_start)
 
     def _read_written(self) -> None:
         """Count the episodes this arm already has (a resumed console continues after them)."""
@@ -342,6 +348,24 @@ class ConsoleSession:
         with self._lock:
             self.episode_queries = request.queries
 
+    def _replay_with_oracle(self, episode: int, policy, estimator, only_if_missing=False) -> None:
+        """The same episode with the A* oracle as the expert (the twin arm), written beside."""
+        from orchestrator.evaluation import shard_done, write_result
+
+        shard = self._shard(episode, self.twin)
+        if only_if_missing and shard_done(self.data, shard):
+            return
+        out = run_episodes(
+            policy,
+            estimator,
+            shard.seeds,
+            self.twin.tau,
+            self.loop,
+            self.cfg.env_spec,
+            episode_ids=shard.episode_ids,
+        )
+        write_result(self.data, self.cfg.study, shard, out)
+
     def _play(self) -> None:
         from orchestrator.evaluation import EvalWorker, write_result
 
@@ -360,6 +384,7 @@ class ConsoleSession:
 
         for i in range(self.n_episodes):
             if i in self.written:
+                self._replay_with_oracle(i, policy, estimator, only_if_missing=True)
                 continue
             shard = self._shard(i)
             with self._lock:
@@ -389,6 +414,7 @@ class ConsoleSession:
                     "queries": int(ep["n_queries"]),
                     "length": int(ep["length"]),
                 }
+            self._replay_with_oracle(i, policy, estimator)
             expert_steps = int(out.steps["expert_acting"].sum())
             self.progress(
                 f"console: episode {i + 1}/{self.n_episodes}: {ep['termination']} after "

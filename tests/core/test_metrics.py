@@ -378,3 +378,15 @@ def test_ranking_bootstrap_matches_recomputation_on_resampled_episodes():
         aps.append(average_precision(score[take], label[take]))
     assert (lo, hi) == pytest.approx(tuple(np.quantile(aucs, [0.25, 0.75])), rel=1e-6)
     assert (ap_lo, ap_hi) == pytest.approx(tuple(np.quantile(aps, [0.25, 0.75])), rel=1e-6)
+
+
+def test_paired_difference_is_the_mean_difference_with_a_pair_bootstrap():
+    a = np.array([1.0, 1.0, 0.0, 1.0, 0.0, 1.0])
+    b = np.array([1.0, 0.0, 0.0, 0.0, 0.0, 1.0])
+    value, lo, hi = metrics.paired_difference(a, b, n_resamples=500, seed=1)
+    assert value == pytest.approx(2 / 6)
+    assert 0.0 <= lo <= value <= hi <= 1.0  # every pair differs by 0 or +1
+    same = metrics.paired_difference(a, a, n_resamples=200)
+    assert same == (0.0, 0.0, 0.0)
+    with pytest.raises(ValueError, match="paired"):
+        metrics.paired_difference(a, b[:3])

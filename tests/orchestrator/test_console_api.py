@@ -60,9 +60,10 @@ def play(client: TestClient, actions: Iterator[str], stop_after: int | None = No
     return sent
 
 
-def console_rows(study) -> tuple:
-    steps = results.read_dataset(study / "console", "steps", split="console")
-    episodes = results.read_dataset(study / "console", "episodes", split="console")
+def console_rows(study, arm: str = "human-entropy") -> tuple:
+    """One console arm's steps and episodes (checked against each other), as DataFrames."""
+    steps = results.read_dataset(study / "console", "steps", arm=arm, split="console")
+    episodes = results.read_dataset(study / "console", "episodes", arm=arm, split="console")
     results.check_episodes_match_steps(steps, episodes)
     return steps.to_pandas(), episodes.to_pandas()
 
@@ -89,6 +90,13 @@ def test_the_person_s_answers_are_executed_and_the_oracle_s_kept_as_shadow_label
     assert steps.executed_action.tolist() == [ACTIONS[a] for a in sent]
     assert (steps.answer_latency_s >= 0).all() and (steps.answer_latency_s > 0).any()
     assert episodes.n_queries.sum() == len(sent) == done["queries"]
+    # Each episode is replayed with A* as the expert: the same seeds, the same first step.
+    twin, twin_episodes = console_rows(study, "human-entropy.oracle")
+    assert set(twin.expert) == {"oracle"} and sorted(twin_episodes.seed) == sorted(episodes.seed)
+    assert (twin.executed_action == twin.oracle_action).all() and twin.answer_latency_s.isna().all()
+    starts = [f[f.t == 0].set_index("episode_id") for f in (steps, twin)]
+    for column in ("agent_action", "oracle_action", "score"):
+        np.testing.assert_array_equal(starts[0][column], starts[1][column])
     # The shadow labels are the oracle's on the states the person's actions led to.
     env = EnvSpec.of(session.cfg.train.env_kwargs).make()
     oracle = session.cfg.evaluation
@@ -251,5 +259,13 @@ def test_the_report_s_human_row_is_recomputed_from_the_console_rows(study):
     assert f"{100 * accuracy:.1f}%" in row and f"{100 * agreement:.1f}%" in row
     assert f"{latency:.2f} s" in row
     assert "Policy entropy (test split)" in section
+    # The person against A* on the same episodes: the paired success difference.
+    _, twin_episodes = console_rows(study, "human-entropy.oracle")
+    mine = console_rows(study)[1].set_index("episode_id").success.sort_index()
+    theirs = twin_episodes.set_index("episode_id").success.sort_index()
+    difference = (mine.astype(float) - theirs.astype(float)).mean()
+    assert value["human-entropy", "success_minus_oracle_same_episodes"] == pytest.approx(difference)
+    assert f"- `human-entropy`: {100 * difference:+.1f} points" in section
     status = hilq("status", str(study), timeout=300)
-    assert "console (human expert) shards written: 2 steps + 2 episodes: 4 valid" in status.stdout
+    # Two episodes, each with its A* replay: 4 steps shards and 4 episodes shards.
+    assert "console (human expert) shards written: 4 steps + 4 episodes: 8 valid" in status.stdout

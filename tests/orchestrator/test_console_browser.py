@@ -216,8 +216,9 @@ def test_console_in_browser(smoke_study: Path, tmp_path: Path) -> None:
                 proc.wait(timeout=30)
 
     root = study / "console"
-    steps = results.read_dataset(root, "steps", split="console").to_pandas()
-    episodes = results.read_dataset(root, "episodes", split="console").to_pandas()
+    arm = "human-entropy"  # (its twin `human-entropy.oracle` replays the episode with A*)
+    steps = results.read_dataset(root, "steps", arm=arm, split="console").to_pandas()
+    episodes = results.read_dataset(root, "episodes", arm=arm, split="console").to_pandas()
     steps = steps.sort_values("t").reset_index(drop=True)
     assert len(episodes) == 1
     assert episodes["arm"].iloc[0] == "human-entropy"
