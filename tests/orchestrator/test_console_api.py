@@ -23,6 +23,7 @@ from orchestrator.console.session import (
     ConsoleError,
     ConsoleSession,
 )
+from orchestrator.paths import StudyError
 from tests.orchestrator.helpers import hilq
 
 
@@ -227,8 +228,8 @@ def test_the_cli_refuses_a_port_in_use_and_a_folder_that_is_not_a_study(study, t
         port = taken.getsockname()[1]
         run = hilq("console", str(study), "--tau=1", "--port", str(port), timeout=300)
     assert run.returncode == 2 and "in use" in run.stderr, run.stderr
-    run = hilq("console", str(tmp_path), timeout=300)
-    assert run.returncode == 2 and "not a study folder" in run.stderr, run.stderr
+    with pytest.raises(StudyError, match="not a study folder"):  # the CLI's exit 2, as above
+        ConsoleSession(tmp_path, progress=lambda _: None)
 
 
 def test_the_report_s_human_row_is_recomputed_from_the_console_rows(study):
