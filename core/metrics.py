@@ -631,6 +631,7 @@ def paired_difference(
         raise ValueError(
             f"need two equal-length, non-empty 1-D arrays of paired values: {a.shape}, {b.shape}"
         )
-    diff = a - b
-    counts = bootstrap_counts(diff.size, n_resamples, np.random.default_rng(seed))
-    return _ratio_with_ci(diff, np.ones(diff.size), counts if n_resamples else None, confidence)
+    # The mean difference is a ratio with unit denominators: bootstrap_ratio resamples pairs.
+    return bootstrap_ratio(
+        a - b, np.ones(a.size), n_resamples=n_resamples, confidence=confidence, seed=seed
+    )

@@ -528,7 +528,7 @@ def write_report(root: Path, cfg: StudyConfig) -> Path:
 
 
 def _human_expert_part(
-    root: Path, cfg: StudyConfig, steps: pd.DataFrame, episodes: pd.DataFrame, out: Path
+    root: Path, cfg: StudyConfig, steps: pd.DataFrame, summary: pd.DataFrame, out: Path
 ) -> list[str]:
     """The human-expert section and `console_metrics.parquet`, if `hilq console` was used."""
     from orchestrator.console import report_section as rs
@@ -543,9 +543,11 @@ def _human_expert_part(
     n, seed = cfg.report.bootstrap, cfg.report.seed
     human = rs.console_metrics(c_steps, c_episodes, n, seed)
     atomic_write(out / "console_metrics.parquet", lambda f: human.to_parquet(f, index=False))
+    # The same methods' test arms: their summary rows as computed, plus what their expert did.
     methods = set(c_steps.method)
-    same = steps.arm.isin(methods)
-    oracle = rs.console_metrics(steps[same], episodes[episodes.arm.isin(methods)], n, seed)
+    oracle = rs.with_expert_rows(
+        summary[summary.arm.isin(methods)], steps[steps.arm.isin(methods)], n, seed
+    )
     return [
         "## A person as the expert (`hilq console`)",
         "",
@@ -568,7 +570,7 @@ def _write_report_into(out: Path, root: Path, cfg: StudyConfig) -> None:
     present = set(summary["arm"])
     methods = [m for m in cfg.methods if m in present]
     figures = write_figures(out, steps, grid, curves, methods)
-    human = _human_expert_part(root, cfg, steps, episodes, out)
+    human = _human_expert_part(root, cfg, steps, summary, out)
     ceiling = exact_success_rate(**cfg.train.env_kwargs)
     n_test = int(summary.loc[summary.metric == "success_rate", "n_episodes"].max())
     parts: list[str] = [

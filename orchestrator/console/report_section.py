@@ -37,11 +37,8 @@ def read_console_data(root: Path, study: str) -> tuple[pa.Table, pa.Table] | Non
     return steps, episodes
 
 
-def console_metrics(
-    steps: pd.DataFrame, episodes: pd.DataFrame, n_resamples: int, seed: int
-) -> pd.DataFrame:
-    """Every console arm's metrics in metrics.parquet's long format (with the expert's own)."""
-    summary = metrics.summary_table(steps, episodes, n_resamples=n_resamples, seed=seed)
+def expert_rows(steps: pd.DataFrame, n_resamples: int, seed: int) -> pd.DataFrame:
+    """What each arm's expert did (EXPERT_METRICS), in metrics.parquet's long format."""
     experts = metrics.expert_table(steps, n_resamples=n_resamples, seed=seed)
     rows = []
     for e in experts.itertuples(index=False):
@@ -53,10 +50,30 @@ def console_metrics(
                 lo, hi = e.agreement_ci_low, e.agreement_ci_high
             n = e.n_episodes if name == "expert_steps_per_episode" else e.expert_steps
             rows.append([e.arm, e.method, agent, e.tau, name, value, lo, hi, n, e.n_episodes])
-    rows += _paired_rows(steps, episodes, n_resamples, seed)
-    extra = pd.DataFrame(rows, columns=list(metrics.SUMMARY_COLUMNS))
-    out = pd.concat([summary, extra], ignore_index=True) if rows else summary
+    return pd.DataFrame(rows, columns=list(metrics.SUMMARY_COLUMNS))
+
+
+def _long(frames: list[pd.DataFrame]) -> pd.DataFrame:
+    out = pd.concat([f for f in frames if len(f)], ignore_index=True)
     return out.astype({"tau": "float64", "value": "float64", "n": "int64"})
+
+
+def console_metrics(
+    steps: pd.DataFrame, episodes: pd.DataFrame, n_resamples: int, seed: int
+) -> pd.DataFrame:
+    """Every console arm's metrics in metrics.parquet's long format (with the expert's own)."""
+    summary = metrics.summary_table(steps, episodes, n_resamples=n_resamples, seed=seed)
+    paired = pd.DataFrame(
+        _paired_rows(steps, episodes, n_resamples, seed), columns=list(metrics.SUMMARY_COLUMNS)
+    )
+    return _long([summary, expert_rows(steps, n_resamples, seed), paired])
+
+
+def with_expert_rows(
+    summary: pd.DataFrame, steps: pd.DataFrame, n_resamples: int, seed: int
+) -> pd.DataFrame:
+    """A study's summary rows plus its arms' expert rows (the report's test-split comparison)."""
+    return _long([summary, expert_rows(steps, n_resamples, seed)])
 
 
 def _paired_rows(

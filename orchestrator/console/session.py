@@ -73,6 +73,7 @@ class HumanExpert:
         self._cond = threading.Condition()
         self._ids = itertools.count(1)
         self._pending: PendingQuery | None = None
+        self._last: ExpertRequest | None = None  # the latest step shown, answered or not
         self._answer: tuple[int, int, float] | None = None  # (query id, action, time)
         self._closed = False
 
@@ -81,6 +82,12 @@ class HumanExpert:
         """The query waiting for the person, if any."""
         with self._cond:
             return self._pending
+
+    def queries_in(self, episode_id: int) -> int:
+        """Queries of episode `episode_id` shown so far (0 before its first)."""
+        with self._cond:
+            last = self._last
+        return last.queries if last is not None and last.episode_id == episode_id else 0
 
     def act(self, request: ExpertRequest) -> ExpertAnswer:
         """Show the step to the person and wait for their action (the loop's expert step)."""
@@ -91,7 +98,7 @@ class HumanExpert:
             if self._closed:
                 raise ConsoleClosed("the console was closed")
             query = PendingQuery(next(self._ids), request, room, view, time.monotonic())
-            self._pending, self._answer = query, None
+            self._pending, self._answer, self._last = query, None, request
         self._on_change()
         with self._cond:
             while self._answer is None and not self._closed:
@@ -212,7 +219,7 @@ class ConsoleSession:
         self._subscribers: list[Callable[[], None]] = []
         self.expert = HumanExpert(self._publish)
         self.status, self.message = "loading", "loading the agent and the estimator"
-        self.episode, self.episode_queries, self.last_episode = 0, 0, None
+        self.episode, self.last_episode = 0, None
         self.on_finish: Callable[[], None] | None = None
         self._thread: threading.Thread | None = None
         self._read_written()
@@ -281,6 +288,9 @@ class ConsoleSession:
         """Everything the page shows, as JSON-ready data (never the oracle's answer)."""
         pending = self.expert.pending
         with self._lock:
+            # The episode in play (not yet in `written`) has its queries counted by the expert.
+            playing = self.episode not in self.written
+            episode_queries = self.expert.queries_in(self.episode) if playing else 0
             status, message = self.status, self.message
             if pending is not None and status == "agent":
                 status, message = "query", "The agent asks: which action should it take?"
@@ -310,8 +320,8 @@ class ConsoleSession:
                 "episodes": self.n_episodes,
                 "episodes_done": len(self.written),
                 "successes": self.successes,
-                "queries": self.queries + self.episode_queries,
-                "episode_queries": self.episode_queries,
+                "queries": self.queries + episode_queries,
+                "episode_queries": episode_queries,
                 "query": query,
                 "last_episode": self.last_episode,
                 "actions": list(ACTIONS),
@@ -344,10 +354,6 @@ class ConsoleSession:
         if self.on_finish is not None:
             self.on_finish()
 
-    def _count_query(self, request: ExpertRequest) -> None:
-        with self._lock:
-            self.episode_queries = request.queries
-
     def _replay_with_oracle(self, episode: int, policy, estimator, only_if_missing=False) -> None:
         """The same episode with the A* oracle as the expert (the twin arm), written beside."""
         from orchestrator.evaluation import shard_done, write_result
@@ -373,22 +379,13 @@ class ConsoleSession:
             self.artifacts, self.loop, self.cfg.env_spec, self.cfg.study, str(self.data)
         )
         policy, estimator = worker.policy(self.arm.agent), worker.estimator(self.arm)
-        session = self
-
-        class CountingExpert:
-            """The human expert, counting this episode's queries for the page."""
-
-            def act(self, request: ExpertRequest) -> ExpertAnswer:
-                session._count_query(request)
-                return session.expert.act(request)
-
         for i in range(self.n_episodes):
             if i in self.written:
                 self._replay_with_oracle(i, policy, estimator, only_if_missing=True)
                 continue
             shard = self._shard(i)
             with self._lock:
-                self.episode, self.episode_queries = i, 0
+                self.episode = i
             self._set("agent", f"episode {i + 1} of {self.n_episodes}: the agent is playing")
             out = run_episodes(
                 policy,
@@ -398,7 +395,7 @@ class ConsoleSession:
                 self.loop,
                 self.cfg.env_spec,
                 episode_ids=shard.episode_ids,
-                expert=CountingExpert(),
+                expert=self.expert,
             )
             write_result(self.data, self.cfg.study, shard, out)
             ep = {k: v[0] for k, v in out.episodes.items()}
@@ -406,7 +403,6 @@ class ConsoleSession:
                 self.written.add(i)
                 self.successes += int(ep["success"])
                 self.queries += int(ep["n_queries"])
-                self.episode_queries = 0
                 self.last_episode = {
                     "episode": i + 1,
                     "termination": str(ep["termination"]),

@@ -4,8 +4,6 @@ from __future__ import annotations
 
 import re
 import shutil
-import subprocess
-import sys
 import tempfile
 import threading
 import time
@@ -16,6 +14,7 @@ import yaml
 
 from core import results
 from orchestrator.paths import StudyPaths
+from tests.orchestrator.helpers import start_hilq
 
 ROOT = Path(__file__).resolve().parents[2]
 
@@ -43,13 +42,7 @@ def cluster(monkeypatch):
 def test_a_study_on_three_nodes_survives_losing_a_worker_node(cluster, tmp_path):
     c, workers = cluster
     args = ["run", "tune_configs/smoke.yaml", "--address", c.address, "--storage", str(tmp_path)]
-    proc = subprocess.Popen(
-        [sys.executable, "-m", "orchestrator", *args],
-        cwd=ROOT,
-        stdout=subprocess.PIPE,
-        stderr=subprocess.STDOUT,
-        text=True,
-    )
+    proc = start_hilq(*args)
     lines: list[str] = []
     reader = threading.Thread(target=lambda: lines.extend(proc.stdout), daemon=True)
     reader.start()

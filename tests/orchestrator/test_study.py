@@ -4,8 +4,6 @@ from __future__ import annotations
 
 import json
 import re
-import subprocess
-import sys
 from pathlib import Path
 
 import pandas as pd
@@ -15,7 +13,7 @@ import yaml
 from core import metrics, results
 from orchestrator.paths import STAGES, StudyPaths
 from orchestrator.report import fmt
-from tests.orchestrator.helpers import hilq
+from tests.orchestrator.helpers import hilq, start_hilq
 
 ROOT = Path(__file__).resolve().parents[2]
 
@@ -219,20 +217,7 @@ def test_killing_the_driver_mid_study_then_rerunning_completes_without_duplicate
     import signal
     import time
 
-    proc = subprocess.Popen(
-        [
-            sys.executable,
-            "-m",
-            "orchestrator",
-            "run",
-            "tune_configs/smoke.yaml",
-            "--storage",
-            str(tmp_path),
-        ],
-        cwd=ROOT,
-        stdout=subprocess.DEVNULL,
-        stderr=subprocess.DEVNULL,
-    )
+    proc = start_hilq("run", "tune_configs/smoke.yaml", "--storage", str(tmp_path), capture=False)
     train = tmp_path / "smoke" / "train"
     deadline = time.time() + 300
     while not list(train.glob("*/checkpoint_*")) and time.time() < deadline:
@@ -256,13 +241,7 @@ def run_and_signal(storage: Path, ready, sig: int, timeout: float = 600):
     import time
 
     args = ["run", "tune_configs/smoke.yaml", "--storage", str(storage)]
-    proc = subprocess.Popen(
-        [sys.executable, "-m", "orchestrator", *args],
-        cwd=ROOT,
-        stdout=subprocess.PIPE,
-        stderr=subprocess.STDOUT,
-        text=True,
-    )
+    proc = start_hilq(*args)
     deadline = time.time() + timeout
     while proc.poll() is None and not ready() and time.time() < deadline:
         time.sleep(0.2)
