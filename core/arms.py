@@ -8,6 +8,7 @@ never a key or a file name, so two arms may share a tau and a float never has to
 from __future__ import annotations
 
 import math
+import re
 from collections.abc import Mapping
 from dataclasses import dataclass, field
 from typing import Any
@@ -22,6 +23,22 @@ UNREG_EPINET = "epinet_unregularized"
 BASE_AGENT = "base"
 UNREG_AGENT = "base_unregularized"
 HUMAN_PREFIX = "human-"  # `hilq console` arms: "human-<method>" (a person is the expert)
+ENSEMBLE_WITH_ACTOR = "ensemble_with_actor"  # the ensemble with the acting agent among members
+_REPLICATE = re.compile(r"^(?P<name>.+)\.r(?P<r>[1-9][0-9]*)$")
+
+
+def replicate_arm(name: str, replicate: int) -> str:
+    """The id of arm `name` in replicate r: the name itself in replicate 0, `<name>.r<r>` after
+    (so a study with one replicate has the ids it always had)."""
+    if replicate < 0:
+        raise ValueError(f"replicate must be >= 0, got {replicate}")
+    return name if replicate == 0 else f"{name}.r{replicate}"
+
+
+def split_replicate(arm_id: str) -> tuple[str, int]:
+    """(name, replicate) of an arm id written by `replicate_arm`."""
+    match = _REPLICATE.match(arm_id)
+    return (match["name"], int(match["r"])) if match else (arm_id, 0)
 
 
 @dataclass(frozen=True)
@@ -31,6 +48,8 @@ class Arm:
     `method` None means no estimator (score 0): tau +inf is the agent alone, -inf the expert
     alone. `params` are the estimator's config (the study's `estimators.<method>` section).
     `expert` is who acts above tau: the study's oracle, or a person (`hilq console`).
+    `members` names the agents whose checkpoints form an ensemble method's members (empty: the
+    study's default members).
     """
 
     id: str
@@ -39,6 +58,7 @@ class Arm:
     tau: float = math.inf
     params: Mapping[str, Any] = field(default_factory=dict, hash=False, compare=False)
     expert: str = "oracle"
+    members: tuple[str, ...] = ()
 
     def __post_init__(self) -> None:
         if not NAME_RE.match(self.id):
@@ -49,6 +69,7 @@ class Arm:
         if math.isnan(self.tau):
             raise ValueError(f"arm {self.id}: tau must be a number or +-inf, not nan")
         object.__setattr__(self, "params", dict(self.params))
+        object.__setattr__(self, "members", tuple(self.members))
 
     @property
     def method_name(self) -> str:
@@ -57,7 +78,7 @@ class Arm:
 
     def at(self, arm_id: str, tau: float) -> Arm:
         """The same method, agent and params under another id and tau (a grid point)."""
-        return Arm(arm_id, self.method, self.agent, tau, self.params, self.expert)
+        return Arm(arm_id, self.method, self.agent, tau, self.params, self.expert, self.members)
 
 
 def grid_arms(template: Arm, phase: str, taus: list[float], start: int = 0) -> list[Arm]:

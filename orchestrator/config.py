@@ -206,7 +206,9 @@ class ThresholdStage(_Strict):
         description="tau grid per method, or auto: from a pilot's scores (random is calibrated)",
     )
     rule: str = Field(
-        "paper", pattern="^(paper|budget)$", description="paper: best accuracy in the band"
+        "paper",
+        pattern="^(paper|lcb|budget)$",
+        description="paper: best accuracy in the band; lcb: best lower 95% bound of it",
     )
     query_band: tuple[float, float] = Field(
         (0.2, 0.4), description="paper rule: allowed queries per episode (paper 3.3)"
@@ -250,6 +252,27 @@ class ThresholdStage(_Strict):
         if not 0 <= band[0] < band[1]:
             raise ValueError("query_band must be (low, high) with 0 <= low < high")
         return band
+
+
+class ReplicateConfig(_Strict):
+    """Replicates: the study's question answered R times, each with its own acting agent.
+
+    `rotation`: the regularised agents the train stage trains (base, member_0..K-1: N = K + 1
+    independent PPO-GRU runs) take turns; replicate r acts with agent r and its ensemble is the
+    other N - 1, so R <= N replicates cost no extra training. `independent`: replicate r trains
+    its own base, members (and unregularised agent), exactly as a study with train.seed + r.
+    """
+
+    count: int = Field(1, ge=1, le=MAX_MEMBERS, description="replicates R (1: one acting agent)")
+    mode: str = Field(
+        "rotation",
+        pattern="^(rotation|independent)$",
+        description="rotation: agents take turns; independent: fresh training per replicate",
+    )
+    ensemble_with_actor: bool = Field(
+        False,
+        description="also run `ensemble_with_actor`: the ensemble with the acting agent in it",
+    )
 
 
 class EvaluationStage(LoopConfig):
@@ -304,6 +327,9 @@ class StudyConfig(_Strict):
         default_factory=EvaluationStage, description="the evaluate stage"
     )
     report: ReportStage = Field(default_factory=ReportStage, description="the report stage")
+    replicates: ReplicateConfig = Field(
+        default_factory=ReplicateConfig, description="replicates of the whole comparison"
+    )
     estimators: dict[str, dict[str, Any]] = Field(
         default_factory=dict, description="per-method estimator configs (e.g. epinet: {...})"
     )
@@ -350,6 +376,17 @@ class StudyConfig(_Strict):
         _check_estimator_configs(self.estimators)
         if any(m.startswith("ensemble") for m in self.methods) and self.train.members < 2:
             raise ValueError("the ensemble methods need train.members >= 2")
+        rep = self.replicates
+        if rep.mode == "rotation" and rep.count > self.train.members + 1:
+            raise ValueError(
+                f"replicates.count={rep.count} by rotation needs as many regularised agents: the "
+                f"study trains {self.train.members + 1} (base + train.members); raise "
+                "train.members or use replicates.mode: independent"
+            )
+        if rep.mode == "independent" and (self.train.seed + rep.count - 1) > MAX_TRAIN_SEED:
+            raise ValueError("independent replicates use train.seed + r: past the seed limit")
+        if rep.ensemble_with_actor and "ensemble" not in self.methods:
+            raise ValueError("replicates.ensemble_with_actor needs `ensemble` in methods")
         spans = self.seed_spans()
         for name, (a0, a1) in spans.items():
             if a1 > SEED_LIMIT:

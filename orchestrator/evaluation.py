@@ -78,9 +78,18 @@ def make_shards(
 class Artifacts:
     """What the workers load: agent checkpoints, ensemble members, epinet params per agent."""
 
-    agents: Mapping[str, str]  # agent name -> RLlib checkpoint
-    members: Sequence[str] = ()  # ensemble member checkpoints (they score the base agent)
+    agents: Mapping[str, str]  # agent name -> RLlib checkpoint (acting agents, named members)
+    members: Sequence[str] = ()  # default ensemble members (an arm without `members`)
     epinets: Mapping[str, str] = field(default_factory=dict)  # agent name -> epinet .npz
+
+    def member_checkpoints(self, names: Sequence[str] = ()) -> tuple[str, ...]:
+        """The checkpoints of the named agents (an arm's ensemble), or the default members."""
+        if not names:
+            return tuple(self.members)
+        missing = [n for n in names if n not in self.agents]
+        if missing:
+            raise EvaluationError(f"no checkpoint for ensemble member(s) {missing}")
+        return tuple(self.agents[n] for n in names)
 
     def key(self) -> str:
         """A stable text identity (workers are cached per artefacts, loop and env)."""
@@ -112,13 +121,15 @@ class EvalWorker:
         """The arm's estimator (built once per agent, method and params), or None."""
         if arm.method is None:
             return None
-        key = json.dumps([arm.agent, arm.method, arm.params], sort_keys=True, default=str)
+        key = json.dumps(
+            [arm.agent, arm.method, arm.params, arm.members], sort_keys=True, default=str
+        )
         if key not in self._estimators:
             from estimators import StageOutputs, build_estimator
 
             epinet = self.artifacts.epinets.get(arm.agent)
             outputs = StageOutputs(
-                member_checkpoints=tuple(self.artifacts.members),
+                member_checkpoints=self.artifacts.member_checkpoints(arm.members),
                 epinet_params=Path(epinet) if epinet else None,
             )
             self._estimators[key] = build_estimator(arm.method, arm.params, outputs)

@@ -25,9 +25,10 @@ import numpy as np
 import pandas as pd
 import pyarrow as pa
 
-from core import metrics, results
-from core.arms import AGENT_ALONE, ORACLE_ALONE, UNREG_ALONE, UNREG_EPINET
+from core import metrics, replicated, results
+from core.arms import AGENT_ALONE, ENSEMBLE_WITH_ACTOR, ORACLE_ALONE, UNREG_ALONE, UNREG_EPINET
 from core.atomic import atomic_write, fsync_dir
+from orchestrator import report_replicates as rr
 from orchestrator.config import StudyConfig, error_lines, short_text
 from orchestrator.paths import DONE_FILE, StudyError, StudyPaths
 
@@ -556,6 +557,79 @@ def _human_expert_part(
     ]
 
 
+def _replicates_part(
+    out: Path,
+    cfg: StudyConfig,
+    steps: pd.DataFrame,
+    episodes: pd.DataFrame,
+    summary: pd.DataFrame,
+    grid: pd.DataFrame | None,
+) -> list[str]:
+    """The claims table, Table 1 pooled over replicates, per-replicate rows, paired differences
+    and threshold carry-over; `pooled.parquet` and `claims.parquet` hold their numbers."""
+    arms = rr.arm_map(sorted(set(summary["arm"])))
+    names = rr.names_in(arms, cfg.methods)
+    pairs = rr.difference_pairs([m for m in cfg.methods if m in names], names)
+    per_ep = replicated.per_episode(steps, episodes)
+    n, seed = cfg.report.bootstrap, cfg.report.seed
+    pooled = rr.pooled_statistics(per_ep, arms, [*names, *rr.reference_names(arms)], pairs, n, seed)
+    paper = {f"{m}:{k}": v for m, row in PAPER_TABLE1.items() for k, v in row.items()}
+    claims = rr.claims(pooled, names, paper)
+    atomic_write(out / "pooled.parquet", lambda f: pooled.rows.to_parquet(f, index=False))
+    atomic_write(out / "claims.parquet", lambda f: claims.to_parquet(f, index=False))
+    labels = {**METHOD_LABELS, ENSEMBLE_WITH_ACTOR: "Ensemble incl. acting agent"}
+    reps = ", ".join(f"{r}: `{summary_agent(summary, m)}`" for r, m in arms.items())
+    gap = rr.carry_over_gap(grid, summary)
+    return [
+        "## The paper's claims",
+        "",
+        f"{len(arms)} replicate(s) (acting agent {reps}; `{cfg.replicates.mode}`). Each claim "
+        "is a paired difference on the same test episodes within a replicate, averaged over "
+        "the replicates, with a 95% CI from a hierarchical bootstrap (replicates, then episodes "
+        f"within them; {n} resamples). Supported / refuted: the CI excludes 0 in / against the "
+        "claim's direction; inconclusive: it does not. Numbers in `claims.parquet`, "
+        "`pooled.parquet`.",
+        "",
+        rr.claims_table(claims, _table),
+        "",
+        "## Table 1 over replicates (test split)",
+        "",
+        "Mean over replicates of each replicate's figure [hierarchical 95% CI].",
+        "",
+        rr.pooled_table1(pooled, [*names, *rr.reference_names(arms)], labels, paper, _table),
+        "",
+        "Querying accuracy per replicate:",
+        "",
+        rr.per_replicate_table(
+            summary, arms, [*names, AGENT_ALONE], metrics.QUERYING_ACCURACY, labels, _table
+        ),
+        "",
+        "Success rate per replicate:",
+        "",
+        rr.per_replicate_table(
+            summary, arms, [*names, AGENT_ALONE], metrics.SUCCESS_RATE, labels, _table
+        ),
+        "",
+        "## Paired differences (test split, points)",
+        "",
+        rr.differences_table(pooled, pairs, labels, _table),
+        "",
+        "## Do the chosen thresholds carry over?",
+        "",
+        f"Rule `{cfg.thresholds.rule}`, {cfg.thresholds.episodes} validation episodes per tau. "
+        f"Mean |validation - test| querying accuracy at the chosen taus: {fmt('s', gap)}.",
+        "",
+        rr.carry_over_table(grid, summary, labels, _table),
+        "",
+    ]
+
+
+def summary_agent(summary: pd.DataFrame, arms: dict[str, str]) -> str:
+    """The acting agent of one replicate's arms (its agent-alone arm's `agent`)."""
+    hit = summary[summary["arm"] == arms.get(AGENT_ALONE, "")]
+    return str(hit["agent"].iloc[0]) if len(hit) else "?"
+
+
 def _write_report_into(out: Path, root: Path, cfg: StudyConfig) -> None:
     """Every file of the report, into the folder `out`; every input is read before any write."""
     from envs.oracle import exact_success_rate
@@ -566,13 +640,16 @@ def _write_report_into(out: Path, root: Path, cfg: StudyConfig) -> None:
     curves = read_optional_table(paths.learning_curves, CURVE_COLUMNS)
     steps, episodes = steps_table.to_pandas(), episodes_table.to_pandas()
     summary = compute_metrics(steps, episodes, cfg)
-    atomic_write(out / paths.metrics.name, lambda f: summary.to_parquet(f, index=False))
+    saved = rr.with_replicate_columns(summary)
+    atomic_write(out / paths.metrics.name, lambda f: saved.to_parquet(f, index=False))
     present = set(summary["arm"])
     methods = [m for m in cfg.methods if m in present]
+    replicate_part = _replicates_part(out, cfg, steps, episodes, summary, grid)
     figures = write_figures(out, steps, grid, curves, methods)
     human = _human_expert_part(root, cfg, steps, summary, out)
     ceiling = exact_success_rate(**cfg.train.env_kwargs)
     n_test = int(summary.loc[summary.metric == "success_rate", "n_episodes"].max())
+    first = "; replicate 0, the base agent" if cfg.replicates.count > 1 else ""
     parts: list[str] = [
         f"# HILQ study `{cfg.study}`",
         "",
@@ -582,7 +659,8 @@ def _write_report_into(out: Path, root: Path, cfg: StudyConfig) -> None:
         f"episodes ({cfg.report.bootstrap} resamples). Every number is recomputed from the "
         "`evaluate/` Parquet rows by `core.metrics` (also in `metrics.parquet`).",
         "",
-        "## Table 1: uncertainty-aware querying (test split)",
+        *replicate_part,
+        f"## Table 1: uncertainty-aware querying (test split{first})",
         "",
         table1(summary, methods),
         "",

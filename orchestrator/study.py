@@ -18,17 +18,20 @@ import re
 import shutil
 import time
 from collections.abc import Callable, Sequence
+from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
 from core.arms import (
     AGENT_ALONE,
     BASE_AGENT,
+    ENSEMBLE_WITH_ACTOR,
     ORACLE_ALONE,
     UNREG_AGENT,
     UNREG_ALONE,
     UNREG_EPINET,
     Arm,
+    replicate_arm,
 )
 from core.atomic import atomic_write
 from core.rollout import LoopConfig
@@ -74,13 +77,27 @@ FIRST_READER = {
     "thresholds": "thresholds",
     "evaluation": "thresholds",
     "report": "report",
+    "replicates": "epinet",  # rotation: which agent acts; independent replicates train (below)
 }
 
 
+def _first_reader(key: str, old: dict[str, Any], new: dict[str, Any]) -> str:
+    """The first stage that reads section `key` under either config."""
+    if key == "replicates":
+        modes = {(c.get(key) or {}).get("mode", "rotation") for c in (old, new)}
+        if "independent" in modes:
+            return "train"
+    return FIRST_READER.get(key, "train")
+
+
 def first_affected_stage(old: dict[str, Any], new: dict[str, Any]) -> str | None:
-    """The earliest stage whose config sections differ between two identities."""
-    changed = {k for k in set(old) | set(new) if old.get(k) != new.get(k)}
-    stages = [FIRST_READER.get(k, "train") for k in changed]
+    """The earliest stage whose config sections differ between two identities (a section that
+    one of them lacks counts as its defaults: a study saved before the section existed)."""
+    defaults = StudyConfig.model_construct().model_dump(mode="json")
+    changed = {
+        k for k in set(old) | set(new) if old.get(k, defaults.get(k)) != new.get(k, defaults.get(k))
+    }
+    stages = [_first_reader(k, old, new) for k in changed]
     return min(stages, key=STAGES.index) if stages else None
 
 
@@ -179,6 +196,26 @@ def load_study_config(root: Path) -> StudyConfig:
     return StudyConfig.model_validate(json.loads(path.read_text()))
 
 
+@dataclass(frozen=True)
+class Replicate:
+    """One replicate of the comparison: the agent that acts, its ensemble, its unregularised
+    agent (Table 2) if it has one; its arms are `replicate_arm(name, index)`."""
+
+    index: int
+    agent: str
+    members: tuple[str, ...]
+    unregularized: str | None = None
+
+    def arm_id(self, name: str) -> str:
+        """The id of arm `name` in this replicate."""
+        return replicate_arm(name, self.index)
+
+    @property
+    def with_actor(self) -> tuple[str, ...]:
+        """The ensemble with the acting agent among its members."""
+        return (self.agent, *self.members)
+
+
 class Study:
     """One study's stages, run against a Ray that the caller has started."""
 
@@ -186,10 +223,30 @@ class Study:
         self.cfg, self.paths, self.progress = cfg, StudyPaths(Path(root)), progress
 
     # ------------------------------------------------------------------ artefacts
+    def replicates(self) -> list[Replicate]:
+        """The study's replicates (`replicates` in the config): who acts in each, who forms
+        its ensemble and its unregularised agent."""
+        rep, train = self.cfg.replicates, self.cfg.train
+        members = [f"member_{k}" for k in range(train.members)]
+        out = []
+        if rep.mode == "rotation":
+            pool = [BASE_AGENT, *members]
+            for r in range(rep.count):
+                unreg = UNREG_AGENT if r == 0 and train.train_unregularized else None
+                others = tuple(a for a in pool if a != pool[r])
+                out.append(Replicate(r, pool[r], others, unreg))
+        else:
+            for r in range(rep.count):
+                unreg = replicate_arm(UNREG_AGENT, r) if train.train_unregularized else None
+                names = tuple(replicate_arm(m, r) for m in members)
+                out.append(Replicate(r, replicate_arm(BASE_AGENT, r), names, unreg))
+        return out
+
     @property
     def agents(self) -> list[str]:
-        """The trained agents that act in evaluation."""
-        return [BASE_AGENT, *([UNREG_AGENT] if self.cfg.train.train_unregularized else [])]
+        """The trained agents that act in evaluation (each replicate's, then unregularised)."""
+        reps = self.replicates()
+        return [r.agent for r in reps] + [r.unregularized for r in reps if r.unregularized]
 
     def checkpoints(self) -> dict[str, str]:
         """Train-stage output: trial name -> checkpoint path (under this study folder)."""
@@ -198,17 +255,15 @@ class Study:
         return {k: str(v) for k, v in read_checkpoints(self.paths.stage("train")).items()}
 
     def artifacts(self):
-        """What evaluation workers load."""
+        """What evaluation workers load: every trained agent (actors and ensemble members), the
+        first replicate's members as the default ensemble, and the acting agents' epinets."""
         from orchestrator.evaluation import Artifacts
 
         ckpts = self.checkpoints()
-        members = sorted(
-            (k for k in ckpts if k.startswith("member_")), key=lambda k: int(k.split("_")[-1])
-        )
         epinets = {a: self.paths.epinet_params(a) for a in self.agents}
         return Artifacts(
-            agents={a: ckpts[a] for a in self.agents},
-            members=[ckpts[k] for k in members],
+            agents=dict(sorted(ckpts.items())),
+            members=[ckpts[k] for k in self.replicates()[0].members],
             epinets={a: str(p) for a, p in epinets.items() if p.exists()},
         )
 
@@ -217,17 +272,45 @@ class Study:
         loop = self.cfg.evaluation.loop()
         return (self.artifacts(), loop, self.cfg.env_spec, self.cfg.study, str(root))
 
-    def arm(self, name: str, method: str | None, agent: str = BASE_AGENT, tau: float = math.inf):
+    def arm(
+        self,
+        name: str,
+        method: str | None,
+        agent: str = BASE_AGENT,
+        tau: float = math.inf,
+        members: tuple[str, ...] = (),
+    ) -> Arm:
         """An arm with the study's config for its method."""
         params = self.cfg.estimators.get(method, {}) if method else {}
-        return Arm(name, method, agent, tau, params)
+        return Arm(name, method, agent, tau, params, members=members)
+
+    def method_arm(self, rep: Replicate, name: str, tau: float = math.inf) -> Arm:
+        """Arm `name` (a method, or `ensemble_with_actor`) of replicate `rep`."""
+        if name == ENSEMBLE_WITH_ACTOR:
+            return self.arm(rep.arm_id(name), "ensemble", rep.agent, tau, rep.with_actor)
+        members = rep.members if name.startswith("ensemble") else ()
+        return self.arm(rep.arm_id(name), name, rep.agent, tau, members)
+
+    def tuned_names(self) -> list[str]:
+        """The names whose tau the thresholds stage tunes in each replicate (random aside)."""
+        names = [m for m in self.cfg.methods if m != "random"]
+        if self.cfg.replicates.ensemble_with_actor:
+            names.append(ENSEMBLE_WITH_ACTOR)
+        return names
 
     # ------------------------------------------------------------------ stages
     def run_train(self) -> dict[str, Any]:
         """Stage 1: the Tune trials."""
         from orchestrator.training import run_training
 
-        ckpts = run_training(self.cfg.train, self.paths.root, name="train", progress=self.progress)
+        rep = self.cfg.replicates
+        ckpts = run_training(
+            self.cfg.train,
+            self.paths.root,
+            name="train",
+            progress=self.progress,
+            replicates=rep.count if rep.mode == "independent" else 1,
+        )
         return {"trials": sorted(ckpts)}
 
     def run_epinet(self) -> dict[str, Any]:
@@ -263,13 +346,18 @@ class Study:
             )
         return out
 
-    def threshold_templates(self) -> tuple[list[Arm], Arm | None]:
-        """One template arm per tuned name (and the unregularised epinet), and random's."""
-        tuned = [self.arm(m, m) for m in self.cfg.methods if m != "random"]
-        if "epinet" in self.cfg.methods and UNREG_AGENT in self.agents:
-            tuned.append(self.arm(UNREG_EPINET, "epinet", UNREG_AGENT))
-        random_arm = self.arm("random", "random") if "random" in self.cfg.methods else None
-        return tuned, random_arm
+    def threshold_templates(self) -> tuple[list[Arm], list[tuple[Arm, str]]]:
+        """Per replicate, one template arm per tuned name (and the unregularised epinet), and
+        random's arm with the id of the arm whose query rate it matches."""
+        tuned, randoms = [], []
+        for rep in self.replicates():
+            tuned += [self.method_arm(rep, m) for m in self.tuned_names()]
+            if "epinet" in self.cfg.methods and rep.unregularized:
+                tuned.append(self.arm(rep.arm_id(UNREG_EPINET), "epinet", rep.unregularized))
+            if "random" in self.cfg.methods:
+                matched = rep.arm_id(self.cfg.thresholds.random_matches)
+                randoms.append((self.method_arm(rep, "random"), matched))
+        return tuned, randoms
 
     def run_thresholds(self) -> dict[str, Any]:
         """Stage 3: the Tune grid on validation episodes and the selection rule."""
@@ -283,11 +371,10 @@ class Study:
             seed_start=self.cfg.seeds.validation,
             shard_episodes=self.cfg.evaluation.shard_episodes,
         )
-        tuned, random_arm = self.threshold_templates()
+        tuned, randoms = self.threshold_templates()
         grid, selected = th.run_thresholds(
             tuned,
-            random_arm,
-            cfg.random_matches,
+            randoms,
             dict(cfg.grids),
             cfg.rule,
             cfg.query_band,
@@ -306,17 +393,24 @@ class Study:
         return {"selected": selected}
 
     def test_arms(self) -> list[Arm]:
-        """Every arm evaluated on the test split, at the selected taus."""
+        """Every arm evaluated on the test split, at the selected taus: per replicate its
+        methods and its agent alone (and its unregularised agent's), the oracle alone once."""
         from orchestrator import thresholds as th
 
         selected = th.load_selected(self.paths.selected)
-        arms = [self.arm(m, m, tau=selected[m]["tau"]) for m in self.cfg.methods]
-        arms += [self.arm(AGENT_ALONE, None), self.arm(ORACLE_ALONE, None, tau=-math.inf)]
-        if UNREG_AGENT in self.agents:
-            arms.append(self.arm(UNREG_ALONE, None, UNREG_AGENT))
-            if UNREG_EPINET in selected:
-                tau = selected[UNREG_EPINET]["tau"]
-                arms.append(self.arm(UNREG_EPINET, "epinet", UNREG_AGENT, tau))
+        arms = []
+        for rep in self.replicates():
+            names = list(dict.fromkeys(n for n in [*self.cfg.methods, *self.tuned_names()]))
+            arms += [self.method_arm(rep, n, selected[rep.arm_id(n)]["tau"]) for n in names]
+            arms.append(self.arm(rep.arm_id(AGENT_ALONE), None, rep.agent))
+            if rep.index == 0:
+                arms.append(self.arm(ORACLE_ALONE, None, tau=-math.inf))
+            if rep.unregularized:
+                arms.append(self.arm(rep.arm_id(UNREG_ALONE), None, rep.unregularized))
+                unreg_epinet = rep.arm_id(UNREG_EPINET)
+                if unreg_epinet in selected:
+                    tau = selected[unreg_epinet]["tau"]
+                    arms.append(self.arm(unreg_epinet, "epinet", rep.unregularized, tau))
         return arms
 
     def run_evaluate(self) -> dict[str, Any]:

@@ -12,6 +12,9 @@ Selection rules:
   over the band (one tau above it, the next below) is refined once: taus interpolated (in log
   query rate) at a quarter, half and three quarters of the band run as `refine` arms. A grid
   that lies wholly on one side of the band is an error that suggests a wider grid.
+- `lcb`: the paper's band, ranked by the lower end of the 95% Wilson interval of querying
+  accuracy (from the arm's query count) rather than by the point estimate: with ~50 queries a
+  tau the point estimate favours is often luck, and its accuracy does not carry over to test.
 - `budget`: the tau whose queries per episode best match a target, interpolated (in log query
   rate) between the two grid points around the target and checked by one more validation run.
 - `auto` grids (`thresholds.grids.<method>: auto`): a `pilot` arm (the agent alone, tau = +inf)
@@ -202,6 +205,34 @@ def select_paper(table: pd.DataFrame, band: tuple[float, float]) -> pd.Series:
     return best.iloc[0]
 
 
+def wilson_low(successes: float, n: float, z: float = 1.96) -> float:
+    """The lower end of the Wilson score interval of a proportion (0 when n is 0)."""
+    if n <= 0:
+        return 0.0
+    p = successes / n
+    centre = p + z * z / (2 * n)
+    margin = z * math.sqrt(p * (1 - p) / n + z * z / (4 * n * n))
+    return (centre - margin) / (1 + z * z / n)
+
+
+def select_lcb(table: pd.DataFrame, band: tuple[float, float]) -> pd.Series:
+    """The paper's band, but ranked by the lower 95% (Wilson) bound of querying accuracy: a tau
+    whose accuracy rests on few queries no longer wins by chance."""
+    inside = table[table["queries_per_episode"].between(*band)].copy()
+    if inside.empty:
+        return select_paper(table, band)  # raises, with the paper rule's message
+    n = inside["n_queries"].to_numpy(float)
+    correct = inside["querying_accuracy"].to_numpy(float) * n
+    inside["accuracy_lcb"] = [wilson_low(c, k) for c, k in zip(correct, n, strict=True)]
+    return inside.sort_values(["accuracy_lcb", "tau"], ascending=[False, False]).iloc[0]
+
+
+BAND_RULES: dict[str, Callable[[pd.DataFrame, tuple[float, float]], pd.Series]] = {
+    "paper": select_paper,
+    "lcb": select_lcb,
+}
+
+
 def interpolate_budget(table: pd.DataFrame, target: float) -> float:
     """The tau at which queries per episode should reach `target` (log-linear interpolation)."""
     t = table.sort_values("tau")
@@ -274,8 +305,7 @@ RunPhase = Callable[[Sequence[GridPoint], str], pd.DataFrame]
 
 def run_thresholds(
     tuned: Sequence[Arm],
-    random_arm: Arm | None,
-    random_matches: str,
+    randoms: Sequence[tuple[Arm, str]],
     grids: dict[str, list[float] | str],
     rule: str,
     band: tuple[float, float],
@@ -285,11 +315,13 @@ def run_thresholds(
 ) -> tuple[pd.DataFrame, dict[str, dict[str, Any]]]:
     """(Pilot,) grid, select, then check the calibrated taus (budget rule and random) by a run.
 
-    `tuned` holds one template arm per tuned name (its id is the name, its tau is ignored);
-    `run(points, phase)` evaluates grid points on validation and returns their rows;
-    `scores(arm_id)` reads a pilot arm's (scores, episodes) back from disk.
+    `tuned` holds one template arm per tuned name (its id is the name, its tau is ignored; its
+    grid is `grids[id]`, else `grids[method]`); `randoms` holds random's template arms, each
+    with the tuned name whose chosen query rate it matches; `run(points, phase)` evaluates grid
+    points on validation and returns their rows; `scores(arm_id)` reads a pilot arm's
+    (scores, episodes) back from disk. Every name's phase runs in one Tune grid.
     """
-    if not tuned and random_arm is None:
+    if not tuned and not randoms:
         raise ThresholdError("no methods to select thresholds for")
     lookup = {t.id: grids.get(t.id) or grids.get(t.method or "") for t in tuned}
     auto = [p for t in tuned if lookup[t.id] == AUTO for p in points(t.id, "pilot", t, [math.inf])]
@@ -305,7 +337,7 @@ def run_thresholds(
             raise ThresholdError(f"no tau grid for {template.id!r}")
         grid_points += points(template.id, "grid", template, taus)
     grid = run(grid_points, "grid") if grid_points else pd.DataFrame(columns=list(GRID_COLUMNS))
-    if rule == "paper" and grid_points:
+    if rule in BAND_RULES and grid_points:
         extra = []
         for t in tuned:
             taus = refine_taus(grid[grid.name == t.id], band)
@@ -316,8 +348,8 @@ def run_thresholds(
     checks = []
     for t in tuned:
         table = grid[grid.name == t.id]
-        if rule == "paper":
-            row = select_paper(table, band)
+        if rule in BAND_RULES:
+            row = BAND_RULES[rule](table, band)
             selected[t.id] = {"arm": str(row["arm"]), "tau": float(row["tau"])}
         else:
             tau = interpolate_budget(table, target)
@@ -327,14 +359,17 @@ def run_thresholds(
             else:
                 checks += points(t.id, "check", t, [tau])
                 selected[t.id] = {"arm": checks[-1].arm.id, "tau": tau}
-    if random_arm is not None:
-        if random_matches not in selected:
-            raise ThresholdError(f"random is paired with {random_matches!r}, which was not tuned")
-        matched = grid[grid.arm == selected[random_matches]["arm"]]
-        if matched.empty:  # the paired tau was itself a check: calibrate after that run
-            matched = run([c for c in checks if c.name == random_matches], "check")
-            checks = [c for c in checks if c.name != random_matches]
-            grid = pd.concat([grid, matched], ignore_index=True)
+    pending = [(r, m) for r, m in randoms]
+    unknown = [m for _, m in pending if m not in selected]
+    if unknown:
+        raise ThresholdError(f"random is paired with {unknown}, which were not tuned")
+    late = {m for _, m in pending if grid[grid.arm == selected[m]["arm"]].empty}
+    if late:  # the paired taus were themselves checks: calibrate after those runs
+        first = run([c for c in checks if c.name in late], "check")
+        checks = [c for c in checks if c.name not in late]
+        grid = pd.concat([grid, first], ignore_index=True)
+    for random_arm, matches in pending:
+        matched = grid[grid.arm == selected[matches]["arm"]]
         tau_random = calibrate_random(matched.iloc[0])
         checks += points(random_arm.id, "check", random_arm, [tau_random])
         selected[random_arm.id] = {"arm": checks[-1].arm.id, "tau": tau_random}

@@ -23,6 +23,7 @@ import pandas as pd
 from agents.learner import PPOGRULearner
 from agents.network import NetworkConfig, resolve_compute_dtype
 from agents.rl_module import ModuleConfig, PPOGRUModule
+from core.arms import replicate_arm
 from core.atomic import atomic_write
 from envs.spec import EnvSpec
 from orchestrator.config import TrainConfig
@@ -47,12 +48,20 @@ class TrialSpec:
     regularized: bool
 
 
-def trial_specs(cfg: TrainConfig) -> list[TrialSpec]:
-    """`base`, `member_0..member_{K-1}` and (optionally) `base_unregularized`."""
-    specs = [TrialSpec("base", cfg.seed * 1000, True)]
-    specs += [TrialSpec(f"member_{k}", cfg.seed * 1000 + 1 + k, True) for k in range(cfg.members)]
-    if cfg.train_unregularized:
-        specs.append(TrialSpec("base_unregularized", cfg.seed * 1000 + 999, False))
+def trial_specs(cfg: TrainConfig, replicates: int = 1) -> list[TrialSpec]:
+    """`base`, `member_0..member_{K-1}` and (optionally) `base_unregularized`; with independent
+    `replicates` R, replicate r >= 1 adds the same trials named `<name>.r<r>`, seeded as a
+    study with train.seed + r would seed them."""
+    specs = []
+    for r in range(replicates):
+        seed = (cfg.seed + r) * 1000
+        specs.append(TrialSpec(replicate_arm("base", r), seed, True))
+        specs += [
+            TrialSpec(replicate_arm(f"member_{k}", r), seed + 1 + k, True)
+            for k in range(cfg.members)
+        ]
+        if cfg.train_unregularized:
+            specs.append(TrialSpec(replicate_arm("base_unregularized", r), seed + 999, False))
     return specs
 
 
@@ -261,16 +270,18 @@ def run_training(
     progress: Callable[[str], None] = print,
     specs: list[TrialSpec] | None = None,
     space: dict[str, Any] | None = None,
+    replicates: int = 1,
 ) -> dict[str, Path]:
     """Train every trial (or resume an interrupted run); returns trial name -> checkpoint.
 
     `specs` and `space` default to the study's trials; a sweep (`benchmarks/sweep_training.py`)
-    passes its own, built the same way with more keys following the trial name.
+    passes its own, built the same way with more keys following the trial name. `replicates`
+    is the number of independent replicates (each trains its own agents).
     """
     from ray import tune
 
     storage = Path(storage).resolve()
-    specs = specs if specs is not None else trial_specs(cfg)
+    specs = specs if specs is not None else trial_specs(cfg, replicates)
     check_resources(cfg, specs)
     if cfg.compute_dtype == "auto":
         dtype = resolve_compute_dtype("auto")

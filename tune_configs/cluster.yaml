@@ -1,6 +1,8 @@
 # Paper scale and beyond, for a Ray cluster (`hilq run tune_configs/cluster.yaml --address auto
-# --storage /mnt/hilq`): the paper's budgets, more test episodes (5000 per method) and a longer
-# validation, with more evaluation actors. Storage must be a shared POSIX path (NFS/EFS).
+# --storage /mnt/hilq`): the paper's budgets, six independent replicates (each trains its own
+# base, 5 members and unregularised agent: 42 trials, seeded as studies with train.seed 0..5),
+# more test episodes (5000 per method) and a longer validation, with more evaluation actors.
+# Storage must be a shared POSIX path (NFS/EFS).
 study: cluster
 storage: /mnt/hilq
 methods: [random, ensemble, ensemble_logprob, epinet, entropy]
@@ -24,12 +26,7 @@ thresholds:
   episodes: 1000
   rule: paper
   random_matches: epinet
-  grids:
-    # The paper's taus (0.49, 0.23) and the scales measured here on trained agents (top 2% of
-    # steps: ensemble ~15-30, entropy ~1.0): wide, log-spaced.
-    ensemble: [0.1, 0.25, 0.49, 1.0, 2.0, 4.0, 6.0, 8.0, 10.0, 12.0, 15.0, 18.0, 22.0, 27.0, 33.0, 40.0, 50.0]
-    ensemble_logprob: [0.1, 0.25, 0.49, 1.0, 2.0, 4.0, 6.0, 8.0, 10.0, 12.0, 15.0, 18.0, 22.0, 27.0, 33.0, 40.0, 50.0]
-    epinet: [0.005, 0.01, 0.02, 0.03, 0.05, 0.07, 0.1, 0.15, 0.2, 0.23, 0.26, 0.3, 0.35, 0.5, 0.75]
-    entropy: [0.5, 0.7, 0.8, 0.9, 0.95, 0.98, 1.0, 1.02, 1.04, 1.06, 1.08]
+  grids: {ensemble: auto, ensemble_logprob: auto, epinet: auto, entropy: auto}
+replicates: {count: 6, mode: independent, ensemble_with_actor: true}
 evaluation: {episodes: 5000, shard_episodes: 250, num_actors: 16}
 report: {bootstrap: 2000}

@@ -1,13 +1,17 @@
 # The quick-start default: the paper's pipeline, reduced so that the whole study finishes in
-# about 50 minutes on a 2-core laptop with AMX (bf16), about 80 without. Reduced against
+# about 45 minutes on a 2-core laptop with AMX (bf16), 60-70 without. Reduced against
 # paper.yaml:
 #   - 2 ensemble members instead of 5 (the fewest an ensemble can have), so that the four
 #     agents (base, 2 members, unregularised) train as two pairs of parallel trials, each at the
 #     paper's 300k env steps (20-37 minutes a pair at 140-285 env steps/s per trial): an agent
 #     trained on half the budget does not reach the learning target (README);
+#   - 3 replicates by rotation: each of the three regularised agents acts once, the other two
+#     are its ensemble (K = 2), at no extra training;
 #   - the epinet's data: 20k steps instead of 50k, 50 epochs instead of 100;
-#   - 200 validation episodes per tau, auto tau grids; 1000 test episodes as in the paper.
-# Everything else (network, regularisation, selection rule, metrics) is the paper's.
+#   - 200 validation episodes per tau, auto tau grids, the `lcb` rule (the paper's band, ranked
+#     by the lower 95% bound of querying accuracy: ~60 queries per tau are few); 1000 test
+#     episodes as in the paper.
+# Everything else (network, regularisation, metrics) is the paper's.
 study: local
 storage: results
 methods: [random, ensemble, epinet, entropy]
@@ -29,11 +33,12 @@ train:
 epinet: {data_steps: 20000, epochs: 50}
 thresholds:
   episodes: 200
-  rule: paper
+  rule: lcb
   random_matches: epinet
   # Score scales move with the agents (and K): the paper's 0.49 (ensemble) was 2-3 on one set
   # of agents trained here and 6-8 on the next. `auto` runs a pilot (agent alone) on the same
   # validation episodes and spans the 0.2-0.4 queries/episode band from those scores.
   grids: {ensemble: auto, epinet: auto, entropy: auto}
+replicates: {count: 3, mode: rotation, ensemble_with_actor: true}
 evaluation: {episodes: 1000}
 report: {bootstrap: 2000}

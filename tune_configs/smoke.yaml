@@ -19,5 +19,8 @@ thresholds:
     ensemble: [0.0001, 0.001]
     epinet: [0.01, 0.1]
     entropy: auto       # from a pilot run (agent alone) on the same validation episodes
+# Two replicates by rotation (replicate 1 acts with member_0, its ensemble is base + member_1),
+# and the ensemble with the acting agent among its members as its own arm.
+replicates: {count: 2, ensemble_with_actor: true}
 evaluation: {episodes: 20, shard_episodes: 10, batch_size: 10}
 report: {bootstrap: 200}

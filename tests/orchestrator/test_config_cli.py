@@ -30,7 +30,8 @@ def test_paper_config_has_the_papers_values():
     assert cfg.train.members == 5 and cfg.train.env_steps == 300_000
     assert (cfg.epinet.data_steps, cfg.epinet.epochs, cfg.epinet.batch_size) == (50_000, 100, 256)
     assert cfg.epinet.learning_rate == 1e-3 and cfg.evaluation.episodes == 1000
-    assert 0.49 in cfg.thresholds.grids["ensemble"] and 0.23 in cfg.thresholds.grids["epinet"]
+    assert set(cfg.thresholds.grids.values()) == {"auto"}  # score scales move with the agent
+    assert (cfg.replicates.count, cfg.replicates.mode) == (6, "rotation")  # base + 5 members
     assert cfg.thresholds.query_band == (0.2, 0.4) and cfg.train.gru_reset_prob == 0.05
     assert cfg.train.random_start_dir_prob == 0.1
 

@@ -35,12 +35,15 @@ def test_every_stage_ran_and_wrote_its_outputs(smoke):
     assert (root / "train" / "learning_curves.parquet").exists()
     assert (root / "epinet" / "base.npz").exists()
     assert (root / "epinet" / "base_unregularized.npz").exists()
+    assert (root / "epinet" / "member_0.npz").exists()  # replicate 1's acting agent
     grid = pd.read_parquet(root / "thresholds" / "thresholds.parquet")
     assert set(grid["method"]) >= {"ensemble", "epinet", "entropy", "random"}
     assert grid["selected"].sum() >= 4
     for name in (
         "report.md",
         "metrics.parquet",
+        "pooled.parquet",
+        "claims.parquet",
         "uncertainty_histograms.png",
         "tau_sweep.png",
         "learning_curves.png",
@@ -69,9 +72,13 @@ def test_report_numbers_equal_metrics_on_the_datasets(smoke):
     episodes = results.read_dataset(root / "evaluate", "episodes", split="test").to_pandas()
     summary = metrics.summary_table(steps, episodes, n_resamples=cfg["report"]["bootstrap"], seed=0)
     saved = pd.read_parquet(root / "report" / "metrics.parquet")
-    pd.testing.assert_frame_equal(saved, summary)
+    pd.testing.assert_frame_equal(saved.drop(columns=["name", "replicate"]), summary)
+    # Replicate 1's arms are `<name>.r1`; metrics.parquet names both parts.
+    r1 = saved[saved.arm.str.endswith(".r1")]
+    assert len(r1) and (r1.replicate == 1).all() and (r1.arm == r1.name + ".r1").all()
+    assert (saved[saved.arm == saved.name].replicate == 0).all()
     text = (root / "report" / "report.md").read_text()
-    table1 = text.split("## Table 1")[1].split("## Table 2")[0]
+    table1 = text.split("## Table 1: ")[1].split("## Table 2")[0]
     for method in cfg["methods"]:
         for metric in (
             "querying_accuracy",
@@ -199,7 +206,7 @@ def test_the_test_rows_are_those_of_the_code_before_the_experiment_core(smoke):
     root, _ = smoke
     before = golden.to_pandas()
     after = results.read_dataset(root / "evaluate", "steps", split="test").to_pandas()
-    assert sorted(set(after["arm"])) == sorted(set(before["method"]))
+    assert set(before["method"]) <= set(after["arm"])  # replicate 0: the arms of before
     for arm, old in before.groupby("method"):
         new = after[after.arm == arm]
         old, new = (f.sort_values(["episode_id", "t"]).reset_index(drop=True) for f in (old, new))

@@ -99,8 +99,7 @@ def test_the_stage_grids_selects_and_checks_calibrated_taus():
     tuned = [Arm("epinet", "epinet")]
     table, selected = run_thresholds(
         tuned,
-        Arm("random", "random"),
-        "epinet",
+        [(Arm("random", "random"), "epinet")],
         {"epinet": [5.0, 8.0, 10.0, 20.0]},
         "paper",
         (0.2, 0.4),
@@ -118,7 +117,7 @@ def test_the_stage_grids_selects_and_checks_calibrated_taus():
     assert all(p.arm.method == "epinet" for p in calls[0][1])
 
     _, budget = run_thresholds(
-        tuned, None, "epinet", {"epinet": [5.0, 8.0, 10.0, 20.0]}, "budget", (0.2, 0.4), 0.3, run
+        tuned, [], {"epinet": [5.0, 8.0, 10.0, 20.0]}, "budget", (0.2, 0.4), 0.3, run
     )
     assert 8.0 < budget["epinet"]["tau"] < 10.0 and budget["epinet"]["arm"] == "epinet-check00"
 
@@ -140,8 +139,7 @@ def test_a_grid_that_steps_over_the_band_is_refined_inside_it():
 
     table, selected = run_thresholds(
         [Arm("ensemble", "ensemble")],
-        None,
-        "ensemble",
+        [],
         {"ensemble": [1.0, 2.0]},
         "paper",
         (0.2, 0.4),
@@ -186,8 +184,7 @@ def test_an_auto_grid_comes_from_the_pilot_and_lands_in_the_band():
 
     table, selected = run_thresholds(
         [Arm("ensemble", "ensemble"), Arm("entropy", "entropy")],
-        None,
-        "ensemble",
+        [],
         {"ensemble": "auto", "entropy": [0.1, 100.0]},
         "paper",
         (0.2, 0.4),
@@ -203,8 +200,7 @@ def test_an_auto_grid_comes_from_the_pilot_and_lands_in_the_band():
     with pytest.raises(ThresholdError, match="need pilot scores"):
         run_thresholds(
             [Arm("ensemble", "ensemble")],
-            None,
-            "ensemble",
+            [],
             {"ensemble": "auto"},
             "paper",
             (0.2, 0.4),
@@ -214,11 +210,10 @@ def test_an_auto_grid_comes_from_the_pilot_and_lands_in_the_band():
 
 
 def test_random_needs_a_tuned_partner():
-    with pytest.raises(ThresholdError, match="random is paired with 'ensemble'"):
+    with pytest.raises(ThresholdError, match=r"random is paired with \['ensemble'\]"):
         run_thresholds(
             [Arm("epinet", "epinet")],
-            Arm("random", "random"),
-            "ensemble",
+            [(Arm("random", "random"), "ensemble")],
             {"epinet": [1.0]},
             "budget",
             (0.2, 0.4),

@@ -1,0 +1,306 @@
+"""Replicate statistics: hand-counted per-episode sums, hierarchical bootstrap, verdicts."""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import pandas as pd
+import pytest
+
+from core import metrics
+from core.replicated import (
+    RATIOS,
+    Term,
+    difference_stats,
+    hierarchical,
+    per_episode,
+    pooled_stats,
+    verdict,
+)
+from tests.core.test_metrics import HAND, HAND_EPISODES, frame
+
+SUCCESS = metrics.SUCCESS_RATE
+ACCURACY = metrics.QUERYING_ACCURACY
+
+
+def hand_steps() -> pd.DataFrame:
+    """test_metrics' HAND arm with agent, study and raw_reward (+1 on the last step of the
+    successful episodes 0 and 2), plus a second arm that ran episodes 1 and 0 only."""
+    steps = frame(HAND)
+    steps["agent"], steps["study"] = "ppo", "s1"
+    last = steps.groupby("episode_id")["t"].transform("max") == steps["t"]
+    steps["raw_reward"] = np.where(last & steps["episode_id"].isin([0, 2]), 1.0, 0.0)
+    other = steps[steps["episode_id"] <= 1].iloc[::-1].copy()
+    other["arm"], other["method"] = "aaa-0.5", "aaa"
+    other["queried"] = True
+    return pd.concat([steps, other], ignore_index=True)
+
+
+# Episodes of both arms of `hand_steps`; "aaa" shares episodes 0 (success) and 1 (failure).
+BOTH_EPISODES = pd.concat(
+    [HAND_EPISODES, HAND_EPISODES.iloc[:2].assign(arm="aaa-0.5", method="aaa")],
+    ignore_index=True,
+)
+
+
+def synthetic(arm: str, n: int, rng: np.random.Generator, p_wrong: float = 0.3) -> pd.DataFrame:
+    """Per-episode rows of one arm with random queries, errors and outcomes."""
+    queries = rng.integers(0, 4, n).astype(np.float64)
+    wrong = rng.binomial(queries.astype(int), p_wrong).astype(np.float64)
+    return pd.DataFrame(
+        {
+            "arm": arm,
+            "episode_id": np.arange(n, dtype=np.int64),
+            "steps": queries + 5,
+            "queries": queries,
+            "wrong": wrong,
+            "not_optimal": np.minimum(wrong, rng.integers(0, 2, n)),
+            "avoided": (rng.random(n) < 0.4).astype(np.float64),
+            "success": (rng.random(n) < 0.6).astype(np.float64),
+        }
+    )
+
+
+def rates(arm: str, success: list[int]) -> pd.DataFrame:
+    """Per-episode rows with the given successes and one query per episode."""
+    n = len(success)
+    ones = np.ones(n)
+    return pd.DataFrame(
+        {
+            "arm": arm,
+            "episode_id": np.arange(n, dtype=np.int64),
+            "steps": ones,
+            "queries": ones,
+            "wrong": ones * 0,
+            "not_optimal": ones * 0,
+            "avoided": ones * 0,
+            "success": np.asarray(success, dtype=np.float64),
+        }
+    )
+
+
+def row(table: pd.DataFrame, stat: str | None = None) -> pd.Series:
+    """The row of statistic `stat` (default: the first row)."""
+    return table.iloc[0] if stat is None else table.set_index("stat").loc[stat]
+
+
+# ---------------------------------------------------------------------------------------------
+# per_episode
+
+
+def test_per_episode_hand_counts_and_types():
+    got = per_episode(hand_steps(), BOTH_EPISODES)
+    assert list(got.columns) == [
+        "arm",
+        "episode_id",
+        "steps",
+        "queries",
+        "wrong",
+        "not_optimal",
+        "avoided",
+        "success",
+    ]
+    assert list(got["arm"]) == ["aaa-0.5"] * 2 + ["epinet-0.5"] * 4
+    assert list(got["episode_id"]) == [0, 1, 0, 1, 2, 3]
+    assert got["episode_id"].dtype == np.int64
+    assert all(got[c].dtype == np.float64 for c in got.columns[2:])
+    hand = got[got["arm"] == "epinet-0.5"]
+    # ep 0: 3 steps, 2 queries both wrong, one not optimal, avoided; ep 1: one right query;
+    # ep 2: 2 queries wrong, not optimal, would terminate; ep 3: none queried.
+    assert hand["steps"].tolist() == [3, 2, 4, 2]
+    assert hand["queries"].tolist() == [2, 1, 2, 0]
+    assert hand["wrong"].tolist() == [2, 0, 2, 0]
+    assert hand["not_optimal"].tolist() == [1, 0, 2, 0]
+    assert hand["avoided"].tolist() == [1, 0, 1, 0]
+    assert hand["success"].tolist() == [1, 0, 1, 0]
+    # Every step of "aaa" queried: ep 0 has 3 queries, (0,1) and (0,2) wrong, (0,2) not optimal
+    # and would terminate; ep 1 has 2 queries, none wrong.
+    other = got[got["arm"] == "aaa-0.5"]
+    assert other[["queries", "wrong", "not_optimal", "avoided"]].values.tolist() == [
+        [3, 2, 1, 1],
+        [2, 0, 0, 0],
+    ]
+
+
+def test_per_episode_success_from_steps_or_episodes_must_agree():
+    steps = hand_steps()
+    without = per_episode(steps)
+    assert without["success"].tolist() == [1, 0, 1, 0, 1, 0]
+    bad = HAND_EPISODES.assign(success=[False, False, True, False])
+    with pytest.raises(ValueError, match="success differs"):
+        per_episode(steps[steps["method"] == "epinet"], bad)
+    bare = steps.drop(columns=["raw_reward", "agent_action_optimal"])
+    got = per_episode(bare)
+    assert got["success"].isna().all() and got["not_optimal"].isna().all()
+    assert per_episode(steps.iloc[:0]).columns.tolist() == list(without.columns)
+
+
+def test_ratios_of_per_episode_sums_equal_summary_table():
+    steps = hand_steps()
+    ep = per_episode(steps, BOTH_EPISODES)
+    table = metrics.summary_table(steps, BOTH_EPISODES, n_resamples=0)
+    for arm, rows in ep.groupby("arm"):
+        for metric, (num, den) in RATIOS.items():
+            expected = table[(table["arm"] == arm) & (table["metric"] == metric)]["value"]
+            total = rows[den].sum() if den else len(rows)
+            assert rows[num].sum() / total == pytest.approx(expected.item()), (arm, metric)
+
+
+# ---------------------------------------------------------------------------------------------
+# hierarchical
+
+
+def test_one_replicate_reproduces_bootstrap_ratio_exactly():
+    ep = synthetic("x", 300, np.random.default_rng(4))
+    got = hierarchical(ep, {7: {"m": "x"}}, pooled_stats(["m"], RATIOS), n_resamples=500, seed=3)
+    for metric, (num, den) in RATIOS.items():
+        d = ep[den] if den else np.ones(len(ep))
+        expected = metrics.bootstrap_ratio(ep[num], d, n_resamples=500, seed=3)
+        r = row(got, f"m:{metric}")
+        assert (r.value, r.ci_low, r.ci_high) == expected, metric
+        assert r.n_replicates == 1 and r.n_episodes == 300 and r.per_replicate == [r.value]
+
+
+def test_pooled_value_is_the_mean_of_replicate_ratios():
+    # Rates 1/4, 3/4 and 2/2 over replicates of different sizes: mean 2/3, not 6/10 pooled.
+    per_ep = pd.concat([rates("r0", [1, 0, 0, 0]), rates("r1", [1, 1, 1, 0]), rates("r2", [1, 1])])
+    arm_of = {0: {"a": "r0"}, 1: {"a": "r1"}, 2: {"a": "r2"}}
+    got = row(hierarchical(per_ep, arm_of, pooled_stats(["a"], [SUCCESS]), n_resamples=200))
+    assert got.per_replicate == [0.25, 0.75, 1.0]
+    assert got.value == pytest.approx(2 / 3)
+    assert got.n_replicates == 3 and got.n_episodes == 10
+    assert 0.0 <= got.ci_low < got.value < got.ci_high <= 1.0
+
+
+def test_paired_differences_of_identical_arms_are_exactly_zero():
+    rng = np.random.default_rng(5)
+    parts, arm_of = [], {}
+    for r in range(3):
+        a = synthetic(f"a{r}", 50 + 10 * r, rng)
+        parts += [a, a.assign(arm=f"b{r}")]  # a distinct arm with the same episodes
+        arm_of[r] = {"a": f"a{r}", "b": f"b{r}"}
+    stats = {
+        **difference_stats([("a", "b", m) for m in RATIOS]),
+        "self": (Term(1.0, "a", ACCURACY), Term(-1.0, "a", ACCURACY)),
+    }
+    got = hierarchical(pd.concat(parts), arm_of, stats, n_resamples=300)
+    assert (got[["value", "ci_low", "ci_high"]].to_numpy() == 0.0).all()
+
+
+def test_replicates_that_disagree_in_sign_give_a_ci_containing_zero():
+    # Replicate 0: a succeeds 80% and b 40%; replicate 1 the other way round.
+    n = 200
+    hi, lo = [1] * 160 + [0] * 40, [1] * 80 + [0] * 120
+    per_ep = pd.concat([rates("a0", hi), rates("b0", lo), rates("a1", lo), rates("b1", hi)])
+    arm_of = {0: {"a": "a0", "b": "b0"}, 1: {"a": "a1", "b": "b1"}}
+    stats = difference_stats([("a", "b", SUCCESS)])
+    for r, sign in ((0, 1), (1, -1)):
+        own = row(hierarchical(per_ep, {r: arm_of[r]}, stats, n_resamples=500))
+        assert own.value == pytest.approx(0.4 * sign)
+        assert own.ci_low > 0 or own.ci_high < 0  # each replicate alone is clear
+    both = row(hierarchical(per_ep, arm_of, stats, n_resamples=500))
+    assert both.value == pytest.approx(0.0) and both.n_episodes == 2 * n
+    assert both.ci_low < -0.3 and both.ci_high > 0.3  # the replicate level dominates
+
+
+def test_repeated_draws_of_a_replicate_get_independent_episode_counts():
+    # Two copies of one replicate: a resample is the mean of two independent episode
+    # bootstraps, so its interval is about 1/sqrt(2) as wide as one replicate's.
+    ep = synthetic("x0", 400, np.random.default_rng(6))
+    per_ep = pd.concat([ep, ep.assign(arm="x1")])
+    stats = pooled_stats(["x"], [ACCURACY])
+    one = row(hierarchical(per_ep, {0: {"x": "x0"}}, stats, n_resamples=2000))
+    two = row(hierarchical(per_ep, {0: {"x": "x0"}, 1: {"x": "x1"}}, stats, n_resamples=2000))
+    assert two.value == one.value
+    ratio = (two.ci_high - two.ci_low) / (one.ci_high - one.ci_low)
+    assert 0.6 < ratio < 0.8
+
+
+def test_no_resamples_gives_nan_intervals_and_undefined_ratios_are_nan():
+    per_ep = pd.concat([rates("a", [1, 0]), rates("b", [1, 1]).assign(queries=0.0)])
+    arm_of = {0: {"x": "a"}, 1: {"x": "b"}}
+    got = hierarchical(per_ep, arm_of, pooled_stats(["x"], [SUCCESS, ACCURACY]), n_resamples=0)
+    success, accuracy = row(got, f"x:{SUCCESS}"), row(got, f"x:{ACCURACY}")
+    assert success.value == 0.75 and math.isnan(success.ci_low) and math.isnan(success.ci_high)
+    assert accuracy.per_replicate[0] == 0.0 and math.isnan(accuracy.per_replicate[1])
+    assert math.isnan(accuracy.value)
+
+
+def test_seeded_output_is_deterministic():
+    rng = np.random.default_rng(8)
+    per_ep = pd.concat([synthetic(f"{s}{r}", 80 + r, rng) for r in range(3) for s in "ab"])
+    arm_of = {r: {"a": f"a{r}", "b": f"b{r}"} for r in range(3)}
+    stats = {**pooled_stats(["a", "b"], RATIOS), **difference_stats([("a", "b", ACCURACY)])}
+    first = hierarchical(per_ep, arm_of, stats, n_resamples=300, seed=11)
+    again = hierarchical(per_ep, arm_of, stats, n_resamples=300, seed=11)
+    pd.testing.assert_frame_equal(first, again)
+    other = hierarchical(per_ep, arm_of, stats, n_resamples=300, seed=12)
+    assert not np.array_equal(first["ci_low"], other["ci_low"])
+    assert list(first["stat"]) == list(stats)
+
+
+def test_bad_inputs_raise():
+    per_ep = pd.concat([rates("a", [1, 0, 1]), rates("b", [1, 1, 0])])
+    stats = difference_stats([("x", "y", SUCCESS)])
+    shifted = per_ep.assign(episode_id=[0, 1, 2, 0, 1, 5])
+    with pytest.raises(ValueError, match="different episode ids"):
+        hierarchical(shifted, {0: {"x": "a", "y": "b"}}, stats, n_resamples=10)
+    with pytest.raises(ValueError, match="no arm for 'y'"):
+        hierarchical(per_ep, {0: {"x": "a", "y": "b"}, 1: {"x": "a"}}, stats)
+    with pytest.raises(ValueError, match="'c' has no episodes"):
+        hierarchical(per_ep, {0: {"x": "a", "y": "c"}}, stats)
+    duplicated = per_ep.assign(episode_id=[0, 0, 1, 0, 0, 1])
+    with pytest.raises(ValueError, match="duplicate"):
+        hierarchical(duplicated, {0: {"x": "a", "y": "b"}}, stats)
+    with pytest.raises(ValueError, match="unknown metric"):
+        hierarchical(per_ep, {0: {"x": "a"}}, {"s": [Term(1.0, "x", "auroc_not_optimal")]})
+    with pytest.raises(ValueError, match="no terms"):
+        hierarchical(per_ep, {0: {"x": "a"}}, {"s": []})
+    with pytest.raises(ValueError, match="replicate"):
+        hierarchical(per_ep, {}, stats)
+
+
+def test_builders():
+    assert pooled_stats(["a"], [SUCCESS, ACCURACY]) == {
+        f"a:{SUCCESS}": (Term(1.0, "a", SUCCESS),),
+        f"a:{ACCURACY}": (Term(1.0, "a", ACCURACY),),
+    }
+    assert difference_stats([("a", "b", SUCCESS)]) == {
+        f"a-b:{SUCCESS}": (Term(1.0, "a", SUCCESS), Term(-1.0, "b", SUCCESS))
+    }
+
+
+# ---------------------------------------------------------------------------------------------
+# verdict
+
+
+@pytest.mark.parametrize(
+    ("low", "high", "claim", "margin", "expected"),
+    [
+        (0.1, 0.3, "greater", 0.0, "supported"),
+        (-0.3, -0.1, "greater", 0.0, "refuted"),
+        (-0.1, 0.3, "greater", 0.0, "inconclusive"),
+        (0.0, 0.3, "greater", 0.0, "inconclusive"),  # strict: a bound on 0 decides nothing
+        (-0.3, -0.1, "less", 0.0, "supported"),
+        (0.1, 0.3, "less", 0.0, "refuted"),
+        (-0.3, 0.1, "less", 0.0, "inconclusive"),
+        (-0.04, 0.2, "not_less", 0.05, "supported"),
+        (-0.2, -0.06, "not_less", 0.05, "refuted"),
+        (-0.2, -0.01, "not_less", 0.05, "inconclusive"),  # worse, but not beyond the margin
+        (-0.01, 0.2, "not_less", 0.0, "inconclusive"),
+        (float("nan"), 0.3, "greater", 0.0, "inconclusive"),
+        (0.1, float("nan"), "not_less", 0.05, "inconclusive"),
+    ],
+)
+def test_verdict_rules(low, high, claim, margin, expected):
+    assert verdict(low, high, claim, margin=margin) == expected
+
+
+def test_verdict_rejects_unknown_claims_and_misplaced_margins():
+    with pytest.raises(ValueError, match="unknown claim"):
+        verdict(0.1, 0.2, "bigger")
+    with pytest.raises(ValueError, match="margin"):
+        verdict(0.1, 0.2, "greater", margin=0.1)
+    with pytest.raises(ValueError, match="margin"):
+        verdict(0.1, 0.2, "not_less", margin=-0.1)

@@ -1,0 +1,269 @@
+"""Replicates: rotation and independent agents, the config that keeps stages, the lcb rule, and
+the smoke study's two replicates recomputed from their Parquet rows."""
+
+from __future__ import annotations
+
+import json
+
+import numpy as np
+import pandas as pd
+import pytest
+
+from core import metrics, replicated, results
+from core.arms import Arm, replicate_arm, split_replicate
+from orchestrator.config import StudyConfig
+from orchestrator.report_replicates import arm_map, claims
+from orchestrator.study import Study, first_affected_stage, identity
+from orchestrator.thresholds import ThresholdError, run_thresholds, select_lcb, wilson_low
+from orchestrator.training import trial_specs
+
+GRIDS = {"ensemble": "auto", "epinet": "auto", "entropy": "auto"}
+
+
+def config(**replicates) -> StudyConfig:
+    """A local-sized config with the given `replicates` section."""
+    return StudyConfig(
+        study="r", train={"members": 2}, thresholds={"grids": GRIDS}, replicates=replicates
+    )
+
+
+def test_arm_ids_of_replicates_round_trip():
+    assert replicate_arm("ensemble", 0) == "ensemble"
+    assert replicate_arm("ensemble", 3) == "ensemble.r3"
+    for name in ("ensemble", "agent_unregularized", "human-epinet.oracle", "x.r0", "a.rb"):
+        for r in (0, 1, 12):
+            assert split_replicate(replicate_arm(name, r)) == (name, r)
+    with pytest.raises(ValueError):
+        replicate_arm("epinet", -1)
+
+
+def test_rotation_gives_each_agent_a_turn_and_the_others_as_its_ensemble(tmp_path):
+    study = Study(config(count=3), tmp_path)
+    reps = study.replicates()
+    assert [(r.agent, r.members, r.unregularized) for r in reps] == [
+        ("base", ("member_0", "member_1"), "base_unregularized"),
+        ("member_0", ("base", "member_1"), None),
+        ("member_1", ("base", "member_0"), None),
+    ]
+    assert study.agents == ["base", "member_0", "member_1", "base_unregularized"]
+    tuned, randoms = study.threshold_templates()
+    by_id = {a.id: a for a in tuned}
+    assert by_id["ensemble.r2"].members == ("base", "member_0")
+    assert by_id["ensemble.r2"].agent == "member_1"
+    assert by_id["epinet.r1"].members == () and by_id["epinet.r1"].agent == "member_0"
+    assert "epinet_unregularized" in by_id and "epinet_unregularized.r1" not in by_id
+    assert [(a.id, m) for a, m in randoms] == [
+        ("random", "epinet"),
+        ("random.r1", "epinet.r1"),
+        ("random.r2", "epinet.r2"),
+    ]
+    with_actor = Study(config(count=2, ensemble_with_actor=True), tmp_path)
+    arm = {a.id: a for a in with_actor.threshold_templates()[0]}["ensemble_with_actor.r1"]
+    assert (arm.method, arm.agent, arm.members) == (
+        "ensemble",
+        "member_0",
+        ("member_0", "base", "member_1"),
+    )
+
+
+def test_independent_replicates_train_their_own_agents_seeded_as_seed_plus_r(tmp_path):
+    cfg = config(count=2, mode="independent")
+    specs = trial_specs(cfg.train, 2)
+    assert [(s.name, s.seed) for s in specs] == [
+        ("base", 0),
+        ("member_0", 1),
+        ("member_1", 2),
+        ("base_unregularized", 999),
+        ("base.r1", 1000),
+        ("member_0.r1", 1001),
+        ("member_1.r1", 1002),
+        ("base_unregularized.r1", 1999),
+    ]
+    # Replicate 1's trials are those a study with train.seed = 1 trains.
+    one = trial_specs(cfg.train.model_copy(update={"seed": 1}))
+    assert [s.seed for s in one] == [s.seed for s in specs[4:]]
+    reps = Study(cfg, tmp_path).replicates()
+    assert (reps[1].agent, reps[1].members, reps[1].unregularized) == (
+        "base.r1",
+        ("member_0.r1", "member_1.r1"),
+        "base_unregularized.r1",
+    )
+
+
+def test_rotation_needs_as_many_agents_as_replicates():
+    config(count=3)
+    with pytest.raises(ValueError, match="needs as many regularised agents"):
+        config(count=4)
+    config(count=4, mode="independent")
+    with pytest.raises(ValueError, match="ensemble_with_actor needs"):
+        StudyConfig(
+            study="r",
+            methods=["random", "epinet"],
+            thresholds={"grids": {"epinet": "auto"}},
+            replicates={"ensemble_with_actor": True},
+        )
+
+
+def test_rotation_replicates_keep_the_trained_agents_independent_ones_do_not():
+    old = identity(config())
+    del old["replicates"]  # a study saved before replicates existed: the defaults
+    assert first_affected_stage(old, identity(config())) is None
+    assert first_affected_stage(old, identity(config(count=3))) == "epinet"
+    assert first_affected_stage(old, identity(config(count=2, mode="independent"))) == "train"
+
+
+def test_the_lcb_rule_prefers_an_accuracy_resting_on_more_queries():
+    table = pd.DataFrame(
+        {
+            "name": "m",
+            "arm": ["m-grid00", "m-grid01", "m-grid02"],
+            "tau": [1.0, 2.0, 3.0],
+            "queries_per_episode": [0.5, 0.35, 0.25],
+            "querying_accuracy": [0.99, 0.70, 0.80],
+            "n_queries": [500, 350, 10],
+        }
+    )
+    # The paper rule takes tau 3 (80% of 10 queries); lcb takes tau 2 (70% of 350).
+    assert select_lcb(table, (0.2, 0.4))["tau"] == 2.0
+    assert wilson_low(8, 10) < wilson_low(245, 350) < 0.70
+    assert wilson_low(0, 0) == 0.0
+    with pytest.raises(ThresholdError, match="widen"):
+        select_lcb(table, (0.6, 0.9))
+
+
+def test_each_replicates_random_matches_its_own_partner():
+    def run(points, phase):
+        rows = []
+        for p in points:
+            rate = 3.0 / (1.0 + p.arm.tau) if p.arm.method != "random" else 10 * (1 - p.arm.tau)
+            rows.append(
+                {
+                    "name": p.name,
+                    "arm": p.arm.id,
+                    "phase": phase,
+                    "tau": p.arm.tau,
+                    "queries_per_episode": rate,
+                    "querying_accuracy": 0.5,
+                    "mean_length": 10.0 if p.name.endswith(".r1") else 20.0,
+                    "n_queries": 100,
+                }
+            )
+        return pd.DataFrame(rows)
+
+    tuned = [Arm("epinet", "epinet"), Arm("epinet.r1", "epinet", "member_0")]
+    randoms = [(Arm("random", "random"), "epinet"), (Arm("random.r1", "random"), "epinet.r1")]
+    _, selected = run_thresholds(
+        tuned, randoms, {"epinet": [5.0, 10.0, 20.0]}, "lcb", (0.2, 0.4), 0.3, run
+    )
+    assert selected["epinet"]["tau"] == selected["epinet.r1"]["tau"] == 10.0
+    q = 3.0 / 11.0
+    assert selected["random"]["tau"] == pytest.approx(1 - q / 20.0)
+    assert selected["random.r1"]["tau"] == pytest.approx(1 - q / 10.0)
+
+
+# ---------------------------------------------------------------------------------------------
+# The smoke study: two replicates by rotation, recomputed from the rows
+
+
+def test_replicate_one_acts_with_member_0_and_its_table_1_is_its_rows(smoke_study):
+    root = smoke_study
+    cfg = StudyConfig.model_validate(json.loads((root / "config.json").read_text()))
+    steps = results.read_dataset(root / "evaluate", "steps", split="test").to_pandas()
+    episodes = results.read_dataset(root / "evaluate", "episodes", split="test").to_pandas()
+    r1 = steps[steps.arm.str.endswith(".r1")]
+    assert set(r1.agent) == {"member_0"}
+    assert set(r1.arm) >= {f"{m}.r1" for m in cfg.methods} | {"agent.r1"}
+    saved = pd.read_parquet(root / "report" / "metrics.parquet")
+    # One replicate's Table 1: the summary of its rows alone (per-arm bootstrap: independent
+    # of which other arms are present).
+    mine = metrics.summary_table(
+        r1, episodes[episodes.arm.isin(set(r1.arm))], n_resamples=cfg.report.bootstrap, seed=0
+    )
+    theirs = saved[saved.replicate == 1].drop(columns=["name", "replicate"])
+    pd.testing.assert_frame_equal(mine.reset_index(drop=True), theirs.reset_index(drop=True))
+    # Their seeds are replicate 0's: paired on the same test episodes.
+    seeds = episodes.groupby("arm")["seed"].apply(lambda s: tuple(sorted(s)))
+    assert seeds["epinet.r1"] == seeds["epinet"]
+
+
+def test_the_pooled_ci_and_the_claims_are_recomputed_from_the_rows(smoke_study):
+    root = smoke_study
+    cfg = StudyConfig.model_validate(json.loads((root / "config.json").read_text()))
+    steps = results.read_dataset(root / "evaluate", "steps", split="test").to_pandas()
+    episodes = results.read_dataset(root / "evaluate", "episodes", split="test").to_pandas()
+    arms = arm_map(sorted(set(steps.arm)))
+    assert sorted(arms) == [0, 1]
+    per_ep = replicated.per_episode(steps, episodes)
+    stat = replicated.difference_stats([("epinet", "random", "querying_accuracy")])
+    mine = replicated.hierarchical(per_ep, arms, stat, n_resamples=cfg.report.bootstrap, seed=0)
+    pooled = pd.read_parquet(root / "report" / "pooled.parquet")
+    theirs = pooled[pooled.stat == "epinet-random:querying_accuracy"]
+    assert len(theirs) == 1
+    np.testing.assert_allclose(
+        theirs[["value", "ci_low", "ci_high"]].to_numpy(float),
+        mine[["value", "ci_low", "ci_high"]].to_numpy(float),
+        equal_nan=True,
+    )
+    # The pooled value is the mean of the two replicates' own figures.
+    per_rep = [
+        metrics.threshold_table(steps[steps.arm == a]).querying_accuracy.iloc[0]
+        - metrics.threshold_table(steps[steps.arm == b]).querying_accuracy.iloc[0]
+        for a, b in (("epinet", "random"), ("epinet.r1", "random.r1"))
+    ]
+    assert mine.value.iloc[0] == pytest.approx(np.mean(per_rep), nan_ok=True)
+    table = pd.read_parquet(root / "report" / "claims.parquet")
+    assert len(table) >= 6
+    for row in table.itertuples(index=False):
+        if row.claim.startswith("Success: Epinet's is the highest"):
+            continue  # a verdict over several differences (all of them, see claims())
+        margin = 0.01 if "margin" in row.claim else 0.0
+        kind = (
+            "less"
+            if "hurt the unregularised" in row.claim
+            else ("not_less" if margin else "greater")
+        )
+        assert row.verdict == replicated.verdict(row.ci_low, row.ci_high, kind, margin=margin)
+    text = (root / "report" / "report.md").read_text()
+    assert text.index("## The paper's claims") < text.index("## Table 1")
+    for verdict in table.verdict:
+        assert f"**{verdict}**" in text
+
+
+def test_claims_have_verdicts_that_follow_their_intervals():
+    rows = pd.DataFrame(
+        [
+            {
+                "stat": "epinet-ensemble:querying_accuracy",
+                "value": 0.1,
+                "ci_low": 0.05,
+                "ci_high": 0.2,
+                "n_replicates": 3,
+                "per_replicate": [0.1] * 3,
+                "n_episodes": 30,
+            },
+            {
+                "stat": "ensemble-random:querying_accuracy",
+                "value": -0.1,
+                "ci_low": -0.2,
+                "ci_high": -0.05,
+                "n_replicates": 3,
+                "per_replicate": [0.1] * 3,
+                "n_episodes": 30,
+            },
+            {
+                "stat": "epinet-random:querying_accuracy",
+                "value": 0.0,
+                "ci_low": -0.1,
+                "ci_high": 0.1,
+                "n_replicates": 3,
+                "per_replicate": [0.0] * 3,
+                "n_episodes": 30,
+            },
+        ]
+    )
+    from orchestrator.report_replicates import Pooled
+
+    out = claims(Pooled(rows), ["random", "ensemble", "epinet"], {}).set_index("stat")
+    assert out.loc["epinet-ensemble:querying_accuracy", "verdict"] == "supported"
+    assert out.loc["ensemble-random:querying_accuracy", "verdict"] == "refuted"
+    assert out.loc["epinet-random:querying_accuracy", "verdict"] == "inconclusive"
