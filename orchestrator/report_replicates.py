@@ -225,6 +225,9 @@ def _fmt(metric: str, value: float) -> str:
 
 
 def _ci(metric: str, row: pd.Series, signed: bool = False) -> str:
+    """value [low, high]; "n/a" where the value is undefined (no queries in some replicate)."""
+    if not np.isfinite(row.value):
+        return "n/a"
     if signed:
 
         def f(x: float) -> str:
