@@ -65,7 +65,11 @@ def test_the_epinet_stage_honours_the_env_kwargs(artifacts, tmp_path):
     from estimators.epinet import load_params
     from orchestrator.study import Study
 
-    cfg = smoke(train={"env_kwargs": {"n_balls": 0}}, epinet={"data_steps": 256, "epochs": 1})
+    cfg = smoke(
+        train={"env_kwargs": {"n_balls": 0}},
+        epinet={"data_steps": 256, "epochs": 1},
+        replicates={"count": 1},  # the fixture's agents: base and base_unregularized
+    )
     study = Study(cfg, tmp_path, progress=lambda _: None)
     study.paths.checkpoints.parent.mkdir(parents=True)
     study.paths.checkpoints.write_text(json.dumps(dict(artifacts.agents)))  # absolute: allowed
