@@ -339,7 +339,7 @@ def carry_over_table(
         name, rep = split_replicate(str(r.name))
         test = by.get((str(r.name), metrics.QUERYING_ACCURACY))
         test_q = by.get((str(r.name), metrics.QUERIES_PER_EPISODE))
-        n_val = int(getattr(r, "n_queries", 0)) if hasattr(r, "n_queries") else -1
+        n_val = int(getattr(r, "n_queries", -1))  # -1: a grid written without query counts
         rows.append(
             [
                 labels.get(name, name),

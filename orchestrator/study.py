@@ -400,7 +400,7 @@ class Study:
         selected = th.load_selected(self.paths.selected)
         arms = []
         for rep in self.replicates():
-            names = list(dict.fromkeys(n for n in [*self.cfg.methods, *self.tuned_names()]))
+            names = list(dict.fromkeys([*self.cfg.methods, *self.tuned_names()]))
             arms += [self.method_arm(rep, n, selected[rep.arm_id(n)]["tau"]) for n in names]
             arms.append(self.arm(rep.arm_id(AGENT_ALONE), None, rep.agent))
             if rep.index == 0:
