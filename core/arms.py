@@ -24,6 +24,7 @@ BASE_AGENT = "base"
 UNREG_AGENT = "base_unregularized"
 HUMAN_PREFIX = "human-"  # `hilq console` arms: "human-<method>" (a person is the expert)
 ENSEMBLE_WITH_ACTOR = "ensemble_with_actor"  # the ensemble with the acting agent among members
+HANDOVER_SEP = "+"  # `<name>+<rule>`: arm `name` under the study's hand-over rule `rule`
 _REPLICATE = re.compile(r"^(?P<name>.+)\.r(?P<r>[1-9][0-9]*)$")
 
 
@@ -49,7 +50,8 @@ class Arm:
     alone. `params` are the estimator's config (the study's `estimators.<method>` section).
     `expert` is who acts above tau: the study's oracle, or a person (`hilq console`).
     `members` names the agents whose checkpoints form an ensemble method's members (empty: the
-    study's default members).
+    study's default members). `handover` is the arm's hand-over rule (`core.rollout.Handover`
+    fields; empty: the loop's own).
     """
 
     id: str
@@ -59,6 +61,7 @@ class Arm:
     params: Mapping[str, Any] = field(default_factory=dict, hash=False, compare=False)
     expert: str = "oracle"
     members: tuple[str, ...] = ()
+    handover: Mapping[str, Any] = field(default_factory=dict, hash=False, compare=False)
 
     def __post_init__(self) -> None:
         if not NAME_RE.match(self.id):
@@ -70,6 +73,7 @@ class Arm:
             raise ValueError(f"arm {self.id}: tau must be a number or +-inf, not nan")
         object.__setattr__(self, "params", dict(self.params))
         object.__setattr__(self, "members", tuple(self.members))
+        object.__setattr__(self, "handover", dict(self.handover))
 
     @property
     def method_name(self) -> str:
@@ -78,7 +82,10 @@ class Arm:
 
     def at(self, arm_id: str, tau: float) -> Arm:
         """The same method, agent and params under another id and tau (a grid point)."""
-        return Arm(arm_id, self.method, self.agent, tau, self.params, self.expert, self.members)
+        return Arm(
+            arm_id, self.method, self.agent, tau, self.params, self.expert, self.members,
+            self.handover,
+        )  # fmt: skip
 
 
 def grid_arms(template: Arm, phase: str, taus: list[float], start: int = 0) -> list[Arm]:

@@ -1,12 +1,18 @@
-"""Estimators' training data, collected through the one rollout loop, and the epinet's fit.
+"""Estimators' training data, collected through the one rollout loop, and the stage-2 fits.
 
-The frozen agent plays alone (tau = +inf, no estimator) on its own episode seeds, exactly as in
-a test episode; a `FeatureRecorder` keeps the GRU features and action entropies of the first
-`n_steps` steps (in lock-step order), then ends the run.
+The epinets: the frozen agent plays alone (tau = +inf, no estimator) on its own episode seeds,
+exactly as in a test episode; a `FeatureRecorder` keeps the GRU features and action entropies
+of the first `n_steps` steps (in lock-step order), then ends the run.
+
+The risk estimator learns the agent's mistakes inside the loop: the agent plays with a random
+query at a small per-step rate (the expert takes over per the study's hand-over rule and the
+GRU resets after it, as in a test episode), so the states that follow a hand-over are in the
+data; each recorded step is labelled from the loop's own shadow columns (`risk_labels`).
 """
 
 from __future__ import annotations
 
+import dataclasses
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -15,10 +21,21 @@ import numpy as np
 
 from agents.policy import Policy
 from core.atomic import atomic_write
-from core.rollout import LoopConfig, StepBatch, run_episodes
+from core.rollout import LoopConfig, LoopResult, StepBatch, run_episodes
 from envs.spec import EnvSpec
 from estimators.base import EstimatorError
 from estimators.epinet import EpinetStageConfig, FitResult, encode_params, fit
+from estimators.risk import (
+    TARGETS,
+    RiskData,
+    RiskFitResult,
+    RiskStageConfig,
+    encode_risk_params,
+    fit_risk,
+)
+from estimators.simple import RandomConfig, RandomEstimator
+
+HAZARDS = ("lava", "ball")  # the terminations the `hazard` target counts
 
 
 @dataclass(frozen=True, eq=False)
@@ -30,6 +47,8 @@ class FeatureData:
     obs: np.ndarray  # uint8 [N, 5, 5, 3]
     episode_seed: np.ndarray  # int64 [N]
     t: np.ndarray  # int64 [N]: the step within its episode (0: a fresh GRU state)
+    logits: np.ndarray  # float32 [N, A]: the policy's action logits
+    intended: np.ndarray  # int64 [N]: the action the agent sampled (intended)
 
     def __len__(self) -> int:
         return int(self.entropy.shape[0])
@@ -54,6 +73,8 @@ class FeatureRecorder:
                 batch.obs[rows],
                 ctx.episode_seed[rows],
                 ctx.t[rows],
+                out.logits[rows],
+                ctx.intended[rows],
             )
         )
         self._count += rows.size
@@ -110,3 +131,87 @@ def fit_epinet(
     )
     atomic_write(out_path, encode_params(params))
     return FitResult(params=params, loss_history=result.loss_history, wall_s=result.wall_s)
+
+
+def risk_labels(
+    steps: dict[str, np.ndarray], episodes: dict[str, np.ndarray], hazard_k: int
+) -> np.ndarray:
+    """bool [N, len(TARGETS)] for the loop's step rows: the intended action was not optimal;
+    it would have terminated the episode; the episode ended in a hazard within `hazard_k`
+    steps of this one (this step included)."""
+    ends = {e: i for i, e in enumerate(episodes["episode_id"].tolist())}
+    where = np.array([ends[e] for e in steps["episode_id"].tolist()], dtype=np.int64)
+    length = episodes["length"][where].astype(np.int64)
+    hazard_end = np.isin(episodes["termination"].astype(str), HAZARDS)[where]
+    columns = {
+        "not_optimal": ~steps["agent_action_optimal"].astype(bool),
+        "terminate": steps["agent_would_terminate"].astype(bool),
+        "hazard": hazard_end & (steps["t"].astype(np.int64) >= length - hazard_k),
+    }
+    return np.stack([columns[t] for t in TARGETS], axis=1)
+
+
+def collect_risk_data(
+    policy: Policy, stage: RiskStageConfig, first_seed: int, loop: LoopConfig, env_spec: EnvSpec
+) -> tuple[RiskData, LoopResult]:
+    """About `stage.data_steps` labelled steps of `policy` in the loop, querying at random with
+    probability `stage.query_prob` per step (episodes the recorder cut short are left out)."""
+    recorder = FeatureRecorder(stage.data_steps)
+    seeds = list(range(first_seed, first_seed + stage.data_steps))
+    querying = RandomEstimator(RandomConfig(seed=stage.seed))
+    tau = 1.0 - stage.query_prob  # random scores are U[0, 1)
+    result = run_episodes(policy, querying, seeds, tau, loop, env_spec, recorders=[recorder])
+    rec = recorder.data()
+    keys = {
+        (int(a), int(b)): i for i, (a, b) in enumerate(zip(rec.episode_seed, rec.t, strict=True))
+    }
+    rows = np.array(
+        [
+            keys[(int(a), int(b))]
+            for a, b in zip(result.steps["seed"], result.steps["t"], strict=True)
+        ],
+        dtype=np.int64,
+    )
+    data = RiskData(
+        features=rec.features[rows],
+        logits=rec.logits[rows].astype(np.float32),
+        intended=rec.intended[rows].astype(np.int64),
+        labels=risk_labels(result.steps, result.episodes, stage.hazard_k),
+        episode_seed=rec.episode_seed[rows].astype(np.int64),
+    )
+    return data, result
+
+
+def fit_risk_stage(
+    policy: Policy,
+    out_path: str | Path,
+    stage: RiskStageConfig,
+    first_seed: int,
+    loop: LoopConfig,
+    env_spec: EnvSpec,
+) -> RiskFitResult:
+    """Collect labelled in-loop steps from episode seed `first_seed` on, fit, and publish."""
+    hidden = policy.config.gru_hidden
+    if stage.network.feature_dim != hidden:
+        raise EstimatorError(
+            f"risk feature_dim {stage.network.feature_dim} != the policy's GRU size {hidden}"
+        )
+    t0 = time.perf_counter()
+    data, result = collect_risk_data(policy, stage, first_seed, loop, env_spec)
+    collect_s = time.perf_counter() - t0
+    fitted = fit_risk(data, stage.network, stage.fit_config())
+    positives = {t: float(data.labels[:, k].mean()) for k, t in enumerate(TARGETS)}
+    params = fitted.params.with_meta(
+        data_steps=len(data),
+        episodes=int(result.n_episodes),
+        queries_per_episode=float(result.steps["queried"].sum() / max(result.n_episodes, 1)),
+        positive_share=positives,
+        hazard_k=stage.hazard_k,
+        episode_seeds=[int(data.episode_seed.min()), int(data.episode_seed.max())],
+        env=env_spec.to_dict(),
+        collect_wall_s=collect_s,
+        fit_wall_s=fitted.wall_s,
+        holdout=fitted.holdout,
+    )
+    atomic_write(out_path, encode_risk_params(params))
+    return dataclasses.replace(fitted, params=params)

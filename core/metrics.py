@@ -25,6 +25,7 @@ QUERYING_NOT_OPTIMAL = "querying_not_optimal"
 TERMINAL_AVOIDANCE = "terminal_avoidance"
 SUCCESS_RATE = "success_rate"
 QUERIES_PER_EPISODE = "queries_per_episode"
+EXPERT_STEPS_PER_EPISODE = "expert_steps_per_episode"
 AUROC_NOT_OPTIMAL = "auroc_not_optimal"
 AUPRC_NOT_OPTIMAL = "auprc_not_optimal"
 AUROC_WOULD_TERMINATE = "auroc_would_terminate"
@@ -35,6 +36,7 @@ METRICS: tuple[str, ...] = (
     TERMINAL_AVOIDANCE,
     SUCCESS_RATE,
     QUERIES_PER_EPISODE,
+    EXPERT_STEPS_PER_EPISODE,
     AUROC_NOT_OPTIMAL,
     AUPRC_NOT_OPTIMAL,
     AUROC_WOULD_TERMINATE,
@@ -381,6 +383,7 @@ class _Episodes:
     not_optimal: np.ndarray | None  # queried and not agent_action_optimal
     avoided: np.ndarray | None  # 1.0 if any queried step would have terminated
     success: np.ndarray | None  # 1.0 if the episode's raw reward reached +1 (the goal)
+    expert_steps: np.ndarray | None  # steps the expert acted (a query's hand-over: its burden)
 
     @classmethod
     def fold(cls, steps: TableLike, rows: np.ndarray) -> _Episodes:
@@ -400,7 +403,9 @@ class _Episodes:
         if _has(steps, "agent_would_terminate"):
             would = _column(steps, "agent_would_terminate")[rows].astype(bool)
             avoided = (per_episode(queried & would) > 0).astype(np.float64)
-        success = None
+        success = expert_steps = None
+        if _has(steps, "expert_acting"):
+            expert_steps = per_episode(_column(steps, "expert_acting")[rows].astype(bool))
         if _has(steps, "raw_reward"):  # only the goal step has a positive raw reward
             raw = _column(steps, "raw_reward")[rows].astype(np.float64)
             success = (per_episode(raw > 0) > 0).astype(np.float64)
@@ -413,6 +418,7 @@ class _Episodes:
             not_optimal=not_optimal,
             avoided=avoided,
             success=success,
+            expert_steps=expert_steps,
         )
 
 
@@ -469,6 +475,9 @@ def _group_metrics(
     if success is not None:
         out.append((SUCCESS_RATE, _ratio_with_ci(success, ones, counts, confidence), n_ep))
     out.append((QUERIES_PER_EPISODE, _ratio_with_ci(ep.queries, ones, counts, confidence), n_ep))
+    if ep.expert_steps is not None:
+        stat = _ratio_with_ci(ep.expert_steps, ones, counts, confidence)
+        out.append((EXPERT_STEPS_PER_EPISODE, stat, n_ep))
     if not _has(steps, "score"):
         return out
     scores = _column(steps, "score")[rows].astype(np.float64)

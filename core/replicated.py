@@ -21,6 +21,7 @@ import pandas as pd
 
 from core import metrics
 from core.metrics import (
+    EXPERT_STEPS_PER_EPISODE,
     QUERIES_PER_EPISODE,
     QUERYING_ACCURACY,
     QUERYING_NOT_OPTIMAL,
@@ -38,6 +39,7 @@ PER_EPISODE_COLUMNS: tuple[str, ...] = (
     "not_optimal",
     "avoided",
     "success",
+    "expert_steps",
 )
 HIERARCHICAL_COLUMNS: tuple[str, ...] = (
     "stat",
@@ -55,6 +57,7 @@ RATIOS: dict[str, tuple[str, str | None]] = {
     TERMINAL_AVOIDANCE: ("avoided", None),
     SUCCESS_RATE: ("success", None),
     QUERIES_PER_EPISODE: ("queries", None),
+    EXPERT_STEPS_PER_EPISODE: ("expert_steps", None),
 }
 CLAIMS: tuple[str, ...] = ("greater", "less", "not_less")
 SUPPORTED, REFUTED, INCONCLUSIVE = "supported", "refuted", "inconclusive"
@@ -102,6 +105,7 @@ def per_episode(steps: TableLike, episodes: TableLike | None = None) -> pd.DataF
             "not_optimal": ep.not_optimal,
             "avoided": ep.avoided,
             "success": success,
+            "expert_steps": ep.expert_steps,
         }
         frame = {name: nan if v is None else v for name, v in columns.items()}
         parts.append(

@@ -6,10 +6,12 @@ data (through a `Recorder`) and the learning benchmark.
 
 Each step, for every env in lock step: the base policy steps -> the agent's intended action is
 sampled from pi(.|s) -> the estimator scores the step (given each env's episode seed, t and the
-intended action) -> if `score > tau` the expert (an oracle) acts instead and keeps control for
-`handover_steps` steps, after which (optionally) the agent's GRU state is reset; otherwise the
-intended action is executed. At every step, queried or not, the oracle's answer and
-`would_terminate(intended)` are recorded as shadow labels, so that any threshold can be audited.
+intended action) -> if `score > tau` the expert (an oracle) acts instead and keeps control per
+the hand-over rule (`Handover`: k steps, or until safe), after each of its steps (optionally)
+the agent's GRU state is reset; otherwise the intended action is executed. A query is a switch
+of control (the `queried` rows); the expert's steps are the `expert_acting` rows. At every
+step, queried or not, the oracle's answer and `would_terminate(intended)` are recorded as
+shadow labels, so that any threshold can be audited.
 An `Expert` (a person at `hilq console`) may take the oracle's place as the one who acts; the
 oracle's answer is then still recorded, as a shadow label the person never sees.
 
@@ -20,7 +22,7 @@ seed (and t), so an episode's rows do not depend on the batch size or on which w
 
 from __future__ import annotations
 
-from collections.abc import Sequence
+from collections.abc import Mapping, Sequence
 from dataclasses import dataclass
 from typing import TYPE_CHECKING, Any, Literal, Protocol
 
@@ -35,6 +37,42 @@ if TYPE_CHECKING:  # a runtime import would load JAX for every loop user
     from estimators.base import Estimator, StepContext
 
 
+class Handover(BaseModel):
+    """How long the expert keeps control after a query (a switch of control).
+
+    `steps`: the expert acts `steps` steps, then hands back (paper: 1). `until_safe`: the expert
+    keeps control until, at a later step, the score has fallen to the release level
+    (`tau - (1 - release_fraction) * |tau|`, i.e. `release_fraction * tau` for tau > 0), or the
+    agent's intended action has matched the expert's for `agree_steps` consecutive expert steps,
+    or it has acted `max_steps` steps. The agent keeps stepping (and is scored) meanwhile.
+    """
+
+    model_config = ConfigDict(extra="forbid", frozen=True, strict=True, allow_inf_nan=False)
+
+    rule: Literal["steps", "until_safe"] = Field("steps", description="steps | until_safe")
+    steps: int = Field(1, ge=1, description="steps: expert steps per query")
+    release_fraction: float = Field(
+        0.5, ge=0, le=1, description="until_safe: hand back once the score is this far down"
+    )
+    agree_steps: int = Field(
+        2, ge=1, description="until_safe: or once the agent agreed with the expert this often"
+    )
+    max_steps: int = Field(8, ge=1, description="until_safe: the most expert steps per query")
+
+    def release_level(self, tau: float) -> float:
+        """The score at or below which `until_safe` hands control back."""
+        return tau - (1.0 - self.release_fraction) * abs(tau)
+
+    def label(self) -> str:
+        """A short description for reports."""
+        if self.rule == "steps":
+            return f"{self.steps} step(s)"
+        return (
+            f"until safe (score <= {self.release_fraction:g} tau, or {self.agree_steps} "
+            f"agreeing steps, at most {self.max_steps})"
+        )
+
+
 class LoopConfig(BaseModel):
     """How the expert is consulted and how episodes are batched (the evaluation section)."""
 
@@ -44,9 +82,23 @@ class LoopConfig(BaseModel):
     oracle_horizon: int = Field(DEFAULT_HORIZON, ge=1, description="A* ball-forecast horizon")
     handover_reset: bool = Field(True, description="reset the agent's GRU after the expert acts")
     handover_steps: int = Field(1, ge=1, description="expert steps per query (paper: 1)")
+    handover: Handover | None = Field(
+        None, description="the hand-over rule (default: `handover_steps` steps)"
+    )
     batch_size: int = Field(64, ge=1, description="envs stepped in lock step per worker")
     sample_seed: int = Field(0, ge=0, description="seeds the agent's action sampling")
     greedy: bool = Field(False, description="the intended action is the most likely one")
+
+    def handover_rule(self) -> Handover:
+        """The hand-over rule in force."""
+        return self.handover or Handover(steps=self.handover_steps)
+
+    def with_handover(self, handover: Handover | Mapping[str, Any] | None) -> LoopConfig:
+        """The same loop under another hand-over rule (None or {}: unchanged)."""
+        if not handover:
+            return self
+        rule = handover if isinstance(handover, Handover) else Handover.model_validate(handover)
+        return self.model_copy(update={"handover": rule})
 
 
 STEP_DTYPES: dict[str, Any] = {
@@ -155,7 +207,10 @@ class _Slot:
         self.obs, _ = self.env.reset(seed=seed)
         self.episode_id, self.seed, self.t = episode_id, seed, 0
         self.rng = np.random.default_rng([sample_seed, seed])
-        self.ret, self.n_queries, self.avoided, self.expert_left = 0.0, 0, False, 0
+        self.ret, self.n_queries, self.avoided = 0.0, 0, False
+        # The hand-over in progress: the expert in control, its steps so far, and the
+        # agent's current run of intended actions that matched the expert's.
+        self.control, self.control_steps, self.agreed = False, 0, 0
         self.active = True
 
 
@@ -193,6 +248,8 @@ def run_episodes(
         if queue:
             slot.start(*queue.pop(), loop.sample_seed)
     state = policy.initial_state(n_slots)
+    rule = loop.handover_rule()
+    release = rule.release_level(tau) if np.isfinite(tau) else -np.inf
     if estimator is not None:
         estimator.reset(n_slots)
     steps: dict[str, list] = {k: [] for k in STEP_DTYPES}
@@ -225,11 +282,13 @@ def run_episodes(
             answer = query(slot.env, loop.oracle, horizon=loop.oracle_horizon)
             agent_action = int(intended[b])
             would_die = slot.env.would_terminate(agent_action)
-            queried = bool(scores[b] > tau) and slot.expert_left == 0
+            if slot.control and _hands_back(rule, slot, float(scores[b]), release):
+                slot.control = False
+            queried = bool(scores[b] > tau) and not slot.control
             if queried:
-                slot.expert_left = loop.handover_steps
+                slot.control, slot.control_steps, slot.agreed = True, 0, 0
             executed, latency = agent_action, np.nan
-            if slot.expert_left > 0:
+            if slot.control:
                 executed = answer.action
                 if expert is not None:
                     request = ExpertRequest(
@@ -238,8 +297,12 @@ def run_episodes(
                     )  # fmt: skip
                     given = expert.act(request)
                     executed, latency = int(given.action), float(given.latency_s)
-            expert_acted[b] = slot.expert_left > 0
-            slot.expert_left = max(0, slot.expert_left - 1)
+            expert_acted[b] = slot.control
+            if slot.control:
+                slot.control_steps += 1
+                slot.agreed = slot.agreed + 1 if agent_action == executed else 0
+                cap = rule.steps if rule.rule == "steps" else rule.max_steps
+                slot.control = slot.control_steps < cap
             slot.obs, reward, terminated, truncated, info = slot.env.step(executed)
             slot.ret += reward
             slot.n_queries += queried
@@ -291,6 +354,13 @@ def run_episodes(
     if not finished.all():  # a recorder stopped the run: drop the unfinished episodes
         step_cols = {k: v[finished] for k, v in step_cols.items()}
     return LoopResult(steps=step_cols, episodes=_columns(episodes, EPISODE_DTYPES))
+
+
+def _hands_back(rule: Handover, slot: _Slot, score: float, release: float) -> bool:
+    """Whether the expert, in control since an earlier step, hands back before this one."""
+    if rule.rule == "steps":
+        return False  # the step count alone ends it (after the expert's last step)
+    return score <= release or slot.agreed >= rule.agree_steps
 
 
 def _columns(rows: dict[str, list], dtypes: dict[str, Any]) -> dict[str, np.ndarray]:

@@ -32,6 +32,7 @@ from estimators.registry import (
     method_spec,
     register,
 )
+from estimators.risk import RiskConfig, RiskEpinetEstimator, RiskEstimator
 from estimators.simple import EntropyConfig, EntropyEstimator, RandomConfig, RandomEstimator
 
 __all__ = [
@@ -50,6 +51,9 @@ __all__ = [
     "MethodSpec",
     "RandomConfig",
     "RandomEstimator",
+    "RiskConfig",
+    "RiskEpinetEstimator",
+    "RiskEstimator",
     "StageOutputs",
     "StepContext",
     "UnknownMethodError",

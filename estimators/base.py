@@ -47,12 +47,15 @@ class StageOutputs:
 
     member_checkpoints: tuple[Path, ...] = ()  # the ensemble members' RLlib checkpoints
     epinet_params: Path | None = None  # the epinet's `.npz` parameter file
+    risk_params: Path | None = None  # the risk network's `.npz` parameter file
+    epinet_ref_params: Path | None = None  # the reference epinet's `.npz` parameter file
 
     def __post_init__(self) -> None:
         members = tuple(Path(p) for p in self.member_checkpoints)
         object.__setattr__(self, "member_checkpoints", members)
-        if self.epinet_params is not None:
-            object.__setattr__(self, "epinet_params", Path(self.epinet_params))
+        for name in ("epinet_params", "risk_params", "epinet_ref_params"):
+            if getattr(self, name) is not None:
+                object.__setattr__(self, name, Path(getattr(self, name)))
 
 
 @dataclass(frozen=True)

@@ -20,7 +20,8 @@ from estimators.base import (
     UnknownMethodError,
 )
 from estimators.ensemble import EnsembleConfig, EnsembleEstimator
-from estimators.epinet import EpinetConfig, EpinetEstimator
+from estimators.epinet import EpinetConfig, EpinetEstimator, EpinetMeanConfig, EpinetRefConfig
+from estimators.risk import RiskConfig, RiskEpinetEstimator, RiskEstimator, RiskHazardConfig
 from estimators.simple import EntropyConfig, EntropyEstimator, RandomConfig, RandomEstimator
 
 Builder = Callable[[Any, StageOutputs], Estimator]
@@ -134,5 +135,50 @@ register(
         EpinetEstimator.from_stage_outputs,
         needs=("epinet_params",),
         summary="std of the epinet's output over M indices (paper 3.5)",
+    )
+)
+register(
+    MethodSpec(
+        "epinet_ref",
+        EpinetRefConfig,
+        lambda cfg, out: EpinetEstimator.from_reference_outputs(cfg, out, "epinet_ref"),
+        needs=("epinet_ref_params",),
+        summary="std over M = 32 indices of an epinet trained as ENN trains it",
+    )
+)
+register(
+    MethodSpec(
+        "epinet_mean",
+        EpinetMeanConfig,
+        lambda cfg, out: EpinetEstimator.from_reference_outputs(cfg, out, "epinet_mean"),
+        needs=("epinet_ref_params",),
+        summary="the mean output (predicted entropy) of that reference epinet",
+    )
+)
+register(
+    MethodSpec(
+        "risk",
+        RiskConfig,
+        RiskEstimator.from_stage_outputs,
+        needs=("risk_params",),
+        summary="a classifier's probability that the intended action is a mistake",
+    )
+)
+register(
+    MethodSpec(
+        "risk_epinet",
+        RiskConfig,
+        RiskEpinetEstimator.from_stage_outputs,
+        needs=("risk_params",),
+        summary="that probability averaged over M indices of an epinet on the classifier",
+    )
+)
+register(
+    MethodSpec(
+        "risk_hazard",
+        RiskHazardConfig,
+        RiskEstimator.from_stage_outputs,
+        needs=("risk_params",),
+        summary="the classifier's probability that the episode ends in a hazard within k steps",
     )
 )

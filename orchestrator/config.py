@@ -9,15 +9,18 @@ stage's settings are this module's.
 from __future__ import annotations
 
 import math
+import re
 import reprlib
 from typing import Annotated, Any, Literal
 
 from pydantic import AfterValidator, BaseModel, ConfigDict, Field, field_validator, model_validator
 
-from core.rollout import LoopConfig
+from core.arms import ENSEMBLE_WITH_ACTOR
+from core.rollout import Handover, LoopConfig
 from envs.spec import EnvSpec
 from estimators import EstimatorError, known_methods, make_config
-from estimators.epinet import EpinetStageConfig
+from estimators.epinet import EpinetRefStageConfig, EpinetStageConfig
+from estimators.risk import RiskStageConfig
 
 # Strict: a YAML `true` is no 1 and "5" no 5 (ints still pass as floats); floats are finite, so
 # config.json (json.dumps) never holds the non-standard `Infinity` or `NaN`.
@@ -38,6 +41,8 @@ SEED_LIMIT = 2**31
 MAX_TRAIN_SEED = (2**32 - 1000) // 1000
 MAX_ENV_KWARGS_VALUES = 1000  # a few scalars and cells; more is a mistake or a YAML alias bomb
 MAX_ENV_KWARGS_DEPTH = 8
+
+HANDOVER_NAME = re.compile(r"^[a-z0-9_]{1,24}$")  # arm ids `<method>+<name>`
 
 _REPR = reprlib.Repr()
 _REPR.maxlevel, _REPR.maxstring, _REPR.maxother = 3, 60, 60
@@ -193,6 +198,9 @@ class SeedRanges(_Strict):
     epinet_data: EpisodeSeed = Field(
         100_000, ge=0, description="first seed of the epinet's rollouts"
     )
+    risk_data: EpisodeSeed = Field(
+        200_000, ge=0, description="first seed of the risk estimator's labelled rollouts"
+    )
     validation: EpisodeSeed = Field(500_000, ge=0, description="first seed of validation episodes")
     test: EpisodeSeed = Field(1_000_000, ge=0, description="first seed of test episodes")
 
@@ -283,10 +291,28 @@ class EvaluationStage(LoopConfig):
     episodes: Episodes = Field(1000, ge=1, description="test episodes per method (paper: 1000)")
     shard_episodes: Episodes = Field(100, ge=1, description="episodes per result shard")
     num_actors: int = Field(2, ge=1, description="Ray evaluation actors")
+    handovers: dict[str, Handover] = Field(
+        default_factory=dict,
+        description="more hand-over rules by name: each method also runs as `<method>+<name>`",
+    )
+    handover_methods: list[str] | None = Field(
+        None, description="the methods run under `handovers` (default: every tuned one)"
+    )
+
+    @field_validator("handovers")
+    @classmethod
+    def _handover_names(cls, rules: dict[str, Handover]) -> dict[str, Handover]:
+        bad = [n for n in rules if not HANDOVER_NAME.match(n)]
+        if bad:
+            raise ValueError(
+                f"hand-over names {short_repr(bad)} must be 1-24 lower-case letters, digits or _"
+            )
+        return rules
 
     def loop(self) -> LoopConfig:
         """The rollout loop's own settings."""
-        return LoopConfig(**self.model_dump(include=set(LoopConfig.model_fields)))
+        fields = {k: getattr(self, k) for k in LoopConfig.model_fields}
+        return LoopConfig(**fields)
 
 
 class ReportStage(_Strict):
@@ -320,6 +346,13 @@ class StudyConfig(_Strict):
     epinet: EpinetStageConfig = Field(
         default_factory=EpinetStageConfig, description="the epinet stage"
     )
+    epinet_ref: EpinetRefStageConfig = Field(
+        default_factory=EpinetRefStageConfig,
+        description="the epinet of `epinet_ref` / `epinet_mean`, trained as ENN trains it",
+    )
+    risk: RiskStageConfig = Field(
+        default_factory=RiskStageConfig, description="the learned risk estimator (`risk*`)"
+    )
     thresholds: ThresholdStage = Field(
         default_factory=ThresholdStage, description="the thresholds stage"
     )
@@ -348,10 +381,12 @@ class StudyConfig(_Strict):
             raise ValueError("methods lists a method twice")
         return methods
 
-    @field_validator("epinet")
+    @field_validator("epinet", "epinet_ref", "risk")
     @classmethod
-    def _epinet_data_bounded(cls, epinet: EpinetStageConfig) -> EpinetStageConfig:
-        """A bound of the study's (the epinet stage's own config has none)."""
+    def _data_bounded(
+        cls, epinet: EpinetStageConfig | RiskStageConfig
+    ) -> EpinetStageConfig | RiskStageConfig:
+        """A bound of the study's (the stage configs themselves have none)."""
         if epinet.data_steps > MAX_DATA_STEPS:
             raise ValueError(
                 f"data_steps must be at most {MAX_DATA_STEPS:_}: the rollout data is held in "
@@ -387,6 +422,17 @@ class StudyConfig(_Strict):
             raise ValueError("independent replicates use train.seed + r: past the seed limit")
         if rep.ensemble_with_actor and "ensemble" not in self.methods:
             raise ValueError("replicates.ensemble_with_actor needs `ensemble` in methods")
+        chosen = self.evaluation.handover_methods
+        if chosen is not None:
+            allowed = tuned + ([ENSEMBLE_WITH_ACTOR] if rep.ensemble_with_actor else [])
+            stray = [m for m in chosen if m not in allowed]
+            if stray:
+                raise ValueError(
+                    f"evaluation.handover_methods {short_repr(stray)} are not tuned methods "
+                    f"({allowed})"
+                )
+            if not self.evaluation.handovers:
+                raise ValueError("evaluation.handover_methods is set but handovers is empty")
         spans = self.seed_spans()
         for name, (a0, a1) in spans.items():
             if a1 > SEED_LIMIT:
@@ -406,7 +452,11 @@ class StudyConfig(_Strict):
         """The episode seeds each stage uses, as half-open ranges [first, end)."""
         s, n = self.seeds, self.evaluation.episodes
         return {
-            "epinet_data": (s.epinet_data, s.epinet_data + self.epinet.data_steps),
+            "epinet_data": (
+                s.epinet_data,
+                s.epinet_data + max(self.epinet.data_steps, self.epinet_ref.data_steps),
+            ),
+            "risk_data": (s.risk_data, s.risk_data + self.risk.data_steps),
             "validation": (s.validation, s.validation + self.thresholds.episodes),
             "test": (s.test, s.test + n),
         }

@@ -81,6 +81,8 @@ class Artifacts:
     agents: Mapping[str, str]  # agent name -> RLlib checkpoint (acting agents, named members)
     members: Sequence[str] = ()  # default ensemble members (an arm without `members`)
     epinets: Mapping[str, str] = field(default_factory=dict)  # agent name -> epinet .npz
+    epinet_refs: Mapping[str, str] = field(default_factory=dict)  # -> reference epinet .npz
+    risks: Mapping[str, str] = field(default_factory=dict)  # agent name -> risk estimator .npz
 
     def member_checkpoints(self, names: Sequence[str] = ()) -> tuple[str, ...]:
         """The checkpoints of the named agents (an arm's ensemble), or the default members."""
@@ -94,7 +96,14 @@ class Artifacts:
     def key(self) -> str:
         """A stable text identity (workers are cached per artefacts, loop and env)."""
         return json.dumps(
-            [dict(self.agents), list(self.members), dict(self.epinets)], sort_keys=True
+            [
+                dict(self.agents),
+                list(self.members),
+                dict(self.epinets),
+                dict(self.epinet_refs),
+                dict(self.risks),
+            ],
+            sort_keys=True,
         )
 
 
@@ -127,10 +136,14 @@ class EvalWorker:
         if key not in self._estimators:
             from estimators import StageOutputs, build_estimator
 
-            epinet = self.artifacts.epinets.get(arm.agent)
+            def artefact(files: Mapping[str, str]) -> Path | None:
+                return Path(files[arm.agent]) if arm.agent in files else None
+
             outputs = StageOutputs(
                 member_checkpoints=self.artifacts.member_checkpoints(arm.members),
-                epinet_params=Path(epinet) if epinet else None,
+                epinet_params=artefact(self.artifacts.epinets),
+                epinet_ref_params=artefact(self.artifacts.epinet_refs),
+                risk_params=artefact(self.artifacts.risks),
             )
             self._estimators[key] = build_estimator(arm.method, arm.params, outputs)
         return self._estimators[key]
@@ -143,7 +156,7 @@ class EvalWorker:
             self.estimator(arm),
             shard.seeds,
             arm.tau,
-            self.loop,
+            self.loop.with_handover(arm.handover),
             self.env_spec,
             episode_ids=shard.episode_ids,
         )

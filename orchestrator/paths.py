@@ -73,6 +73,14 @@ class StudyPaths:
         """Epinet stage: one agent's fitted epinet."""
         return self.stage("epinet") / f"{agent}.npz"
 
+    def epinet_ref_params(self, agent: str) -> Path:
+        """Epinet stage: one agent's epinet trained as the ENN reference trains it."""
+        return self.stage("epinet") / f"{agent}.reference.npz"
+
+    def risk_params(self, agent: str) -> Path:
+        """Epinet stage: one agent's learned risk estimator (classifier and its epinet)."""
+        return self.stage("epinet") / f"{agent}.risk.npz"
+
     @property
     def validation_data(self) -> Path:
         """Thresholds stage: the validation `steps`/`episodes` datasets."""

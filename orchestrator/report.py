@@ -28,6 +28,7 @@ import pyarrow as pa
 from core import metrics, replicated, results
 from core.arms import AGENT_ALONE, ENSEMBLE_WITH_ACTOR, ORACLE_ALONE, UNREG_ALONE, UNREG_EPINET
 from core.atomic import atomic_write, fsync_dir
+from orchestrator import report_payoff as payoff
 from orchestrator import report_replicates as rr
 from orchestrator.config import StudyConfig, error_lines, short_text
 from orchestrator.paths import DONE_FILE, StudyError, StudyPaths
@@ -87,6 +88,11 @@ METHOD_LABELS = {
     "ensemble_logprob": "Ensemble (log-softmax)",
     "epinet": "Epinet",
     "entropy": "Policy entropy",
+    "epinet_ref": "Epinet (ENN reference, std)",
+    "epinet_mean": "Epinet (ENN reference, mean)",
+    "risk": "Learned risk",
+    "risk_hazard": "Learned risk (hazard within k)",
+    "risk_epinet": "Learned risk + epinet",
     AGENT_ALONE: "Agent alone",
     ORACLE_ALONE: "A* oracle alone",
     UNREG_ALONE: "Unregularised agent alone",
@@ -630,6 +636,52 @@ def summary_agent(summary: pd.DataFrame, arms: dict[str, str]) -> str:
     return str(hit["agent"].iloc[0]) if len(hit) else "?"
 
 
+def _payoff_part(
+    out: Path,
+    cfg: StudyConfig,
+    steps: pd.DataFrame,
+    episodes: pd.DataFrame,
+    summary: pd.DataFrame,
+    grid: pd.DataFrame | None,
+) -> tuple[list[str], list[str]]:
+    """The "does asking pay off?" section and its figure (`report_payoff`); `payoff.parquet`
+    holds its numbers."""
+    arms = rr.arm_map(sorted(set(summary["arm"])))
+    names = payoff.payoff_names(arms, cfg.methods)
+    if not names:
+        return [], []
+    per_ep = replicated.per_episode(steps, episodes)
+    n, seed = cfg.report.bootstrap, cfg.report.seed
+    pooled = rr.pooled_statistics(
+        per_ep, arms, names, payoff.payoff_pairs(names), n, seed, payoff.PAYOFF_METRICS
+    )
+    atomic_write(out / "payoff.parquet", lambda f: pooled.rows.to_parquet(f, index=False))
+    labels = {**METHOD_LABELS, ENSEMBLE_WITH_ACTOR: "Ensemble incl. acting agent"}
+    figure = payoff.payoff_figure(out, grid, labels, _save)
+    rules = "; ".join(f"`{k}`: {v.label()}" for k, v in cfg.evaluation.handovers.items()) or "none"
+    lines = [
+        "## Does asking pay off? Every method under every hand-over rule",
+        "",
+        f"Default hand-over: {cfg.evaluation.loop().handover_rule().label()}; more rules: "
+        f"{rules}. Pooled over replicates [hierarchical 95% CI]. A switch is a query (the "
+        "expert takes control); expert steps are the steps it acts (the burden). The success "
+        "difference is paired on the same test episodes; McNemar: exact binomial test on the "
+        "episodes that one of the two won and the other lost, summed over replicates. "
+        "*: the score reads the agent's intended action, so it can learn the oracle's "
+        "tie-breaking: read the tie-aware column for it. Numbers in `payoff.parquet`.",
+        "",
+        payoff.payoff_table(pooled, per_ep, arms, names, labels, _table),
+        "",
+        "Against the goals (0.2-0.4 switches per episode, tie-aware accuracy >= 90%, "
+        "terminal-state avoidance above the paper's 4.12%, success +5 points over the agent "
+        "alone):",
+        "",
+        *payoff.goal_lines(pooled, names),
+        "",
+    ]
+    return lines, [figure] if figure else []
+
+
 def _write_report_into(out: Path, root: Path, cfg: StudyConfig) -> None:
     """Every file of the report, into the folder `out`; every input is read before any write."""
     from envs.oracle import exact_success_rate
@@ -645,21 +697,26 @@ def _write_report_into(out: Path, root: Path, cfg: StudyConfig) -> None:
     present = set(summary["arm"])
     methods = [m for m in cfg.methods if m in present]
     replicate_part = _replicates_part(out, cfg, steps, episodes, summary, grid)
-    figures = write_figures(out, steps, grid, curves, methods)
+    payoff_part, payoff_figures = _payoff_part(out, cfg, steps, episodes, summary, grid)
+    figures = write_figures(out, steps, grid, curves, methods) + payoff_figures
+    rescued = payoff.payoff_names(rr.arm_map(sorted(present)), cfg.methods)
+    rescued = [n for n in rescued if n in present]
     human = _human_expert_part(root, cfg, steps, summary, out)
     ceiling = exact_success_rate(**cfg.train.env_kwargs)
     n_test = int(summary.loc[summary.metric == "success_rate", "n_episodes"].max())
     first = "; replicate 0, the base agent" if cfg.replicates.count > 1 else ""
+    handover = cfg.evaluation.loop().handover_rule().label()
     parts: list[str] = [
         f"# HILQ study `{cfg.study}`",
         "",
         f"{n_test} test episodes per method (seeds from {cfg.seeds.test}), expert: "
-        f"`{cfg.evaluation.oracle}`, handover: {cfg.evaluation.handover_steps} step(s), GRU "
+        f"`{cfg.evaluation.oracle}`, handover: {handover}, GRU "
         f"reset on handover: {cfg.evaluation.handover_reset}. Brackets: bootstrap 95% CIs over "
         f"episodes ({cfg.report.bootstrap} resamples). Every number is recomputed from the "
         "`evaluate/` Parquet rows by `core.metrics` (also in `metrics.parquet`).",
         "",
         *replicate_part,
+        *payoff_part,
         f"## Table 1: uncertainty-aware querying (test split{first})",
         "",
         table1(summary, methods),
@@ -683,9 +740,11 @@ def _write_report_into(out: Path, root: Path, cfg: StudyConfig) -> None:
         "",
         thresholds_table(grid),
         "",
-        "## Beyond the paper: do one-step rescues save the episode?",
+        "## Beyond the paper: do rescues save the episode?",
         "",
-        rescue_table(episodes, methods),
+        "Replicate 0, each method under each hand-over rule.",
+        "",
+        rescue_table(episodes, rescued or methods),
         "",
         *human,
         "## Figures",

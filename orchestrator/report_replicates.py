@@ -8,7 +8,7 @@ differences are taken within a replicate on the same test episodes (paired), the
 
 from __future__ import annotations
 
-from collections.abc import Callable, Mapping
+from collections.abc import Callable, Mapping, Sequence
 from dataclasses import dataclass
 
 import numpy as np
@@ -78,14 +78,15 @@ def pooled_statistics(
     pairs: list[tuple[str, str, str]],
     n_resamples: int,
     seed: int,
+    metric_names: Sequence[str] = METRICS,
 ) -> Pooled:
-    """Pooled rates of `names` and differences `pairs`, each over the replicates that have
-    all of its arms (the unregularised agent may be in replicate 0 only)."""
+    """Pooled rates (`metric_names`) of `names` and differences `pairs`, each over the
+    replicates that have all of its arms (the unregularised agent may be in replicate 0 only)."""
     frames = []
     for name in names:
         present = where_present(arms, [name])
         if present:
-            stats = replicated.pooled_stats([name], METRICS)
+            stats = replicated.pooled_stats([name], metric_names)
             frames.append(
                 replicated.hierarchical(per_ep, present, stats, n_resamples=n_resamples, seed=seed)
             )

@@ -26,6 +26,7 @@ from core.arms import (
     AGENT_ALONE,
     BASE_AGENT,
     ENSEMBLE_WITH_ACTOR,
+    HANDOVER_SEP,
     ORACLE_ALONE,
     UNREG_AGENT,
     UNREG_ALONE,
@@ -46,6 +47,12 @@ NEEDS = {
     "thresholds": ("train", "epinet"),
     "evaluate": ("train", "epinet", "thresholds"),
     "report": ("evaluate",),
+}
+# Stage-2 artefacts and the methods that read them.
+FITS = {
+    "epinet": ("epinet",),
+    "epinet_ref": ("epinet_ref", "epinet_mean"),
+    "risk": ("risk", "risk_hazard", "risk_epinet"),
 }
 RUNTIME_KEYS = ("storage", "num_cpus")  # where and how fast, not what: not part of the identity
 
@@ -71,6 +78,8 @@ FIRST_READER = {
     "study": "train",
     "train": "train",
     "epinet": "epinet",
+    "epinet_ref": "epinet",
+    "risk": "epinet",
     "seeds": "epinet",
     "estimators": "thresholds",
     "methods": "thresholds",
@@ -112,6 +121,9 @@ def check_folder(cfg: StudyConfig, root: Path, fresh: bool, rerun_from: str | No
     except (json.JSONDecodeError, UnicodeDecodeError) as err:
         raise StudyError(f"{saved} is corrupt ({err}); --fresh moves the study aside") from None
     old_identity = {k: v for k, v in old.items() if k not in RUNTIME_KEYS}
+    with contextlib.suppress(ValueError, TypeError):  # ValidationError is a ValueError
+        # Read through today's schema: a key added since the study ran counts as its default.
+        old_identity = identity(StudyConfig.model_validate(old))
     first = first_affected_stage(old_identity, identity(cfg))
     if first is not None and (rerun_from is None or STAGES.index(rerun_from) > STAGES.index(first)):
         diff = config_diff(old_identity, identity(cfg))
@@ -260,11 +272,16 @@ class Study:
         from orchestrator.evaluation import Artifacts
 
         ckpts = self.checkpoints()
-        epinets = {a: self.paths.epinet_params(a) for a in self.agents}
+
+        def existing(path: Callable[[str], Path]) -> dict[str, str]:
+            return {a: str(path(a)) for a in self.agents if path(a).exists()}
+
         return Artifacts(
             agents=dict(sorted(ckpts.items())),
             members=[ckpts[k] for k in self.replicates()[0].members],
-            epinets={a: str(p) for a, p in epinets.items() if p.exists()},
+            epinets=existing(self.paths.epinet_params),
+            epinet_refs=existing(self.paths.epinet_ref_params),
+            risks=existing(self.paths.risk_params),
         )
 
     def worker_args(self, root: Path) -> tuple:
@@ -285,18 +302,30 @@ class Study:
         return Arm(name, method, agent, tau, params, members=members)
 
     def method_arm(self, rep: Replicate, name: str, tau: float = math.inf) -> Arm:
-        """Arm `name` (a method, or `ensemble_with_actor`) of replicate `rep`."""
-        if name == ENSEMBLE_WITH_ACTOR:
-            return self.arm(rep.arm_id(name), "ensemble", rep.agent, tau, rep.with_actor)
-        members = rep.members if name.startswith("ensemble") else ()
-        return self.arm(rep.arm_id(name), name, rep.agent, tau, members)
+        """Arm `name` (a method, `ensemble_with_actor`, either as `<it>+<hand-over rule>`) of
+        replicate `rep`."""
+        base, _, rule = name.partition(HANDOVER_SEP)
+        if base == ENSEMBLE_WITH_ACTOR:
+            arm = self.arm(rep.arm_id(name), "ensemble", rep.agent, tau, rep.with_actor)
+        else:
+            members = rep.members if base.startswith("ensemble") else ()
+            arm = self.arm(rep.arm_id(name), base, rep.agent, tau, members)
+        if not rule:
+            return arm
+        handover = self.cfg.evaluation.handovers[rule].model_dump()
+        return Arm(arm.id, arm.method, arm.agent, tau, arm.params, members=arm.members,
+                   handover=handover)  # fmt: skip
 
     def tuned_names(self) -> list[str]:
-        """The names whose tau the thresholds stage tunes in each replicate (random aside)."""
+        """The names whose tau the thresholds stage tunes in each replicate (random aside):
+        each method under the study's hand-over rule, then the chosen ones under each of
+        `evaluation.handovers` (`<method>+<rule>`)."""
         names = [m for m in self.cfg.methods if m != "random"]
         if self.cfg.replicates.ensemble_with_actor:
             names.append(ENSEMBLE_WITH_ACTOR)
-        return names
+        ev = self.cfg.evaluation
+        chosen = names if ev.handover_methods is None else ev.handover_methods
+        return names + [f"{m}{HANDOVER_SEP}{rule}" for rule in ev.handovers for m in chosen]
 
     # ------------------------------------------------------------------ stages
     def run_train(self) -> dict[str, Any]:
@@ -313,38 +342,64 @@ class Study:
         )
         return {"trials": sorted(ckpts)}
 
-    def run_epinet(self) -> dict[str, Any]:
-        """Stage 2: one epinet per acting agent, on its own seeds, through the rollout loop."""
-        if "epinet" not in self.cfg.methods:
-            return {"skipped": "epinet not in methods"}
-        from agents.policy import Policy
-        from core.estimator_data import fit_epinet
+    def fits(self) -> list[str]:
+        """The stage-2 artefacts the study's methods read: `epinet`, `epinet_ref`, `risk`."""
+        return [f for f, users in FITS.items() if set(users) & set(self.cfg.methods)]
 
-        ep, ckpts, out = self.cfg.epinet, self.checkpoints(), {}
-        # The agent alone, sampling its actions (as in training): the evaluation's expert and
-        # hand-over settings play no part; the batch size changes no row.
-        loop = LoopConfig(batch_size=self.cfg.evaluation.batch_size, sample_seed=ep.seed)
+    def run_epinet(self) -> dict[str, Any]:
+        """Stage 2: per acting agent, the epinets and the risk estimator its methods need, each
+        on its own seeds, through the rollout loop."""
+        fits = self.fits()
+        if not fits:
+            return {"skipped": "no method needs a fitted estimator"}
+        from agents.policy import Policy
+        from core.estimator_data import fit_epinet, fit_risk_stage
+
+        ckpts, out = self.checkpoints(), {}
         for agent in self.agents:
-            t0 = time.perf_counter()
-            result = fit_epinet(
-                Policy.from_checkpoint(ckpts[agent]),
-                self.paths.epinet_params(agent),
-                ep,
-                self.cfg.seeds.epinet_data,
-                loop,
-                self.cfg.env_spec,
-            )
-            losses = [float(x) for x in result.loss_history]
-            out[agent] = {
-                "final_loss": losses[-1],
-                "first_loss": losses[0],
-                "wall_s": result.wall_s,
-            }
-            self.progress(
-                f"epinet[{agent}]: {ep.data_steps} steps, {ep.epochs} epochs, "
-                f"loss {losses[0]:.4f} -> {losses[-1]:.4f} ({time.perf_counter() - t0:.0f} s)"
-            )
+            policy = Policy.from_checkpoint(ckpts[agent])
+            for fit in fits:
+                t0 = time.perf_counter()
+                if fit == "risk":
+                    out[f"{agent}.risk"] = self._fit_risk(policy, agent, fit_risk_stage)
+                    continue
+                ep = self.cfg.epinet if fit == "epinet" else self.cfg.epinet_ref
+                path = self.paths.epinet_params if fit == "epinet" else self.paths.epinet_ref_params
+                # The agent alone, sampling its actions (as in training): the evaluation's
+                # expert and hand-over settings play no part; the batch size changes no row.
+                loop = LoopConfig(batch_size=self.cfg.evaluation.batch_size, sample_seed=ep.seed)
+                result = fit_epinet(
+                    policy, path(agent), ep, self.cfg.seeds.epinet_data, loop, self.cfg.env_spec
+                )
+                losses = [float(x) for x in result.loss_history]
+                out[agent if fit == "epinet" else f"{agent}.{fit}"] = {
+                    "final_loss": losses[-1],
+                    "first_loss": losses[0],
+                    "wall_s": result.wall_s,
+                }
+                self.progress(
+                    f"{fit}[{agent}]: {ep.data_steps} steps, {ep.epochs} epochs, loss "
+                    f"{losses[0]:.4f} -> {losses[-1]:.4f} ({time.perf_counter() - t0:.0f} s)"
+                )
         return out
+
+    def _fit_risk(self, policy: Any, agent: str, fit: Callable[..., Any]) -> dict[str, Any]:
+        """Fit and publish one agent's risk estimator on in-loop data; its summary."""
+        t0, stage = time.perf_counter(), self.cfg.risk
+        # The evaluation's loop (expert, hand-over, GRU reset) with the stage's own sampling.
+        loop = self.cfg.evaluation.loop().model_copy(update={"sample_seed": stage.seed})
+        result = fit(
+            policy, self.paths.risk_params(agent), stage, self.cfg.seeds.risk_data, loop,
+            self.cfg.env_spec,
+        )  # fmt: skip
+        meta = result.params.meta
+        held = ", ".join(f"{k} {v:.3f}" for k, v in sorted(result.holdout.items()) if "auroc" in k)
+        self.progress(
+            f"risk[{agent}]: {meta['data_steps']} in-loop steps ({meta['episodes']} episodes, "
+            f"{meta['queries_per_episode']:.2f} queries/ep), held-out {held} "
+            f"({time.perf_counter() - t0:.0f} s)"
+        )
+        return {"holdout": dict(result.holdout), "wall_s": time.perf_counter() - t0}
 
     def threshold_templates(self) -> tuple[list[Arm], list[tuple[Arm, str]]]:
         """Per replicate, one template arm per tuned name (and the unregularised epinet), and

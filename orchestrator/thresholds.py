@@ -126,6 +126,7 @@ def grid_row(root: Path, point: GridPoint) -> dict[str, Any]:
         success_rate=float(episodes["success"].mean()),
         mean_length=float(episodes["length"].mean()),
         terminal_avoidance=float(episodes["terminal_avoided"].mean()),
+        expert_steps_per_episode=float(steps["expert_acting"].sum() / len(episodes)),
     )
     return row
 

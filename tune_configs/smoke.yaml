@@ -2,8 +2,8 @@
 # Budgets are tiny, so the agents barely learn: this checks the plumbing, not the science.
 study: smoke
 storage: results
-methods: [random, ensemble, epinet, entropy]
-seeds: {epinet_data: 100000, validation: 500000, test: 1000000}
+methods: [random, ensemble, epinet, entropy, epinet_ref, epinet_mean, risk, risk_epinet]
+seeds: {epinet_data: 100000, risk_data: 200000, validation: 500000, test: 1000000}
 train:
   members: 2
   env_steps: 512
@@ -11,6 +11,8 @@ train:
   checkpoint_every: 1
   ppo: {train_batch_size: 256, minibatch_size: 128, num_epochs: 1}
 epinet: {data_steps: 1000, epochs: 5}
+epinet_ref: {data_steps: 1000, epochs: 5}
+risk: {data_steps: 1000, epochs: 3, epinet_epochs: 2, batch_size: 128}
 thresholds:
   episodes: 10
   rule: budget          # always selects a tau, whatever the (untrained) score scale
@@ -19,8 +21,18 @@ thresholds:
     ensemble: [0.0001, 0.001]
     epinet: [0.01, 0.1]
     entropy: auto       # from a pilot run (agent alone) on the same validation episodes
+    epinet_ref: auto
+    epinet_mean: auto
+    risk: auto
+    risk_epinet: auto
 # Two replicates by rotation (replicate 1 acts with member_0, its ensemble is base + member_1),
 # and the ensemble with the acting agent among its members as its own arm.
 replicates: {count: 2, ensemble_with_actor: true}
-evaluation: {episodes: 20, shard_episodes: 10, batch_size: 10}
+# The learned risk score also runs under an until-safe hand-over (arm `risk+safe`).
+evaluation:
+  episodes: 20
+  shard_episodes: 10
+  batch_size: 10
+  handovers: {safe: {rule: until_safe, release_fraction: 0.5, agree_steps: 2, max_steps: 6}}
+  handover_methods: [risk]
 report: {bootstrap: 200}

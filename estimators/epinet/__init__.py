@@ -1,14 +1,24 @@
-"""The epinet (paper 3.5): Haiku network, MSE fit on the base policy's entropy, scoring."""
+"""The epinet: Haiku network, MSE fit on the base policy's entropy, and scoring.
+
+Defaults are the paper's (3.5); the `*Ref*` configs (`EpinetRefStageConfig`, `EpinetRefConfig`,
+`EpinetMeanConfig`) follow DeepMind's ENN reference library: both epinets on h, indices shared
+per batch, the prior scaled to the targets, and a 32-index std or mean.
+"""
 
 from estimators.epinet.config import (
     EpinetConfig,
+    EpinetMeanConfig,
     EpinetNetworkConfig,
+    EpinetRefConfig,
+    EpinetRefStageConfig,
     EpinetStageConfig,
     EpinetTrainConfig,
 )
-from estimators.epinet.estimator import EpinetEstimator, draw_index_bank
+from estimators.epinet.estimator import EpinetEstimator, default_name, draw_index_bank
 from estimators.epinet.network import (
     EpinetParams,
+    index_mean,
+    index_std,
     init_params,
     initial_params,
     make_epinet,
@@ -20,25 +30,39 @@ from estimators.epinet.params_io import (
     encode_params,
     load_params,
 )
-from estimators.epinet.train import FitResult, evaluate_loss, fit
+from estimators.epinet.train import (
+    FitResult,
+    draw_train_indices,
+    evaluate_loss,
+    fit,
+    match_prior_scale,
+)
 
 __all__ = [
     "FORMAT_VERSION",
     "EpinetConfig",
     "EpinetEstimator",
+    "EpinetMeanConfig",
     "EpinetNetworkConfig",
     "EpinetParams",
+    "EpinetRefConfig",
+    "EpinetRefStageConfig",
     "EpinetStageConfig",
     "EpinetTrainConfig",
     "FitResult",
     "ParamsFileError",
+    "default_name",
     "draw_index_bank",
+    "draw_train_indices",
     "encode_params",
     "evaluate_loss",
     "fit",
+    "index_mean",
+    "index_std",
     "init_params",
     "initial_params",
     "load_params",
     "make_epinet",
+    "match_prior_scale",
     "predict",
 ]

@@ -1,9 +1,16 @@
-"""The `epinet` estimator: the std of the epinet's output over M pre-drawn indices (paper 3.5)."""
+"""The epinet estimators: a statistic of the epinet's output over M pre-drawn indices.
+
+`epinet` (paper 3.5) scores the std over M = 10 indices of the paper's fit. The reference fit
+(ENN's wiring and training, `EpinetRefStageConfig`) is scored by `epinet_ref` (the std over
+M = 32, a steadier estimate) and `epinet_mean` (the mean over M = 32: the epinet's prediction
+of the base policy's entropy, a smoothed entropy rather than a spread).
+"""
 
 from __future__ import annotations
 
 import functools
 from collections.abc import Callable
+from typing import Any
 
 import jax
 import jax.numpy as jnp
@@ -18,19 +25,30 @@ from estimators.base import (
     StepContext,
     per_step_hash,
 )
-from estimators.epinet.config import EpinetConfig, EpinetNetworkConfig
-from estimators.epinet.network import EpinetParams, index_std, make_epinet, predict
+from estimators.epinet.config import (
+    EpinetConfig,
+    EpinetMeanConfig,
+    EpinetNetworkConfig,
+    EpinetRefConfig,
+    Statistic,
+)
+from estimators.epinet.network import EpinetParams, index_mean, index_std, make_epinet, predict
 from estimators.epinet.params_io import load_params
+
+_STATISTICS = {"std": index_std, "mean": index_mean}
 
 
 @functools.lru_cache(maxsize=16)
-def _compiled(config: EpinetNetworkConfig) -> tuple[Callable, Callable]:
-    """Jitted (scores, predict) for one network config, shared by all estimators that use it."""
+def _compiled(
+    config: EpinetNetworkConfig, statistic: Statistic = "std"
+) -> tuple[Callable, Callable]:
+    """Jitted (scores, predict) for one network config and statistic, shared by estimators."""
     net = make_epinet(config)
+    reduce = _STATISTICS[statistic]
 
     def scores(train, prior, h, z):
-        """Std over the M indices z [M, B | 1, D] of the outputs for h [B, F] -> [B]."""
-        return index_std(predict(net, train, prior, h, z))
+        """The statistic over the M indices z [M, B | 1, D] of the outputs for h [B, F] -> [B]."""
+        return reduce(predict(net, train, prior, h, z))
 
     return jax.jit(scores), jax.jit(functools.partial(predict, net))
 
@@ -39,6 +57,15 @@ def draw_index_bank(config: EpinetConfig, index_dim: int) -> np.ndarray:
     """float32 [bank, M, index_dim] standard normal indices from numpy's `default_rng(seed)`."""
     shape = (config.index_bank_size, config.n_index_samples, index_dim)
     return np.random.default_rng(config.seed).standard_normal(shape, dtype=np.float32)
+
+
+def default_name(config: EpinetConfig) -> str:
+    """The method's registry name implied by the config's class."""
+    if isinstance(config, EpinetMeanConfig):
+        return "epinet_mean"
+    if isinstance(config, EpinetRefConfig):
+        return "epinet_ref"
+    return "epinet"
 
 
 class EpinetEstimator(BaseEstimator):
@@ -50,24 +77,46 @@ class EpinetEstimator(BaseEstimator):
 
     name = "epinet"
 
-    def __init__(self, params: EpinetParams, config: EpinetConfig | None = None):
+    def __init__(
+        self, params: EpinetParams, config: EpinetConfig | None = None, name: str | None = None
+    ):
         super().__init__()
         self.params = params
         self.config = config or EpinetConfig()
+        self.name = name or default_name(self.config)
         self.feature_dim = params.config.feature_dim
         self._bank = draw_index_bank(self.config, params.config.index_dim)
         self._train = jax.tree.map(jnp.asarray, params.train)
         self._prior = jax.tree.map(jnp.asarray, params.prior)
-        self._scores, self._predict = _compiled(params.config)
+        self._scores, self._predict = _compiled(params.config, self.config.statistic)
 
     @classmethod
     def from_stage_outputs(
-        cls, config: EpinetConfig | None = None, outputs: StageOutputs | None = None
+        cls,
+        config: EpinetConfig | None = None,
+        outputs: StageOutputs | None = None,
+        name: str | None = None,
     ) -> EpinetEstimator:
-        """Load the parameter file of stage 2 (`outputs.epinet_params`)."""
+        """Load the parameter file of the paper's fit (`outputs.epinet_params`)."""
         if outputs is None or outputs.epinet_params is None:
-            raise ArtifactError("method 'epinet' needs StageOutputs.epinet_params (a .npz file)")
-        return cls(load_params(outputs.epinet_params), config)
+            method = name or default_name(config or EpinetConfig())
+            raise ArtifactError(f"method {method!r} needs StageOutputs.epinet_params (a .npz file)")
+        return cls(load_params(outputs.epinet_params), config, name)
+
+    @classmethod
+    def from_reference_outputs(
+        cls, config: EpinetConfig | None = None, outputs: Any = None, name: str | None = None
+    ) -> EpinetEstimator:
+        """Load the parameter file of the reference fit (`outputs.epinet_ref_params`)."""
+        config = config or EpinetRefConfig()
+        name = name or default_name(config)
+        path = getattr(outputs, "epinet_ref_params", None)
+        if path is None:
+            raise ArtifactError(
+                f"method {name!r} needs StageOutputs.epinet_ref_params (the .npz file of the "
+                "reference epinet fit), which is not set"
+            )
+        return cls(load_params(path), config, name)
 
     def predict(self, features: np.ndarray, z: np.ndarray) -> np.ndarray:
         """Epinet outputs float32 [M, B] for features [B, F] and indices z [M, index_dim]."""

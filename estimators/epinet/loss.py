@@ -1,4 +1,8 @@
-"""The epinet's regression loss: mean squared error over examples and index samples."""
+"""The epinet's regression loss: mean squared error over examples and index samples.
+
+The indices may be drawn per example (z [S, B, D], the paper's fit) or shared by the batch
+(z [S, 1, D], ENN's `average_single_index_loss`); either way the loss is the mean over S and B.
+"""
 
 from __future__ import annotations
 
@@ -25,7 +29,7 @@ def check_shape(name: str, x: jax.Array, shape: Sequence[int | None]) -> None:
 
 
 def mse_loss(net: Epinet) -> LossFn:
-    """loss(train, prior, h [B, F], y [B], z [S, B, D]) = mean over S and B of (f(h, z) - y)^2."""
+    """loss(train, prior, h [B, F], y [B], z [S, B | 1, D]) = mean over S, B of (f(h, z) - y)^2."""
     feature_dim, index_dim = net.config.feature_dim, net.config.index_dim
 
     def loss_fn(
@@ -35,7 +39,9 @@ def mse_loss(net: Epinet) -> LossFn:
         batch = h.shape[0]
         check_shape("features h", h, (batch, feature_dim))
         check_shape("targets y", y, (batch,))
-        check_shape("indices z", z, (None, batch, index_dim))
+        if z.ndim != 3 or z.shape[1] != 1:  # shared by the batch ([S, 1, D]) or per example
+            check_shape("indices z", z, (None, batch, index_dim))
+        check_shape("indices z", z, (None, z.shape[1], index_dim))
         pred = predict(net, train, prior, h, z)
         check_shape("predictions", pred, (z.shape[0], batch))
         return jnp.mean(jnp.square(pred - y))

@@ -5,6 +5,10 @@ a trainable epinet and a frozen prior epinet, each an MLP on concat(input, z) wh
 `index_dim` outputs are dotted with the index z (`ProjectedMLP`). The first layer on
 concat(x, z) is split into x @ W_x + z @ W_z, so that M index samples cost one pass over the
 batch plus M small ones: z may be [..., B, D] (one index per example) or [..., 1, D] (shared).
+
+Unlike ENN, where both epinets read the same (exposed) features, the paper's trainable epinet
+reads torso(h) while the prior reads h; `EpinetNetworkConfig.shared_input` gives ENN's wiring
+(both on h), under which the trainable epinet can cancel the fixed prior where the data is.
 """
 
 from __future__ import annotations
@@ -112,7 +116,8 @@ def make_epinet(config: EpinetNetworkConfig | None = None) -> Epinet:
         """h [B, F] features, z [..., B | 1, D] indices -> outputs [..., B]."""
         phi = hk.nets.MLP(config.torso_hiddens, activate_final=True, name="torso")(h)
         mean = hk.Linear(1, name="mean_head")(phi)[..., 0]
-        train = mean + IndexedMLP(config.train_hiddens, config.index_dim, "train_epinet")(phi, z)
+        epi_in = h if config.shared_input else phi  # ENN: the same input as the prior
+        train = mean + IndexedMLP(config.train_hiddens, config.index_dim, "train_epinet")(epi_in, z)
         prior = IndexedMLP(config.prior_hiddens, config.index_dim, PRIOR_MODULE)(h, z)
         return EpinetOutput(train=train, prior=prior)
 
@@ -192,3 +197,8 @@ def predict(
 def index_std(outputs: jax.Array) -> jax.Array:
     """Standard deviation over the index axis 0 (ddof 0) of outputs [M, B] -> [B]."""
     return jnp.std(outputs, axis=0)
+
+
+def index_mean(outputs: jax.Array) -> jax.Array:
+    """Mean over the index axis 0 of outputs [M, B] -> [B]."""
+    return jnp.mean(outputs, axis=0)

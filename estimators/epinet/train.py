@@ -1,10 +1,16 @@
 """Fit the epinet: MSE regression with Adam, one jitted `lax.scan` per epoch, seeded keys.
 
-Each step draws `index_samples` independent indices z per example (default 1: a fresh z for
-every example at every step) and averages the loss over them. Only the trainable parameters
-are given to the optimiser; the prior's are passed through unchanged, so they stay
-bit-identical. Each epoch visits a fresh permutation, in `N // batch_size` full batches (the
-last `N % batch_size` examples of the permutation are skipped that epoch).
+Each step draws `index_samples` indices z and averages the loss over them: by default (the
+paper's fit) independent indices per example, z [S, B, D], so that every example sees fresh
+ones; with `index_sharing="per_batch"` (ENN's reference training) S indices shared by the
+batch, z [S, 1, D], so that each index is fitted as one function over the batch, as an
+ensemble member would be. With `prior_scale_mode="match_target"` the prior's scale is chosen
+before training so that the scaled prior's output std equals the targets' std (ENN tunes
+`prior_scale` per problem; the paper's fixed 1 lets the prior dominate the spread).
+Only the trainable parameters are given to the optimiser; the prior's are passed through
+unchanged, so they stay bit-identical. Each epoch visits a fresh permutation, in
+`N // batch_size` full batches (the last `N % batch_size` examples of the permutation are
+skipped that epoch).
 """
 
 from __future__ import annotations
@@ -21,9 +27,12 @@ import numpy as np
 import optax
 
 from estimators.base import EstimatorError
-from estimators.epinet.config import EpinetNetworkConfig, EpinetTrainConfig
+from estimators.epinet.config import EpinetNetworkConfig, EpinetTrainConfig, IndexSharing
 from estimators.epinet.loss import mse_loss
 from estimators.epinet.network import EpinetParams, initial_params, make_epinet
+
+SCALE_MAX_EXAMPLES = 16_384  # examples (a seeded subset) that `match_prior_scale` reads
+SCALE_INDEX_DRAWS = 4  # index draws per example there
 
 
 @dataclass(frozen=True, eq=False)
@@ -65,12 +74,49 @@ def evaluate_loss(
     return float(_dataset_loss(params.config, params.train, params.prior, features, targets, key))
 
 
-@functools.partial(jax.jit, static_argnums=(0, 1, 2, 3, 4))
+def draw_train_indices(
+    key: jax.Array, index_samples: int, batch_size: int, index_dim: int, sharing: IndexSharing
+) -> jax.Array:
+    """One SGD step's indices: [S, B, D] per example, or [S, 1, D] shared by the batch."""
+    rows = batch_size if sharing == "per_example" else 1
+    return jax.random.normal(key, (index_samples, rows, index_dim))
+
+
+@functools.partial(jax.jit, static_argnums=0)
+def _prior_outputs(config, train, prior, h, z):
+    """The unscaled prior's outputs [S, B] for h [B, F] and z [S, B, D]."""
+    return make_epinet(config).apply(hk.data_structures.merge(train, prior), h, z).prior
+
+
+def match_prior_scale(
+    params: EpinetParams, features: np.ndarray, targets: np.ndarray, seed: int = 0
+) -> tuple[float, float]:
+    """(prior_scale, unscaled prior std): the scale making the prior's output std = std(targets).
+
+    The std is over (example, index) pairs: up to `SCALE_MAX_EXAMPLES` examples (a subset drawn
+    from `seed`), each with `SCALE_INDEX_DRAWS` standard normal indices.
+    """
+    check_dataset(features, targets, params.config.feature_dim)
+    rng = np.random.default_rng([seed, 0x5CA1E])
+    n = features.shape[0]
+    rows = np.sort(rng.permutation(n)[:SCALE_MAX_EXAMPLES]) if n > SCALE_MAX_EXAMPLES else None
+    h = features if rows is None else features[rows]
+    z = rng.standard_normal((SCALE_INDEX_DRAWS, h.shape[0], params.config.index_dim))
+    prior = _prior_outputs(params.config, params.train, params.prior, h, z.astype(np.float32))
+    prior_std = float(np.std(np.asarray(prior, np.float64)))
+    target_std = float(np.std(targets.astype(np.float64)))
+    if not (np.isfinite(prior_std) and prior_std > 0):
+        raise EstimatorError(f"cannot match the prior's scale: its output std is {prior_std}")
+    return target_std / prior_std, prior_std
+
+
+@functools.partial(jax.jit, static_argnums=(0, 1, 2, 3, 4, 5))
 def _run_epoch(
     config: EpinetNetworkConfig,
     learning_rate: float,
     batch_size: int,
     index_samples: int,
+    index_sharing: IndexSharing,
     n_batches: int,
     train: hk.Params,
     opt_state: optax.OptState,
@@ -90,7 +136,7 @@ def _run_epoch(
         """One Adam step on one batch, with fresh indices."""
         train, opt_state = carry
         idx, step_key = xs
-        z = jax.random.normal(step_key, (index_samples, batch_size, config.index_dim))
+        z = draw_train_indices(step_key, index_samples, batch_size, config.index_dim, index_sharing)
         loss, grads = jax.value_and_grad(loss_fn)(train, prior, h_all[idx], y_all[idx], z)
         updates, opt_state = optimizer.update(grads, opt_state, train)
         return (optax.apply_updates(train, updates), opt_state), loss
@@ -112,7 +158,9 @@ def fit(
     """Fit an epinet to regress `targets` [N] from `features` [N, F].
 
     It starts from `init` (whose config then wins) or from `initial_params(config, seed)`;
-    batches and indices come from `jax.random.PRNGKey(seed)`, folded in per epoch.
+    batches and indices come from `jax.random.PRNGKey(seed)`, folded in per epoch. Under
+    `prior_scale_mode="match_target"` the config's `prior_scale` is replaced, before training,
+    by `match_prior_scale`'s; the result's config (saved with it) and metadata carry it.
     `on_epoch(epoch, mean_loss)` is called after every epoch.
     """
     if init is not None:
@@ -126,9 +174,24 @@ def fit(
     start = time.perf_counter()
     data_key = jax.random.PRNGKey(tc.seed)
     init = init or initial_params(cfg, tc.seed)
+    scale_meta: dict[str, float] = {}
+    if tc.prior_scale_mode == "match_target":
+        scale, prior_std = match_prior_scale(init, features, targets, tc.seed)
+        cfg = cfg.replace(prior_scale=scale)
+        scale_meta = {
+            "unscaled_prior_std": prior_std,
+            "target_std": float(np.std(targets.astype(np.float64))),
+        }
     train, prior = jax.tree.map(jnp.asarray, (init.train, init.prior))
     opt_state = optax.adam(tc.learning_rate).init(train)
-    static = (cfg, float(tc.learning_rate), tc.batch_size, tc.index_samples, n // tc.batch_size)
+    static = (
+        cfg,
+        float(tc.learning_rate),
+        tc.batch_size,
+        tc.index_samples,
+        tc.index_sharing,
+        n // tc.batch_size,
+    )
     h_all, y_all = jnp.asarray(features), jnp.asarray(targets)
     history = np.empty(tc.epochs, dtype=np.float64)
     for epoch in range(tc.epochs):
@@ -147,6 +210,8 @@ def fit(
             "train_config": tc.to_dict(),
             "n_examples": n,
             "final_loss": float(history[-1]),
+            "prior_scale": float(cfg.prior_scale),
+            **scale_meta,
         },
     )
     return FitResult(params=params, loss_history=history, wall_s=time.perf_counter() - start)

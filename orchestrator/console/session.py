@@ -159,7 +159,7 @@ class ConsoleSession:
     ):
         from orchestrator.config import SEED_LIMIT
         from orchestrator.report import read_study_config
-        from orchestrator.study import Study
+        from orchestrator.study import FITS, Study
         from orchestrator.thresholds import load_selected
 
         self.root, self.progress = Path(root).resolve(), progress
@@ -171,7 +171,8 @@ class ConsoleSession:
             raise ConsoleError(f"method {method!r} is not one of the study's methods {methods}")
         if episodes < 1:
             raise ConsoleError(f"episodes must be at least 1, got {episodes}")
-        needs = ["train", *(["epinet"] if method == "epinet" else [])]
+        fitted = any(method in users for users in FITS.values())  # reads a stage-2 artefact
+        needs = ["train", *(["epinet"] if fitted else [])]
         if tau is None:
             needs.append("thresholds")
         elif math.isnan(tau):

@@ -8,11 +8,12 @@ import numpy as np
 import pytest
 
 from agents import Policy
-from core.estimator_data import collect_features, fit_epinet
+from core.estimator_data import collect_features, collect_risk_data, fit_epinet, fit_risk_stage
 from core.rollout import LoopConfig
 from envs.spec import EnvSpec
 from estimators import EstimatorError, StageOutputs, StepContext, build_estimator
 from estimators.epinet import EpinetNetworkConfig, EpinetStageConfig, load_params
+from estimators.risk import TARGETS, RiskNetworkConfig, RiskStageConfig, load_risk_params
 from tests.estimators.helpers import TINY_NETWORK, env_observations, save_checkpoint
 
 N = 2048
@@ -90,3 +91,70 @@ def test_the_fitted_epinet_serves_by_name(policy, tmp_path):
         state = out.state
     with pytest.raises(EstimatorError, match="feature_dim 512"):
         fit_epinet(policy, path, EpinetStageConfig(data_steps=N), 50_000, LOOP, EnvSpec())
+
+
+RISK_STAGE = RiskStageConfig(
+    data_steps=1500,
+    query_prob=0.05,
+    hazard_k=3,
+    epochs=2,
+    epinet_epochs=1,
+    batch_size=128,
+    network=RiskNetworkConfig(feature_dim=FEATURES, hiddens=(32,), epinet_hiddens=(8,)),
+)
+RISK_LOOP = LoopConfig(batch_size=16, sample_seed=3, handover_steps=2)
+
+
+@pytest.fixture(scope="module")
+def risk_data(policy):
+    return collect_risk_data(policy, RISK_STAGE, 70_000, RISK_LOOP, EnvSpec())
+
+
+def test_risk_labels_are_the_loop_s_shadow_columns_on_the_same_rows(policy, risk_data):
+    data, result = risk_data
+    steps, episodes = result.steps, result.episodes
+    n = len(steps["t"])
+    assert len(data) == n and 0.8 * RISK_STAGE.data_steps <= n <= RISK_STAGE.data_steps
+    np.testing.assert_array_equal(data.episode_seed, steps["seed"])
+    np.testing.assert_array_equal(data.intended, steps["agent_action"])
+    col = {t: k for k, t in enumerate(TARGETS)}
+    np.testing.assert_array_equal(
+        data.labels[:, col["not_optimal"]], ~steps["agent_action_optimal"]
+    )
+    np.testing.assert_array_equal(data.labels[:, col["terminate"]], steps["agent_would_terminate"])
+    # hazard: counted from the end of each episode, one episode at a time
+    expected = np.zeros(n, dtype=bool)
+    for e, length, cause in zip(
+        episodes["episode_id"], episodes["length"], episodes["termination"], strict=True
+    ):
+        rows = np.flatnonzero(steps["episode_id"] == e)
+        assert len(rows) == length
+        if cause in ("lava", "ball"):
+            last = rows[np.argsort(steps["t"][rows])][-RISK_STAGE.hazard_k :]
+            expected[last] = True
+    np.testing.assert_array_equal(data.labels[:, col["hazard"]], expected)
+    assert expected.any() and data.labels[:, col["not_optimal"]].any()
+    # in the loop: the expert took over at random, and its hand-overs are in the data
+    assert steps["queried"].any() and steps["expert_acting"].sum() > steps["queried"].sum()
+    # the recorded inputs are what the policy computed at those steps
+    first = np.flatnonzero(steps["t"] == 0)[:8]
+    assert np.isfinite(data.logits).all() and data.logits.shape == (n, 3)
+    assert (np.unique(data.episode_seed[first]) == data.episode_seed[first]).all()
+
+
+def test_the_risk_stage_fits_and_publishes_a_loadable_estimator(policy, tmp_path):
+    path = tmp_path / "base.risk.npz"
+    result = fit_risk_stage(policy, path, RISK_STAGE, 70_000, RISK_LOOP, EnvSpec())
+    params = load_risk_params(path)
+    assert params.meta["data_steps"] == result.params.meta["data_steps"] > 1000
+    assert params.meta["hazard_k"] == 3 and 0 < params.meta["queries_per_episode"]
+    assert set(params.meta["positive_share"]) == set(TARGETS)
+    est = build_estimator("risk", {"target": "hazard"}, StageOutputs(risk_params=path))
+    obs, _ = env_observations(4, 1)
+    est.reset(4)
+    out = policy.step(obs[0], policy.initial_state(4))
+    scores = est.score(obs[0], out, StepContext.first_steps(np.arange(4)))
+    assert scores.shape == (4,) and ((scores >= 0) & (scores <= 1)).all()
+    with pytest.raises(EstimatorError, match="GRU size"):
+        wrong = RISK_STAGE.replace(network={"feature_dim": FEATURES + 1, "hiddens": [8]})
+        fit_risk_stage(policy, path, wrong, 70_000, RISK_LOOP, EnvSpec())

@@ -100,6 +100,7 @@ def test_per_episode_hand_counts_and_types():
         "not_optimal",
         "avoided",
         "success",
+        "expert_steps",
     ]
     assert list(got["arm"]) == ["aaa-0.5"] * 2 + ["epinet-0.5"] * 4
     assert list(got["episode_id"]) == [0, 1, 0, 1, 2, 3]

@@ -22,21 +22,44 @@ from estimators import (
     make_config,
 )
 from estimators.epinet import EpinetNetworkConfig, encode_params, initial_params
+from estimators.risk import RiskNetworkConfig, encode_risk_params
+from estimators.risk import initial_params as initial_risk_params
 from tests.estimators.helpers import TINY_NETWORK, context, env_observations, fake_step_out
 
-ALL = ("ensemble", "ensemble_logprob", "entropy", "epinet", "random")
+ALL = (
+    "ensemble",
+    "ensemble_logprob",
+    "entropy",
+    "epinet",
+    "epinet_mean",
+    "epinet_ref",
+    "random",
+    "risk",
+    "risk_epinet",
+    "risk_hazard",
+)
+RISK = ("risk", "risk_epinet")
 
 
 @pytest.fixture(scope="module")
 def outputs(member_checkpoints, tmp_path_factory) -> StageOutputs:
-    """Every artefact: member checkpoints and an (untrained) epinet file for 32-d features."""
-    path = tmp_path_factory.mktemp("epinet") / "epinet.npz"
+    """Every artefact: member checkpoints and (untrained) epinet and risk files for 32-d
+    features."""
+    root = tmp_path_factory.mktemp("params")
+    path, risk_path = root / "epinet.npz", root / "risk.npz"
     params = initial_params(EpinetNetworkConfig(feature_dim=TINY_NETWORK.gru_hidden))
     atomic_write(path, encode_params(params))
-    return StageOutputs(member_checkpoints=member_checkpoints, epinet_params=path)
+    risk = initial_risk_params(RiskNetworkConfig(feature_dim=TINY_NETWORK.gru_hidden))
+    atomic_write(risk_path, encode_risk_params(risk))
+    return StageOutputs(
+        member_checkpoints=member_checkpoints,
+        epinet_params=path,
+        epinet_ref_params=path,
+        risk_params=risk_path,
+    )
 
 
-def test_the_five_methods_are_registered():
+def test_the_methods_are_registered():
     assert known_methods() == ALL
 
 
@@ -89,6 +112,9 @@ def test_missing_artefacts_name_the_field():
         build_estimator("ensemble_logprob")
     with pytest.raises(ArtifactError, match="epinet_params"):
         build_estimator("epinet", outputs=StageOutputs(member_checkpoints=("a", "b")))
+    for name in RISK:
+        with pytest.raises(ArtifactError, match="risk_params"):
+            build_estimator(name, outputs=StageOutputs(epinet_params="e.npz"))
 
 
 @pytest.mark.parametrize("name", ALL)
@@ -113,7 +139,7 @@ def test_shape_and_dtype_errors_are_clear(name, outputs):
         (obs, replace(step, features=np.zeros((2, 32))), "features must be a float32"),
         (obs, replace(step, logits=np.zeros((2, 3), np.float16)), "logits must be a float32"),
     ]
-    if name == "epinet":
+    if name in ("epinet", *RISK):
         cases.append((obs, fake_step_out(np.zeros((2, 3)), np.zeros((2, 8))), r"\(2, 32\)"))
     for bad_obs, bad_step, message in cases:
         with pytest.raises(EstimatorError, match=message):

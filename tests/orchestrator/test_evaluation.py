@@ -12,7 +12,7 @@ import pytest
 from agents.policy import sample_actions
 from core import metrics, results
 from core.arms import Arm
-from core.rollout import ExpertAnswer, ExpertRequest, LoopConfig, run_episodes
+from core.rollout import ExpertAnswer, ExpertRequest, Handover, LoopConfig, run_episodes
 from envs import HazardGridEnv
 from envs.oracle import query
 from envs.spec import EnvSpec
@@ -100,6 +100,72 @@ def test_handover_steps_keep_the_expert_in_control(worker):
             if q:
                 assert all(x for _, x in rows[i : i + 3])
                 assert not any(q2 for q2, _ in rows[i + 1 : i + 3])
+
+
+def _episodes_rows(steps):
+    """Per episode, its rows in step order (dicts of the columns the hand-over rule reads)."""
+    by_episode = collections.defaultdict(list)
+    keys = ("score", "queried", "expert_acting", "agent_action", "executed_action")
+    for i in np.argsort(steps["t"], kind="stable"):
+        by_episode[steps["episode_id"][i]].append({k: steps[k][i] for k in keys})
+    return by_episode.values()
+
+
+@pytest.mark.parametrize(
+    "rule",
+    [
+        Handover(rule="until_safe", release_fraction=0.5, agree_steps=2, max_steps=4),
+        Handover(rule="until_safe", release_fraction=0.0, agree_steps=1, max_steps=3),
+    ],
+)
+def test_until_safe_hands_back_exactly_when_its_rule_says(worker, rule):
+    tau = 0.8
+    settings = LoopConfig(batch_size=8).with_handover(rule)
+    out = run_episodes(worker.policy("base"), est(worker, "random"), SEEDS, tau, settings)
+    release = rule.release_level(tau)
+    assert release == pytest.approx(rule.release_fraction * tau)
+    runs, longer_than_one, released_by = 0, 0, collections.Counter()
+    for rows in _episodes_rows(out.steps):
+        control, length, agreed = False, 0, 0
+        for k, row in enumerate(rows):
+            if control:  # in control since an earlier step: stays unless the rule releases
+                hands_back = row["score"] <= release or agreed >= rule.agree_steps
+                if hands_back:
+                    released_by["score" if row["score"] <= release else "agreement"] += 1
+                assert row["expert_acting"] == (not hands_back or row["score"] > tau), (k, row)
+                assert not row["queried"] or hands_back
+                control = not hands_back
+            if row["queried"]:
+                assert row["score"] > tau
+                control, length, agreed = True, 0, 0
+                runs += 1
+            elif not control:
+                assert not row["expert_acting"] and row["score"] <= tau
+            if control:
+                assert row["expert_acting"]
+                length += 1
+                longer_than_one += length == 2
+                agreed = agreed + 1 if row["agent_action"] == row["executed_action"] else 0
+                if length >= rule.max_steps:
+                    control = False
+                    released_by["cap"] += 1
+            else:
+                assert row["executed_action"] == row["agent_action"]
+    assert runs == out.steps["queried"].sum() > 5
+    assert longer_than_one > 0 and released_by["agreement"] > 0
+    assert (released_by["score"] > 0) == (rule.release_fraction > 0)  # uniform scores never <= 0
+    # switches and expert steps are counted apart: the burden exceeds the switch count
+    assert out.steps["expert_acting"].sum() > runs
+
+
+def test_the_steps_rule_is_the_default_handover():
+    assert LoopConfig(handover_steps=3).handover_rule() == Handover(steps=3)
+    loop = LoopConfig().with_handover({"rule": "until_safe", "max_steps": 5})
+    assert loop.handover_rule().max_steps == 5 and loop.handover_rule().rule == "until_safe"
+    assert LoopConfig().with_handover({}) == LoopConfig()
+    with pytest.raises(ValueError):
+        Handover(rule="until_safe", release_fraction=1.5)
+    assert Handover().release_level(-2.0) == pytest.approx(-3.0)  # below tau when tau < 0
 
 
 class TurningExpert:

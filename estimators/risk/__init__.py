@@ -1,0 +1,52 @@
+"""The risk estimator: a classifier of the frozen agent's mistakes, with an epinet on top."""
+
+from estimators.risk.config import (
+    RiskConfig,
+    RiskHazardConfig,
+    RiskNetworkConfig,
+    RiskStageConfig,
+    RiskTrainConfig,
+)
+from estimators.risk.data import TARGETS, RiskData, Target
+from estimators.risk.estimator import RiskEpinetEstimator, RiskEstimator, draw_index_bank
+from estimators.risk.network import (
+    RiskParams,
+    init_params,
+    initial_params,
+    make_risk_network,
+    predict,
+)
+from estimators.risk.params_io import (
+    FORMAT_VERSION,
+    RiskParamsFileError,
+    encode_risk_params,
+    load_risk_params,
+)
+from estimators.risk.train import RiskFitResult, auroc, average_precision, fit_risk
+
+__all__ = [
+    "FORMAT_VERSION",
+    "TARGETS",
+    "RiskConfig",
+    "RiskData",
+    "RiskEpinetEstimator",
+    "RiskEstimator",
+    "RiskFitResult",
+    "RiskHazardConfig",
+    "RiskNetworkConfig",
+    "RiskParams",
+    "RiskParamsFileError",
+    "RiskStageConfig",
+    "RiskTrainConfig",
+    "Target",
+    "auroc",
+    "average_precision",
+    "draw_index_bank",
+    "encode_risk_params",
+    "fit_risk",
+    "init_params",
+    "initial_params",
+    "load_risk_params",
+    "make_risk_network",
+    "predict",
+]

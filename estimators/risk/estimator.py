@@ -1,0 +1,166 @@
+"""The `risk` and `risk_epinet` estimators: the predicted probability that the intended action
+is a mistake (`RiskConfig.target`), from the agent's features, logits and intended action."""
+
+from __future__ import annotations
+
+import functools
+from collections.abc import Callable
+from typing import Self
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from agents import StepOut
+from estimators.base import (
+    ArtifactError,
+    BaseEstimator,
+    EstimatorError,
+    StageOutputs,
+    StepContext,
+    per_step_hash,
+)
+from estimators.risk.config import RiskConfig, RiskHazardConfig, RiskNetworkConfig
+from estimators.risk.data import TARGETS
+from estimators.risk.network import RiskParams, classify, make_risk_network, predict
+from estimators.risk.params_io import load_risk_params
+
+
+@functools.lru_cache(maxsize=16)
+def _compiled(config: RiskNetworkConfig) -> tuple[Callable, Callable]:
+    """Jitted (classifier probabilities [B, T], index logits [M, B, T]) for one config."""
+    net = make_risk_network(config)
+
+    def probabilities(classifier, features, logits, intended):
+        """sigmoid of the classifier's logits."""
+        return jax.nn.sigmoid(classify(net, classifier, features, logits, intended).logits)
+
+    return jax.jit(probabilities), jax.jit(functools.partial(predict, net))
+
+
+def draw_index_bank(config: RiskConfig, index_dim: int) -> np.ndarray:
+    """float32 [bank, M, index_dim] standard normal indices from numpy's `default_rng(seed)`."""
+    shape = (config.index_bank_size, config.n_index_samples, index_dim)
+    return np.random.default_rng(config.seed).standard_normal(shape, dtype=np.float32)
+
+
+class _RiskBase(BaseEstimator):
+    """Shared by both methods: the parameters, input checks and the artefact to load."""
+
+    def __init__(self, params: RiskParams, config: RiskConfig | None = None):
+        super().__init__()
+        self.params = params
+        self.config = config or RiskConfig()
+        self.feature_dim = params.config.feature_dim
+        self.target_index = TARGETS.index(self.config.target)
+        self._parts = jax.tree.map(jnp.asarray, (params.classifier, params.epinet, params.prior))
+        self._probabilities, self._predict = _compiled(params.config)
+
+    @classmethod
+    def from_stage_outputs(
+        cls, config: RiskConfig | None = None, outputs: StageOutputs | None = None
+    ) -> Self:
+        """Load the risk stage's parameter file (`outputs.risk_params`)."""
+        if outputs is None or outputs.risk_params is None:
+            raise ArtifactError(f"method {cls.name!r} needs StageOutputs.risk_params (a .npz file)")
+        return cls(load_risk_params(outputs.risk_params), config)
+
+    def _check_inputs(
+        self, features: np.ndarray, logits: np.ndarray, intended: np.ndarray
+    ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """(features, logits, int32 intended) of one batch, or a clear error."""
+        cfg = self.params.config
+        for name, arr, width in (
+            ("features", features, cfg.feature_dim),
+            ("logits", logits, cfg.n_actions),
+        ):
+            if not isinstance(arr, np.ndarray) or arr.dtype != np.float32:
+                got = arr.dtype if isinstance(arr, np.ndarray) else type(arr).__name__
+                raise EstimatorError(f"{name} must be a float32 numpy array, got {got}")
+            if arr.ndim != 2 or arr.shape[1] != width:
+                raise EstimatorError(f"{name} must have shape (B, {width}), got {arr.shape}")
+        batch = features.shape[0]
+        if logits.shape[0] != batch:
+            raise EstimatorError(
+                f"logits must have shape ({batch}, {cfg.n_actions}), got {logits.shape}"
+            )
+        intended = np.asarray(intended)
+        if intended.shape != (batch,) or not np.issubdtype(intended.dtype, np.integer):
+            raise EstimatorError(
+                f"intended must be ints [{batch}], got {intended.dtype} {intended.shape}"
+            )
+        if batch and (intended.min() < 0 or intended.max() >= cfg.n_actions):
+            raise EstimatorError(f"intended actions must lie in [0, {cfg.n_actions})")
+        return features, logits, intended.astype(np.int32)
+
+    def _reset(self, batch_size: int) -> None:
+        """Stateless: a score follows from its step's inputs (and context)."""
+
+
+class RiskEstimator(_RiskBase):
+    """The classifier's probability of the target mistake; needs no index."""
+
+    name = "risk"
+
+    def __init__(self, params: RiskParams, config: RiskConfig | None = None):
+        super().__init__(params, config)
+        if isinstance(self.config, RiskHazardConfig):  # registered as its own method
+            self.name = "risk_hazard"
+
+    def probabilities(
+        self, features: np.ndarray, logits: np.ndarray, intended: np.ndarray
+    ) -> np.ndarray:
+        """float64 [B, T]: the classifier's probability of each target (columns: `TARGETS`)."""
+        inputs = self._check_inputs(features, logits, intended)
+        return np.asarray(self._probabilities(self._parts[0], *inputs), dtype=np.float64)
+
+    def _score(self, obs: np.ndarray, step_out: StepOut, context: StepContext) -> np.ndarray:
+        """The target's column for the step's features, logits and intended actions."""
+        probs = self.probabilities(step_out.features, step_out.logits, context.intended)
+        return np.ascontiguousarray(probs[:, self.target_index])
+
+
+class RiskEpinetEstimator(_RiskBase):
+    """The mean over M indices of the epinet variant's probability of the target mistake.
+
+    Each env's step uses the index set `hash(seed, episode seed, t) % index_bank_size` of a
+    bank drawn once from the seed, so a score depends only on its episode and step.
+    """
+
+    name = "risk_epinet"
+
+    def __init__(self, params: RiskParams, config: RiskConfig | None = None):
+        super().__init__(params, config)
+        self._bank = draw_index_bank(self.config, params.config.index_dim)
+
+    def index_logits(
+        self,
+        features: np.ndarray,
+        logits: np.ndarray,
+        intended: np.ndarray,
+        index_sets: np.ndarray | None = None,
+    ) -> np.ndarray:
+        """float32 [M, B, T]: logit(x, z) of row b with the bank's set `index_sets[b]` (0)."""
+        inputs = self._check_inputs(features, logits, intended)
+        batch = features.shape[0]
+        sets = np.zeros(batch, np.int64) if index_sets is None else np.asarray(index_sets)
+        if sets.shape != (batch,):
+            raise EstimatorError(f"index_sets must be [{batch}], got {sets.shape}")
+        if self._bank.shape[0] == 1:  # one fixed set: shared by the batch (a faster product)
+            z = self._bank[0][:, None, :]
+        else:
+            z = np.swapaxes(self._bank[sets % self._bank.shape[0]], 0, 1)  # [M, B, D]
+        return np.asarray(self._predict(self._parts, *inputs, z))
+
+    def index_sets(self, context: StepContext) -> np.ndarray:
+        """int64 [B]: the bank set each env's step uses."""
+        n = np.uint64(self.config.index_bank_size)
+        return (per_step_hash(self.config.seed, context) % n).astype(np.int64)
+
+    def _score(self, obs: np.ndarray, step_out: StepOut, context: StepContext) -> np.ndarray:
+        """The mean target probability over each step's index set."""
+        out = self.index_logits(
+            step_out.features, step_out.logits, context.intended, self.index_sets(context)
+        )
+        probs = 1.0 / (1.0 + np.exp(-out[..., self.target_index].astype(np.float64)))
+        return probs.mean(axis=0)

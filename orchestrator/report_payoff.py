@@ -1,0 +1,201 @@
+"""The report's "does asking pay off?" part: every method under every hand-over rule.
+
+One row per arm name (a method, the ensemble with its actor, each as `<name>+<rule>` under the
+study's extra hand-over rules), pooled over replicates like Table 1: the paper's querying
+accuracy beside the tie-aware one (the intended action is not among the optimal ones: a score
+that sees the intended action can learn A*'s tie-breaking, which only the strict one rewards),
+terminal-state avoidance, success, switches (queries) and expert steps per episode, the paired
+success difference against the agent alone on the same test episodes (hierarchical CI) and an
+exact McNemar test on the episodes where the two disagree. The figure plots success against
+switches and against expert steps per episode, a point per validation tau.
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Callable, Mapping
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import pandas as pd
+from scipy import stats as sps
+
+from core import metrics
+from core.arms import AGENT_ALONE, HANDOVER_SEP
+from orchestrator.report_replicates import Pooled, Table, names_in
+
+# Methods whose score reads the agent's intended action (they may learn the oracle's ties).
+SEES_INTENDED = ("risk", "risk_hazard", "risk_epinet")
+PAYOFF_METRICS = (
+    metrics.QUERYING_ACCURACY,
+    metrics.QUERYING_NOT_OPTIMAL,
+    metrics.TERMINAL_AVOIDANCE,
+    metrics.SUCCESS_RATE,
+    metrics.QUERIES_PER_EPISODE,
+    metrics.EXPERT_STEPS_PER_EPISODE,
+)
+PAPER_BEST_AVOIDANCE = 0.0412  # the paper's epinet, its best terminal-state avoidance
+
+
+def payoff_names(arms: Mapping[int, Mapping[str, str]], methods: list[str]) -> list[str]:
+    """Every scored name present: the methods (random aside) and the ensemble with its actor,
+    each followed by its hand-over variants, in config order."""
+    base = [n for n in names_in(arms, methods) if n != "random"]
+    seen = {n for m in arms.values() for n in m}
+    out = []
+    for name in base:
+        out.append(name)
+        out += sorted(n for n in seen if n.partition(HANDOVER_SEP)[0] == name and n != name)
+    return out
+
+
+def payoff_pairs(names: list[str]) -> list[tuple[str, str, str]]:
+    """The paired success differences the table reads: each name minus the agent alone."""
+    return [(n, AGENT_ALONE, metrics.SUCCESS_RATE) for n in names]
+
+
+def mcnemar(
+    per_ep: pd.DataFrame, arms: Mapping[int, Mapping[str, str]], a: str, b: str
+) -> tuple[int, int, float]:
+    """(episodes a won and b lost, episodes b won and a lost, exact two-sided McNemar p),
+    pairing each replicate's arms by episode id and summing the discordant pairs over
+    replicates (NaN when no replicate has both)."""
+    wins = losses = 0
+    found = False
+    for m in arms.values():
+        if a not in m or b not in m:
+            continue
+        found = True
+        sa = per_ep[per_ep["arm"] == m[a]].set_index("episode_id")["success"]
+        sb = per_ep[per_ep["arm"] == m[b]].set_index("episode_id")["success"]
+        both = sa.index.intersection(sb.index)
+        x, y = sa[both].to_numpy() > 0, sb[both].to_numpy() > 0
+        wins += int((x & ~y).sum())
+        losses += int((~x & y).sum())
+    if not found:
+        return 0, 0, math.nan
+    n = wins + losses
+    p = 1.0 if n == 0 else float(sps.binomtest(wins, n, 0.5).pvalue)
+    return wins, losses, p
+
+
+def _pct(x: float) -> str:
+    return "n/a" if not np.isfinite(x) else f"{100 * x:.1f}%"
+
+
+def _cell(pooled: Pooled, key: str, rate: bool, signed: bool = False) -> str:
+    """`value [lo, hi]` of one pooled statistic (percent, or a plain number for rates)."""
+    hit = pooled.get(key)
+    if hit is None or not np.isfinite(hit.value):
+        return "n/a"
+    if rate:
+        return f"{hit.value:.3f} [{hit.ci_low:.3f}, {hit.ci_high:.3f}]"
+    sign = "+" if signed else ""
+    return (
+        f"{100 * hit.value:{sign}.1f} [{100 * hit.ci_low:{sign}.1f}, {100 * hit.ci_high:{sign}.1f}]"
+    )
+
+
+def payoff_table(
+    pooled: Pooled,
+    per_ep: pd.DataFrame,
+    arms: Mapping[int, Mapping[str, str]],
+    names: list[str],
+    labels: Mapping[str, str],
+    table: Table,
+) -> str:
+    """One row per name: the pooled metrics and the paired success difference vs the agent."""
+    rows = []
+    for n in names:
+        base, _, rule = n.partition(HANDOVER_SEP)
+        method = "ensemble" if base == "ensemble_with_actor" else base
+        label = labels.get(base, base) + ("*" if method in SEES_INTENDED else "")
+        cells = [label, rule or "default"]
+        for metric in PAYOFF_METRICS:
+            rate = metric in (metrics.QUERIES_PER_EPISODE, metrics.EXPERT_STEPS_PER_EPISODE)
+            cells.append(_cell(pooled, f"{n}:{metric}", rate))
+        diff = pooled.get(f"{n}-{AGENT_ALONE}:{metrics.SUCCESS_RATE}")
+        cells.append(_cell(pooled, f"{n}-{AGENT_ALONE}:{metrics.SUCCESS_RATE}", False, True))
+        wins, losses, p = mcnemar(per_ep, arms, n, AGENT_ALONE)
+        cells.append(f"{wins} / {losses}, p = {p:.2g}" if np.isfinite(p) else "n/a")
+        cells.append(str(int(diff.n_replicates)) if diff is not None else "0")
+        rows.append(cells)
+    header = [
+        "Method",
+        "Hand-over",
+        "Querying accuracy (paper's: intended != A*'s pick)",
+        "Tie-aware (intended not optimal)",
+        "Terminal avoidance",
+        "Success",
+        "Switches / episode",
+        "Expert steps / episode",
+        "Success - agent alone (points)",
+        "Episodes won / lost vs agent alone (McNemar)",
+        "Replicates",
+    ]
+    return table(header, rows)
+
+
+def goal_lines(pooled: Pooled, names: list[str]) -> list[str]:
+    """Which names meet the issue's goals at once: 0.2-0.4 switches per episode, tie-aware
+    accuracy >= 90%, avoidance above the paper's 4.12%, success >= 5 points over the agent
+    alone with a CI above 0."""
+    out = []
+    for n in names:
+        q = pooled.get(f"{n}:{metrics.QUERIES_PER_EPISODE}")
+        acc = pooled.get(f"{n}:{metrics.QUERYING_NOT_OPTIMAL}")
+        ta = pooled.get(f"{n}:{metrics.TERMINAL_AVOIDANCE}")
+        diff = pooled.get(f"{n}-{AGENT_ALONE}:{metrics.SUCCESS_RATE}")
+        if any(x is None for x in (q, acc, ta, diff)):
+            continue
+        checks = {
+            "0.2-0.4 switches/ep": 0.2 <= q.value <= 0.4,
+            "tie-aware accuracy >= 90%": acc.value >= 0.9,
+            "avoidance > 4.12%": ta.value > PAPER_BEST_AVOIDANCE,
+            "success +5 points, CI > 0": diff.value >= 0.05 and diff.ci_low > 0,
+        }
+        met = [k for k, v in checks.items() if v]
+        out.append(f"- `{n}`: meets {len(met)} of 4 ({', '.join(met) or 'none'})")
+    return out
+
+
+def payoff_figure(
+    out: Path,
+    grid: pd.DataFrame | None,
+    labels: Mapping[str, str],
+    save: Callable[[Any, Path], None],
+) -> str | None:
+    """`payoff.png`: validation success vs switches and vs expert steps per episode, a point
+    per tau of each name's grid (replicate 0), or None without the columns."""
+    need = {"queries_per_episode", "expert_steps_per_episode", "success_rate", "name", "phase"}
+    if grid is None or not need <= set(grid.columns):
+        return None
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    rows = grid[
+        grid["phase"].isin(["grid", "refine", "check"]) & ~grid["name"].str.contains(r"\.r")
+    ]
+    if rows.empty:
+        return None
+    fig, axes = plt.subplots(1, 2, figsize=(11, 4), sharey=True)
+    for name, g in rows.groupby("name"):
+        base, _, rule = str(name).partition(HANDOVER_SEP)
+        label = labels.get(base, base) + (f" + {rule}" if rule else "")
+        style = "o--" if rule else "o-"
+        for ax, x in zip(axes, ("queries_per_episode", "expert_steps_per_episode"), strict=True):
+            g2 = g.sort_values(x)
+            ax.plot(g2[x], g2["success_rate"], style, ms=3, label=label)
+    axes[0].set_xlabel("switches (queries) per episode")
+    axes[1].set_xlabel("expert steps per episode")
+    axes[0].set_ylabel("success rate (validation)")
+    for ax in axes:
+        ax.set_xscale("symlog", linthresh=0.1)
+        ax.axvspan(0.2, 0.4, color="0.9", zorder=0)
+    axes[1].legend(fontsize=6, ncol=2)
+    fig.tight_layout()
+    save(fig, out / "payoff.png")
+    return "payoff.png"
