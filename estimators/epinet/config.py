@@ -17,6 +17,7 @@ from typing import Any, ClassVar, Literal
 from pydantic import Field, field_validator, model_validator
 
 from estimators.base import EstimatorConfig
+from estimators.host_init import check_layer_sizes
 
 Sizes = tuple[int, ...]
 IndexSharing = Literal["per_example", "per_batch"]
@@ -48,9 +49,7 @@ class EpinetNetworkConfig(EstimatorConfig):
     @field_validator("torso_hiddens", "train_hiddens", "prior_hiddens")
     @classmethod
     def _positive_sizes(cls, sizes: Sizes) -> Sizes:
-        if len(sizes) > 64 or any(not 1 <= s <= 1 << 16 for s in sizes):
-            raise ValueError("layer sizes must be at most 64 ints in 1..65536")
-        return sizes
+        return check_layer_sizes(sizes)
 
 
 class EpinetTrainConfig(EstimatorConfig):

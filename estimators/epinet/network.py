@@ -24,6 +24,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from estimators.epinet.config import EpinetNetworkConfig
+from estimators.host_init import host_init
 
 PRIOR_MODULE = "prior_epinet"  # parameters under this module are frozen
 
@@ -141,43 +142,10 @@ def param_shapes(config: EpinetNetworkConfig) -> hk.Params:
     return jax.eval_shape(make_epinet(config).init, jax.random.PRNGKey(0), h, z)
 
 
-def _fan_in(shapes: hk.Params, module: str, shape: tuple[int, ...]) -> int:
-    """The fan-in Haiku's default init uses; the split first layer counts as one on [x, z]."""
-    if module.endswith(("/x_in", "/z_in")):
-        base = module.rsplit("/", 1)[0]
-        return shapes[f"{base}/x_in"]["w"].shape[0] + shapes[f"{base}/z_in"]["w"].shape[0]
-    return shape[0]
-
-
 def init_params(config: EpinetNetworkConfig, seed: int = 0) -> tuple[hk.Params, hk.Params]:
-    """Fresh (trainable, prior) numpy parameters from numpy's `default_rng(seed)`.
-
-    Haiku's defaults (weights truncated normal at 2 std with std 1 / sqrt(fan_in), zero
-    biases), drawn on the host: initialising through XLA compiles a random-number kernel per
-    parameter, which took seconds on a busy 2-core machine.
-    """
-    shapes = param_shapes(config)
-    rng = np.random.default_rng(seed)
-    params: dict[str, dict[str, np.ndarray]] = {}
-    for module in sorted(shapes):
-        for name in sorted(shapes[module]):
-            shape = tuple(shapes[module][name].shape)
-            if name.startswith("b"):
-                value = np.zeros(shape, np.float32)
-            else:
-                value = _truncated_normal(rng, shape) / np.sqrt(_fan_in(shapes, module, shape))
-            params.setdefault(module, {})[name] = value.astype(np.float32)
-    return split_params(params)
-
-
-def _truncated_normal(rng: np.random.Generator, shape: tuple[int, ...]) -> np.ndarray:
-    """Standard normal draws redrawn until inside [-2, 2]."""
-    x = rng.standard_normal(shape)
-    bad = np.abs(x) > 2.0
-    while bad.any():
-        x[bad] = rng.standard_normal(int(bad.sum()))
-        bad = np.abs(x) > 2.0
-    return x
+    """Fresh (trainable, prior) numpy parameters: Haiku's defaults drawn on the host from
+    numpy's `default_rng(seed)` (`estimators.host_init`)."""
+    return split_params(host_init(param_shapes(config), seed))
 
 
 def initial_params(config: EpinetNetworkConfig, seed: int = 0) -> EpinetParams:

@@ -5,6 +5,7 @@ from __future__ import annotations
 from pydantic import Field, field_validator, model_validator
 
 from estimators.base import EstimatorConfig
+from estimators.host_init import check_layer_sizes
 from estimators.risk.data import Target
 
 Sizes = tuple[int, ...]
@@ -29,9 +30,7 @@ class RiskNetworkConfig(EstimatorConfig):
     @field_validator("hiddens", "epinet_hiddens")
     @classmethod
     def _positive_sizes(cls, sizes: Sizes) -> Sizes:
-        if len(sizes) > 64 or any(not 1 <= s <= 1 << 16 for s in sizes):
-            raise ValueError("layer sizes must be at most 64 ints in 1..65536")
-        return sizes
+        return check_layer_sizes(sizes)
 
 
 class RiskTrainConfig(EstimatorConfig):

@@ -21,6 +21,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from estimators.host_init import host_init
 from estimators.risk.config import RiskNetworkConfig
 from estimators.risk.data import TARGETS
 
@@ -216,24 +217,10 @@ def param_shapes(config: RiskNetworkConfig) -> tuple[hk.Params, hk.Params, hk.Pa
 
 
 def init_params(config: RiskNetworkConfig, seed: int = 0) -> tuple[hk.Params, hk.Params, hk.Params]:
-    """Fresh (classifier, epinet, prior) numpy parameters from numpy's `default_rng(seed)`.
-
-    Haiku's defaults (weights truncated normal at 2 std with std 1 / sqrt(fan_in), zero
-    biases), drawn on the host like `estimators.epinet.network.init_params`: through XLA, each
-    parameter would compile its own random-number kernel.
-    """
+    """Fresh (classifier, epinet, prior) numpy parameters: Haiku's defaults drawn on the host
+    from numpy's `default_rng(seed)` (`estimators.host_init`)."""
     parts = param_shapes(config)
-    shapes = {m: d for part in parts for m, d in part.items()}
-    rng = np.random.default_rng(seed)
-    values: dict[str, dict[str, np.ndarray]] = {}
-    for module in sorted(shapes):
-        for name in sorted(shapes[module]):
-            shape = tuple(shapes[module][name].shape)
-            if name.startswith("b"):
-                value = np.zeros(shape, np.float32)
-            else:
-                value = _truncated_normal(rng, shape) / np.sqrt(_fan_in(shapes, module, shape))
-            values.setdefault(module, {})[name] = value.astype(np.float32)
+    values = host_init({m: d for part in parts for m, d in part.items()}, seed)
     classifier, epinet, prior = ({m: values[m] for m in part} for part in parts)
     return classifier, epinet, prior
 
@@ -241,21 +228,3 @@ def init_params(config: RiskNetworkConfig, seed: int = 0) -> tuple[hk.Params, hk
 def initial_params(config: RiskNetworkConfig, seed: int = 0) -> RiskParams:
     """Freshly initialised parameters (see `init_params`)."""
     return RiskParams(config, *init_params(config, seed))
-
-
-def _fan_in(shapes: hk.Params, module: str, shape: tuple[int, ...]) -> int:
-    """The fan-in Haiku's default init uses; the split first layer counts as one on [e, z]."""
-    if module.endswith(("/x_in", "/z_in")):
-        base = module.rsplit("/", 1)[0]
-        return shapes[f"{base}/x_in"]["w"].shape[0] + shapes[f"{base}/z_in"]["w"].shape[0]
-    return shape[0]
-
-
-def _truncated_normal(rng: np.random.Generator, shape: tuple[int, ...]) -> np.ndarray:
-    """Standard normal draws redrawn until inside [-2, 2]."""
-    x = rng.standard_normal(shape)
-    bad = np.abs(x) > 2.0
-    while bad.any():
-        x[bad] = rng.standard_normal(int(bad.sum()))
-        bad = np.abs(x) > 2.0
-    return x

@@ -282,6 +282,7 @@ def synthetic(n_episodes: int, seed: int) -> tuple[pd.DataFrame, pd.DataFrame]:
             "episode_id": ep,
             "score": rng.random(n),
             "queried": rng.random(n) < 0.3,
+            "expert_acting": rng.random(n) < 0.4,
             "agent_action": rng.integers(0, 3, n),
             "oracle_action": rng.integers(0, 3, n),
             "agent_action_optimal": rng.random(n) < 0.6,
@@ -390,3 +391,21 @@ def test_paired_difference_is_the_mean_difference_with_a_pair_bootstrap():
     assert same == (0.0, 0.0, 0.0)
     with pytest.raises(ValueError, match="paired"):
         metrics.paired_difference(a, b[:3])
+
+
+def test_switches_and_expert_steps_are_counted_apart():
+    # ep 0: one query and a 3-step hand-over; ep 1: two one-step queries; ep 2: none
+    rows = [
+        (0, 0, 0.9, True, 0, 1, False, False),
+        (0, 1, 0.5, False, 1, 1, True, False),
+        (0, 2, 0.5, False, 1, 1, True, False),
+        (0, 3, 0.1, False, 2, 2, True, False),
+        (1, 0, 0.9, True, 0, 0, True, False),
+        (1, 1, 0.9, True, 0, 0, True, False),
+        (2, 0, 0.1, False, 0, 0, True, False),
+    ]
+    steps = frame(rows).assign(expert_acting=[True, True, True, False, True, True, False])
+    got = by_metric(summary_table(steps, n_resamples=0))
+    assert got["queries_per_episode"].value == pytest.approx(3 / 3)
+    assert got["expert_steps_per_episode"].value == pytest.approx(5 / 3)
+    assert "expert_steps_per_episode" not in by_metric(summary_table(frame(rows), n_resamples=0))

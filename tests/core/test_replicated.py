@@ -34,7 +34,9 @@ def hand_steps() -> pd.DataFrame:
     other = steps[steps["episode_id"] <= 1].iloc[::-1].copy()
     other["arm"], other["method"] = "aaa-0.5", "aaa"
     other["queried"] = True
-    return pd.concat([steps, other], ignore_index=True)
+    out = pd.concat([steps, other], ignore_index=True)
+    out["expert_acting"] = out["queried"] | (out["t"] == 1)  # some hand-overs last 2 steps
+    return out
 
 
 # Episodes of both arms of `hand_steps`; "aaa" shares episodes 0 (success) and 1 (failure).
@@ -58,6 +60,7 @@ def synthetic(arm: str, n: int, rng: np.random.Generator, p_wrong: float = 0.3) 
             "not_optimal": np.minimum(wrong, rng.integers(0, 2, n)),
             "avoided": (rng.random(n) < 0.4).astype(np.float64),
             "success": (rng.random(n) < 0.6).astype(np.float64),
+            "expert_steps": queries + rng.integers(0, 3, n),
         }
     )
 
@@ -76,6 +79,7 @@ def rates(arm: str, success: list[int]) -> pd.DataFrame:
             "not_optimal": ones * 0,
             "avoided": ones * 0,
             "success": np.asarray(success, dtype=np.float64),
+            "expert_steps": ones,
         }
     )
 
