@@ -56,15 +56,28 @@ class FeatureData:
 
 @dataclass
 class FeatureRecorder:
-    """A `Recorder` keeping the active envs' features and entropies until it holds `n_steps`."""
+    """A `Recorder` keeping the active envs' features and entropies until it holds `n_steps`
+    (`whole_episodes`: until the episodes that have finished hold at least `n_steps`, so that
+    labels drawn from the episodes' ends cover them all)."""
 
     n_steps: int
+    whole_episodes: bool = False
     _parts: list[tuple[np.ndarray, ...]] = field(default_factory=list)
     _count: int = 0
+    _open: dict[int, tuple[int, int]] = field(default_factory=dict)  # slot -> (seed, rows)
 
     def on_step(self, batch: StepBatch) -> bool:
         """Keep this lock step's active rows (as many as still fit); stop when full."""
-        rows = np.flatnonzero(batch.active)[: self.n_steps - self._count]
+        if self.whole_episodes:
+            self._count += self._finished_rows(batch)
+            if self._count >= self.n_steps:
+                return True  # the loop stops before this step: its rows are not recorded
+            rows = np.flatnonzero(batch.active)
+            for b in rows.tolist():
+                seed, n = self._open[b]
+                self._open[b] = (seed, n + 1)
+        else:
+            rows = np.flatnonzero(batch.active)[: self.n_steps - self._count]
         out, ctx = batch.out, batch.context
         self._parts.append(
             (
@@ -77,14 +90,32 @@ class FeatureRecorder:
                 ctx.intended[rows],
             )
         )
-        self._count += rows.size
+        if not self.whole_episodes:
+            self._count += rows.size
         return self._count >= self.n_steps
+
+    def _finished_rows(self, batch: StepBatch) -> int:
+        """Rows of the episodes that ended since the last step (a slot's seed changed, or it
+        went idle); opens this step's new episodes."""
+        done = 0
+        seeds = batch.context.episode_seed
+        for b in range(len(batch.active)):
+            seed = int(seeds[b]) if batch.active[b] else None
+            previous = self._open.get(b)
+            if previous is not None and previous[0] != seed:
+                done += previous[1]
+                del self._open[b]
+            if seed is not None and b not in self._open:
+                self._open[b] = (seed, 0)
+        return done
 
     def data(self) -> FeatureData:
         """Everything recorded, in lock-step order."""
-        if self._count < self.n_steps:
+        # A run that ended by itself finished every episode it had open.
+        count = self._count + sum(n for _, n in self._open.values())
+        if count < self.n_steps:
             raise EstimatorError(
-                f"the rollout ended after {self._count} of {self.n_steps} steps: give it more "
+                f"the rollout ended after {count} of {self.n_steps} steps: give it more "
                 "episode seeds"
             )
         columns = [np.concatenate(c) for c in zip(*self._parts, strict=True)]
@@ -154,9 +185,9 @@ def risk_labels(
 def collect_risk_data(
     policy: Policy, stage: RiskStageConfig, first_seed: int, loop: LoopConfig, env_spec: EnvSpec
 ) -> tuple[RiskData, LoopResult]:
-    """About `stage.data_steps` labelled steps of `policy` in the loop, querying at random with
-    probability `stage.query_prob` per step (episodes the recorder cut short are left out)."""
-    recorder = FeatureRecorder(stage.data_steps)
+    """At least `stage.data_steps` labelled steps (whole episodes) of `policy` in the loop,
+    querying at random with probability `stage.query_prob` per step."""
+    recorder = FeatureRecorder(stage.data_steps, whole_episodes=True)
     seeds = list(range(first_seed, first_seed + stage.data_steps))
     querying = RandomEstimator(RandomConfig(seed=stage.seed))
     tau = 1.0 - stage.query_prob  # random scores are U[0, 1)

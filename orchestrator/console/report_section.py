@@ -12,8 +12,9 @@ import pyarrow as pa
 from core import metrics, results
 from orchestrator.paths import StudyPaths
 
-# Long format, as metrics.parquet: the summary's metrics plus what the expert did.
-EXPERT_METRICS = ("expert_steps_per_episode", "agreement_with_oracle", "median_latency_s")
+# Long format, as metrics.parquet: the summary's metrics (expert steps per episode among them)
+# plus what the expert did.
+EXPERT_METRICS = ("agreement_with_oracle", "median_latency_s")
 # A human arm's success minus its oracle twin's, on the same episodes (paired bootstrap).
 PAIRED_SUCCESS = "success_minus_oracle_same_episodes"
 
@@ -48,8 +49,9 @@ def expert_rows(steps: pd.DataFrame, n_resamples: int, seed: int) -> pd.DataFram
             lo, hi = np.nan, np.nan
             if name == "agreement_with_oracle":
                 lo, hi = e.agreement_ci_low, e.agreement_ci_high
-            n = e.n_episodes if name == "expert_steps_per_episode" else e.expert_steps
-            rows.append([e.arm, e.method, agent, e.tau, name, value, lo, hi, n, e.n_episodes])
+            rows.append(
+                [e.arm, e.method, agent, e.tau, name, value, lo, hi, e.expert_steps, e.n_episodes]
+            )
     return pd.DataFrame(rows, columns=list(metrics.SUMMARY_COLUMNS))
 
 

@@ -114,7 +114,8 @@ def test_risk_labels_are_the_loop_s_shadow_columns_on_the_same_rows(policy, risk
     data, result = risk_data
     steps, episodes = result.steps, result.episodes
     n = len(steps["t"])
-    assert len(data) == n and 0.8 * RISK_STAGE.data_steps <= n <= RISK_STAGE.data_steps
+    # whole episodes: at least data_steps rows, at most one more lock step of episode ends
+    assert len(data) == n and RISK_STAGE.data_steps <= n < RISK_STAGE.data_steps + 16 * 100
     np.testing.assert_array_equal(data.episode_seed, steps["seed"])
     np.testing.assert_array_equal(data.intended, steps["agent_action"])
     col = {t: k for k, t in enumerate(TARGETS)}

@@ -163,7 +163,7 @@ def test_the_healthy_study_reports_and_its_status_is_clean(study, capsys):
     paths = StudyPaths(study)
     names = {p.name for p in paths.report_md.parent.iterdir()}
     figures = {"uncertainty_histograms.png", "tau_sweep.png", "learning_curves.png"}
-    tables = {"metrics.parquet", "pooled.parquet", "claims.parquet"}
+    tables = {"metrics.parquet", "pooled.parquet", "claims.parquet", "payoff.parquet"}
     assert {"report.md", *tables, DONE_FILE, *figures} == names
     assert "| Querying accuracy" in paths.report_md.read_text()
     before = snapshot(paths.report_md.parent)

@@ -63,21 +63,29 @@ def test_changes_are_refused_unless_fresh_or_rerun_from_a_stage_early_enough(tmp
 def test_the_epinet_stage_honours_the_env_kwargs(artifacts, tmp_path):
     """A study without a ball fits its epinet on episodes without a ball."""
     from estimators.epinet import load_params
+    from estimators.risk import load_risk_params
     from orchestrator.study import Study
 
     cfg = smoke(
         train={"env_kwargs": {"n_balls": 0}},
         epinet={"data_steps": 256, "epochs": 1},
+        epinet_ref={"data_steps": 256, "epochs": 1},
+        risk={"data_steps": 300, "epochs": 1, "epinet_epochs": 1, "batch_size": 64},
         replicates={"count": 1},  # the fixture's agents: base and base_unregularized
     )
     study = Study(cfg, tmp_path, progress=lambda _: None)
     study.paths.checkpoints.parent.mkdir(parents=True)
     study.paths.checkpoints.write_text(json.dumps(dict(artifacts.agents)))  # absolute: allowed
     info = study.run_epinet()
-    assert set(info) == {"base", "base_unregularized"}
-    for agent in info:
+    # the smoke methods also read the reference epinet and the risk estimator: fitted too
+    fits = {f"{a}{s}" for a in ("base", "base_unregularized") for s in ("", ".epinet_ref", ".risk")}
+    assert set(info) == fits
+    for agent in ("base", "base_unregularized"):
         meta = load_params(study.paths.epinet_params(agent)).meta
         assert meta["env"] == {"n_balls": 0} and meta["data_steps"] == 256
+        assert load_params(study.paths.epinet_ref_params(agent)).meta["env"] == {"n_balls": 0}
+        risk = load_risk_params(study.paths.risk_params(agent)).meta
+        assert risk["env"] == {"n_balls": 0} and risk["data_steps"] >= 300
 
 
 SMOKE = str(ROOT / "tune_configs" / "smoke.yaml")
