@@ -215,8 +215,9 @@ class ThresholdStage(_Strict):
     )
     rule: str = Field(
         "paper",
-        pattern="^(paper|lcb|budget)$",
-        description="paper: best accuracy in the band; lcb: best lower 95% bound of it",
+        pattern="^(paper|lcb|success|budget)$",
+        description="paper: best accuracy in the band; lcb: best lower 95% bound of it; "
+        "success: best validation success in the band",
     )
     query_band: tuple[float, float] = Field(
         (0.2, 0.4), description="paper rule: allowed queries per episode (paper 3.3)"

@@ -15,6 +15,8 @@ Selection rules:
 - `lcb`: the paper's band, ranked by the lower end of the 95% Wilson interval of querying
   accuracy (from the arm's query count) rather than by the point estimate: with ~50 queries a
   tau the point estimate favours is often luck, and its accuracy does not carry over to test.
+- `success`: the paper's band, ranked by validation success rate instead of querying accuracy
+  (asking that pays off: the test split then says whether the winner carries over).
 - `budget`: the tau whose queries per episode best match a target, interpolated (in log query
   rate) between the two grid points around the target and checked by one more validation run.
 - `auto` grids (`thresholds.grids.<method>: auto`): a `pilot` arm (the agent alone, tau = +inf)
@@ -228,9 +230,22 @@ def select_lcb(table: pd.DataFrame, band: tuple[float, float]) -> pd.Series:
     return inside.sort_values(["accuracy_lcb", "tau"], ascending=[False, False]).iloc[0]
 
 
+def select_success(table: pd.DataFrame, band: tuple[float, float]) -> pd.Series:
+    """The paper's band, ranked by validation success (for a study that asks to win episodes,
+    not to flag mistakes); ties go to the fewer expert steps."""
+    inside = table[table["queries_per_episode"].between(*band)].copy()
+    if inside.empty:
+        return select_paper(table, band)  # raises, with the paper rule's message
+    burden = "expert_steps_per_episode" if "expert_steps_per_episode" in inside else "tau"
+    order = ["success_rate", burden, "tau"]
+    ascending = [False, burden != "tau", False]
+    return inside.sort_values(order, ascending=ascending).iloc[0]
+
+
 BAND_RULES: dict[str, Callable[[pd.DataFrame, tuple[float, float]], pd.Series]] = {
     "paper": select_paper,
     "lcb": select_lcb,
+    "success": select_success,
 }
 
 

@@ -17,6 +17,7 @@ from orchestrator.paths import StudyError, StudyPaths
 from orchestrator.report_payoff import mcnemar, payoff_names
 from orchestrator.report_replicates import arm_map
 from orchestrator.study import Study, check_folder
+from orchestrator.thresholds import ThresholdError, select_success
 
 GRIDS = {"ensemble": "auto", "epinet": "auto", "entropy": "auto", "risk": [0.1, 0.2]}
 SAFE = {"rule": "until_safe", "release_fraction": 0.25, "agree_steps": 3, "max_steps": 5}
@@ -145,3 +146,22 @@ def test_the_payoff_section_is_recomputed_from_the_rows(smoke_study):
     report = (root / "report" / "report.md").read_text()
     assert "## Does asking pay off?" in report and "payoff.png" in report
     assert "Learned risk*" in report  # marked: its score reads the intended action
+
+
+def test_the_success_rule_picks_the_best_validation_success_inside_the_band():
+    table = pd.DataFrame(
+        {
+            "name": "risk",
+            "arm": ["a", "b", "c", "d"],
+            "tau": [0.9, 0.8, 0.7, 0.6],
+            "queries_per_episode": [0.1, 0.25, 0.35, 0.6],  # a and d lie outside the band
+            "success_rate": [0.95, 0.78, 0.81, 0.99],
+            "expert_steps_per_episode": [0.1, 0.5, 0.9, 2.0],
+            "querying_accuracy": [0.9, 0.95, 0.6, 0.5],
+        }
+    )
+    assert select_success(table, (0.2, 0.4))["arm"] == "c"
+    tied = table.assign(success_rate=[0.5, 0.8, 0.8, 0.5])
+    assert select_success(tied, (0.2, 0.4))["arm"] == "b"  # the same success, less burden
+    with pytest.raises(ThresholdError, match="widen"):
+        select_success(table, (0.4, 0.5))
