@@ -181,20 +181,26 @@ def payoff_figure(
     ]
     if rows.empty:
         return None
-    fig, axes = plt.subplots(1, 2, figsize=(11, 4), sharey=True)
+    fig, axes = plt.subplots(1, 2, figsize=(11, 4.2), sharey=True)
+    bases = sorted({str(n).partition(HANDOVER_SEP)[0] for n in rows["name"]})
+    rules = sorted({str(n).partition(HANDOVER_SEP)[2] for n in rows["name"]})
+    colours = {b: plt.get_cmap("tab10")(k % 10) for k, b in enumerate(bases)}
+    dashes = {r: ("-", "--", ":", "-.")[k % 4] for k, r in enumerate(rules)}  # "" sorts first
     for name, g in rows.groupby("name"):
         base, _, rule = str(name).partition(HANDOVER_SEP)
         label = labels.get(base, base) + (f" + {rule}" if rule else "")
-        style = "o--" if rule else "o-"
         for ax, x in zip(axes, ("queries_per_episode", "expert_steps_per_episode"), strict=True):
             g2 = g.sort_values(x)
-            ax.plot(g2[x], g2["success_rate"], style, ms=3, label=label)
-    axes[0].set_xlabel("switches (queries) per episode")
-    axes[1].set_xlabel("expert steps per episode")
-    axes[0].set_ylabel("success rate (validation)")
+            ax.plot(
+                g2[x], g2["success_rate"], marker="o", ms=3, ls=dashes[rule],
+                color=colours[base], label=label,
+            )  # fmt: skip
+    axes[0].set_xlabel("switches (queries) per episode; shaded: the paper's 0.2-0.4 band")
+    axes[1].set_xlabel("expert steps per episode (the burden)")
+    axes[0].set_ylabel("success rate (validation, replicate 0)")
     for ax in axes:
         ax.set_xscale("symlog", linthresh=0.1)
-        ax.axvspan(0.2, 0.4, color="0.9", zorder=0)
+    axes[0].axvspan(0.2, 0.4, color="0.92", zorder=0)
     axes[1].legend(fontsize=6, ncol=2)
     fig.tight_layout()
     save(fig, out / "payoff.png")
