@@ -2,7 +2,8 @@
 # Budgets are tiny, so the agents barely learn: this checks the plumbing, not the science.
 study: smoke
 storage: results
-methods: [random, ensemble, epinet, entropy, epinet_ref, epinet_mean, risk, risk_epinet]
+# epinet_mean is epinet_ref's artefact scored by its mean: tests/estimators cover it.
+methods: [random, ensemble, epinet, entropy, epinet_ref, risk, risk_epinet]
 seeds: {epinet_data: 100000, risk_data: 200000, validation: 500000, test: 1000000}
 train:
   members: 2
@@ -22,7 +23,6 @@ thresholds:
     epinet: [0.01, 0.1]
     entropy: auto       # from a pilot run (agent alone) on the same validation episodes
     epinet_ref: auto
-    epinet_mean: auto
     risk: auto
     risk_epinet: auto
 # Two replicates by rotation (replicate 1 acts with member_0, its ensemble is base + member_1),
