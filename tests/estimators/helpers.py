@@ -74,3 +74,26 @@ def fake_step_out(logits: np.ndarray, features: np.ndarray | None = None) -> Ste
         features=np.asarray(features, dtype=np.float32),
         state=torch.zeros(b, 2, features.shape[-1]),
     )
+
+
+def manifold(rng: np.random.Generator, n: int, directions: np.ndarray):
+    """Features tanh(u @ A) on a low-dimensional manifold of the cube, and their latents u."""
+    u = rng.normal(size=(n, directions.shape[0]))
+    return np.tanh(u @ directions).astype(np.float32), u
+
+
+def relu(x):
+    return np.maximum(x, 0.0)
+
+
+def np_indexed(p: dict, name: str, x: np.ndarray, z: np.ndarray, hiddens) -> np.ndarray:
+    """ENN's ProjectedMLP written plainly: MLP(concat(x, z)) . z for one index z [D]."""
+    xz = np.concatenate([x, np.broadcast_to(z, (x.shape[0], z.size))], axis=1)
+    w = np.concatenate([p[f"{name}/x_in"]["w"], p[f"{name}/z_in"]["w"]], axis=0)
+    u = xz @ w + p[f"{name}/x_in"]["b"]
+    if not hiddens:
+        return u @ z
+    for k in range(1, len(hiddens)):
+        u = relu(u) @ p[f"{name}/linear_{k}"]["w"] + p[f"{name}/linear_{k}"]["b"]
+    out = relu(u) @ p[name]["w_out"] + p[name]["b_out"]
+    return out @ z

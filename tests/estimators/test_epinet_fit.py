@@ -17,18 +17,12 @@ from estimators.epinet import (
     fit,
     initial_params,
 )
-from tests.estimators.helpers import TINY_NETWORK
+from tests.estimators.helpers import TINY_NETWORK, manifold
 
 FEATURES = TINY_NETWORK.gru_hidden  # 32: the tiny policy's GRU size, used throughout
 NETWORK = EpinetNetworkConfig(feature_dim=FEATURES)
 N, BATCH = 2048, 128  # one compiled epoch shape, shared by the synthetic and the rollout fits
 TRAIN = EpinetTrainConfig(batch_size=BATCH, epochs=200, seed=0)
-
-
-def manifold(rng: np.random.Generator, n: int, directions: np.ndarray):
-    """Features tanh(u @ A) on a 3-d manifold of the 32-d cube, and their latents u."""
-    u = rng.normal(size=(n, directions.shape[0]))
-    return np.tanh(u @ directions).astype(np.float32), u
 
 
 @pytest.fixture(scope="module")

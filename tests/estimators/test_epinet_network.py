@@ -25,27 +25,10 @@ from estimators.epinet import (
     predict,
 )
 from estimators.epinet.loss import mse_loss
-from tests.estimators.helpers import context, fake_step_out
+from tests.estimators.helpers import context, fake_step_out, np_indexed, relu
 
 SMALL = EpinetNetworkConfig(feature_dim=12, torso_hiddens=(8, 8), index_dim=4)
 ODD = SMALL.replace(train_hiddens=(6, 5), prior_hiddens=(), prior_scale=2.5)
-
-
-def relu(x):
-    return np.maximum(x, 0.0)
-
-
-def np_indexed(p: dict, name: str, x: np.ndarray, z: np.ndarray, hiddens) -> np.ndarray:
-    """ENN's ProjectedMLP written plainly: MLP(concat(x, z)) . z for one index z [D]."""
-    xz = np.concatenate([x, np.broadcast_to(z, (x.shape[0], z.size))], axis=1)
-    w = np.concatenate([p[f"{name}/x_in"]["w"], p[f"{name}/z_in"]["w"]], axis=0)
-    u = xz @ w + p[f"{name}/x_in"]["b"]
-    if not hiddens:
-        return u @ z
-    for k in range(1, len(hiddens)):
-        u = relu(u) @ p[f"{name}/linear_{k}"]["w"] + p[f"{name}/linear_{k}"]["b"]
-    out = relu(u) @ p[name]["w_out"] + p[name]["b_out"]
-    return out @ z
 
 
 def np_forward(cfg: EpinetNetworkConfig, params, h: np.ndarray, z: np.ndarray) -> np.ndarray:

@@ -33,7 +33,7 @@ from estimators.epinet import (
     make_epinet,
 )
 from estimators.epinet.loss import mse_loss
-from tests.estimators.helpers import context, fake_step_out
+from tests.estimators.helpers import context, fake_step_out, manifold, np_indexed, relu
 
 FEATURES = 32  # the tiny policy's GRU size, as in test_epinet_fit.py
 N, BATCH = 2048, 128
@@ -41,12 +41,6 @@ REF_STAGE = EpinetRefStageConfig.from_dict(
     {"data_steps": N, "batch_size": BATCH, "epochs": 200, "network": {"feature_dim": FEATURES}}
 )
 SMALL = EpinetNetworkConfig(feature_dim=12, torso_hiddens=(8, 8), index_dim=4)
-
-
-def manifold(rng: np.random.Generator, n: int, directions: np.ndarray):
-    """Features tanh(u @ A) on a 3-d manifold of the 32-d cube, and their latents u."""
-    u = rng.normal(size=(n, directions.shape[0]))
-    return np.tanh(u @ directions).astype(np.float32), u
 
 
 @pytest.fixture(scope="module")
@@ -62,20 +56,6 @@ def reference():
     other, _ = manifold(other_rng, 256, other_rng.normal(size=(3, FEATURES)))
     cube = other_rng.uniform(-1, 1, size=(256, FEATURES)).astype(np.float32)
     return {"h": h, "y": y, "result": result, "nearby": nearby, "other": other, "cube": cube}
-
-
-def relu(x):
-    return np.maximum(x, 0.0)
-
-
-def np_indexed(p: dict, name: str, x: np.ndarray, z: np.ndarray, hiddens) -> np.ndarray:
-    """ENN's ProjectedMLP written plainly: MLP(concat(x, z)) . z for one index z [D]."""
-    xz = np.concatenate([x, np.broadcast_to(z, (x.shape[0], z.size))], axis=1)
-    w = np.concatenate([p[f"{name}/x_in"]["w"], p[f"{name}/z_in"]["w"]], axis=0)
-    u = xz @ w + p[f"{name}/x_in"]["b"]
-    for k in range(1, len(hiddens)):
-        u = relu(u) @ p[f"{name}/linear_{k}"]["w"] + p[f"{name}/linear_{k}"]["b"]
-    return (relu(u) @ p[name]["w_out"] + p[name]["b_out"]) @ z
 
 
 def np_forward(cfg: EpinetNetworkConfig, params, h: np.ndarray, z: np.ndarray) -> np.ndarray:
