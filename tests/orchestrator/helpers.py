@@ -31,3 +31,22 @@ def start_hilq(*args: str, capture: bool = True) -> subprocess.Popen:
         stderr=subprocess.STDOUT if capture else subprocess.DEVNULL,
         text=True,
     )
+
+
+def paper_methods_smoke(folder: Path) -> str:
+    """A copy of smoke.yaml (written to `folder`) with the paper's four methods only: no
+    reference-epinet or risk fits, no extra hand-over arms. For the tests of orchestration
+    (signals, a cluster) that the method list does not change; the smoke study runs them all."""
+    import yaml
+
+    cfg = yaml.safe_load((ROOT / "tune_configs" / "smoke.yaml").read_text())
+    cfg["methods"] = ["random", "ensemble", "epinet", "entropy"]
+    grids = cfg["thresholds"]["grids"]
+    cfg["thresholds"]["grids"] = {m: grids[m] for m in cfg["methods"] if m in grids}
+    for key in ("epinet_ref", "risk"):
+        cfg.pop(key, None)
+    for key in ("handovers", "handover_methods"):
+        cfg["evaluation"].pop(key, None)
+    path = Path(folder) / "smoke-paper-methods.yaml"
+    path.write_text(yaml.safe_dump(cfg, sort_keys=False))
+    return str(path)

@@ -14,7 +14,7 @@ import yaml
 
 from core import results
 from orchestrator.paths import StudyPaths
-from tests.orchestrator.helpers import start_hilq
+from tests.orchestrator.helpers import paper_methods_smoke, start_hilq
 
 ROOT = Path(__file__).resolve().parents[2]
 
@@ -41,7 +41,8 @@ def cluster(monkeypatch):
 
 def test_a_study_on_three_nodes_survives_losing_a_worker_node(cluster, tmp_path):
     c, workers = cluster
-    args = ["run", "tune_configs/smoke.yaml", "--address", c.address, "--storage", str(tmp_path)]
+    config = paper_methods_smoke(tmp_path)
+    args = ["run", config, "--address", c.address, "--storage", str(tmp_path)]
     proc = start_hilq(*args)
     lines: list[str] = []
     reader = threading.Thread(target=lambda: lines.extend(proc.stdout), daemon=True)

@@ -13,7 +13,7 @@ import yaml
 from core import metrics, results
 from orchestrator.paths import STAGES, StudyPaths
 from orchestrator.report import fmt
-from tests.orchestrator.helpers import hilq, start_hilq
+from tests.orchestrator.helpers import hilq, paper_methods_smoke, start_hilq
 
 ROOT = Path(__file__).resolve().parents[2]
 
@@ -247,7 +247,7 @@ def run_and_signal(storage: Path, ready, sig: int, timeout: float = 600):
     """Start a smoke study, send `sig` once `ready()` holds, and return (exit code, output)."""
     import time
 
-    args = ["run", "tune_configs/smoke.yaml", "--storage", str(storage)]
+    args = ["run", paper_methods_smoke(storage), "--storage", str(storage)]
     proc = start_hilq(*args)
     deadline = time.time() + timeout
     while proc.poll() is None and not ready() and time.time() < deadline:
@@ -295,7 +295,7 @@ def test_signals_in_each_stage_mark_nothing_done_and_the_rerun_finishes(tmp_path
     code, out = run_and_signal(tmp_path, lambda: shards(paths.test_data) > 0, in_eval)
     assert code == codes[in_eval], out[-3000:]
     assert paths.done("thresholds") and not paths.done("evaluate")
-    run = hilq("run", "tune_configs/smoke.yaml", "--storage", str(tmp_path))
+    run = hilq("run", paper_methods_smoke(tmp_path), "--storage", str(tmp_path))
     assert run.returncode == 0, run.stdout[-3000:] + run.stderr[-3000:]
     assert "stage train: already done, skipped" in run.stdout
     episodes = results.read_dataset(paths.test_data, "episodes").to_pandas()
