@@ -193,22 +193,20 @@ def collect_risk_data(
     tau = 1.0 - stage.query_prob  # random scores are U[0, 1)
     result = run_episodes(policy, querying, seeds, tau, loop, env_spec, recorders=[recorder])
     rec = recorder.data()
-    keys = {
-        (int(a), int(b)): i for i, (a, b) in enumerate(zip(rec.episode_seed, rec.t, strict=True))
-    }
-    rows = np.array(
-        [
-            keys[(int(a), int(b))]
-            for a, b in zip(result.steps["seed"], result.steps["t"], strict=True)
-        ],
-        dtype=np.int64,
-    )
+    # The loop writes its rows in the recorder's order (lock step, then slot) and leaves out
+    # the episodes the stop cut short: the recorded rows of the finished ones are its rows.
+    rows = np.flatnonzero(np.isin(rec.episode_seed, result.episodes["seed"]))
+    if not (
+        np.array_equal(rec.episode_seed[rows], result.steps["seed"])
+        and np.array_equal(rec.t[rows], result.steps["t"])
+    ):
+        raise EstimatorError("the recorded steps do not line up with the loop's rows")
     data = RiskData(
         features=rec.features[rows],
-        logits=rec.logits[rows].astype(np.float32),
-        intended=rec.intended[rows].astype(np.int64),
+        logits=rec.logits[rows],
+        intended=rec.intended[rows],
         labels=risk_labels(result.steps, result.episodes, stage.hazard_k),
-        episode_seed=rec.episode_seed[rows].astype(np.int64),
+        episode_seed=rec.episode_seed[rows],
     )
     return data, result
 

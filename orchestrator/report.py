@@ -98,6 +98,7 @@ METHOD_LABELS = {
     UNREG_ALONE: "Unregularised agent alone",
     UNREG_EPINET: "Unregularised agent + epinet + oracle",
 }
+REPLICATE_LABELS = {**METHOD_LABELS, ENSEMBLE_WITH_ACTOR: "Ensemble incl. acting agent"}
 RATE_METRICS = {"queries_per_episode", "expert_steps_per_episode"}  # numbers, not percentages
 
 
@@ -566,24 +567,23 @@ def _human_expert_part(
 def _replicates_part(
     out: Path,
     cfg: StudyConfig,
-    steps: pd.DataFrame,
-    episodes: pd.DataFrame,
     summary: pd.DataFrame,
     grid: pd.DataFrame | None,
+    arms: dict[int, dict[str, str]],
+    per_ep: pd.DataFrame,
 ) -> list[str]:
     """The claims table, Table 1 pooled over replicates, per-replicate rows, paired differences
-    and threshold carry-over; `pooled.parquet` and `claims.parquet` hold their numbers."""
-    arms = rr.arm_map(sorted(set(summary["arm"])))
+    and threshold carry-over (`arms`: `rr.arm_map`; `per_ep`: `replicated.per_episode`);
+    `pooled.parquet` and `claims.parquet` hold their numbers."""
     names = rr.names_in(arms, cfg.methods)
     pairs = rr.difference_pairs([m for m in cfg.methods if m in names], names)
-    per_ep = replicated.per_episode(steps, episodes)
     n, seed = cfg.report.bootstrap, cfg.report.seed
     pooled = rr.pooled_statistics(per_ep, arms, [*names, *rr.reference_names(arms)], pairs, n, seed)
     paper = {f"{m}:{k}": v for m, row in PAPER_TABLE1.items() for k, v in row.items()}
     claims = rr.claims(pooled, names, paper)
     atomic_write(out / "pooled.parquet", lambda f: pooled.rows.to_parquet(f, index=False))
     atomic_write(out / "claims.parquet", lambda f: claims.to_parquet(f, index=False))
-    labels = {**METHOD_LABELS, ENSEMBLE_WITH_ACTOR: "Ensemble incl. acting agent"}
+    labels = REPLICATE_LABELS
     reps = ", ".join(f"{r}: `{summary_agent(summary, m)}`" for r, m in arms.items())
     gap = rr.carry_over_gap(grid, summary)
     return [
@@ -639,24 +639,22 @@ def summary_agent(summary: pd.DataFrame, arms: dict[str, str]) -> str:
 def _payoff_part(
     out: Path,
     cfg: StudyConfig,
-    steps: pd.DataFrame,
-    episodes: pd.DataFrame,
     summary: pd.DataFrame,
     grid: pd.DataFrame | None,
+    arms: dict[int, dict[str, str]],
+    per_ep: pd.DataFrame,
 ) -> tuple[list[str], list[str]]:
     """The "does asking pay off?" section and its figure (`report_payoff`); `payoff.parquet`
     holds its numbers."""
-    arms = rr.arm_map(sorted(set(summary["arm"])))
     names = payoff.payoff_names(arms, cfg.methods)
     if not names:
         return [], []
-    per_ep = replicated.per_episode(steps, episodes)
     n, seed = cfg.report.bootstrap, cfg.report.seed
     pooled = rr.pooled_statistics(
         per_ep, arms, names, payoff.payoff_pairs(names), n, seed, payoff.PAYOFF_METRICS
     )
     atomic_write(out / "payoff.parquet", lambda f: pooled.rows.to_parquet(f, index=False))
-    labels = {**METHOD_LABELS, ENSEMBLE_WITH_ACTOR: "Ensemble incl. acting agent"}
+    labels = REPLICATE_LABELS
     figure = payoff.payoff_figure(out, grid, labels, _save)
     rules = "; ".join(f"`{k}`: {v.label()}" for k, v in cfg.evaluation.handovers.items()) or "none"
     lines = [
@@ -696,11 +694,12 @@ def _write_report_into(out: Path, root: Path, cfg: StudyConfig) -> None:
     atomic_write(out / paths.metrics.name, lambda f: saved.to_parquet(f, index=False))
     present = set(summary["arm"])
     methods = [m for m in cfg.methods if m in present]
-    replicate_part = _replicates_part(out, cfg, steps, episodes, summary, grid)
-    payoff_part, payoff_figures = _payoff_part(out, cfg, steps, episodes, summary, grid)
+    arms = rr.arm_map(sorted(present))
+    per_ep = replicated.per_episode(steps, episodes)  # shared by the two pooled parts
+    replicate_part = _replicates_part(out, cfg, summary, grid, arms, per_ep)
+    payoff_part, payoff_figures = _payoff_part(out, cfg, summary, grid, arms, per_ep)
     figures = write_figures(out, steps, grid, curves, methods) + payoff_figures
-    rescued = payoff.payoff_names(rr.arm_map(sorted(present)), cfg.methods)
-    rescued = [n for n in rescued if n in present]
+    rescued = [n for n in payoff.payoff_names(arms, cfg.methods) if n in present]
     human = _human_expert_part(root, cfg, steps, summary, out)
     ceiling = exact_success_rate(**cfg.train.env_kwargs)
     n_test = int(summary.loc[summary.metric == "success_rate", "n_episodes"].max())
