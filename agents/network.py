@@ -20,6 +20,9 @@ import torch
 from torch import Tensor, nn
 from torch.nn import functional as F
 
+from agents.gru_autograd import gru_layer_packed
+from agents.packing import Packing
+
 CONCRETE_DTYPES = ("float32", "bfloat16")
 COMPUTE_DTYPES = (*CONCRETE_DTYPES, "auto")
 
@@ -303,6 +306,39 @@ def forward_actor(
     return logits, state_out
 
 
+def features_packed(
+    params: NetParams, obs: Tensor, state: Tensor, keep: Tensor | None, packing: Packing
+) -> Tensor:
+    """The learner's trunk on the real steps of a padded batch: GRU features [N, H], packed.
+
+    obs [B, T, 5, 5, 3], state [B, L, H] (each chunk's stored state), keep [B, T] as in
+    `forward_members`; one member. Every layer runs on the N real steps only (`Packing`), the
+    recurrence with `GRULayerFunction`'s hand-written backward. The same arithmetic as `_trunk`
+    on those steps, summed in another order: equal up to float rounding.
+    """
+    cfg = params.config
+    if params.members != 1:
+        raise ValueError("features_packed runs one member (an agent in training)")
+    bf16 = cfg.compute_dtype == "bfloat16"
+    low = torch.bfloat16 if bf16 else None
+    with torch.autocast("cpu", dtype=torch.bfloat16, enabled=bf16):
+        x = _encode(params, packing.pack(obs)).float()  # [N, 1024]
+    keep_p = None if keep is None else packing.pack(keep)
+    h0 = state.index_select(0, packing.order)  # [C, L, H], longest chunk first
+    for layer, weights in enumerate(params.gru):
+        w_ih, w_hh, b_ih, b_hh = (w.squeeze(0) for w in weights)
+        gi = _project(x, w_ih, b_ih, low)
+        x = gru_layer_packed(gi, h0[:, layer], w_hh, b_hh, keep_p, packing.batch_sizes, low)
+    return x
+
+
+def _project(x: Tensor, weight: Tensor, bias: Tensor, low: torch.dtype | None) -> Tensor:
+    """x @ weight^T + bias, the product in `low` where given (as `gru_unroll`'s input part)."""
+    if low is None:
+        return F.linear(x, weight, bias)
+    return torch.matmul(x.to(low), weight.t().to(low)).to(x.dtype) + bias
+
+
 class PPOGRUNet(nn.Module):
     """One agent's network as a torch module: RLlib trains it, checkpoints hold its state."""
 
@@ -388,6 +424,17 @@ class PPOGRUNet(nn.Module):
         outs = forward_members(self.params(), obs, state[None], keep)
         logits, values, features, state_out = (o.squeeze(0) for o in outs)
         return logits, values, features, state_out
+
+    def packed_features(
+        self, obs: Tensor, state: Tensor, reset: Tensor | None, packing: Packing
+    ) -> Tensor:
+        """GRU features [N, H] of the real steps (`features_packed`); reset as in `forward`."""
+        keep = None if reset is None else 1.0 - reset.float()
+        return features_packed(self.params(), obs, state, keep, packing)
+
+    def logits(self, features: Tensor) -> Tensor:
+        """The actor on GRU features [..., H] -> logits [..., A]."""
+        return _head(self.params().actor, features)
 
     def value(self, features: Tensor) -> Tensor:
         """The critic on GRU features [..., H] -> values [...] (RLlib's value from embeddings)."""

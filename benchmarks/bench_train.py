@@ -1,137 +1,198 @@
-"""Training throughput: two concurrent Tune trials, project config vs RLlib's PPO defaults.
+"""Training throughput: the fast learner against the reference one, two concurrent trials.
 
-    .venv/bin/python benchmarks/bench_train.py [--steps 20480] [--reference-steps 8000]
+    .venv/bin/python benchmarks/bench_train.py [--checkpoint CKPT] [--iterations 6] [--rounds 2]
+    .venv/bin/python benchmarks/bench_train.py --whole [--learner fast] [--steps 300000]
 
-Both runs use the same PPO-GRU module and two concurrent trials on the local Ray (two cores).
-The reference is RLlib's PPO defaults (train batch 4000, minibatch 128, 30 epochs, one env per
-runner, max_seq_len 32). Prints aggregate env steps/s of each, their ratio, the paper-scale
-training wall time extrapolated from it (7 agents x 300k steps), and the peak RSS of a trial.
+Side by side (the default): for each learner (`train.learner`: "reference" is the implementation
+before the fast one, RLlib's zero-padded chunks through an autograd GRU with per-tensor Adam),
+two Ray actors of one CPU each train one PPO trial of the config at once (`base` and
+`member_0`, their seeds), as a Tune pair does. Every trial starts from the weights of CKPT (a
+trained agent's checkpoint: its episode lengths, so its padding) or, without it, from fresh
+weights. After one warm-up iteration each trial times `--iterations` iterations; the learners
+alternate over `--rounds` rounds, so drift in the machine's speed hits both. Prints aggregate
+env steps/s of each learner (sum of the two trials' steps / wall), the padded-step share of
+its train batches, the learner update's and sampling's seconds per iteration, and the ratio.
+
+`--whole`: one learner trains the config's pair for `--steps` env steps each through the
+study's own Tune path (`run_training`) and prints the pair's aggregate env steps/s over the
+whole run (start-up included, and steady), the paper-scale training time it implies, and the
+checkpoints (score them with `benchmarks/learning.py`).
 """
 
 from __future__ import annotations
 
 import argparse
+import statistics
 import tempfile
-import threading
 import time
 from pathlib import Path
 
 import pandas as pd
+import ray
 
-from orchestrator.config import PPOSettings, TrainConfig
+from orchestrator.config import TrainConfig
 from orchestrator.paths import CURVES_FILE
 from orchestrator.ray_session import ray_session
-from orchestrator.training import run_training
+from orchestrator.training import run_training, trial_specs
 
 PAPER_AGENTS, PAPER_STEPS = 7, 300_000
 
 
-class PeakRSS:
-    """Polls /proc for Ray trial processes (`ray::PPO`) and keeps the largest resident size."""
+@ray.remote(num_cpus=1)
+class TrialRunner:
+    """One PPO trial of the config, built as the train stage builds it, timed per iteration."""
 
-    def __init__(self) -> None:
-        self.peak_kb, self._stop = 0, threading.Event()
-        self._thread = threading.Thread(target=self._run, daemon=True)
+    def __init__(self, cfg: TrainConfig, trial: int, checkpoint: str | None) -> None:
+        from ray import tune
 
-    def _run(self) -> None:
-        while not self._stop.wait(1.0):
-            for proc in Path("/proc").glob("[0-9]*"):
-                try:
-                    if b"ray::PPO" not in (proc / "cmdline").read_bytes():
-                        continue
-                    for line in (proc / "status").read_text().splitlines():
-                        if line.startswith("VmRSS:"):
-                            self.peak_kb = max(self.peak_kb, int(line.split()[1]))
-                except OSError:
-                    continue
+        from orchestrator.training import ENV_NAME, build_ppo_config, make_env
 
-    def __enter__(self) -> PeakRSS:
-        self._thread.start()
-        return self
+        tune.register_env(ENV_NAME, make_env)
+        self.algo = build_ppo_config(cfg, trial_specs(cfg)[trial]).build_algo()
+        if checkpoint is not None:
+            from ray.rllib.core.rl_module.rl_module import RLModule
 
-    def __exit__(self, *exc: object) -> None:
-        self._stop.set()
-        self._thread.join()
+            from agents.policy import resolve_module_dir
+
+            state = RLModule.from_checkpoint(resolve_module_dir(Path(checkpoint))).get_state()
+            group = self.algo.learner_group
+            group.foreach_learner(lambda learner: learner.module["default_policy"].set_state(state))
+            self.algo.env_runner_group.sync_weights(from_worker_or_learner_group=group)
+
+    def run(self, iterations: int) -> list[dict[str, float]]:
+        """One warm-up iteration, then `iterations` timed ones."""
+        self.algo.train()
+        rows = []
+        for _ in range(iterations):
+            t0 = time.perf_counter()
+            result = self.algo.train()
+            learner = result["learners"]["default_policy"]
+            rows.append(
+                {
+                    "wall": time.perf_counter() - t0,
+                    "steps": float(result["env_runners"]["num_env_steps_sampled"]),
+                    "padded": float(learner.get("padded_share", float("nan"))),
+                    "learn": float(result["timers"]["learner_update_timer"]),
+                    "sample": float(result["timers"]["env_runner_sampling_timer"]),
+                    "episode_len": float(result["env_runners"]["episode_len_mean"]),
+                }
+            )
+        return rows
+
+    def stop(self) -> None:
+        """Release the algorithm's env runners and learner."""
+        self.algo.stop()
 
 
-def measure(cfg: TrainConfig, label: str) -> dict[str, float]:
-    """Train two concurrent trials; aggregate steps/s excludes each trial's first iteration."""
-    with tempfile.TemporaryDirectory(prefix="hilq-bench-") as tmp, PeakRSS() as rss:
-        t0 = time.perf_counter()
-        run_training(cfg, Path(tmp), progress=lambda _: None)
-        wall = time.perf_counter() - t0
-        curves = pd.read_parquet(Path(tmp) / "train" / CURVES_FILE)
-    curves = curves.sort_values(["trial", "iteration"])
-    curves["steps"] = curves.groupby("trial")["env_steps"].diff().fillna(curves["env_steps"])
-    # Drop each trial's first iteration (start-up), unless it is the trial's only one.
-    many = curves.groupby("trial")["iteration"].transform("size") > 1
-    steady = curves[(curves["iteration"] > 1) | ~many]
-    steady = steady.groupby("trial")[["steps", "iteration_s"]].sum()
-    per_trial = steady["steps"] / steady["iteration_s"]
-    out = {
-        "aggregate": float(per_trial.sum()),
-        "wall": wall,
-        "end_to_end": float(curves.groupby("trial")["env_steps"].max().sum() / wall),
-        "rss_gb": rss.peak_kb / 2**20,
+def side_by_side(cfg: TrainConfig, learner: str, checkpoint: str | None, iterations: int):
+    """Two concurrent trials with `learner`; per-trial iteration rows."""
+    cfg = cfg.model_copy(update={"learner": learner})
+    runners = [TrialRunner.remote(cfg, k, checkpoint) for k in (0, 1)]
+    try:
+        return ray.get([r.run.remote(iterations) for r in runners])
+    finally:
+        ray.get([r.stop.remote() for r in runners])
+        for r in runners:
+            ray.kill(r)
+
+
+def summarise(trials: list[list[dict[str, float]]]) -> dict[str, float]:
+    """Aggregate steps/s (sum over trials of steps / wall) and per-iteration means."""
+    rows = [row for trial in trials for row in trial]
+
+    def mean(key: str) -> float:
+        return statistics.fmean(row[key] for row in rows)
+
+    return {
+        "aggregate": sum(sum(r["steps"] for r in t) / sum(r["wall"] for r in t) for t in trials),
+        "padded": mean("padded"),
+        "learn": mean("learn"),
+        "sample": mean("sample"),
+        "wall": mean("wall"),
+        "episode_len": mean("episode_len"),
     }
+
+
+def run_side_by_side(cfg: TrainConfig, args: argparse.Namespace) -> None:
+    """Alternate the two learners over rounds and print their figures and the ratio."""
+    results: dict[str, list[dict[str, float]]] = {"reference": [], "fast": []}
+    for r in range(args.rounds):
+        order = ("reference", "fast") if r % 2 == 0 else ("fast", "reference")
+        for learner in order:
+            out = summarise(side_by_side(cfg, learner, args.checkpoint, args.iterations))
+            results[learner].append(out)
+            print(
+                f"round {r} {learner:9s}: {out['aggregate']:6.0f} env steps/s aggregate, "
+                f"padded share {out['padded']:.3f}, per iteration {out['wall']:.2f} s "
+                f"(learner ~{out['learn']:.2f} s, sampling ~{out['sample']:.2f} s), "
+                f"episode length {out['episode_len']:.1f}",
+                flush=True,
+            )
+    means = {k: {m: statistics.fmean(o[m] for o in v) for m in v[0]} for k, v in results.items()}
+    fast, ref = means["fast"], means["reference"]
+    where = args.checkpoint or "fresh weights"
+    print(f"start: {where}; {args.rounds} rounds x {args.iterations} iterations per trial")
+    for name, m in means.items():
+        print(
+            f"{name:9s}: {m['aggregate']:6.0f} env steps/s aggregate (two trials), "
+            f"padded share {m['padded']:.3f}"
+        )
+    print(f"ratio fast / reference: {fast['aggregate'] / ref['aggregate']:.2f}x")
+    hours = PAPER_AGENTS * PAPER_STEPS / fast["aggregate"] / 3600
     print(
-        f"{label:10s} aggregate {out['aggregate']:7.0f} env steps/s (steady), "
-        f"{out['end_to_end']:6.0f} end to end incl. start-up ({wall:.0f} s), "
-        f"peak trial RSS {out['rss_gb']:.2f} GiB"
+        f"paper-scale training ({PAPER_AGENTS} x {PAPER_STEPS:,} steps) at that rate: {hours:.2f} h"
     )
-    return out
+
+
+def run_whole(cfg: TrainConfig, args: argparse.Namespace) -> None:
+    """Train the pair through the study's Tune path and print its throughput over the run."""
+    cfg = cfg.model_copy(update={"learner": args.learner, "env_steps": args.steps})
+    storage = Path(args.storage or tempfile.mkdtemp(prefix="hilq-bench-"))
+    t0 = time.perf_counter()
+    checkpoints = run_training(cfg, storage, progress=lambda _: None)
+    wall = time.perf_counter() - t0
+    curves = pd.read_parquet(storage / "train" / CURVES_FILE).sort_values(["trial", "iteration"])
+    steps = curves.groupby("trial")["env_steps"].max()
+    later = curves[curves["iteration"] > 1]  # each trial's first iteration holds its start-up
+    first = curves[curves["iteration"] == 1].set_index("trial")["env_steps"]
+    by_trial = later.groupby("trial")
+    per_trial = (by_trial["env_steps"].max() - first) / by_trial["iteration_s"].sum()
+    print(
+        f"{args.learner} learner, {len(steps)} trials x {args.steps:,} steps: {wall:.0f} s wall, "
+        f"{steps.sum() / wall:.0f} env steps/s aggregate end to end, "
+        f"{per_trial.sum():.0f} steady (iterations after the first), padded share "
+        f"{curves['padded_share'].mean():.3f}"
+    )
+    minutes = PAPER_AGENTS * PAPER_STEPS / (steps.sum() / wall) / 60
+    print(
+        f"paper-scale training ({PAPER_AGENTS} x {PAPER_STEPS:,}) at that rate: ~{minutes:.0f} min"
+    )
+    for trial, path in checkpoints.items():
+        print(f"checkpoint {trial}: {path}")
 
 
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    parser.add_argument("--steps", type=int, default=20_480, help="per trial, project config")
-    parser.add_argument("--reference-steps", type=int, default=8_000, help="per trial, reference")
-    parser.add_argument("--config", default="tune_configs/paper.yaml", help="project config")
+    parser.add_argument("--config", default="tune_configs/local.yaml")
+    parser.add_argument("--checkpoint", help="start every trial from this agent's weights")
+    parser.add_argument("--iterations", type=int, default=6, help="timed iterations per trial")
+    parser.add_argument("--rounds", type=int, default=2, help="alternations of the learners")
+    parser.add_argument("--whole", action="store_true", help="train a whole pair (Tune)")
+    parser.add_argument("--learner", default="fast", choices=("fast", "reference"))
+    parser.add_argument("--steps", type=int, default=300_000, help="--whole: steps per trial")
+    parser.add_argument("--storage", help="--whole: keep the run here (default: a temp dir)")
     args = parser.parse_args()
 
     from orchestrator.cli import load_config
 
-    project = load_config(args.config).train.model_copy(
-        update={
-            "members": 1,
-            "train_unregularized": False,
-            "env_steps": args.steps,
-            "checkpoint_every": 1000,
-        }
-    )
-    defaults = TrainConfig(
-        members=1,
-        train_unregularized=False,
-        env_steps=args.reference_steps,
-        checkpoint_every=1000,
-        max_seq_len=32,
-        num_envs_per_env_runner=1,
-        compute_dtype="float32",
-        ppo=PPOSettings(
-            lr=5e-5,
-            lr_final=5e-5,
-            entropy_coeff=0.0,
-            entropy_coeff_final=0.0,
-            num_epochs=30,
-            train_batch_size=4000,
-            minibatch_size=128,
-            lambda_=1.0,
-            clip_param=0.3,
-            vf_loss_coeff=1.0,
-            use_kl_loss=True,
-            grad_clip=None,
-        ),
+    cfg = load_config(args.config).train.model_copy(
+        update={"members": 1, "train_unregularized": False}
     )
     with ray_session(num_cpus=2):
-        ours = measure(project, "project")
-        ref = measure(defaults, "reference")
-    ratio = ours["aggregate"] / ref["aggregate"]
-    hours = PAPER_AGENTS * PAPER_STEPS / ours["aggregate"] / 3600
-    print(f"ratio project / reference: {ratio:.2f}x (target >= 1.5)")
-    print(
-        f"paper-scale training ({PAPER_AGENTS} agents x {PAPER_STEPS:,} steps, two at a time): "
-        f"~{hours:.2f} h at {ours['aggregate']:.0f} env steps/s (target: 600 steps/s, < 1 h)"
-    )
+        if args.whole:
+            run_whole(cfg, args)
+        else:
+            run_side_by_side(cfg, args)
 
 
 if __name__ == "__main__":

@@ -160,6 +160,13 @@ class TrainConfig(_Strict):
         0.1, ge=0, le=1, description="share of episodes with a random start direction"
     )
     max_seq_len: int = Field(8, ge=1, description="BPTT chunk length in the learner")
+    learner: Literal["fast", "reference"] = Field(
+        "fast",
+        description=(
+            "learner implementation: fast (real steps only, hand-written GRU backward, fused "
+            "Adam) or reference (RLlib's padded chunks, autograd, per-tensor Adam)"
+        ),
+    )
     num_envs_per_env_runner: int = Field(32, ge=1, description="vectorised envs per runner")
     num_env_runners: int = Field(0, ge=0, description="remote env runners per trial (0: local)")
     cpus_per_trial: float = Field(1.0, gt=0, description="CPUs Tune reserves per trial")

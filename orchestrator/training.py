@@ -85,6 +85,7 @@ def module_config_for(cfg: TrainConfig, spec: TrialSpec) -> ModuleConfig:
         network=NetworkConfig(compute_dtype=cfg.compute_dtype),
         gru_reset_prob=cfg.gru_reset_prob if spec.regularized else 0.0,
         max_seq_len=cfg.max_seq_len,
+        learner=cfg.learner,
     )
 
 
@@ -356,6 +357,7 @@ CURVE_COLUMNS = {
     "env_runners/hilq_lava": "lava_rate",
     "env_runners/hilq_ball": "ball_rate",
     "env_runners/hilq_timeout": "timeout_rate",
+    "learners/default_policy/padded_share": "padded_share",
     "time_this_iter_s": "iteration_s",
     "time_total_s": "total_s",
 }
