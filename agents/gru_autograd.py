@@ -126,10 +126,10 @@ def gru_layer_packed(
     n_real = sum(batch_sizes)
     if gi.shape != (n_real, 3 * hidden):
         raise ValueError(f"gi must be [{n_real}, {3 * hidden}], got {tuple(gi.shape)}")
-    if batch_sizes and h0.shape != (batch_sizes[0], hidden):
-        raise ValueError(f"h0 must be [{batch_sizes[0]}, {hidden}], got {tuple(h0.shape)}")
     if any(b > a for a, b in itertools.pairwise(batch_sizes)):
         raise ValueError(f"batch_sizes must not increase, got {batch_sizes}")
+    if batch_sizes and h0.shape != (batch_sizes[0], hidden):
+        raise ValueError(f"h0 must be [{batch_sizes[0]}, {hidden}], got {tuple(h0.shape)}")
     if keep is not None and keep.shape != (n_real,):
         raise ValueError(f"keep must be [{n_real}], got {tuple(keep.shape)}")
     return GRULayerFunction.apply(gi, h0, w_hh, b_hh, keep, tuple(batch_sizes), low)

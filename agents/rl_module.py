@@ -114,7 +114,7 @@ class PPOGRUModule(TorchRLModule, ValueFunctionAPI):
 
     @override(TorchRLModule)
     def _forward_train(self, batch: dict[str, Any], **kwargs) -> dict[str, Any]:
-        if self.module_config.learner == "fast":
+        if self.module_config.learner == "fast" and Columns.SEQ_LENS in batch:
             packing, features = self._packed_features(batch)
             batch_size = batch[Columns.OBS].shape[0]
             return {

@@ -1,4 +1,4 @@
-"""RLlib callbacks that log HazardGrid outcomes (success, lava, ball, timeout) per episode."""
+"""RLlib callbacks: HazardGrid outcomes per episode; a lone trial's use of idle CPUs."""
 
 from __future__ import annotations
 
@@ -24,3 +24,34 @@ class HazardMetricsCallback(RLlibCallback):
         cause = episode.get_infos(-1).get("termination")
         for outcome, metric in METRIC_NAMES.items():
             metrics_logger.log_value(metric, float(cause == outcome), window=100)
+
+
+TORCH_THREADS = "hilq_torch_threads"  # result key: the trial's torch threads this iteration
+
+
+def idle_threads(own_cpus: float) -> int:
+    """Torch threads for a trial: its own CPUs, plus the CPUs no Ray task holds on a one-node
+    cluster (a lone trial at the end of a Tune run, e.g. paper.yaml's 7th agent on 2 cores).
+
+    Tune starts a pending trial as soon as a CPU frees, so a free CPU means none waits for it.
+    On a multi-node cluster free CPUs may be on other nodes: the trial keeps its own.
+    """
+    import ray
+
+    own = max(1, int(own_cpus))
+    if not ray.is_initialized() or sum(1 for n in ray.nodes() if n.get("Alive")) != 1:
+        return own
+    return own + int(ray.available_resources().get("CPU", 0.0))
+
+
+class IdleCoreThreads(RLlibCallback):
+    """Each iteration, sets the trial's torch threads to `idle_threads` (same arithmetic: more
+    threads only split the matrix products) and reports them as `hilq_torch_threads`."""
+
+    def on_train_result(self, *, algorithm: Any, result: dict, **kwargs: Any) -> None:
+        import torch
+
+        threads = idle_threads(algorithm.config.num_cpus_for_main_process)
+        if threads != torch.get_num_threads():
+            torch.set_num_threads(threads)
+        result[TORCH_THREADS] = threads

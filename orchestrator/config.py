@@ -170,6 +170,13 @@ class TrainConfig(_Strict):
     num_envs_per_env_runner: int = Field(32, ge=1, description="vectorised envs per runner")
     num_env_runners: int = Field(0, ge=0, description="remote env runners per trial (0: local)")
     cpus_per_trial: float = Field(1.0, gt=0, description="CPUs Tune reserves per trial")
+    idle_cpu_threads: bool = Field(
+        True,
+        description=(
+            "on a one-node cluster a trial also runs torch threads on the CPUs no Ray task "
+            "holds (the lone last trial of a run)"
+        ),
+    )
     checkpoint_every: int = Field(10, ge=1, description="checkpoint every N iterations")
     keep_checkpoints: int = Field(2, ge=1, description="checkpoints kept per trial (newest)")
     max_failures: int = Field(1, ge=0, description="Tune retries of a crashed trial")

@@ -99,7 +99,7 @@ def build_ppo_config(cfg: TrainConfig, spec: TrialSpec):
     from ray.rllib.algorithms.ppo import PPOConfig
     from ray.rllib.core.rl_module.rl_module import RLModuleSpec
 
-    from orchestrator.callbacks import HazardMetricsCallback
+    from orchestrator.callbacks import HazardMetricsCallback, IdleCoreThreads
 
     ppo = cfg.ppo
     return (
@@ -131,7 +131,7 @@ def build_ppo_config(cfg: TrainConfig, spec: TrialSpec):
             rl_module_spec=RLModuleSpec(module_class=PPOGRUModule),
             model_config=module_config_for(cfg, spec).to_model_config(),
         )
-        .callbacks(HazardMetricsCallback)
+        .callbacks([HazardMetricsCallback, *([IdleCoreThreads] if cfg.idle_cpu_threads else [])])
         .debugging(seed=spec.seed, log_level="WARN")
         .reporting(metrics_num_episodes_for_smoothing=100)
     )
@@ -358,6 +358,7 @@ CURVE_COLUMNS = {
     "env_runners/hilq_ball": "ball_rate",
     "env_runners/hilq_timeout": "timeout_rate",
     "learners/default_policy/padded_share": "padded_share",
+    "hilq_torch_threads": "torch_threads",
     "time_this_iter_s": "iteration_s",
     "time_total_s": "total_s",
 }

@@ -164,3 +164,57 @@ def test_auto_dtype_is_resolved_once_and_saved_with_the_checkpoint(tmp_path, mon
         policy.step(obs, policy.initial_state(2)).logits,
         ref[Columns.ACTION_DIST_INPUTS][:, 0].detach().numpy(),
     )
+
+
+def learner_batch(module: PPOGRUModule, seed: int = 1) -> tuple[dict, torch.Tensor]:
+    """A padded train batch as RLlib's learner connector lays it out, and its real-step mask."""
+    b, t = 6, 8
+    batch = rllib_batch(module, b, t, seed)
+    lens = torch.tensor([8, 3, 8, 5, 1, 6])
+    real = torch.arange(t)[None, :] < lens[:, None]
+    g = torch.Generator().manual_seed(seed)
+    batch[Columns.SEQ_LENS] = lens
+    batch[GRU_RESET] = (torch.rand(b, t, generator=g) < 0.2).float() * real
+    # AddOneTsToEpisodesAndTruncate: a fragment's last (bootstrap) step is outside the loss.
+    mask = real.clone()
+    mask[1, 2] = mask[3, 4] = mask[4, 0] = False
+    batch[Columns.LOSS_MASK] = mask
+    return batch, real
+
+
+def test_the_fast_learner_trains_on_what_the_reference_one_computes():
+    fast = make_module(max_seq_len=8)
+    reference = make_module(max_seq_len=8, learner="reference")
+    reference.set_state(fast.get_state())
+    batch, real = learner_batch(fast)
+    out_fast, out_ref = fast.forward_train(batch), reference.forward_train(batch)
+    for column in (Columns.ACTION_DIST_INPUTS, Columns.EMBEDDINGS):
+        torch.testing.assert_close(out_fast[column][real], out_ref[column][real])
+        assert not out_fast[column][~real].any()
+    with pytest.raises(ValueError, match="learner"):
+        ModuleConfig(learner="compiled")
+
+
+def test_the_fast_learner_takes_rollout_values_and_computes_only_bootstrap_steps():
+    fast = make_module(max_seq_len=8)
+    reference = make_module(max_seq_len=8, learner="reference")
+    reference.set_state(fast.get_state())
+    batch, real = learner_batch(fast)
+    with torch.no_grad():
+        truth = reference.compute_values(batch)
+    bootstrap = real & ~batch[Columns.LOSS_MASK]
+    rollout = truth.clone()
+    rollout[bootstrap] = 1e6  # RLlib repeats the last step's outputs there: never read
+    rollout[0, 0] += 5.0  # a rollout value is taken as it is, not recomputed
+    with torch.no_grad():
+        values = fast.compute_values({**batch, Columns.VF_PREDS: rollout})
+        recomputed = fast.compute_values(batch)  # no rollout values: every real step runs
+    expected = truth.clone()
+    expected[0, 0] += 5.0
+    torch.testing.assert_close(values[real], expected[real])
+    torch.testing.assert_close(recomputed[real], truth[real])
+    assert not values[~real].any() and not recomputed[~real].any()
+    # Rollouts hand their values to the fast learner only.
+    explore = rllib_batch(fast, 3, 1)
+    assert Columns.VF_PREDS in fast.forward_exploration(explore)
+    assert Columns.VF_PREDS not in reference.forward_exploration(explore)

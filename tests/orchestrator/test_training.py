@@ -12,7 +12,7 @@ import torch
 from ray.rllib.core.columns import Columns
 
 from agents.policy import Policy
-from agents.rl_module import GRU_RESET
+from agents.rl_module import GRU_RESET, PPOGRUModule
 from orchestrator.config import PPOSettings, TrainConfig
 from orchestrator.paths import CHECKPOINTS_FILE, CURVES_FILE
 from orchestrator.training import (
@@ -79,23 +79,24 @@ def test_trial_specs_follow_the_config():
     assert len({s.seed for s in specs}) == 3 and all(s.regularized for s in specs)
 
 
-def test_the_learner_replays_exactly_the_resets_drawn_at_rollout(ray_local):
+@pytest.mark.parametrize("learner", ["fast", "reference"])
+def test_the_learner_replays_exactly_the_resets_drawn_at_rollout(ray_local, learner):
     from ray import tune
 
     tune.register_env(ENV_NAME, make_env)
-    cfg = tiny(gru_reset_prob=0.3, max_seq_len=8)
+    cfg = tiny(gru_reset_prob=0.3, max_seq_len=8, learner=learner)
     algo = build_ppo_config(cfg, trial_specs(cfg)[0]).build_algo()
     try:
         episodes = algo.env_runner.sample(num_timesteps=256, random_actions=False)
-        learner = algo.learner_group._learner
-        module = learner.module["default_policy"]
+        local = algo.learner_group._learner
+        module = local.module["default_policy"]
         module.set_state(algo.env_runner.module.get_state())
-        batch = learner._learner_connector(
-            rl_module=learner.module,
+        batch = local._learner_connector(
+            rl_module=local.module,
             batch={},
             episodes=episodes,
             shared_data={},
-            metrics=learner.metrics,
+            metrics=local.metrics,
         )["default_policy"]
         mask = batch[Columns.LOSS_MASK].bool()
         rollout_logits = batch[Columns.ACTION_DIST_INPUTS][mask]
@@ -106,6 +107,25 @@ def test_the_learner_replays_exactly_the_resets_drawn_at_rollout(ray_local):
             ignored = module.forward_train(without)[Columns.ACTION_DIST_INPUTS][mask]
         torch.testing.assert_close(replayed, rollout_logits, atol=1e-5, rtol=1e-5)
         assert (ignored - rollout_logits).abs().max() > 1e-3  # the flags are what makes it agree
+        if learner == "fast":  # GAE's values: the rollout's, the bootstrap steps recomputed
+            reference = PPOGRUModule(
+                observation_space=module.observation_space,
+                action_space=module.action_space,
+                model_config={**module.model_config, "learner": "reference"},
+            )
+            reference.set_state(module.get_state())
+            real = torch.arange(8)[None, :] < batch[Columns.SEQ_LENS][:, None]
+            assert (real & ~mask).any() and Columns.VF_PREDS in batch
+            with torch.no_grad():
+                values, truth = module.compute_values(batch), reference.compute_values(batch)
+            torch.testing.assert_close(values[real], truth[real], atol=1e-5, rtol=1e-5)
+        # The fast learner steps one fused Adam kernel over all parameters, the reference
+        # RLlib's per-tensor Adam.
+        optimizer = next(iter(local._named_optimizers.values()))
+        assert bool(optimizer.defaults.get("fused")) == (learner == "fast")
+        result = algo.train()
+        share = result["learners"]["default_policy"]["padded_share"]
+        assert 0 <= share < 1
     finally:
         algo.stop()
 
@@ -130,6 +150,7 @@ def test_tune_trains_trials_with_loadable_checkpoints_and_resumes(ray_local, tmp
     assert set(curves["trial"]) == {"base", "member_0"}
     assert (curves.groupby("trial")["env_steps"].max() >= cfg.env_steps).all()
     assert curves["env_steps_per_s"].gt(0).all() and curves["success_rate"].notna().all()
+    assert curves["padded_share"].between(0, 1).all()  # the learner's padding, per iteration
 
     # A rerun restores the finished experiment instead of training again.
     messages: list[str] = []
