@@ -16,7 +16,9 @@ its train batches, the learner update's and sampling's seconds per iteration, an
 `--whole`: one learner trains the config's pair for `--steps` env steps each through the
 study's own Tune path (`run_training`) and prints the pair's aggregate env steps/s over the
 whole run (start-up included, and steady), the paper-scale training time it implies, and the
-checkpoints (score them with `benchmarks/learning.py`).
+checkpoints (score them with `benchmarks/learning.py`). `--whole --learner both` trains one
+trial per learner at once on the same seed, so a drifting machine (a shared VM) slows both
+alike, and prints each one's steady env steps/s and their ratio.
 """
 
 from __future__ import annotations
@@ -153,19 +155,52 @@ def run_whole(cfg: TrainConfig, args: argparse.Namespace) -> None:
     wall = time.perf_counter() - t0
     curves = pd.read_parquet(storage / "train" / CURVES_FILE).sort_values(["trial", "iteration"])
     steps = curves.groupby("trial")["env_steps"].max()
-    later = curves[curves["iteration"] > 1]  # each trial's first iteration holds its start-up
-    first = curves[curves["iteration"] == 1].set_index("trial")["env_steps"]
-    by_trial = later.groupby("trial")
-    per_trial = (by_trial["env_steps"].max() - first) / by_trial["iteration_s"].sum()
     print(
         f"{args.learner} learner, {len(steps)} trials x {args.steps:,} steps: {wall:.0f} s wall, "
         f"{steps.sum() / wall:.0f} env steps/s aggregate end to end, "
-        f"{per_trial.sum():.0f} steady (iterations after the first), padded share "
+        f"{steady_rate(curves).sum():.0f} steady (iterations after the first), padded share "
         f"{curves['padded_share'].mean():.3f}"
     )
     minutes = PAPER_AGENTS * PAPER_STEPS / (steps.sum() / wall) / 60
     print(
         f"paper-scale training ({PAPER_AGENTS} x {PAPER_STEPS:,}) at that rate: ~{minutes:.0f} min"
+    )
+    for trial, path in checkpoints.items():
+        print(f"checkpoint {trial}: {path}")
+
+
+def steady_rate(curves: pd.DataFrame) -> pd.Series:
+    """Env steps/s per trial over its iterations after the first (which holds its start-up)."""
+    later = curves[curves["iteration"] > 1]
+    first = curves[curves["iteration"] == 1].set_index("trial")["env_steps"]
+    by_trial = later.groupby("trial")
+    return (by_trial["env_steps"].max() - first) / by_trial["iteration_s"].sum()
+
+
+def run_mixed(cfg: TrainConfig, args: argparse.Namespace) -> None:
+    """One trial per learner, same seed, at once: both see the same machine, drift included."""
+    from orchestrator.training import TrialSpec, param_space
+
+    cfg = cfg.model_copy(update={"env_steps": args.steps, "idle_cpu_threads": False})
+    seed = trial_specs(cfg)[0].seed
+    specs = [TrialSpec(name, seed, True) for name in ("fast", "reference")]
+    configs = {name: cfg.model_copy(update={"learner": name}) for name in ("fast", "reference")}
+    storage = Path(args.storage or tempfile.mkdtemp(prefix="hilq-bench-"))
+    space = param_space(cfg, specs, configs)
+    checkpoints = run_training(cfg, storage, progress=lambda _: None, specs=specs, space=space)
+    curves = pd.read_parquet(storage / "train" / CURVES_FILE).sort_values(["trial", "iteration"])
+    rates = steady_rate(curves)
+    # While both ran: the reference's iterations up to the time the fast trial finished.
+    end = curves.loc[curves["trial"] == "fast", "total_s"].max()
+    both = curves[curves["total_s"] <= end]
+    overlap = steady_rate(both)
+    print(
+        f"one trial per learner at once, seed {seed}, {args.steps:,} steps each: fast "
+        f"{rates['fast']:.0f} env steps/s, reference {rates['reference']:.0f} (while both ran: "
+        f"{overlap['reference']:.0f}); ratio {rates['fast'] / overlap['reference']:.2f}x "
+        f"(two trials of one learner: ~2x these); padded share fast "
+        f"{curves.loc[curves['trial'] == 'fast', 'padded_share'].mean():.3f}, reference "
+        f"{curves.loc[curves['trial'] == 'reference', 'padded_share'].mean():.3f}"
     )
     for trial, path in checkpoints.items():
         print(f"checkpoint {trial}: {path}")
@@ -178,7 +213,7 @@ def main() -> None:
     parser.add_argument("--iterations", type=int, default=6, help="timed iterations per trial")
     parser.add_argument("--rounds", type=int, default=2, help="alternations of the learners")
     parser.add_argument("--whole", action="store_true", help="train a whole pair (Tune)")
-    parser.add_argument("--learner", default="fast", choices=("fast", "reference"))
+    parser.add_argument("--learner", default="fast", choices=("fast", "reference", "both"))
     parser.add_argument("--steps", type=int, default=300_000, help="--whole: steps per trial")
     parser.add_argument("--storage", help="--whole: keep the run here (default: a temp dir)")
     args = parser.parse_args()
@@ -189,7 +224,9 @@ def main() -> None:
         update={"members": 1, "train_unregularized": False}
     )
     with ray_session(num_cpus=2):
-        if args.whole:
+        if args.whole and args.learner == "both":
+            run_mixed(cfg, args)
+        elif args.whole:
             run_whole(cfg, args)
         else:
             run_side_by_side(cfg, args)

@@ -244,3 +244,26 @@ def test_the_agent_learns_the_easy_variant(ray_local, tmp_path):
         for p in (untrained, trained)
     ]
     assert rates[1] > rates[0] + 0.25, rates
+
+
+def test_a_trial_takes_only_the_cpus_no_ray_task_holds(ray_local):
+    import ray
+
+    from orchestrator.callbacks import idle_threads
+
+    @ray.remote(num_cpus=1)
+    class Trial:
+        def threads(self) -> int:
+            return idle_threads(1)
+
+    deadline = time.monotonic() + 30  # earlier tests' actors release their CPUs asynchronously
+    while ray.available_resources().get("CPU", 0) < 2 and time.monotonic() < deadline:
+        time.sleep(0.2)
+    first = Trial.remote()
+    assert ray.get(first.threads.remote()) == 2  # alone on 2 CPUs: its own and the idle one
+    second = Trial.remote()
+    try:
+        assert ray.get([first.threads.remote(), second.threads.remote()]) == [1, 1]
+    finally:
+        ray.kill(second)
+    ray.kill(first)
