@@ -1,6 +1,8 @@
 # The quick-start default: the paper's pipeline, reduced so that the whole study finishes in
-# about 45 minutes on a 2-core laptop with AMX (bf16), 60-70 without. Reduced against
-# paper.yaml:
+# about 45 minutes on a 2-core laptop with AMX (bf16), 60-70 without (both measured with the
+# reference learner; the fast learner, the default since, trained a pair in 15 minutes where
+# the reference took 23 on a 2-core AMD EPYC without bf16: README "Training speed"). Reduced
+# against paper.yaml:
 #   - 2 ensemble members instead of 5 (the fewest an ensemble can have), so that the four
 #     agents (base, 2 members, unregularised) train as two pairs of parallel trials, each at the
 #     paper's 300k env steps (20-37 minutes a pair at 140-285 env steps/s per trial): an agent

@@ -151,6 +151,7 @@ def test_tune_trains_trials_with_loadable_checkpoints_and_resumes(ray_local, tmp
     assert (curves.groupby("trial")["env_steps"].max() >= cfg.env_steps).all()
     assert curves["env_steps_per_s"].gt(0).all() and curves["success_rate"].notna().all()
     assert curves["padded_share"].between(0, 1).all()  # the learner's padding, per iteration
+    assert curves["torch_threads"].isin([1, 2]).all()  # idle-core threads, reported per iteration
 
     # A rerun restores the finished experiment instead of training again.
     messages: list[str] = []
