@@ -264,7 +264,8 @@ def test_a_trial_takes_only_the_cpus_no_ray_task_holds(ray_local):
     assert ray.get(first.threads.remote()) == 2  # alone on 2 CPUs: its own and the idle one
     second = Trial.remote()
     try:
-        assert ray.get([first.threads.remote(), second.threads.remote()]) == [1, 1]
+        assert ray.get(second.threads.remote()) == 1  # once it answers, it holds its CPU
+        assert ray.get(first.threads.remote()) == 1
     finally:
         ray.kill(second)
     ray.kill(first)
