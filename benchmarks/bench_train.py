@@ -11,7 +11,9 @@ trained agent's checkpoint: its episode lengths, so its padding) or, without it,
 weights. After one warm-up iteration each trial times `--iterations` iterations; the learners
 alternate over `--rounds` rounds, so drift in the machine's speed hits both. Prints aggregate
 env steps/s of each learner (sum of the two trials' steps / wall), the padded-step share of
-its train batches, the learner update's and sampling's seconds per iteration, and the ratio.
+its train batches, the learner update's and sampling's seconds per iteration, the first
+trial's loss per iteration (the same seeds and weights: equal losses say the two learners
+compute the same update), and the ratio.
 
 `--whole`: one learner trains the config's pair for `--steps` env steps each through the
 study's own Tune path (`run_training`) and prints the pair's aggregate env steps/s over the
@@ -77,6 +79,7 @@ class TrialRunner:
                     "learn": float(result["timers"]["learner_update_timer"]),
                     "sample": float(result["timers"]["env_runner_sampling_timer"]),
                     "episode_len": float(result["env_runners"]["episode_len_mean"]),
+                    "loss": float(learner["total_loss"]),
                 }
             )
         return rows
@@ -112,6 +115,7 @@ def summarise(trials: list[list[dict[str, float]]]) -> dict[str, float]:
         "sample": mean("sample"),
         "wall": mean("wall"),
         "episode_len": mean("episode_len"),
+        "losses": [row["loss"] for row in trials[0]],  # the first trial's, per iteration
     }
 
 
@@ -127,10 +131,14 @@ def run_side_by_side(cfg: TrainConfig, args: argparse.Namespace) -> None:
                 f"round {r} {learner:9s}: {out['aggregate']:6.0f} env steps/s aggregate, "
                 f"padded share {out['padded']:.3f}, per iteration {out['wall']:.2f} s "
                 f"(learner ~{out['learn']:.2f} s, sampling ~{out['sample']:.2f} s), "
-                f"episode length {out['episode_len']:.1f}",
+                f"episode length {out['episode_len']:.1f}; losses of trial 0: "
+                + " ".join(f"{x:.4f}" for x in out["losses"]),
                 flush=True,
             )
-    means = {k: {m: statistics.fmean(o[m] for o in v) for m in v[0]} for k, v in results.items()}
+    means = {
+        k: {m: statistics.fmean(o[m] for o in v) for m in v[0] if m != "losses"}
+        for k, v in results.items()
+    }
     fast, ref = means["fast"], means["reference"]
     where = args.checkpoint or "fresh weights"
     print(f"start: {where}; {args.rounds} rounds x {args.iterations} iterations per trial")
