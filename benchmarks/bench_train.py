@@ -228,9 +228,7 @@ def main() -> None:
 
     from orchestrator.cli import load_config
 
-    cfg = load_config(args.config).train.model_copy(
-        update={"members": 1, "train_unregularized": False}
-    )
+    cfg = load_config(args.config).train.model_copy(update={"members": 1, "unregularized": 0})
     with ray_session(num_cpus=2):
         if args.whole and args.learner == "both":
             run_mixed(cfg, args)

@@ -62,7 +62,7 @@ def load_sweep(path: Path) -> tuple[dict[str, TrainConfig], list[int]]:
     if unknown:
         raise SystemExit(f"{path}: unknown keys {sorted(unknown)}")
     base = load_config(Path(data.get("base", "tune_configs/paper.yaml")))
-    common = merge(base.train.model_dump(), {"train_unregularized": False, "members": 0})
+    common = merge(base.train.model_dump(), {"unregularized": 0, "members": 0})
     common = merge(common, data.get("train") or {})
     variants: dict[str, TrainConfig] = {}
     for name, over in data["variants"].items():

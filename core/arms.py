@@ -36,6 +36,14 @@ def replicate_arm(name: str, replicate: int) -> str:
     return name if replicate == 0 else f"{name}.r{replicate}"
 
 
+def unregularized_agent(index: int) -> str:
+    """The name of the `index`-th unregularised agent of a rotation study (`base_unregularized`
+    first, as a study with one always named it; then `base_unregularized_<index>`)."""
+    if index < 0:
+        raise ValueError(f"index must be >= 0, got {index}")
+    return UNREG_AGENT if index == 0 else f"{UNREG_AGENT}_{index}"
+
+
 def split_replicate(arm_id: str) -> tuple[str, int]:
     """(name, replicate) of an arm id written by `replicate_arm`."""
     match = _REPLICATE.match(arm_id)

@@ -42,6 +42,13 @@ MAX_TRAIN_SEED = (2**32 - 1000) // 1000
 MAX_ENV_KWARGS_VALUES = 1000  # a few scalars and cells; more is a mistake or a YAML alias bomb
 MAX_ENV_KWARGS_DEPTH = 8
 
+# Test seeds that HILQ's methods, rules and configs were developed on (looked at before choosing
+# what to run): [1_000_000, 1_005_000) was the test range of every study up to commit 1d71012.
+# A confirmatory test range must not overlap them; a range becomes development once a choice is
+# made after seeing its results (add it here and move confirmation to a new range).
+DEVELOPMENT_TEST_RANGES: tuple[tuple[int, int], ...] = ((1_000_000, 1_005_000),)
+CONFIRMATORY_TEST_START = 3_000_000  # first used at the commit that added `seeds.test_role`
+
 HANDOVER_NAME = re.compile(r"^[a-z0-9_]{1,24}$")  # arm ids `<method>+<name>`
 
 _REPR = reprlib.Repr()
@@ -150,8 +157,16 @@ class TrainConfig(_Strict):
             "trial seeds are seed * 1000 + k (k up to 999) and RLlib takes seeds below 2**32",
         ),
     ] = Field(0, ge=0, description="base seed; trial seeds are seed * 1000 + k, below 2**32")
-    train_unregularized: bool = Field(
-        True, description="also train the unregularised base (the paper's Table 2 ablation)"
+    unregularized: Annotated[
+        int, _at_most(MAX_MEMBERS, "each unregularised agent is a whole training run")
+    ] = Field(
+        1,
+        ge=0,
+        description=(
+            "unregularised agents for the paper's Table 2 ablation: by rotation, replicate r < n "
+            "acts with its own (n <= replicates.count); independent replicates train one each "
+            "when n is 1 (0: none)"
+        ),
     )
     gru_reset_prob: float = Field(
         0.05, ge=0, lt=1, description="share of rollout steps with a GRU reset (regularised)"
@@ -190,6 +205,20 @@ class TrainConfig(_Strict):
     )
     ppo: PPOSettings = Field(default_factory=PPOSettings, description="PPO hyperparameters")
 
+    @model_validator(mode="before")
+    @classmethod
+    def _legacy_unregularized(cls, data: Any) -> Any:
+        """Studies saved before `unregularized` counted agents said `train_unregularized`."""
+        if isinstance(data, dict) and "train_unregularized" in data:
+            data = dict(data)
+            flag = data.pop("train_unregularized")
+            if "unregularized" in data:
+                raise ValueError("set unregularized (a count), not also train_unregularized")
+            if not isinstance(flag, bool):
+                raise ValueError("train_unregularized must be true or false")
+            data["unregularized"] = int(flag)
+        return data
+
     @field_validator("env_kwargs")
     @classmethod
     def _env_kwargs_build(cls, value: dict[str, Any]) -> dict[str, Any]:
@@ -216,7 +245,17 @@ class SeedRanges(_Strict):
         200_000, ge=0, description="first seed of the risk estimator's labelled rollouts"
     )
     validation: EpisodeSeed = Field(500_000, ge=0, description="first seed of validation episodes")
-    test: EpisodeSeed = Field(1_000_000, ge=0, description="first seed of test episodes")
+    test: EpisodeSeed = Field(
+        CONFIRMATORY_TEST_START, ge=0, description="first seed of test episodes"
+    )
+    test_role: Literal["confirmatory", "development"] = Field(
+        "confirmatory",
+        description=(
+            "confirmatory: no method, rule or config was chosen after seeing these test seeds "
+            "(refused where they overlap a range HILQ was developed on); development: they may "
+            "have been (the report says so)"
+        ),
+    )
 
 
 class ThresholdStage(_Strict):
@@ -433,6 +472,16 @@ class StudyConfig(_Strict):
                 f"study trains {self.train.members + 1} (base + train.members); raise "
                 "train.members or use replicates.mode: independent"
             )
+        unreg = self.train.unregularized
+        if rep.mode == "rotation" and unreg > rep.count:
+            raise ValueError(
+                f"train.unregularized={unreg} by rotation gives one unregularised agent to each "
+                f"of the first n replicates: at most replicates.count={rep.count}"
+            )
+        if rep.mode == "independent" and unreg > 1:
+            raise ValueError(
+                f"train.unregularized={unreg}: independent replicates train one each (0 or 1)"
+            )
         if rep.mode == "independent" and (self.train.seed + rep.count - 1) > MAX_TRAIN_SEED:
             raise ValueError("independent replicates use train.seed + r: past the seed limit")
         if rep.ensemble_with_actor and "ensemble" not in self.methods:
@@ -449,6 +498,15 @@ class StudyConfig(_Strict):
             if not self.evaluation.handovers:
                 raise ValueError("evaluation.handover_methods is set but handovers is empty")
         spans = self.seed_spans()
+        t0, t1 = spans["test"]
+        if self.seeds.test_role == "confirmatory":
+            for d0, d1 in DEVELOPMENT_TEST_RANGES:
+                if t0 < d1 and d0 < t1:
+                    raise ValueError(
+                        f"seeds.test_role is confirmatory but the test seeds [{t0}, {t1}) overlap "
+                        f"[{d0}, {d1}), a range HILQ's methods were developed on: use fresh seeds "
+                        f"(e.g. seeds.test: {CONFIRMATORY_TEST_START}) or test_role: development"
+                    )
         for name, (a0, a1) in spans.items():
             if a1 > SEED_LIMIT:
                 raise ValueError(

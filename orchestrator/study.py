@@ -33,6 +33,7 @@ from core.arms import (
     UNREG_EPINET,
     Arm,
     replicate_arm,
+    unregularized_agent,
 )
 from core.atomic import atomic_write
 from core.rollout import LoopConfig
@@ -244,12 +245,12 @@ class Study:
         if rep.mode == "rotation":
             pool = [BASE_AGENT, *members]
             for r in range(rep.count):
-                unreg = UNREG_AGENT if r == 0 and train.train_unregularized else None
+                unreg = unregularized_agent(r) if r < train.unregularized else None
                 others = tuple(a for a in pool if a != pool[r])
                 out.append(Replicate(r, pool[r], others, unreg))
         else:
             for r in range(rep.count):
-                unreg = replicate_arm(UNREG_AGENT, r) if train.train_unregularized else None
+                unreg = replicate_arm(UNREG_AGENT, r) if train.unregularized else None
                 names = tuple(replicate_arm(m, r) for m in members)
                 out.append(Replicate(r, replicate_arm(BASE_AGENT, r), names, unreg))
         return out

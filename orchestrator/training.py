@@ -1,6 +1,6 @@
 """The train stage: RLlib PPO-GRU agents as parallel Ray Tune trials (paper section 3.2).
 
-One Tune run trains `base`, `member_0..member_{K-1}` and `base_unregularized`, each with its own
+One Tune run trains `base`, `member_0..member_{K-1}` and the unregularised agents, each with its own
 seed. The trials differ only in `env_config` (grid-searched, carrying the trial name) and in
 values derived from it (`seed`, the module's `model_config`), so one PPO config serves all.
 A rerun after a killed driver restores the Tune experiment and does not retrain finished trials.
@@ -23,7 +23,7 @@ import pandas as pd
 from agents.learner import PPOGRULearner
 from agents.network import NetworkConfig, resolve_compute_dtype
 from agents.rl_module import ModuleConfig, PPOGRUModule
-from core.arms import replicate_arm
+from core.arms import replicate_arm, unregularized_agent
 from core.atomic import atomic_write
 from envs.spec import EnvSpec
 from orchestrator.config import TrainConfig
@@ -49,7 +49,8 @@ class TrialSpec:
 
 
 def trial_specs(cfg: TrainConfig, replicates: int = 1) -> list[TrialSpec]:
-    """`base`, `member_0..member_{K-1}` and (optionally) `base_unregularized`; with independent
+    """`base`, `member_0..member_{K-1}` and the `cfg.unregularized` unregularised agents
+    (`base_unregularized`, `base_unregularized_1`, ..., seeds 999, 998, ...); with independent
     `replicates` R, replicate r >= 1 adds the same trials named `<name>.r<r>`, seeded as a
     study with train.seed + r would seed them."""
     specs = []
@@ -60,8 +61,10 @@ def trial_specs(cfg: TrainConfig, replicates: int = 1) -> list[TrialSpec]:
             TrialSpec(replicate_arm(f"member_{k}", r), seed + 1 + k, True)
             for k in range(cfg.members)
         ]
-        if cfg.train_unregularized:
-            specs.append(TrialSpec(replicate_arm("base_unregularized", r), seed + 999, False))
+        specs += [  # seeds count down from 999: never a member's (members <= 100)
+            TrialSpec(replicate_arm(unregularized_agent(j), r), seed + 999 - j, False)
+            for j in range(cfg.unregularized)
+        ]
     return specs
 
 

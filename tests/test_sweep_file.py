@@ -27,7 +27,7 @@ def test_sweep_variants_validate_and_differ_only_where_they_say(sweep_module, mo
     variants, seeds = sweep_module.load_sweep(ROOT / "benchmarks" / "sweeps" / "learning.yaml")
     assert 0 in seeds and len(set(seeds)) == len(seeds)
     shipped = variants["entropy_012"]  # the variant marked "paper.yaml now"
-    assert shipped.members == 0 and not shipped.train_unregularized
+    assert shipped.members == 0 and shipped.unregularized == 0
     assert variants["lambda_098"].ppo.lambda_ == 0.98
     assert variants["entropy_003"].ppo.entropy_coeff == 0.03
     assert shipped.ppo == load_config(ROOT / "tune_configs" / "paper.yaml").train.ppo

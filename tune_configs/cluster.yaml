@@ -6,7 +6,9 @@
 study: cluster
 storage: /mnt/hilq
 methods: [random, ensemble, ensemble_logprob, epinet, entropy]
-seeds: {epinet_data: 100000, validation: 500000, test: 1000000}
+# Test seeds: a confirmatory range that no method, rule or config was chosen on (README
+# "Development and confirmation"); 1000000-1004999 were looked at while HILQ was developed.
+seeds: {epinet_data: 100000, validation: 500000, test: 3000000, test_role: confirmatory}
 train:
   members: 5
   env_steps: 300000

@@ -3,10 +3,11 @@
 # reference learner; the fast learner, the default since, trained a pair in 15 minutes where
 # the reference took 23 on a 2-core AMD EPYC without bf16: README "Training speed"). Reduced
 # against paper.yaml:
-#   - 2 ensemble members instead of 5 (the fewest an ensemble can have), so that the four
-#     agents (base, 2 members, unregularised) train as two pairs of parallel trials, each at the
-#     paper's 300k env steps (20-37 minutes a pair at 140-285 env steps/s per trial): an agent
-#     trained on half the budget does not reach the learning target (README);
+#   - 2 ensemble members instead of 5 (the fewest an ensemble can have), so that the six
+#     agents (base, 2 members, 3 unregularised: one per replicate for Table 2) train as three
+#     pairs of parallel trials, each at the paper's 300k env steps (15-37 minutes a pair at
+#     140-285 env steps/s per trial): an agent trained on half the budget does not reach the
+#     learning target (README);
 #   - 3 replicates by rotation: each of the three regularised agents acts once, the other two
 #     are its ensemble (K = 2), at no extra training;
 #   - the epinet's data: 20k steps instead of 50k, 50 epochs instead of 100;
@@ -17,9 +18,12 @@
 study: local
 storage: results
 methods: [random, ensemble, epinet, entropy]
-seeds: {epinet_data: 100000, validation: 500000, test: 1000000}
+# Test seeds: a confirmatory range that no method, rule or config was chosen on (README
+# "Development and confirmation"); 1000000-1004999 were looked at while HILQ was developed.
+seeds: {epinet_data: 100000, validation: 500000, test: 3000000, test_role: confirmatory}
 train:
   members: 2
+  unregularized: 3              # Table 2 per replicate (each of the 3 has its own)
   env_steps: 300000
   max_seq_len: 8
   num_envs_per_env_runner: 32

@@ -10,9 +10,12 @@
 study: paper
 storage: results
 methods: [random, ensemble, epinet, entropy]
-seeds: {epinet_data: 100000, validation: 500000, test: 1000000}
+# Test seeds: a confirmatory range that no method, rule or config was chosen on (README
+# "Development and confirmation"); 1000000-1004999 were looked at while HILQ was developed.
+seeds: {epinet_data: 100000, validation: 500000, test: 3000000, test_role: confirmatory}
 train:
   members: 5
+  unregularized: 3              # Table 2: replicates 0-2 each have their own unregularised agent
   env_steps: 300000
   seed: 0
   gru_reset_prob: 0.05          # paper 3.2: GRU reset at 5% of steps

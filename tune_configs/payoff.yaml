@@ -14,7 +14,7 @@
 study: payoff
 storage: results
 methods: [random, ensemble, epinet, entropy, epinet_ref, epinet_mean, risk, risk_hazard, risk_epinet]
-seeds: {epinet_data: 100000, risk_data: 200000, validation: 500000, test: 1000000}
+seeds: {epinet_data: 100000, risk_data: 200000, validation: 500000, test: 1000000, test_role: development}
 train:
   members: 2
   env_steps: 300000

@@ -6,7 +6,7 @@
 study: payoff_success
 storage: results
 methods: [random, entropy, risk, risk_hazard]
-seeds: {epinet_data: 100000, risk_data: 200000, validation: 500000, test: 1000000}
+seeds: {epinet_data: 100000, risk_data: 200000, validation: 500000, test: 1000000, test_role: development}
 train:
   members: 2
   env_steps: 300000

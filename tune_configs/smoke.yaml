@@ -4,7 +4,7 @@ study: smoke
 storage: results
 # epinet_mean is epinet_ref's artefact scored by its mean: tests/estimators cover it.
 methods: [random, ensemble, epinet, entropy, epinet_ref, risk, risk_epinet]
-seeds: {epinet_data: 100000, risk_data: 200000, validation: 500000, test: 1000000}
+seeds: {epinet_data: 100000, risk_data: 200000, validation: 500000, test: 1000000, test_role: development}
 train:
   members: 2
   env_steps: 512

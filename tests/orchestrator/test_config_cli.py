@@ -34,6 +34,9 @@ def test_paper_config_has_the_papers_values():
     assert (cfg.replicates.count, cfg.replicates.mode) == (6, "rotation")  # base + 5 members
     assert cfg.thresholds.query_band == (0.2, 0.4) and cfg.train.gru_reset_prob == 0.05
     assert cfg.train.random_start_dir_prob == 0.1
+    assert cfg.train.unregularized >= 3  # Table 2 rests on several unregularised agents
+    for name in ("paper", "local"):  # the README's headline figures: confirmatory test seeds
+        assert load_config(ROOT / "tune_configs" / f"{name}.yaml").seeds.test_role == "confirmatory"
 
 
 def write(tmp_path: Path, mutate) -> Path:
@@ -55,6 +58,8 @@ def write(tmp_path: Path, mutate) -> Path:
         (lambda d: d.update(methods=["random", "mc_dropout"]), "methods"),
         (lambda d: d["train"]["ppo"].update(lr="fast"), "train.ppo.lr"),
         (lambda d: d["seeds"].update(test=500_005), "overlap"),
+        (lambda d: d["seeds"].update(test_role="confirmatory"), "test_role"),  # a spent range
+        (lambda d: d["train"].update(unregularized=3), "train.unregularized"),  # 2 replicates
         (lambda d: d["thresholds"]["grids"].update(epinet=[0.1, float("inf")]), "non-finite"),
         (lambda d: d.update(estimators={"epinet": {"n_index_sample": 3}}), "n_index_sample"),
     ],

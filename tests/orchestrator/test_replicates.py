@@ -66,6 +66,57 @@ def test_rotation_gives_each_agent_a_turn_and_the_others_as_its_ensemble(tmp_pat
     )
 
 
+def test_rotation_gives_the_first_replicates_an_unregularised_agent_each(tmp_path):
+    cfg = StudyConfig(
+        study="r",
+        train={"members": 2, "unregularized": 3},
+        thresholds={"grids": GRIDS},
+        replicates={"count": 3},
+    )
+    specs = trial_specs(cfg.train)
+    assert [(s.name, s.seed, s.regularized) for s in specs][3:] == [
+        ("base_unregularized", 999, False),
+        ("base_unregularized_1", 998, False),
+        ("base_unregularized_2", 997, False),
+    ]
+    study = Study(cfg, tmp_path)
+    assert [r.unregularized for r in study.replicates()] == [
+        "base_unregularized",
+        "base_unregularized_1",
+        "base_unregularized_2",
+    ]
+    tuned, _ = study.threshold_templates()
+    unreg = {a.id: a.agent for a in tuned if a.id.startswith("epinet_unregularized")}
+    assert unreg == {
+        "epinet_unregularized": "base_unregularized",
+        "epinet_unregularized.r1": "base_unregularized_1",
+        "epinet_unregularized.r2": "base_unregularized_2",
+    }
+    two = cfg.model_copy(update={"train": cfg.train.model_copy(update={"unregularized": 2})})
+    assert [r.unregularized for r in Study(two, tmp_path).replicates()][2] is None
+    for unreg, replicates, why in (
+        (4, {"count": 3}, r"at most replicates\.count=3"),
+        (2, {"count": 2, "mode": "independent"}, "independent replicates train one each"),
+    ):
+        with pytest.raises(ValueError, match=why):
+            StudyConfig(
+                study="r",
+                train={"members": 2, "unregularized": unreg},
+                thresholds={"grids": GRIDS},
+                replicates=replicates,
+            )
+
+
+def test_a_saved_train_unregularized_flag_reads_as_a_count():
+    legacy = {**config().model_dump(mode="json")}
+    legacy["train"] = {**legacy["train"], "train_unregularized": False}
+    del legacy["train"]["unregularized"]
+    assert StudyConfig.model_validate(legacy).train.unregularized == 0
+    legacy["train"]["unregularized"] = 1
+    with pytest.raises(ValueError, match="not also train_unregularized"):
+        StudyConfig.model_validate(legacy)
+
+
 def test_independent_replicates_train_their_own_agents_seeded_as_seed_plus_r(tmp_path):
     cfg = config(count=2, mode="independent")
     specs = trial_specs(cfg.train, 2)

@@ -33,7 +33,7 @@ def tiny(**kwargs) -> TrainConfig:
     base = dict(
         members=1,
         env_steps=256,
-        train_unregularized=False,
+        unregularized=0,
         num_envs_per_env_runner=4,
         checkpoint_every=1,
         ppo=PPOSettings(train_batch_size=128, minibatch_size=64, num_epochs=1),
@@ -63,7 +63,7 @@ def test_param_space_resolves_each_study_trial_to_its_own_config():
 
 
 def test_param_space_gives_sweep_variants_their_own_ppo_settings():
-    a = TrainConfig(members=0, train_unregularized=False)
+    a = TrainConfig(members=0, unregularized=0)
     b = a.model_copy(update={"ppo": a.ppo.model_copy(update={"lambda_": 0.98})})
     specs = [TrialSpec("a", 1, True), TrialSpec("b", 2, True)]
     trials = resolve(param_space(a, specs, {"b": b}))
@@ -75,7 +75,7 @@ def test_param_space_gives_sweep_variants_their_own_ppo_settings():
 def test_trial_specs_follow_the_config():
     names = [s.name for s in trial_specs(TrainConfig(members=3))]
     assert names == ["base", "member_0", "member_1", "member_2", "base_unregularized"]
-    specs = trial_specs(TrainConfig(members=2, train_unregularized=False, seed=4))
+    specs = trial_specs(TrainConfig(members=2, unregularized=0, seed=4))
     assert len({s.seed for s in specs}) == 3 and all(s.regularized for s in specs)
 
 
@@ -226,7 +226,7 @@ def test_the_agent_learns_the_easy_variant(ray_local, tmp_path):
 
     cfg = TrainConfig(
         members=0,
-        train_unregularized=False,
+        unregularized=0,
         env_steps=60_000,
         env_kwargs={"n_balls": 0},
         compute_dtype="auto",
