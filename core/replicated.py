@@ -1,12 +1,21 @@
-"""Statistics over study replicates: per-episode sums, a hierarchical bootstrap and verdicts.
+"""Statistics over study replicates: per-episode sums, intervals that respect shared
+episodes, claim tests and verdicts.
 
-Maths only, no I/O. A study has R replicates; replicate r has its own arms, and the arms of one
-replicate ran the same test episode ids (the same seeds), so they are paired by episode id. A
-statistic is a signed sum of per-replicate ratios sum(num) / sum(den) (`RATIOS`), e.g. one arm's
-rate or a difference of two arms; its value is the mean over replicates of the per-replicate
-values. Its interval comes from a two-level bootstrap: R replicates are drawn with replacement
-and, for each draw, that replicate's episodes are resampled with one count vector shared by all
-of its arms (so terms of one replicate stay paired), a fresh one for every draw.
+Maths only, no I/O. A study has R replicates; replicate r has its own arms, and every replicate
+ran the same test episode ids (the same seeds), so arms are paired by episode id within a
+replicate and correlated across replicates. A statistic is a signed sum of per-replicate ratios
+sum(num) / sum(den) (`RATIOS`), e.g. one arm's rate or a difference of two arms; its value is
+the mean over replicates of the per-replicate values.
+
+Its interval (`combine`) is the replicate-level one, widened by what replicates share: the
+spread of the R values (s^2 / R, Student's t with R - 1 degrees of freedom) plus the variance
+of the episode error common to all replicates (the off-diagonal covariance of the replicate
+values under a bootstrap that draws one episode resample for every replicate and arm, normal
+quantile), added in quadrature, and never narrower than the episode noise alone makes it.
+Its coverage is a tested property (`tests/core/test_coverage.py`).
+Claims are tested against the same interval (`check_claim`: p < 0.05 exactly when the 95%
+interval excludes the null), combined (`all_of`) and decided as a Holm-corrected family
+(`decide`).
 """
 
 from __future__ import annotations
@@ -14,7 +23,7 @@ from __future__ import annotations
 import math
 from collections.abc import Iterable, Mapping, Sequence
 from dataclasses import dataclass
-from typing import NamedTuple
+from typing import Any, NamedTuple
 
 import numpy as np
 import pandas as pd
@@ -46,6 +55,11 @@ HIERARCHICAL_COLUMNS: tuple[str, ...] = (
     "value",
     "ci_low",
     "ci_high",
+    "p_value",
+    "var_replicates",
+    "var_shared",
+    "var_episodes",
+    "undefined_resamples",
     "n_replicates",
     "per_replicate",
     "n_episodes",
@@ -58,6 +72,16 @@ RATIOS: dict[str, tuple[str, str | None]] = {
     SUCCESS_RATE: ("success", None),
     QUERIES_PER_EPISODE: ("queries", None),
     EXPERT_STEPS_PER_EPISODE: ("expert_steps", None),
+}
+# The values each metric can take: an interval is clipped to its statistic's range (which
+# keeps its coverage and every verdict: the nulls tested lie inside the range).
+RANGES: dict[str, tuple[float, float]] = {
+    QUERYING_ACCURACY: (0.0, 1.0),
+    QUERYING_NOT_OPTIMAL: (0.0, 1.0),
+    TERMINAL_AVOIDANCE: (0.0, 1.0),
+    SUCCESS_RATE: (0.0, 1.0),
+    QUERIES_PER_EPISODE: (0.0, math.inf),
+    EXPERT_STEPS_PER_EPISODE: (0.0, math.inf),
 }
 CLAIMS: tuple[str, ...] = ("greater", "less", "not_less")
 SUPPORTED, REFUTED, INCONCLUSIVE = "supported", "refuted", "inconclusive"
@@ -121,30 +145,69 @@ def per_episode(steps: TableLike, episodes: TableLike | None = None) -> pd.DataF
 
 
 # ---------------------------------------------------------------------------------------------
-# Hierarchical bootstrap
+# Intervals over replicates that share episodes
+
+
+@dataclass(frozen=True)
+class _EpisodeSet:
+    """The episode ids one or more arms ran (a split's seeds): resampled once per draw, with
+    one count vector shared by every replicate and arm that ran exactly these ids."""
+
+    index: int
+    ids: np.ndarray  # sorted episode ids
+    arm: str  # the first arm seen with them (for error messages)
+
+    @property
+    def n_episodes(self) -> int:
+        """How many episodes the set holds."""
+        return int(self.ids.size)
+
+
+class _Columns:
+    """The per-episode table's arrays, read once for every replicate: row indices by arm,
+    episode ids and float columns (on first use)."""
+
+    def __init__(self, per_ep: pd.DataFrame):
+        self.frame = per_ep
+        arms = metrics._column(per_ep, "arm").astype(str)
+        self.episode = metrics._column(per_ep, "episode_id").astype(np.int64)
+        order = np.argsort(arms, kind="stable")
+        names, starts = np.unique(arms[order], return_index=True)
+        ends = [*starts[1:], arms.size]
+        self.rows = {str(n): order[a:b] for n, a, b in zip(names, starts, ends, strict=True)}
+        self._floats: dict[str, np.ndarray] = {}
+
+    def floats(self, name: str) -> np.ndarray:
+        """Column `name` as float64 (NaN for missing values)."""
+        if name not in self._floats:
+            if name not in self.frame.columns:
+                raise ValueError(f"missing column {name!r}")
+            self._floats[name] = self.frame[name].to_numpy(dtype=np.float64, na_value=np.nan)
+        return self._floats[name]
 
 
 @dataclass(frozen=True)
 class _Replicate:
-    """One replicate's needed per-episode columns, stacked, and how statistics combine them."""
+    """One replicate's needed per-episode columns, stacked per episode set, and how statistics
+    combine them."""
 
     n_episodes: int
-    matrix: np.ndarray  # (episodes, columns): numerators and denominators, a ones column last
-    num: np.ndarray  # per (arm, metric) pair: its numerator's column in `matrix`
-    den: np.ndarray  # per (arm, metric) pair: its denominator's column in `matrix`
+    matrices: dict[int, np.ndarray]  # episode set -> (episodes, columns) of that set's arms
+    num: tuple[tuple[int, int], ...]  # per (arm, metric) pair: (episode set, numerator column)
+    den: tuple[tuple[int, int], ...]  # per (arm, metric) pair: (episode set, denominator column)
     terms: tuple[tuple[np.ndarray, np.ndarray], ...]  # per statistic: (pair indices, signs)
 
     @classmethod
     def build(
         cls,
-        per_ep: pd.DataFrame,
+        table: _Columns,
         replicate: int,
         arms: Mapping[str, str],
         stats: list[tuple[str, tuple[Term, ...]]],
+        sets: dict[bytes, _EpisodeSet],
     ) -> _Replicate:
-        """Resolve names to this replicate's arms, check their episode ids agree, stack columns."""
-        arm_col = metrics._column(per_ep, "arm").astype(str)
-        episode_col = metrics._column(per_ep, "episode_id")
+        """Resolve names to this replicate's arms, group them by the episode ids they ran
+        (registering new id sets in `sets`, shared across replicates), stack columns."""
         pairs: dict[tuple[str, str], int] = {}
         terms = []
         for key, stat_terms in stats:
@@ -158,54 +221,79 @@ class _Replicate:
                 signs.append(float(term.sign))
             terms.append((np.array(idx, dtype=np.int64), np.array(signs)))
         rows_of: dict[str, np.ndarray] = {}
+        set_of: dict[str, int] = {}
+        own: dict[bytes, str] = {}  # this replicate's episode sets -> the first arm on each
         for arm in dict.fromkeys(arm for arm, _ in pairs):
-            rows = np.flatnonzero(arm_col == arm)
+            rows = table.rows.get(arm, np.zeros(0, dtype=np.int64))
             if rows.size == 0:
                 raise ValueError(f"replicate {replicate}: arm {arm!r} has no episodes")
-            rows = rows[np.argsort(episode_col[rows], kind="stable")]
-            ids = episode_col[rows]
+            rows = rows[np.argsort(table.episode[rows], kind="stable")]
+            ids = table.episode[rows]
             if np.any(ids[1:] == ids[:-1]):
                 raise ValueError(f"replicate {replicate}: arm {arm!r} has duplicate episode ids")
-            first = next(iter(rows_of.values()), rows)
-            if not np.array_equal(episode_col[first], ids):
-                other = arm_col[first[0]]
-                raise ValueError(
-                    f"replicate {replicate}: arms {other!r} and {arm!r} ran different episode ids"
-                )
-            rows_of[arm] = rows
-        columns: dict[tuple[str, str], int] = {}
-        stacked: list[np.ndarray] = []
+            key = ids.tobytes()
+            for other in {sets[k].index: sets[k] for k in own if k != key}.values():
+                if np.intersect1d(other.ids, ids, assume_unique=True).size:
+                    # One split's arms ran the same seeds: pairing needs exactly the same ones.
+                    raise ValueError(
+                        f"replicate {replicate}: arms {own[other.ids.tobytes()]!r} and {arm!r} "
+                        "ran different episode ids that overlap (a paired comparison needs the "
+                        "same ones)"
+                    )
+            if key not in sets:
+                sets[key] = _EpisodeSet(len(sets), ids, arm)
+            own.setdefault(key, arm)
+            rows_of[arm], set_of[arm] = rows, sets[key].index
+        columns: dict[tuple[str, str], tuple[int, int]] = {}
+        stacked: dict[int, list[np.ndarray]] = {}
         num, den = [], []
         for arm, metric in pairs:
+            g = set_of[arm]
             for name, out in zip(RATIOS[metric], (num, den), strict=True):
                 key = (arm, name if name is not None else _ONES)
                 if key not in columns:
-                    columns[key] = len(stacked)
+                    cols = stacked.setdefault(g, [])
+                    columns[key] = (g, len(cols))
                     if name is None:
-                        stacked.append(np.ones(rows_of[arm].size))
+                        cols.append(np.ones(rows_of[arm].size))
                     else:
-                        if name not in per_ep.columns:
-                            raise ValueError(f"missing column {name!r}")
-                        values = per_ep[name].to_numpy(dtype=np.float64, na_value=np.nan)
-                        stacked.append(values[rows_of[arm]])
+                        cols.append(table.floats(name)[rows_of[arm]])
                 out.append(columns[key])
-        n = next(iter(rows_of.values())).size
+        matrices = {g: np.column_stack(cols) for g, cols in stacked.items()}
         return cls(
-            n_episodes=int(n),
-            matrix=np.column_stack(stacked) if stacked else np.zeros((n, 0)),
-            num=np.array(num, dtype=np.int64),
-            den=np.array(den, dtype=np.int64),
+            n_episodes=int(sum(m.shape[0] for m in matrices.values())),
+            matrices=matrices,
+            num=tuple(num),
+            den=tuple(den),
             terms=tuple(terms),
         )
 
-    def values(self, counts: np.ndarray | None) -> np.ndarray:
-        """(resamples, statistics) values under episode `counts`; None: the point, one row."""
-        sums = self.matrix.sum(axis=0)[None, :] if counts is None else counts @ self.matrix
-        ratios = metrics._ratio(sums[:, self.num], sums[:, self.den])
-        out = np.empty((sums.shape[0], len(self.terms)))
+    def values(self, counts: Mapping[int, np.ndarray] | None, n_draws: int = 1) -> np.ndarray:
+        """(draws, statistics) values under per-set episode `counts` (each (draws, episodes));
+        None: the point estimate, one row."""
+        sums = {
+            g: m.sum(axis=0)[None, :] if counts is None else counts[g] @ m
+            for g, m in self.matrices.items()
+        }
+        out = np.empty((1 if counts is None else n_draws, len(self.terms)))
+        if not self.num:
+            return out
+        num = np.column_stack([sums[g][:, c] for g, c in self.num])
+        den = np.column_stack([sums[g][:, c] for g, c in self.den])
+        ratios = metrics._ratio(num, den)
         for s, (idx, signs) in enumerate(self.terms):
             out[:, s] = (ratios[:, idx] * signs).sum(axis=1)
         return out
+
+
+def stat_range(terms: Sequence[Term]) -> tuple[float, float]:
+    """The smallest and largest value a statistic can take (its terms' metric ranges)."""
+    low = high = 0.0
+    for term in terms:
+        lo, hi = RANGES[term.metric]
+        a, b = term.sign * lo, term.sign * hi
+        low, high = low + min(a, b), high + max(a, b)
+    return low, high
 
 
 def _check_stats(stats: Stats) -> list[tuple[str, tuple[Term, ...]]]:
@@ -222,6 +310,190 @@ def _check_stats(stats: Stats) -> list[tuple[str, tuple[Term, ...]]]:
     return out
 
 
+# Resamples x episodes counts held at once (8 bytes each): 32 MiB, whatever the study's size.
+_COUNT_BLOCK = 4_000_000
+
+
+def _components(sets: Sequence[_EpisodeSet]) -> list[tuple[np.ndarray, list[_EpisodeSet]]]:
+    """Episode sets grouped where they overlap (replicates of one split; a replicate with
+    fewer episodes than another), each group with the union of its ids; disjoint sets (other
+    splits) stay apart, so they are resampled independently."""
+    parent = list(range(len(sets)))
+
+    def root(i: int) -> int:
+        while parent[i] != i:
+            parent[i] = parent[parent[i]]
+            i = parent[i]
+        return i
+
+    for i, a in enumerate(sets):
+        for j in range(i):
+            if root(i) != root(j) and np.intersect1d(a.ids, sets[j].ids).size:
+                parent[root(i)] = root(j)
+    groups: dict[int, list[_EpisodeSet]] = {}
+    for i, e in enumerate(sets):
+        groups.setdefault(root(i), []).append(e)
+    return [
+        (np.unique(np.concatenate([e.ids for e in members])), members)
+        for members in groups.values()
+    ]
+
+
+def shared_episode_draws(
+    reps: Sequence[_Replicate],
+    sets: Mapping[bytes, _EpisodeSet],
+    n_stats: int,
+    n_resamples: int,
+    seed: int,
+) -> np.ndarray:
+    """(resamples, replicates, statistics) bootstrap values: each draw resamples the episode
+    ids once, and those counts serve every replicate and arm that ran them (the replicates
+    share test seeds, so their episode errors are correlated; resampling them apart would
+    under-count that part of the variance by about a factor R). Ids that no other set shares
+    (another split) are resampled on their own."""
+    out = np.full((n_resamples, len(reps), n_stats), np.nan)
+    groups = _components(sorted(sets.values(), key=lambda e: e.index))
+    streams = np.random.SeedSequence(seed).spawn(len(groups))
+    rngs = [np.random.default_rng(s) for s in streams]
+    where = [{e.index: np.searchsorted(union, e.ids) for e in members} for union, members in groups]
+    widest = max((union.size for union, _ in groups), default=1)
+    block = max(1, _COUNT_BLOCK // max(widest, 1))
+    for start in range(0, n_resamples, block):
+        b = min(block, n_resamples - start)
+        counts: dict[int, np.ndarray] = {}
+        for (union, _), pos, rng in zip(groups, where, rngs, strict=True):
+            drawn = metrics.bootstrap_counts(union.size, b, rng)
+            counts |= {index: drawn[:, p] for index, p in pos.items()}
+        for i, rep in enumerate(reps):
+            out[start : start + b, i, :] = rep.values(counts, b)
+    return out
+
+
+@dataclass(frozen=True)
+class Interval:
+    """A pooled statistic's estimate: the mean of R replicate values, with the replicate-level t
+    interval widened by the part of the episode error that every replicate shares."""
+
+    value: float
+    ci_low: float
+    ci_high: float
+    var_replicates: float  # s^2 / R: the replicate values' spread (agents and own episodes)
+    var_shared: float  # mean off-diagonal bootstrap covariance: the shared episodes' part
+    var_episodes: float  # 1' C 1 / R^2: the whole episode part (the mean's bootstrap variance)
+    n_replicates: int
+    undefined_resamples: int  # draws where some replicate's value was 0/0 (dropped)
+
+
+def half_width(
+    var_replicates: float,
+    var_shared: float,
+    var_episodes: float,
+    n_replicates: int,
+    confidence: float = 0.95,
+) -> float:
+    """The interval's half-width: each variance part with its own quantile, added in quadrature
+    (Student's t with R - 1 degrees of freedom for the part estimated from R replicates, the
+    normal for the part estimated from thousands of episodes), and never narrower than the
+    episodes alone make it, z sqrt(var_episodes): a few replicates can agree by chance, but
+    their spread cannot be below their own episode noise, which the bootstrap measures well
+    (the modified Knapp-Hartung interval of meta-analysis floors its scale the same way). One
+    replicate: the episode part alone. Simulated, this covers 95-99%, 97% on average
+    (`tests/core/coverage_sim.py`); without the floor 96% on average but, now and then, an
+    interval far narrower than one replicate's own noise; Satterthwaite's degrees of freedom
+    for the sum instead of the quadrature covered 92-94% with R = 3."""
+    from scipy.special import ndtri, stdtrit  # the quantile functions, without stats' overhead
+
+    tail = 0.5 + confidence / 2
+    z = float(ndtri(tail))
+    floor = z * math.sqrt(var_episodes)
+    if n_replicates < 2:
+        return floor
+    t = float(stdtrit(n_replicates - 1, tail))
+    return max(math.sqrt(t * t * var_replicates + z * z * var_shared), floor)
+
+
+def combine(per_rep: np.ndarray, draws: np.ndarray | None, confidence: float = 0.95) -> Interval:
+    """The interval of mean(per_rep) from R replicate values and their (resamples, R) shared
+    episode bootstrap values.
+
+    Write replicate r's value as mu + a_r + e_r, e_r its episode error. The replicates ran the
+    same episodes, so e_r = e + u_r: a part e that all of them share and their own parts u_r.
+    The sample variance s^2 of the values estimates Var(a_r + u_r) without bias but cannot see
+    e, so Var(mean) = s^2 / R + Var(e). Var(e) is the covariance of two replicates' values under
+    a bootstrap that resamples the episodes once for all of them: the mean off-diagonal entry
+    of their covariance matrix C (clipped at 0). `half_width` turns the two parts into an
+    interval. With one replicate only the episode part is known: C itself, the normal quantile
+    (the agent-to-agent variance is unknown, and verdicts say so).
+    """
+    nan = float("nan")
+    r = per_rep.size
+    value = float(np.mean(per_rep))
+    undefined = 0
+    cov = None
+    if draws is not None and draws.shape[0] > 1:
+        ok = np.isfinite(draws).all(axis=1)
+        undefined = int((~ok).sum())
+        if ok.sum() > 1:
+            cov = np.atleast_2d(np.cov(draws[ok], rowvar=False))
+    if not np.isfinite(value) or cov is None:
+        return Interval(value, nan, nan, nan, nan, nan, r, undefined)
+    episodes = max(float(cov.sum()) / r**2, 0.0)
+    if r > 1:
+        shared = max(float((cov.sum() - np.trace(cov)) / (r * (r - 1))), 0.0)
+        spread = float(np.var(per_rep, ddof=1)) / r
+    else:
+        spread, shared = nan, episodes
+    half = half_width(spread, shared, episodes, r, confidence)
+    return Interval(value, value - half, value + half, spread, shared, episodes, r, undefined)
+
+
+def p_value(
+    value: float,
+    var_replicates: float,
+    var_shared: float,
+    var_episodes: float,
+    n_replicates: int,
+    null: float = 0.0,
+) -> float:
+    """Two-sided p of `value` against `null`: the 1 - confidence at which the interval's edge
+    reaches `null`, so p < 0.05 exactly when the 95% interval excludes it (NaN if undefined)."""
+    from scipy.optimize import brentq
+
+    if not (np.isfinite(value) and np.isfinite(var_shared) and np.isfinite(var_episodes)):
+        return float("nan")
+    if n_replicates >= 2 and not np.isfinite(var_replicates):
+        return float("nan")
+    gap = abs(value - null)
+    if gap == 0:
+        return 1.0
+    parts = (var_replicates, var_shared, var_episodes, n_replicates)
+
+    def excess(alpha: float) -> float:
+        return half_width(*parts, 1.0 - alpha) - gap
+
+    floor = 1e-15
+    if excess(floor) <= 0:
+        return floor  # below what a double resolves: reported as "< 1e-15"
+    return float(brentq(excess, floor, 1.0, xtol=1e-18, rtol=1e-10))
+
+
+def holm(p_values: Sequence[float]) -> np.ndarray:
+    """Holm's step-down adjusted p-values (family-wise error); NaN entries stay NaN and are
+    not counted in the family."""
+    p = np.asarray(p_values, dtype=np.float64)
+    out = np.full(p.shape, np.nan)
+    ok = np.flatnonzero(np.isfinite(p))
+    m = ok.size
+    if m == 0:
+        return out
+    order = ok[np.argsort(p[ok], kind="stable")]
+    running = 0.0
+    for k, i in enumerate(order):
+        running = max(running, min(1.0, (m - k) * p[i]))
+        out[i] = running
+    return out
+
+
 def hierarchical(
     per_ep: pd.DataFrame,
     arm_of: Mapping[int, Mapping[str, str]],
@@ -232,47 +504,52 @@ def hierarchical(
     seed: int = 0,
 ) -> pd.DataFrame:
     """Per statistic: the mean over replicates (in sorted key order of `arm_of`) of its
-    per-replicate value, a replicate-then-episode bootstrap percentile CI, and the values."""
+    per-replicate value and its interval (`combine`: the replicate-level t interval widened by
+    the shared episodes' part of the variance; clipped to the statistic's range), with the
+    p-value against 0."""
     if n_resamples < 0 or not 0.0 < confidence < 1.0:
         raise ValueError("need n_resamples >= 0 and 0 < confidence < 1")
     if not arm_of:
         raise ValueError("need at least one replicate")
     checked = _check_stats(stats)
     order = sorted(arm_of)
-    reps = [_Replicate.build(per_ep, r, arm_of[r], checked) for r in order]
-    n_reps, n_stats = len(reps), len(checked)
+    sets: dict[bytes, _EpisodeSet] = {}
+    table = _Columns(per_ep)
+    reps = [_Replicate.build(table, r, arm_of[r], checked, sets) for r in order]
+    n_stats = len(checked)
     per_rep = np.vstack([rep.values(None) for rep in reps])  # (replicates, statistics)
-    low = high = np.full(n_stats, np.nan)
-    if n_resamples and n_stats:
-        # Counts come from `seed`'s own stream, as in `bootstrap_ratio` (so R = 1 reproduces
-        # it exactly); which replicate each slot draws comes from an independent child stream.
-        count_rng = np.random.default_rng(seed)
-        pick_rng = np.random.default_rng(np.random.SeedSequence(seed).spawn(1)[0])
-        total = np.zeros((n_resamples, n_stats))
-        for _slot in range(n_reps):
-            pick = pick_rng.integers(0, n_reps, size=n_resamples)
-            for i, rep in enumerate(reps):
-                rows = np.flatnonzero(pick == i)
-                if rows.size:  # fresh counts only for the resamples that drew this replicate
-                    counts = metrics.bootstrap_counts(rep.n_episodes, rows.size, count_rng)
-                    total[rows] += rep.values(counts)
-        bounds = [metrics._percentiles(total[:, s] / n_reps, confidence) for s in range(n_stats)]
-        low, high = np.array(bounds).T
-    n_total = sum(rep.n_episodes for rep in reps)
-    records = [
-        {
-            "stat": key,
-            "value": float(np.mean(per_rep[:, s])),
-            "ci_low": float(low[s]),
-            "ci_high": float(high[s]),
-            "n_replicates": n_reps,
-            "per_replicate": [float(v) for v in per_rep[:, s]],
-            "n_episodes": n_total,
-        }
-        for s, (key, _) in enumerate(checked)
-    ]
+    draws = (
+        shared_episode_draws(reps, sets, n_stats, n_resamples, seed)
+        if n_resamples > 1 and n_stats
+        else None
+    )
+    n_total = int(sum(union.size for union, _ in _components(list(sets.values()))))
+    records = []
+    for s, (key, terms) in enumerate(checked):
+        iv = combine(per_rep[:, s], None if draws is None else draws[:, :, s], confidence)
+        low, high = stat_range(terms)
+        records.append(
+            {
+                "stat": key,
+                "value": iv.value,
+                "ci_low": max(iv.ci_low, low) if np.isfinite(iv.ci_low) else iv.ci_low,
+                "ci_high": min(iv.ci_high, high) if np.isfinite(iv.ci_high) else iv.ci_high,
+                "p_value": p_value(
+                    iv.value, iv.var_replicates, iv.var_shared, iv.var_episodes, len(reps)
+                ),
+                "var_replicates": iv.var_replicates,
+                "var_shared": iv.var_shared,
+                "var_episodes": iv.var_episodes,
+                "undefined_resamples": iv.undefined_resamples,
+                "n_replicates": len(reps),
+                "per_replicate": [float(v) for v in per_rep[:, s]],
+                "n_episodes": n_total,
+            }
+        )
     frame = pd.DataFrame.from_records(records, columns=list(HIERARCHICAL_COLUMNS))
-    return frame.astype({"value": "float64", "ci_low": "float64", "ci_high": "float64"})
+    floats = ("value", "ci_low", "ci_high", "p_value", "var_replicates", "var_shared")
+    floats += ("var_episodes",)
+    return frame.astype(dict.fromkeys(floats, "float64"))
 
 
 def pooled_stats(names: Iterable[str], metrics: Iterable[str]) -> dict[str, tuple[Term, ...]]:
@@ -309,3 +586,98 @@ def verdict(ci_low: float, ci_high: float, claim: str, *, margin: float = 0.0) -
     if ci_high < threshold:
         return REFUTED
     return INCONCLUSIVE
+
+
+# Fewer replicates than this: a verdict is provisional (the replicate-level variance rests on
+# fewer than 4 degrees of freedom, and its normality cannot be checked).
+MIN_FIRM_REPLICATES = 5
+# A statistic undefined (0/0) in more of its bootstrap draws than this gets no verdict.
+MAX_UNDEFINED_SHARE = 0.01
+
+
+@dataclass(frozen=True)
+class ClaimTest:
+    """One claim about a pooled statistic, tested: its two-sided p against the claim's null,
+    which side of the null the estimate lies on, and why it cannot be decided (or "")."""
+
+    p_value: float
+    direction: int  # +1: the claim's side, -1: the other side, 0: undefined or on the null
+    reason: str = ""
+    n_replicates: int = 0
+
+
+def check_claim(row: Any, claim: str, *, margin: float = 0.0, n_resamples: int = 0) -> ClaimTest:
+    """Test a claim ("greater" than 0, "less" than 0, "not_less" than -margin) on a
+    `hierarchical` row; a statistic with one replicate, undefined in some replicate, or in more
+    than MAX_UNDEFINED_SHARE of `n_resamples` draws, gets a reason and no direction."""
+    verdict(0.0, 0.0, claim, margin=margin)  # validates claim and margin
+    r = int(row.n_replicates)
+    undefined = [k for k, v in enumerate(row.per_replicate) if not np.isfinite(v)]
+    if undefined:
+        return ClaimTest(math.nan, 0, f"undefined in replicate(s) {undefined} (no queries)", r)
+    if r < 2:
+        return ClaimTest(math.nan, 0, "one replicate: the agent-to-agent variance is unknown", r)
+    share = int(row.undefined_resamples) / n_resamples if n_resamples else 0.0
+    if share > MAX_UNDEFINED_SHARE:
+        return ClaimTest(math.nan, 0, f"undefined in {100 * share:.1f}% of resamples", r)
+    null = -margin if claim == "not_less" else 0.0
+    parts = (float(row.var_replicates), float(row.var_shared), float(row.var_episodes))
+    p = p_value(float(row.value), *parts, r, null)
+    if not np.isfinite(p):
+        return ClaimTest(math.nan, 0, "no interval (no resamples)", r)
+    side = float(np.sign(row.value - null)) * (-1.0 if claim == "less" else 1.0)
+    return ClaimTest(p, int(side), "", r)
+
+
+def all_of(tests: Sequence[ClaimTest]) -> tuple[ClaimTest, int]:
+    """A claim that holds only if each of several comparisons holds ("A beats B and C"), and
+    the index of the comparison that decides it. Support: every comparison on the claim's
+    side, p = the largest of their p-values (the intersection-union test: no correction is
+    needed when all must hold). Refutation: some comparison on the other side, p = the
+    smallest Holm-adjusted p among those (any one refutes: a union, corrected)."""
+    if not tests:
+        raise ValueError("all_of needs at least one comparison")
+    if len(tests) == 1:
+        return tests[0], 0
+    reasons = [f"comparison {k}: {t.reason}" for k, t in enumerate(tests) if t.reason]
+    r = min(t.n_replicates for t in tests)
+    if reasons:
+        worst = next(k for k, t in enumerate(tests) if t.reason)
+        return ClaimTest(math.nan, 0, "; ".join(reasons), r), worst
+    if all(t.direction > 0 for t in tests):
+        k = int(np.argmax([t.p_value for t in tests]))
+        return ClaimTest(tests[k].p_value, 1, "", r), k
+    adjusted = holm([t.p_value for t in tests])
+    against = [k for k, t in enumerate(tests) if t.direction < 0]
+    if not against:  # one comparison exactly on the null, the others on the claim's side
+        k = int(np.argmax([t.p_value for t in tests]))
+        return ClaimTest(tests[k].p_value, 0, "", r), k
+    k = min(against, key=lambda i: adjusted[i])
+    return ClaimTest(float(adjusted[k]), -1, "", r), k
+
+
+@dataclass(frozen=True)
+class Decision:
+    """A claim's verdict within its family: Holm-adjusted p, verdict, and what qualifies it."""
+
+    verdict: str
+    p_adjusted: float
+    provisional: bool
+    reason: str
+
+
+def decide(tests: Sequence[ClaimTest], alpha: float = 0.05) -> list[Decision]:
+    """Verdicts for a family of claims, Holm-corrected together (family-wise error <= alpha):
+    supported / refuted where the adjusted p < alpha on / against the claim's side, otherwise
+    inconclusive; a claim with a reason is inconclusive and not counted in the family, and one
+    resting on fewer than MIN_FIRM_REPLICATES replicates is provisional."""
+    adjusted = holm([t.p_value if not t.reason else math.nan for t in tests])
+    out = []
+    for t, p in zip(tests, adjusted, strict=True):
+        if t.reason or not np.isfinite(p) or p >= alpha or t.direction == 0:
+            v = INCONCLUSIVE
+        else:
+            v = SUPPORTED if t.direction > 0 else REFUTED
+        provisional = not t.reason and t.n_replicates < MIN_FIRM_REPLICATES
+        out.append(Decision(v, float(p), provisional, t.reason))
+    return out

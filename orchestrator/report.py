@@ -100,6 +100,11 @@ METHOD_LABELS = {
 }
 REPLICATE_LABELS = {**METHOD_LABELS, ENSEMBLE_WITH_ACTOR: "Ensemble incl. acting agent"}
 RATE_METRICS = {"queries_per_episode", "expert_steps_per_episode"}  # numbers, not percentages
+TEST_ROLES = {
+    "confirmatory": "a confirmatory range, on which no method, rule or config was chosen",
+    "development": "a development range: methods, rules or configs may have been chosen after "
+    "seeing its results, so its verdicts are exploratory",
+}
 
 
 class StudyDataError(StudyError):
@@ -564,43 +569,93 @@ def _human_expert_part(
     ]
 
 
+def read_validation_per_episode(root: Path, arm_ids: list[str]) -> pd.DataFrame:
+    """Per-episode sums of the chosen validation arms (`thresholds/` rows), episode ids negated
+    (-1 - id); any problem names the file."""
+    data = StudyPaths(root).validation_data
+    try:
+        steps = results.read_dataset(data, "steps", arm=arm_ids, split="validation")
+        episodes = results.read_dataset(data, "episodes", arm=arm_ids, split="validation")
+    except results.ResultsError as err:
+        raise StudyDataError(str(err)) from err
+    missing = sorted(set(arm_ids) - set(steps.column("arm").to_pylist()))
+    if missing:
+        raise StudyDataError(f"{data}: no validation rows of the chosen arms {missing}")
+    out = replicated.per_episode(steps.to_pandas(), episodes.to_pandas())
+    # Episode ids count from 0 within each split: key validation episodes apart from the test
+    # ones (-1, -2, ...), so that a statistic over both resamples the two splits independently.
+    return out.assign(episode_id=-1 - out["episode_id"])
+
+
 def _replicates_part(
     out: Path,
+    root: Path,
     cfg: StudyConfig,
     summary: pd.DataFrame,
     grid: pd.DataFrame | None,
     arms: dict[int, dict[str, str]],
     per_ep: pd.DataFrame,
 ) -> list[str]:
-    """The claims table, Table 1 pooled over replicates, per-replicate rows, paired differences
-    and threshold carry-over (`arms`: `rr.arm_map`; `per_ep`: `replicated.per_episode`);
-    `pooled.parquet` and `claims.parquet` hold their numbers."""
+    """The claims table, Table 1 and Table 2 pooled over replicates, per-replicate rows,
+    paired differences and threshold carry-over (`arms`: `rr.arm_map`; `per_ep`:
+    `replicated.per_episode`); `pooled.parquet` and `claims.parquet` hold their numbers."""
     names = rr.names_in(arms, cfg.methods)
     pairs = rr.difference_pairs([m for m in cfg.methods if m in names], names)
     n, seed = cfg.report.bootstrap, cfg.report.seed
     pooled = rr.pooled_statistics(per_ep, arms, [*names, *rr.reference_names(arms)], pairs, n, seed)
     paper = {f"{m}:{k}": v for m, row in PAPER_TABLE1.items() for k, v in row.items()}
-    claims = rr.claims(pooled, names, paper)
-    atomic_write(out / "pooled.parquet", lambda f: pooled.rows.to_parquet(f, index=False))
+    claims = rr.claims(pooled, names, paper, n)
+    metric = rr.RULE_METRIC[cfg.thresholds.rule]
+    carried, carry_arms = rr.carry_over_arms(grid, arms)
+    carry = None
+    if carried:
+        chosen = sorted({a for m in carry_arms.values() for k, a in m.items()
+                         if k.startswith(rr.VALIDATION_PREFIX)})  # fmt: skip
+        both = pd.concat([per_ep, read_validation_per_episode(root, chosen)], ignore_index=True)
+        stat = rr.carry_over_stat(carried, metric)
+        carry = replicated.hierarchical(both, carry_arms, stat, n_resamples=n, seed=seed).iloc[0]
+    saved = pooled.rows if carry is None else pd.concat([pooled.rows, carry.to_frame().T])
+    atomic_write(out / "pooled.parquet", lambda f: saved.to_parquet(f, index=False))
     atomic_write(out / "claims.parquet", lambda f: claims.to_parquet(f, index=False))
     labels = REPLICATE_LABELS
     reps = ", ".join(f"{r}: `{summary_agent(summary, m)}`" for r, m in arms.items())
-    gap = rr.carry_over_gap(grid, summary)
+    if carry is None:
+        carry_text = "(no thresholds stage output)"
+    else:
+        carry_text = (
+            f"Mean (validation - test) {metric.replace('_', ' ')} over the "
+            f"{len(carried)} tuned arms of each replicate ({', '.join(carried)}), the metric "
+            f"rule `{cfg.thresholds.rule}` chose tau by: "
+            f"{rr.ci_text(metric, carry, signed=metric != metrics.QUERIES_PER_EPISODE)}"
+            f"{' points' if metric != metrics.QUERIES_PER_EPISODE else ''} (95% CI, "
+            f"{rr.p_clause(carry.p_value)}; the validation and test episodes resampled apart). "
+            "Positive: validation promised more than the test gave (the winner's curse of "
+            "picking the best tau on the validation episodes)."
+        )
     return [
         "## The paper's claims",
         "",
         f"{len(arms)} replicate(s) (acting agent {reps}; `{cfg.replicates.mode}`). Each claim "
         "is a paired difference on the same test episodes within a replicate, averaged over "
-        "the replicates, with a 95% CI from a hierarchical bootstrap (replicates, then episodes "
-        f"within them; {n} resamples). Supported / refuted: the CI excludes 0 in / against the "
-        "claim's direction; inconclusive: it does not. Numbers in `claims.parquet`, "
-        "`pooled.parquet`.",
+        "the replicates. Its 95% CI adds two parts in quadrature: the spread of the replicate "
+        "values (Student's t, R - 1 degrees of freedom) and the part of the episode error all "
+        "replicates share (they ran the same test seeds: the covariance of two replicates' "
+        f"values under a bootstrap that resamples the episodes once for all of them; {n} "
+        "resamples; normal quantile). p is the claim's two-sided p on that interval (p < 0.05 "
+        'exactly when the CI excludes the null); a claim over several comparisons ("the '
+        'highest") is supported only if each comparison is, and refuted if one is refuted '
+        "after Holm's correction over them. The table is one family: a verdict is supported / "
+        "refuted when its Holm-adjusted p (in brackets) is below 0.05 on / against the claim's "
+        "side, else inconclusive; a claim resting on one replicate, or undefined in some "
+        "replicate, is inconclusive, and one on fewer than "
+        f"{replicated.MIN_FIRM_REPLICATES} replicates is provisional. Numbers in "
+        "`claims.parquet`, `pooled.parquet`.",
         "",
-        rr.claims_table(claims, _table),
+        rr.claims_table(claims, _table, labels),
         "",
         "## Table 1 over replicates (test split)",
         "",
-        "Mean over replicates of each replicate's figure [hierarchical 95% CI].",
+        "Mean over replicates of each replicate's figure [95% CI, as above].",
         "",
         rr.pooled_table1(pooled, [*names, *rr.reference_names(arms)], labels, paper, _table),
         "",
@@ -616,6 +671,12 @@ def _replicates_part(
             summary, arms, [*names, AGENT_ALONE], metrics.SUCCESS_RATE, labels, _table
         ),
         "",
+        "## Table 2 over replicates (test split)",
+        "",
+        "Each replicate's unregularised agent is its own training run (`train.unregularized`).",
+        "",
+        rr.table2_pooled(pooled, PAPER_TABLE2, _table),
+        "",
         "## Paired differences (test split, points)",
         "",
         rr.differences_table(pooled, pairs, labels, _table),
@@ -623,9 +684,9 @@ def _replicates_part(
         "## Do the chosen thresholds carry over?",
         "",
         f"Rule `{cfg.thresholds.rule}`, {cfg.thresholds.episodes} validation episodes per tau. "
-        f"Mean |validation - test| querying accuracy at the chosen taus: {fmt('s', gap)}.",
+        + carry_text,
         "",
-        rr.carry_over_table(grid, summary, labels, _table),
+        rr.carry_over_table(grid, summary, labels, _table, metric),
         "",
     ]
 
@@ -661,10 +722,13 @@ def _payoff_part(
         "## Does asking pay off? Every method under every hand-over rule",
         "",
         f"Default hand-over: {cfg.evaluation.loop().handover_rule().label()}; more rules: "
-        f"{rules}. Pooled over replicates [hierarchical 95% CI]. A switch is a query (the "
-        "expert takes control); expert steps are the steps it acts (the burden). The success "
-        "difference is paired on the same test episodes; McNemar: exact binomial test on the "
-        "episodes that one of the two won and the other lost, summed over replicates. "
+        f"{rules}. Pooled over replicates [95% CI, as for the claims]. A switch is a query "
+        "(the expert takes control); expert steps are the steps it acts (the burden). The "
+        "success difference is paired on the same test episodes; p is its two-sided p on the "
+        "same interval (below 0.05 exactly when the CI excludes 0), Holm-adjusted over the "
+        "rows in brackets; episodes won / lost count the episodes one of the two won and the "
+        "other lost, summed over replicates (a description: replicates share episodes and "
+        "sampling seeds, so those pairs are not independent). "
         "*: the score reads the agent's intended action, so it can learn the oracle's "
         "tie-breaking: read the tie-aware column for it. Numbers in `payoff.parquet`.",
         "",
@@ -696,7 +760,7 @@ def _write_report_into(out: Path, root: Path, cfg: StudyConfig) -> None:
     methods = [m for m in cfg.methods if m in present]
     arms = rr.arm_map(sorted(present))
     per_ep = replicated.per_episode(steps, episodes)  # shared by the two pooled parts
-    replicate_part = _replicates_part(out, cfg, summary, grid, arms, per_ep)
+    replicate_part = _replicates_part(out, root, cfg, summary, grid, arms, per_ep)
     payoff_part, payoff_figures = _payoff_part(out, cfg, summary, grid, arms, per_ep)
     figures = write_figures(out, steps, grid, curves, methods) + payoff_figures
     rescued = [n for n in payoff.payoff_names(arms, cfg.methods) if n in present]
@@ -708,7 +772,8 @@ def _write_report_into(out: Path, root: Path, cfg: StudyConfig) -> None:
     parts: list[str] = [
         f"# HILQ study `{cfg.study}`",
         "",
-        f"{n_test} test episodes per method (seeds from {cfg.seeds.test}), expert: "
+        f"{n_test} test episodes per method (seeds [{cfg.seeds.test}, "
+        f"{cfg.seeds.test + cfg.evaluation.episodes}): {TEST_ROLES[cfg.seeds.test_role]}), expert: "
         f"`{cfg.evaluation.oracle}`, handover: {handover}, GRU "
         f"reset on handover: {cfg.evaluation.handover_reset}. Brackets: bootstrap 95% CIs over "
         f"episodes ({cfg.report.bootstrap} resamples). Every number is recomputed from the "

@@ -5,25 +5,24 @@ study's extra hand-over rules), pooled over replicates like Table 1: the paper's
 accuracy beside the tie-aware one (the intended action is not among the optimal ones: a score
 that sees the intended action can learn A*'s tie-breaking, which only the strict one rewards),
 terminal-state avoidance, success, switches (queries) and expert steps per episode, the paired
-success difference against the agent alone on the same test episodes (hierarchical CI) and an
-exact McNemar test on the episodes where the two disagree. The figure plots success against
+success difference against the agent alone on the same test episodes (the report's interval)
+with its p-value on that interval, Holm-adjusted over the table's rows, and the episodes won and
+lost (a description). The figure plots success against
 switches and against expert steps per episode, a point per validation tau.
 """
 
 from __future__ import annotations
 
-import math
 from collections.abc import Callable, Mapping
 from pathlib import Path
 from typing import Any
 
 import numpy as np
 import pandas as pd
-from scipy import stats as sps
 
-from core import metrics
+from core import metrics, replicated
 from core.arms import AGENT_ALONE, HANDOVER_SEP
-from orchestrator.report_replicates import Pooled, Table, names_in
+from orchestrator.report_replicates import Pooled, Table, names_in, p_text
 
 # Methods whose score reads the agent's intended action (they may learn the oracle's ties).
 SEES_INTENDED = ("risk", "risk_hazard", "risk_epinet")
@@ -55,12 +54,12 @@ def payoff_pairs(names: list[str]) -> list[tuple[str, str, str]]:
     return [(n, AGENT_ALONE, metrics.SUCCESS_RATE) for n in names]
 
 
-def mcnemar(
+def won_lost(
     per_ep: pd.DataFrame, arms: Mapping[int, Mapping[str, str]], a: str, b: str
-) -> tuple[int, int, float]:
-    """(episodes a won and b lost, episodes b won and a lost, exact two-sided McNemar p),
-    pairing each replicate's arms by episode id and summing the discordant pairs over
-    replicates (NaN when no replicate has both)."""
+) -> tuple[int, int] | None:
+    """(episodes a won and b lost, episodes b won and a lost), each replicate's arms paired by
+    episode id, summed over the replicates that have both (None if none has): a description,
+    not a test (replicates share episodes and sampling seeds, so their pairs are dependent)."""
     wins = losses = 0
     found = False
     for m in arms.values():
@@ -73,11 +72,7 @@ def mcnemar(
         x, y = sa[both].to_numpy() > 0, sb[both].to_numpy() > 0
         wins += int((x & ~y).sum())
         losses += int((~x & y).sum())
-    if not found:
-        return 0, 0, math.nan
-    n = wins + losses
-    p = 1.0 if n == 0 else float(sps.binomtest(wins, n, 0.5).pvalue)
-    return wins, losses, p
+    return (wins, losses) if found else None
 
 
 def _pct(x: float) -> str:
@@ -106,8 +101,11 @@ def payoff_table(
     table: Table,
 ) -> str:
     """One row per name: the pooled metrics and the paired success difference vs the agent."""
+    diffs = [pooled.get(f"{n}-{AGENT_ALONE}:{metrics.SUCCESS_RATE}") for n in names]
+    p = [d.p_value if d is not None else np.nan for d in diffs]
+    p_holm = replicated.holm(p)
     rows = []
-    for n in names:
+    for k, n in enumerate(names):
         base, _, rule = n.partition(HANDOVER_SEP)
         method = "ensemble" if base == "ensemble_with_actor" else base
         label = labels.get(base, base) + ("*" if method in SEES_INTENDED else "")
@@ -115,11 +113,11 @@ def payoff_table(
         for metric in PAYOFF_METRICS:
             rate = metric in (metrics.QUERIES_PER_EPISODE, metrics.EXPERT_STEPS_PER_EPISODE)
             cells.append(_cell(pooled, f"{n}:{metric}", rate))
-        diff = pooled.get(f"{n}-{AGENT_ALONE}:{metrics.SUCCESS_RATE}")
         cells.append(_cell(pooled, f"{n}-{AGENT_ALONE}:{metrics.SUCCESS_RATE}", False, True))
-        wins, losses, p = mcnemar(per_ep, arms, n, AGENT_ALONE)
-        cells.append(f"{wins} / {losses}, p = {p:.2g}" if np.isfinite(p) else "n/a")
-        cells.append(str(int(diff.n_replicates)) if diff is not None else "0")
+        counts = won_lost(per_ep, arms, n, AGENT_ALONE)
+        cells.append(f"{counts[0]} / {counts[1]}" if counts else "n/a")
+        cells.append(f"{p_text(p[k])} ({p_text(p_holm[k])})")
+        cells.append(str(int(diffs[k].n_replicates)) if diffs[k] is not None else "0")
         rows.append(cells)
     header = [
         "Method",
@@ -131,7 +129,8 @@ def payoff_table(
         "Switches / episode",
         "Expert steps / episode",
         "Success - agent alone (points)",
-        "Episodes won / lost vs agent alone (McNemar)",
+        "Episodes won / lost vs agent alone",
+        "p (Holm over the rows)",
         "Replicates",
     ]
     return table(header, rows)

@@ -18,6 +18,7 @@ from core import metrics, replicated
 from core.arms import (
     AGENT_ALONE,
     ENSEMBLE_WITH_ACTOR,
+    HANDOVER_SEP,
     ORACLE_ALONE,
     UNREG_ALONE,
     UNREG_EPINET,
@@ -33,7 +34,6 @@ METRICS = (
 )
 # "Queries do not hurt the regularised agent": refuted only if success falls by more than this.
 NON_INFERIORITY_MARGIN = 0.01
-CLAIM_COLUMNS = ("claim", "stat", "paper", "value", "ci_low", "ci_high", "n_replicates", "verdict")
 
 
 def arm_map(arm_ids: list[str]) -> dict[int, dict[str, str]]:
@@ -132,29 +132,42 @@ def _diff_key(a: str, b: str, metric: str) -> str:
     return f"{a}-{b}:{metric}"
 
 
-def claims(pooled: Pooled, methods: list[str], paper: Mapping[str, float]) -> pd.DataFrame:
-    """The paper's claims, our paired differences and a verdict at 95% for each."""
-    records = []
+# The methods of the paper's Table 1: "Epinet's success is the highest" is about these only.
+PAPER_METHODS = ("random", "ensemble", "epinet")
+CLAIM_COLUMNS = (
+    "claim",
+    "stat",
+    "n_comparisons",
+    "paper",
+    "value",
+    "ci_low",
+    "ci_high",
+    "p_value",
+    "p_holm",
+    "n_replicates",
+    "verdict",
+    "provisional",
+    "reason",
+)
 
-    def add(claim: str, key: str, kind: str, paper_text: str, margin: float = 0.0) -> None:
-        row = pooled.get(key)
-        if row is None:
-            return
-        verdict = replicated.verdict(row.ci_low, row.ci_high, kind, margin=margin)
-        records.append(
-            {
-                "claim": claim,
-                "stat": key,
-                "paper": paper_text,
-                "value": row.value,
-                "ci_low": row.ci_low,
-                "ci_high": row.ci_high,
-                "n_replicates": int(row.n_replicates),
-                "verdict": verdict,
-            }
-        )
 
-    def pct(x: float) -> str:
+@dataclass(frozen=True)
+class Claim:
+    """One of the paper's claims: the comparisons it rests on (all must hold), its direction
+    and the paper's figure."""
+
+    text: str
+    stats: tuple[str, ...]  # pooled stat keys; several: "A beats each of them"
+    kind: str  # core.replicated.CLAIMS
+    paper: str
+    margin: float = 0.0
+
+
+def paper_claims(methods: list[str], paper: Mapping[str, float]) -> list[Claim]:
+    """The paper's claims that this study's methods can test, as the paper states them."""
+    out = []
+
+    def pts(x: float) -> str:
         return f"{100 * x:+.2f} pts"
 
     for metric, label in (
@@ -168,47 +181,77 @@ def claims(pooled: Pooled, methods: list[str], paper: Mapping[str, float]) -> pd
         ):
             if a in methods and b in methods:
                 gap = paper.get(f"{a}:{metric}", np.nan) - paper.get(f"{b}:{metric}", np.nan)
-                add(f"{label}: {la} > {lb}", _diff_key(a, b, metric), "greater", pct(gap))
-    if "epinet" in methods:
-        others = [m for m in methods if m != "epinet"]
-        rows = [pooled.get(_diff_key("epinet", m, metrics.SUCCESS_RATE)) for m in others]
-        rows = [r for r in rows if r is not None]
-        if rows:
-            closest = min(rows, key=lambda r: r.value)
-            verdicts = [replicated.verdict(r.ci_low, r.ci_high, "greater") for r in rows]
-            overall = (
-                replicated.REFUTED
-                if replicated.REFUTED in verdicts
-                else replicated.SUPPORTED
-                if all(v == replicated.SUPPORTED for v in verdicts)
-                else replicated.INCONCLUSIVE
+                out.append(Claim(f"{label}: {la} > {lb}", (_diff_key(a, b, metric),), "greater",
+                                 pts(gap)))  # fmt: skip
+    if "epinet" not in methods:
+        return out
+    success = metrics.SUCCESS_RATE
+    rivals = [m for m in PAPER_METHODS if m != "epinet" and m in methods]
+    if rivals:
+        out.append(
+            Claim(
+                f"Success: Epinet's is the highest (vs {', '.join(rivals)})",
+                tuple(_diff_key("epinet", m, success) for m in rivals),
+                "greater",
+                "+3.20 pts over the next (random)",
             )
-            records.append(
-                {
-                    "claim": "Success: Epinet's is the highest of the methods (closest shown)",
-                    "stat": closest.stat,
-                    "paper": "+3.20 pts over the next (random)",
-                    "value": closest.value,
-                    "ci_low": closest.ci_low,
-                    "ci_high": closest.ci_high,
-                    "n_replicates": int(closest.n_replicates),
-                    "verdict": overall,
-                }
-            )
-        key = _diff_key("epinet", AGENT_ALONE, metrics.SUCCESS_RATE)
-        add("Success: Epinet + oracle > agent alone", key, "greater", "+1.30 pts")
-        add(
+        )
+    alone = _diff_key("epinet", AGENT_ALONE, success)
+    out += [
+        Claim("Success: Epinet + oracle > agent alone", (alone,), "greater", "+1.30 pts"),
+        Claim(
             "Table 2: oracle queries hurt the unregularised agent",
-            _diff_key(UNREG_EPINET, UNREG_ALONE, metrics.SUCCESS_RATE),
+            (_diff_key(UNREG_EPINET, UNREG_ALONE, success),),
             "less",
             "-17.20 pts",
-        )
-        add(
+        ),
+        Claim(
             f"Table 2: ... not the regularised one ({100 * NON_INFERIORITY_MARGIN:.0f}-pt margin)",
-            key,
+            (alone,),
             "not_less",
             "+1.30 pts",
             NON_INFERIORITY_MARGIN,
+        ),
+    ]
+    return out
+
+
+def claims(
+    pooled: Pooled, methods: list[str], paper: Mapping[str, float], n_resamples: int
+) -> pd.DataFrame:
+    """The paper's claims with our paired differences, tested as one Holm-corrected family:
+    each claim's row shows the comparison that decided it (for "highest": the weakest one when
+    supported, the refuting one when refuted)."""
+    found, tests = [], []
+    for claim in paper_claims(methods, paper):
+        rows = [pooled.get(key) for key in claim.stats]
+        if any(r is None for r in rows):
+            continue
+        each = [
+            replicated.check_claim(r, claim.kind, margin=claim.margin, n_resamples=n_resamples)
+            for r in rows
+        ]
+        test, k = replicated.all_of(each)
+        found.append((claim, rows[k]))
+        tests.append(test)
+    records = []
+    for (claim, row), test, decision in zip(found, tests, replicated.decide(tests), strict=True):
+        records.append(
+            {
+                "claim": claim.text,
+                "stat": row.stat,
+                "n_comparisons": len(claim.stats),
+                "paper": claim.paper,
+                "value": row.value,
+                "ci_low": row.ci_low,
+                "ci_high": row.ci_high,
+                "p_value": test.p_value,
+                "p_holm": decision.p_adjusted,
+                "n_replicates": int(row.n_replicates),
+                "verdict": decision.verdict,
+                "provisional": decision.provisional,
+                "reason": decision.reason,
+            }
         )
     return pd.DataFrame.from_records(records, columns=list(CLAIM_COLUMNS))
 
@@ -225,7 +268,7 @@ def _fmt(metric: str, value: float) -> str:
     return _num(value) if metric == metrics.QUERIES_PER_EPISODE else _pct(value)
 
 
-def _ci(metric: str, row: pd.Series, signed: bool = False) -> str:
+def ci_text(metric: str, row: pd.Series, signed: bool = False) -> str:
     """value [low, high]; "n/a" where the value is undefined (no queries in some replicate)."""
     if not np.isfinite(row.value):
         return "n/a"
@@ -241,22 +284,52 @@ def _ci(metric: str, row: pd.Series, signed: bool = False) -> str:
 Table = Callable[[list[str], list[list[str]]], str]
 
 
-def claims_table(frame: pd.DataFrame, table: Table) -> str:
-    """The claims as markdown."""
-    rows = [
-        [
-            r.claim,
-            r.paper,
-            f"{100 * r.value:+.2f} pts [{100 * r.ci_low:+.2f}, {100 * r.ci_high:+.2f}]",
-            str(r.n_replicates),
-            f"**{r.verdict}**",
-        ]
-        for r in frame.itertuples(index=False)
-    ]
+def p_text(p: float) -> str:
+    """A p-value as the report prints it."""
+    if not np.isfinite(p):
+        return "n/a"
+    return "< 1e-15" if p <= 1e-15 else f"{p:.2g}"
+
+
+def p_clause(p: float) -> str:
+    """ "p = 0.03" or "p < 1e-15" (in a sentence)."""
+    text = p_text(p)
+    return f"p {text}" if text.startswith("<") else f"p = {text}"
+
+
+def verdict_text(verdict: str, provisional: bool, reason: str) -> str:
+    """The verdict cell: bold verdict, then why it is inconclusive or provisional."""
+    text = f"**{verdict}**"
+    if reason:
+        text += f" ({reason})"
+    elif provisional:
+        text += f" (provisional: fewer than {replicated.MIN_FIRM_REPLICATES} replicates)"
+    return text
+
+
+def claims_table(frame: pd.DataFrame, table: Table, labels: Mapping[str, str]) -> str:
+    """The claims as markdown; a claim over several comparisons names the one that decided."""
+    rows = []
+    for r in frame.itertuples(index=False):
+        a, _, b = r.stat.partition(":")[0].partition("-")
+        shown = f"{100 * r.value:+.2f} pts [{100 * r.ci_low:+.2f}, {100 * r.ci_high:+.2f}]"
+        if r.n_comparisons > 1:
+            shown += f" (decided by {labels.get(a, a)} - {labels.get(b, b)})"
+        rows.append(
+            [
+                r.claim,
+                r.paper,
+                shown,
+                f"{p_text(r.p_value)} ({p_text(r.p_holm)})",
+                str(r.n_replicates),
+                verdict_text(r.verdict, bool(r.provisional), r.reason),
+            ]
+        )
     header = [
         "Claim of the paper",
         "Paper",
         "Ours: paired difference (95% CI)",
+        "p (Holm over the claims)",
         "Replicates",
         "Verdict",
     ]
@@ -277,7 +350,7 @@ def pooled_table1(
         row = [metric.replace("_", " ")]
         for n in names:
             hit = pooled.get(f"{n}:{metric}")
-            text = _ci(metric, hit) if hit is not None else "n/a"
+            text = ci_text(metric, hit) if hit is not None else "n/a"
             if f"{n}:{metric}" in paper:
                 text += f" (paper {_fmt(metric, paper[f'{n}:{metric}'])})"
             row.append(text)
@@ -309,7 +382,9 @@ def per_replicate_table(
 def differences_table(
     pooled: Pooled, pairs: list[tuple[str, str, str]], labels: Mapping[str, str], table: Table
 ) -> str:
-    """Every paired difference (points, 95% CI), pooled over the replicates that have both."""
+    """Every paired difference (points, 95% CI, p against 0), pooled over the replicates that
+    have both; p < 0.05 exactly where the interval excludes 0 (not corrected: a reference
+    list, not a family of claims)."""
     rows = []
     for a, b, metric in pairs:
         hit = pooled.get(_diff_key(a, b, metric))
@@ -319,35 +394,124 @@ def differences_table(
             [
                 f"{labels.get(a, a)} - {labels.get(b, b)}",
                 metric.replace("_", " "),
-                _ci(metric, hit, signed=True),
+                ci_text(metric, hit, signed=True),
+                p_text(hit.p_value),
                 str(int(hit.n_replicates)),
                 " / ".join(f"{100 * v:+.1f}" for v in hit.per_replicate),
             ]
         )
-    header = ["Difference", "Metric", "Points (95% CI)", "Replicates", "Per replicate"]
+    header = ["Difference", "Metric", "Points (95% CI)", "p", "Replicates", "Per replicate"]
     return table(header, rows)
 
 
+# Table 2 of the paper: (arm name, configuration) in the paper's order.
+TABLE2_ROWS = (
+    (UNREG_ALONE, "Base model with no regularization"),
+    (UNREG_EPINET, "Base model with no regularization + Epinet + Oracle"),
+    (AGENT_ALONE, "Base model"),
+    ("epinet", "Base model + Epinet + Oracle"),
+)
+
+
+def table2_pooled(pooled: Pooled, paper: Mapping[str, float], table: Table) -> str:
+    """The paper's Table 2 over replicates: success of each configuration [95% CI], how many
+    replicates (agents) it rests on, and the two paired effects of the oracle's queries."""
+    rows = []
+    for name, label in TABLE2_ROWS:
+        hit = pooled.get(f"{name}:{metrics.SUCCESS_RATE}")
+        if hit is None:
+            continue
+        rows.append(
+            [label, ci_text(metrics.SUCCESS_RATE, hit), str(int(hit.n_replicates)),
+             _pct(paper.get(name, np.nan))]
+        )  # fmt: skip
+    for a, b, label in (
+        (UNREG_EPINET, UNREG_ALONE, "Queries' effect, unregularised (paired)"),
+        ("epinet", AGENT_ALONE, "Queries' effect, regularised (paired)"),
+    ):
+        hit = pooled.get(_diff_key(a, b, metrics.SUCCESS_RATE))
+        if hit is not None:
+            gap = paper.get(a, np.nan) - paper.get(b, np.nan)
+            rows.append(
+                [label, f"{ci_text(metrics.SUCCESS_RATE, hit, signed=True)} pts, "
+                 f"{p_clause(hit.p_value)}", str(int(hit.n_replicates)), f"{100 * gap:+.1f} pts"]
+            )  # fmt: skip
+    return table(["Configuration (Table 2)", "Success rate (95% CI)", "Replicates", "Paper"], rows)
+
+
+# The metric each threshold rule chose tau by (the carry-over is measured in it).
+RULE_METRIC = {
+    "paper": metrics.QUERYING_ACCURACY,
+    "lcb": metrics.QUERYING_ACCURACY,
+    "success": metrics.SUCCESS_RATE,
+    "budget": metrics.QUERIES_PER_EPISODE,
+}
+VALIDATION_PREFIX = "validation:"  # the name of a chosen arm's validation rows in a carry-over
+
+
+def carry_over_arms(
+    grid: pd.DataFrame | None, arms: Mapping[int, Mapping[str, str]]
+) -> tuple[list[str], dict[int, dict[str, str]]]:
+    """The tuned names chosen in every replicate (random's check arms aside) and, per
+    replicate, the arm map with each name's chosen validation arm as `validation:<name>`."""
+    if grid is None or "selected" not in grid:
+        return [], {}
+    chosen = grid[grid["selected"]]
+    by_rep: dict[int, dict[str, str]] = {}
+    for name_id, arm in zip(chosen["name"].astype(str), chosen["arm"].astype(str), strict=True):
+        name, r = split_replicate(name_id)
+        if name != "random" and r in arms and name in arms[r]:
+            by_rep.setdefault(r, {})[name] = arm
+    if not by_rep:
+        return [], {}
+    common = sorted(set.intersection(*(set(m) for m in by_rep.values())))
+    out = {
+        r: {**arms[r], **{f"{VALIDATION_PREFIX}{n}": by_rep[r][n] for n in common}}
+        for r in sorted(by_rep)
+    }
+    return common, out
+
+
+def carry_over_stat(names: list[str], metric: str) -> dict[str, tuple[replicated.Term, ...]]:
+    """The mean over the tuned names of (validation - test) `metric` at the chosen taus."""
+    w = 1.0 / len(names)
+    terms = [replicated.Term(w, f"{VALIDATION_PREFIX}{n}", metric) for n in names]
+    terms += [replicated.Term(-w, n, metric) for n in names]
+    return {f"carry_over:{metric}": tuple(terms)}
+
+
 def carry_over_table(
-    grid: pd.DataFrame | None, summary: pd.DataFrame, labels: Mapping[str, str], table: Table
+    grid: pd.DataFrame | None,
+    summary: pd.DataFrame,
+    labels: Mapping[str, str],
+    table: Table,
+    metric: str = metrics.QUERYING_ACCURACY,
 ) -> str:
-    """At each chosen tau: validation against test querying accuracy, with the query counts."""
+    """At each chosen tau: validation against test in the rule's metric, with the query counts
+    and query rates behind them."""
     if grid is None or "selected" not in grid:
         return "(no thresholds stage output)"
     by = {(r.arm, r.metric): r for r in summary.itertuples(index=False)}
     rows = []
     for r in grid[grid["selected"]].sort_values("name").itertuples(index=False):
         name, rep = split_replicate(str(r.name))
-        test = by.get((str(r.name), metrics.QUERYING_ACCURACY))
+        if name == "random":
+            continue
+        base, _, rule = name.partition(HANDOVER_SEP)
+        label = labels.get(base, base) + (f" + {rule}" if rule else "")
+        test = by.get((str(r.name), metric))
+        test_acc = by.get((str(r.name), metrics.QUERYING_ACCURACY))
         test_q = by.get((str(r.name), metrics.QUERIES_PER_EPISODE))
         n_val = int(getattr(r, "n_queries", -1))  # -1: a grid written without query counts
+        val = float(getattr(r, metric))
         rows.append(
             [
-                labels.get(name, name),
+                label,
                 str(rep),
                 f"{r.tau:.4g}",
-                f"{_pct(r.querying_accuracy)} ({n_val} queries)",
-                f"{_pct(test.value)} ({test.n} queries)" if test is not None else "n/a",
+                _fmt(metric, val),
+                _fmt(metric, test.value) if test is not None else "n/a",
+                f"{n_val} / {test_acc.n}" if test_acc is not None else "n/a",
                 f"{r.queries_per_episode:.3f} / {test_q.value:.3f}"
                 if test_q is not None
                 else "n/a",
@@ -357,22 +521,12 @@ def carry_over_table(
         "Method",
         "Replicate",
         "tau",
-        "Accuracy: validation",
-        "Accuracy: test",
+        f"{metric.replace('_', ' ')}: validation",
+        "test",
+        "Queries val. / test",
         "Queries/episode val. / test",
     ]
     return table(header, rows)
-
-
-def carry_over_gap(grid: pd.DataFrame | None, summary: pd.DataFrame) -> float:
-    """The mean absolute validation-test gap of querying accuracy at the chosen taus."""
-    if grid is None or "selected" not in grid:
-        return float("nan")
-    test = summary[summary.metric == metrics.QUERYING_ACCURACY].set_index("arm")["value"]
-    chosen = grid[grid["selected"] & grid["name"].isin(test.index)]
-    gaps = chosen["querying_accuracy"].to_numpy(float) - test[chosen["name"]].to_numpy(float)
-    gaps = gaps[np.isfinite(gaps)]
-    return float(np.mean(np.abs(gaps))) if gaps.size else float("nan")
 
 
 def names_in(arms: Mapping[int, Mapping[str, str]], methods: list[str]) -> list[str]:

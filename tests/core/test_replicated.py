@@ -3,17 +3,27 @@
 from __future__ import annotations
 
 import math
+import re
 
 import numpy as np
 import pandas as pd
 import pytest
+from scipy import stats
 
-from core import metrics
+from core import metrics, replicated
 from core.replicated import (
     RATIOS,
+    ClaimTest,
     Term,
+    all_of,
+    check_claim,
+    combine,
+    decide,
     difference_stats,
+    half_width,
     hierarchical,
+    holm,
+    p_value,
     per_episode,
     pooled_stats,
     verdict,
@@ -156,26 +166,37 @@ def test_ratios_of_per_episode_sums_equal_summary_table():
 # hierarchical
 
 
-def test_one_replicate_reproduces_bootstrap_ratio_exactly():
+def test_one_replicate_gets_the_normal_interval_of_its_episode_bootstrap():
     ep = synthetic("x", 300, np.random.default_rng(4))
     got = hierarchical(ep, {7: {"m": "x"}}, pooled_stats(["m"], RATIOS), n_resamples=500, seed=3)
+    # Recomputed by hand: the one episode set draws from the seed's first child stream.
+    rng = np.random.default_rng(np.random.SeedSequence(3).spawn(1)[0])
+    counts = metrics.bootstrap_counts(300, 500, rng)
     for metric, (num, den) in RATIOS.items():
-        d = ep[den] if den else np.ones(len(ep))
-        expected = metrics.bootstrap_ratio(ep[num], d, n_resamples=500, seed=3)
+        d = ep[den].to_numpy() if den else np.ones(len(ep))
+        value = ep[num].sum() / d.sum()
+        sd = np.std((counts @ ep[num].to_numpy()) / (counts @ d), ddof=1)
         r = row(got, f"m:{metric}")
-        assert (r.value, r.ci_low, r.ci_high) == expected, metric
+        assert r.value == pytest.approx(value), metric
+        assert r.ci_low == pytest.approx(value - 1.959964 * sd, rel=1e-6), metric
+        assert r.ci_high == pytest.approx(value + 1.959964 * sd, rel=1e-6), metric
         assert r.n_replicates == 1 and r.n_episodes == 300 and r.per_replicate == [r.value]
+        assert math.isnan(r.var_replicates) and r.var_shared == pytest.approx(sd**2)
+        assert r.var_episodes == pytest.approx(sd**2)
 
 
 def test_pooled_value_is_the_mean_of_replicate_ratios():
-    # Rates 1/4, 3/4 and 2/2 over replicates of different sizes: mean 2/3, not 6/10 pooled.
-    per_ep = pd.concat([rates("r0", [1, 0, 0, 0]), rates("r1", [1, 1, 1, 0]), rates("r2", [1, 1])])
+    # Accuracies 1/4, 3/4 and 2/2 over replicates with 4, 4 and 2 queries on the same four
+    # episodes: mean 2/3, not 6/10 pooled.
+    r2 = rates("r2", [1, 1, 0, 0]).assign(queries=[1.0, 1.0, 0.0, 0.0])
+    per_ep = pd.concat([rates("r0", [1, 0, 0, 0]), rates("r1", [1, 1, 1, 0]), r2])
+    per_ep["wrong"] = per_ep["success"]
     arm_of = {0: {"a": "r0"}, 1: {"a": "r1"}, 2: {"a": "r2"}}
-    got = row(hierarchical(per_ep, arm_of, pooled_stats(["a"], [SUCCESS]), n_resamples=200))
+    got = row(hierarchical(per_ep, arm_of, pooled_stats(["a"], [ACCURACY]), n_resamples=200))
     assert got.per_replicate == [0.25, 0.75, 1.0]
     assert got.value == pytest.approx(2 / 3)
-    assert got.n_replicates == 3 and got.n_episodes == 10
-    assert 0.0 <= got.ci_low < got.value < got.ci_high <= 1.0
+    assert got.n_replicates == 3 and got.n_episodes == 4  # one episode set, shared
+    assert got.ci_low < got.value < got.ci_high
 
 
 def test_paired_differences_of_identical_arms_are_exactly_zero():
@@ -205,21 +226,101 @@ def test_replicates_that_disagree_in_sign_give_a_ci_containing_zero():
         assert own.value == pytest.approx(0.4 * sign)
         assert own.ci_low > 0 or own.ci_high < 0  # each replicate alone is clear
     both = row(hierarchical(per_ep, arm_of, stats, n_resamples=500))
-    assert both.value == pytest.approx(0.0) and both.n_episodes == 2 * n
+    assert both.value == pytest.approx(0.0) and both.n_episodes == n  # distinct ids
     assert both.ci_low < -0.3 and both.ci_high > 0.3  # the replicate level dominates
 
 
-def test_repeated_draws_of_a_replicate_get_independent_episode_counts():
-    # Two copies of one replicate: a resample is the mean of two independent episode
-    # bootstraps, so its interval is about 1/sqrt(2) as wide as one replicate's.
+def test_replicates_share_one_episode_draw():
+    # Two copies of one replicate: they ran the same episodes, so every draw resamples them
+    # alike; the copies add no information and the interval is the one replicate's (the old,
+    # independent draws shrank it by about 1/sqrt(2)).
     ep = synthetic("x0", 400, np.random.default_rng(6))
     per_ep = pd.concat([ep, ep.assign(arm="x1")])
     stats = pooled_stats(["x"], [ACCURACY])
     one = row(hierarchical(per_ep, {0: {"x": "x0"}}, stats, n_resamples=2000))
     two = row(hierarchical(per_ep, {0: {"x": "x0"}, 1: {"x": "x1"}}, stats, n_resamples=2000))
-    assert two.value == one.value
-    ratio = (two.ci_high - two.ci_low) / (one.ci_high - one.ci_low)
-    assert 0.6 < ratio < 0.8
+    assert two.value == one.value and two.var_replicates == 0.0
+    assert two.var_shared == pytest.approx(one.var_shared)
+    assert (two.ci_low, two.ci_high) == pytest.approx((one.ci_low, one.ci_high))
+
+
+def test_the_interval_adds_the_replicate_spread_and_the_shared_part_in_quadrature():
+    rng = np.random.default_rng(9)
+    per_rep = np.array([0.31, 0.35, 0.28, 0.40])
+    draws = per_rep + rng.normal(0, 0.01, (3000, 1)) + rng.normal(0, 0.02, (3000, 4))
+    iv = combine(per_rep, draws)
+    cov = np.cov(draws, rowvar=False)
+    shared = (cov.sum() - np.trace(cov)) / 12
+    spread = np.var(per_rep, ddof=1) / 4
+    assert iv.var_shared == pytest.approx(shared) and shared == pytest.approx(1e-4, rel=0.2)
+    assert iv.var_replicates == pytest.approx(spread)
+    episodes = cov.sum() / 16
+    assert iv.var_episodes == pytest.approx(episodes)
+    half = math.sqrt(stats.t.ppf(0.975, 3) ** 2 * spread + stats.norm.ppf(0.975) ** 2 * shared)
+    assert (iv.ci_low, iv.ci_high) == pytest.approx((per_rep.mean() - half, per_rep.mean() + half))
+    episodes = cov.sum() / 16
+    assert iv.var_episodes == pytest.approx(episodes)
+    assert half > stats.norm.ppf(0.975) * math.sqrt(episodes)  # the replicates' part decides
+    # Replicates that agree by chance: never narrower than the episodes alone make it.
+    same = combine(np.full(4, 0.3), draws)
+    floor = stats.norm.ppf(0.975) * math.sqrt(episodes)
+    assert same.var_replicates == 0.0 and same.ci_high - 0.3 == pytest.approx(floor)
+    # Undefined draws are dropped and counted; an undefined replicate value has no interval.
+    draws[:5, 1] = np.nan
+    assert combine(per_rep, draws).undefined_resamples == 5
+    assert math.isnan(combine(np.array([0.3, np.nan]), draws[:, :2]).ci_low)
+
+
+def test_p_values_agree_with_the_intervals():
+    rng = np.random.default_rng(10)
+    for _ in range(200):
+        r = int(rng.integers(1, 8))
+        value, spread, shared = rng.normal(0, 0.05), rng.exponential(4e-4), rng.exponential(2e-4)
+        parts = (spread, shared, shared + rng.exponential(4e-4) / r, r)
+        half = half_width(*parts)
+        p = p_value(value, *parts)
+        assert (p < 0.05) == (abs(value) > half), (value, half, p)
+        # At the interval's edge the p-value is exactly 1 - confidence.
+        assert p_value(value, *parts, null=value - half) == pytest.approx(0.05)
+    parts = (1e-4, 1e-4, 2e-4, 3)
+    assert p_value(0.0, *parts) == 1.0 and math.isnan(p_value(np.nan, *parts))
+    assert p_value(0.5, 0.0, 0.0, 0.0, 3) == 1e-15  # no variance at all: as small as it resolves
+
+
+def test_holm_adjusts_step_down_and_skips_undefined():
+    got = holm([0.01, 0.04, 0.03, np.nan])
+    assert got[:3] == pytest.approx([0.03, 0.06, 0.06]) and math.isnan(got[3])
+    assert holm([0.5, 0.9]).tolist() == [1.0, 1.0]
+    assert holm([]).size == 0
+
+
+def test_draws_in_blocks_are_the_draws_at_once(monkeypatch):
+    # Counts are drawn in blocks of bounded size (memory bounded for any study size); the
+    # stream is the same, so the block size changes no number.
+    rng = np.random.default_rng(11)
+    per_ep = pd.concat([synthetic(f"{s}{r}", 120, rng) for r in range(2) for s in "ab"])
+    arm_of = {r: {"a": f"a{r}", "b": f"b{r}"} for r in range(2)}
+    stats = {**pooled_stats(["a"], RATIOS), **difference_stats([("a", "b", ACCURACY)])}
+    whole = hierarchical(per_ep, arm_of, stats, n_resamples=100, seed=2)
+    monkeypatch.setattr(replicated, "_COUNT_BLOCK", 7 * 120)
+    pd.testing.assert_frame_equal(
+        whole, hierarchical(per_ep, arm_of, stats, n_resamples=100, seed=2)
+    )
+
+
+def test_arms_on_disjoint_episodes_are_resampled_apart():
+    # A validation arm and a test arm (other seeds): their difference's variance is the sum of
+    # theirs, the two resampled independently.
+    rng = np.random.default_rng(12)
+    val = synthetic("v", 400, rng).assign(episode_id=lambda f: f["episode_id"] + 10_000)
+    test = synthetic("t", 400, rng)
+    per_ep = pd.concat([val, test])
+    arm_of = {0: {"v": "v", "t": "t"}}
+    each = hierarchical(per_ep, arm_of, pooled_stats(["v", "t"], [SUCCESS]), n_resamples=4000)
+    diff = row(hierarchical(per_ep, arm_of, difference_stats([("v", "t", SUCCESS)]),
+                            n_resamples=4000))  # fmt: skip
+    assert diff.var_shared == pytest.approx(each["var_shared"].sum(), rel=0.1)
+    assert diff.n_episodes == 800
 
 
 def test_no_resamples_gives_nan_intervals_and_undefined_ratios_are_nan():
@@ -249,7 +350,7 @@ def test_bad_inputs_raise():
     per_ep = pd.concat([rates("a", [1, 0, 1]), rates("b", [1, 1, 0])])
     stats = difference_stats([("x", "y", SUCCESS)])
     shifted = per_ep.assign(episode_id=[0, 1, 2, 0, 1, 5])
-    with pytest.raises(ValueError, match="different episode ids"):
+    with pytest.raises(ValueError, match="different episode ids that overlap"):
         hierarchical(shifted, {0: {"x": "a", "y": "b"}}, stats, n_resamples=10)
     with pytest.raises(ValueError, match="no arm for 'y'"):
         hierarchical(per_ep, {0: {"x": "a", "y": "b"}, 1: {"x": "a"}}, stats)
@@ -309,3 +410,76 @@ def test_verdict_rejects_unknown_claims_and_misplaced_margins():
         verdict(0.1, 0.2, "greater", margin=0.1)
     with pytest.raises(ValueError, match="margin"):
         verdict(0.1, 0.2, "not_less", margin=-0.1)
+
+
+# ---------------------------------------------------------------------------------------------
+# claims: tests, combinations, a family's verdicts
+
+
+def stat_row(value, per_replicate, spread=1e-4, shared=1e-4, undefined=0):
+    """A `hierarchical` row with the given value and variance parts."""
+    return pd.Series(
+        {
+            "value": value,
+            "per_replicate": per_replicate,
+            "var_replicates": spread,
+            "var_shared": shared,
+            "var_episodes": shared,
+            "n_replicates": len(per_replicate),
+            "undefined_resamples": undefined,
+        }
+    )
+
+
+def test_a_claim_is_tested_against_its_null_on_its_side():
+    up = stat_row(0.05, [0.04, 0.05, 0.06])
+    greater = check_claim(up, "greater")
+    assert greater.direction == 1 and greater.p_value == p_value(0.05, 1e-4, 1e-4, 1e-4, 3)
+    assert check_claim(up, "less").direction == -1
+    # Non-inferiority: the null is -margin; -0.5 points is on the claim's side of -1 point.
+    slight = stat_row(-0.005, [-0.004, -0.005, -0.006], 1e-6, 1e-6)
+    ni = check_claim(slight, "not_less", margin=0.01)
+    assert ni.direction == 1 and ni.p_value == p_value(-0.005, 1e-6, 1e-6, 1e-6, 3, null=-0.01)
+    assert check_claim(slight, "greater").direction == -1
+
+
+@pytest.mark.parametrize(
+    ("row_", "why"),
+    [
+        (stat_row(0.05, [0.05]), "one replicate"),
+        (stat_row(np.nan, [0.05, np.nan, 0.02]), r"replicate\(s\) \[1\]"),
+        (stat_row(0.05, [0.04, 0.06], undefined=30), "3.0% of resamples"),
+    ],
+)
+def test_a_claim_it_cannot_decide_says_why(row_, why):
+    got = check_claim(row_, "greater", n_resamples=1000)
+    assert got.direction == 0 and math.isnan(got.p_value)
+    assert re.search(why, got.reason)
+    assert decide([got])[0].verdict == "inconclusive"
+
+
+def test_all_of_supports_by_the_weakest_and_refutes_by_holm():
+    a = ClaimTest(0.01, 1, "", 6)
+    b = ClaimTest(0.04, 1, "", 6)
+    assert all_of([a, b]) == (ClaimTest(0.04, 1, "", 6), 1)  # intersection-union: max p
+    against = ClaimTest(0.03, -1, "", 6)
+    combined, k = all_of([b, against])  # Holm: the smaller p of two counts twice
+    assert k == 1 and combined.direction == -1 and combined.p_value == pytest.approx(0.06)
+    broken, k = all_of([a, ClaimTest(math.nan, 0, "one replicate: x", 1)])
+    assert k == 1 and "comparison 1: one replicate" in broken.reason
+
+
+def test_decide_corrects_the_family_and_marks_few_replicates_provisional():
+    tests = [
+        ClaimTest(0.01, 1, "", 6),
+        ClaimTest(0.02, -1, "", 6),
+        ClaimTest(0.04, 1, "", 3),
+        ClaimTest(math.nan, 0, "one replicate: x", 1),
+    ]
+    got = decide(tests)
+    # Holm over the three decidable claims: 0.03, 0.04, 0.04.
+    assert [d.p_adjusted for d in got[:3]] == pytest.approx([0.03, 0.04, 0.04])
+    assert [d.verdict for d in got] == ["supported", "refuted", "supported", "inconclusive"]
+    assert [d.provisional for d in got] == [False, False, True, False]
+    assert got[3].reason == "one replicate: x" and math.isnan(got[3].p_adjusted)
+    assert decide([ClaimTest(0.06, 1, "", 6)])[0].verdict == "inconclusive"

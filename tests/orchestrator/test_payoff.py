@@ -4,7 +4,6 @@ the report's payoff section recomputed from the smoke study's Parquet rows."""
 from __future__ import annotations
 
 import json
-import math
 
 import numpy as np
 import pandas as pd
@@ -14,7 +13,7 @@ from core import results
 from core.arms import split_replicate
 from orchestrator.config import StudyConfig
 from orchestrator.paths import StudyError, StudyPaths
-from orchestrator.report_payoff import mcnemar, payoff_names
+from orchestrator.report_payoff import payoff_names, won_lost
 from orchestrator.report_replicates import arm_map
 from orchestrator.study import Study, check_folder
 from orchestrator.thresholds import ThresholdError, select_success
@@ -90,7 +89,7 @@ def test_a_study_saved_before_the_new_sections_existed_is_not_a_changed_config(t
         check_folder(config(handovers={"safe": SAFE}), tmp_path, fresh=False, rerun_from=None)
 
 
-def test_mcnemar_counts_discordant_episodes_over_replicates():
+def test_won_lost_counts_discordant_episodes_over_replicates():
     rows = []
     # replicate 0: a wins episodes 0-3, loses 4; replicate 1: a wins 0-1; ties elsewhere
     for arm, wins in (("a", [1, 1, 1, 1, 0, 1]), ("b", [0, 0, 0, 0, 1, 1])):
@@ -99,11 +98,9 @@ def test_mcnemar_counts_discordant_episodes_over_replicates():
         rows += [{"arm": arm, "episode_id": e, "success": float(s)} for e, s in enumerate(wins)]
     per_ep = pd.DataFrame(rows)
     arms = arm_map(sorted(set(per_ep["arm"])))
-    wins, losses, p = mcnemar(per_ep, arms, "a", "b")
-    assert (wins, losses) == (6, 1)
-    assert p == pytest.approx(2 * (1 + 7) / 2**7)  # exact two-sided binomial, n = 7, k <= 1
-    assert mcnemar(per_ep, arms, "a", "a") == (0, 0, 1.0)
-    assert math.isnan(mcnemar(per_ep, arms, "a", "c")[2])
+    assert won_lost(per_ep, arms, "a", "b") == (6, 1)
+    assert won_lost(per_ep, arms, "a", "a") == (0, 0)
+    assert won_lost(per_ep, arms, "a", "c") is None
 
 
 def test_the_payoff_section_is_recomputed_from_the_rows(smoke_study):
@@ -138,6 +135,11 @@ def test_the_payoff_section_is_recomputed_from_the_rows(smoke_study):
         assert got == pytest.approx(per_replicate(name, expert_steps))
         got = pooled.loc[f"{name}-agent:success_rate", "value"]
         assert got == pytest.approx(per_replicate(name, success_gain))
+    # Each row's p-value agrees with its interval (the pooled McNemar it replaced did not).
+    gains = pooled[pooled.index.str.endswith("-agent:success_rate")]
+    assert len(gains) >= 4
+    for r in gains.itertuples():
+        assert (r.p_value < 0.05) == (r.ci_low > 0 or r.ci_high < 0), r
     # one step per query under the paper's rule; the until-safe rule may keep the expert longer
     risk = steps[steps["arm"] == "risk"]
     assert risk["expert_acting"].sum() == risk["queried"].sum()

@@ -12,10 +12,11 @@ import pytest
 from core import metrics, replicated, results
 from core.arms import Arm, replicate_arm, split_replicate
 from orchestrator.config import StudyConfig
-from orchestrator.report_replicates import arm_map, claims
+from orchestrator.report_replicates import arm_map, claims, paper_claims
 from orchestrator.study import Study, first_affected_stage, identity
 from orchestrator.thresholds import ThresholdError, run_thresholds, select_lcb, wilson_low
 from orchestrator.training import trial_specs
+from tests.orchestrator.recompute_intervals import compare
 
 GRIDS = {"ensemble": "auto", "epinet": "auto", "entropy": "auto"}
 
@@ -262,59 +263,73 @@ def test_the_pooled_ci_and_the_claims_are_recomputed_from_the_rows(smoke_study):
         for a, b in (("epinet", "random"), ("epinet.r1", "random.r1"))
     ]
     assert mine.value.iloc[0] == pytest.approx(np.mean(per_rep), nan_ok=True)
+    np.testing.assert_allclose(theirs["p_value"].to_numpy(float), mine["p_value"], equal_nan=True)
+    # The claims: each one's comparisons tested on their pooled rows, decided as one family.
     table = pd.read_parquet(root / "report" / "claims.parquet")
     assert len(table) >= 6
-    for row in table.itertuples(index=False):
-        if row.claim.startswith("Success: Epinet's is the highest"):
-            continue  # a verdict over several differences (all of them, see claims())
-        margin = 0.01 if "margin" in row.claim else 0.0
-        kind = (
-            "less"
-            if "hurt the unregularised" in row.claim
-            else ("not_less" if margin else "greater")
-        )
-        assert row.verdict == replicated.verdict(row.ci_low, row.ci_high, kind, margin=margin)
+    rows = pooled.set_index("stat")
+    tests = []
+    for claim in paper_claims(cfg.methods, {}):
+        each = [
+            replicated.check_claim(rows.loc[k], claim.kind, margin=claim.margin,
+                                   n_resamples=cfg.report.bootstrap)
+            for k in claim.stats
+        ]  # fmt: skip
+        tests.append(replicated.all_of(each)[0])
+    decisions = replicated.decide(tests)
+    assert list(table.verdict) == [d.verdict for d in decisions]
+    np.testing.assert_allclose(table.p_holm, [d.p_adjusted for d in decisions], equal_nan=True)
+    # Two replicates: every decidable verdict is provisional; the unregularised agent is in
+    # replicate 0 only, so Table 2's "hurt" claim reads inconclusive, saying why.
+    assert table[table.reason == ""].provisional.all()
+    hurt = table[table.claim.str.contains("hurt the unregularised")].iloc[0]
+    assert hurt.verdict == "inconclusive" and hurt.reason.startswith("one replicate")
+    highest = table[table.claim.str.startswith("Success: Epinet's is the highest")].iloc[0]
+    assert highest.n_comparisons == 2 and "(vs random, ensemble)" in highest.claim
     text = (root / "report" / "report.md").read_text()
     assert text.index("## The paper's claims") < text.index("## Table 1")
+    assert "## Table 2 over replicates" in text and "Do the chosen thresholds carry over" in text
     for verdict in table.verdict:
         assert f"**{verdict}**" in text
 
 
-def test_claims_have_verdicts_that_follow_their_intervals():
+def test_an_independent_recomputation_is_no_wider_than_the_report(smoke_study):
+    # From the Parquet rows, without core's statistics: one shared episode draw per resample,
+    # replicates resampled, percentile bounds. The report adds the small-R replicate level.
+    # With 20 test episodes a percentile interval is skewed where the normal one is not, so
+    # single rows may differ by a few tens of percent; a 3-replicate study of 1000 episodes is
+    # checked the same way in the README (`python -m tests.orchestrator.recompute_intervals`).
+    got = compare(smoke_study, n_resamples=300)
+    differ = got[~got.replicates_agree]
+    assert len(differ) >= 10
+    assert differ.width_ratio.median() > 1.5, differ
+    assert (got.width_ratio > 0.75).all(), got[got.width_ratio <= 0.75]
+
+
+def test_claims_have_verdicts_that_follow_their_tests():
+    def stat(key: str, value: float, spread: float = 1e-4, r: int = 6) -> dict:
+        return {
+            "stat": key, "value": value, "ci_low": np.nan, "ci_high": np.nan,
+            "p_value": np.nan, "var_replicates": spread, "var_shared": 1e-5, "var_episodes": 2e-5,
+            "undefined_resamples": 0, "n_replicates": r, "per_replicate": [value] * r,
+            "n_episodes": 30,
+        }  # fmt: skip
+
     rows = pd.DataFrame(
         [
-            {
-                "stat": "epinet-ensemble:querying_accuracy",
-                "value": 0.1,
-                "ci_low": 0.05,
-                "ci_high": 0.2,
-                "n_replicates": 3,
-                "per_replicate": [0.1] * 3,
-                "n_episodes": 30,
-            },
-            {
-                "stat": "ensemble-random:querying_accuracy",
-                "value": -0.1,
-                "ci_low": -0.2,
-                "ci_high": -0.05,
-                "n_replicates": 3,
-                "per_replicate": [0.1] * 3,
-                "n_episodes": 30,
-            },
-            {
-                "stat": "epinet-random:querying_accuracy",
-                "value": 0.0,
-                "ci_low": -0.1,
-                "ci_high": 0.1,
-                "n_replicates": 3,
-                "per_replicate": [0.0] * 3,
-                "n_episodes": 30,
-            },
+            stat("epinet-ensemble:querying_accuracy", 0.1),
+            stat("ensemble-random:querying_accuracy", -0.1),
+            stat("epinet-random:querying_accuracy", 0.0),
+            stat("epinet-random:success_rate", 0.05, r=3),
+            stat("epinet-ensemble:success_rate", 0.001),  # the weakest comparison decides
         ]
     )
     from orchestrator.report_replicates import Pooled
 
-    out = claims(Pooled(rows), ["random", "ensemble", "epinet"], {}).set_index("stat")
-    assert out.loc["epinet-ensemble:querying_accuracy", "verdict"] == "supported"
-    assert out.loc["ensemble-random:querying_accuracy", "verdict"] == "refuted"
-    assert out.loc["epinet-random:querying_accuracy", "verdict"] == "inconclusive"
+    out = claims(Pooled(rows), ["random", "ensemble", "epinet"], {}, 2000).set_index("claim")
+    assert out.loc["Querying accuracy: Epinet > Deep ensemble", "verdict"] == "supported"
+    assert out.loc["Querying accuracy: Deep ensemble > Random", "verdict"] == "refuted"
+    assert out.loc["Querying accuracy: Epinet > Random", "verdict"] == "inconclusive"
+    highest = out.loc["Success: Epinet's is the highest (vs random, ensemble)"]
+    assert highest.stat == "epinet-ensemble:success_rate" and highest.verdict == "inconclusive"
+    assert not out.loc["Querying accuracy: Epinet > Deep ensemble", "provisional"]

@@ -1,0 +1,195 @@
+"""Simulated studies with a known truth, for the coverage of `core.replicated`'s intervals.
+
+A study has R agents (replicates) that all run the same n episodes, like HILQ's test split: an
+episode's difficulty is shared by every agent and arm, each agent has its own level, and a
+method's effect varies from agent to agent. Everything is built so that the estimand (the
+population mean over agents and episodes) is known exactly:
+
+- an episode is hard (a share h of them, the same for every agent: its layout) or easy; d_i is
+  -s on hard episodes and +s h / (1 - h) on easy ones (mean 0), and the method's effect is
+  larger on hard ones (f_i: +g there, -g h / (1 - h) elsewhere, mean 0);
+- success: p = p0 + a_r + d_i (+ delta + b_r + f_i in arm A), outcome `U < p` with the same
+  uniform U for both arms of an episode most of the time (same seed, same agent: mostly the
+  same outcome);
+- querying accuracy (a ratio): queries ~ Poisson(lam) per episode, each wrong with probability
+  w = w0 + a_r + d_i (+ delta + b_r + f_i in arm A); the queries do not depend on w, so the
+  per-agent ratio's expectation is w0 + a_r (+ delta + b_r).
+
+`python -m tests.core.coverage_sim` prints the coverage of the report's intervals and of the
+replicate-then-independent-episodes percentile bootstrap that HILQ used before (`old_interval`).
+"""
+
+from __future__ import annotations
+
+import sys
+from collections.abc import Callable
+from dataclasses import dataclass
+
+import numpy as np
+import pandas as pd
+
+from core import metrics
+from core.replicated import difference_stats, hierarchical, pooled_stats
+
+
+@dataclass(frozen=True)
+class Scenario:
+    """One simulated design: metric, replicates, what is estimated and the variance parts."""
+
+    name: str
+    metric: str  # metrics.SUCCESS_RATE or metrics.QUERYING_ACCURACY
+    replicates: int
+    difference: bool  # A - B (paired) or A alone
+    n_episodes: int = 300
+    level: float = 0.7  # p0 or w0
+    delta: float = 0.02  # true A - B
+    agent_spread: float = 0.05  # half-width of a_r (uniform)
+    effect_spread: float = 0.03  # half-width of b_r: the method's effect varies by agent
+    hard_share: float = 0.25  # h: share of hard episodes (shared by every agent and arm)
+    hard_shift: float = 0.45  # s: how much harder a hard episode is
+    hard_effect: float = 0.06  # g: how much more the method changes a hard episode
+    coupling: float = 0.85  # share of episodes where both arms see the same uniform
+    queries: float = 0.4  # lam: queries per episode (ratio metric)
+
+    @property
+    def truth(self) -> float:
+        """The estimand: the population mean over agents and episodes."""
+        return self.delta if self.difference else self.level + self.delta
+
+
+def simulate(sc: Scenario, rng: np.random.Generator) -> tuple[pd.DataFrame, dict]:
+    """One study's per-episode rows (`core.replicated.per_episode` columns) and arm map."""
+    n, r = sc.n_episodes, sc.replicates
+    hard = rng.random(n) < sc.hard_share  # shared by every replicate and arm
+    easy = sc.hard_share / (1 - sc.hard_share)
+    d = np.where(hard, -sc.hard_shift, sc.hard_shift * easy)
+    f = np.where(hard, sc.hard_effect, -sc.hard_effect * easy)
+    cols: dict[str, list[np.ndarray]] = {}
+    arm_of = {}
+    for k in range(r):
+        a = rng.uniform(-sc.agent_spread, sc.agent_spread)
+        b = rng.uniform(-sc.effect_spread, sc.effect_spread)
+        p_b = sc.level + a + d
+        p_a = p_b + sc.delta + b + f
+        u = rng.random(n)
+        u_a = np.where(rng.random(n) < sc.coupling, u, rng.random(n))
+        for arm, p, uu in (("A", p_a, u_a), ("B", p_b, u)):
+            if sc.metric == metrics.SUCCESS_RATE:
+                success, queries, wrong = (uu < p).astype(float), np.ones(n), np.zeros(n)
+            else:
+                success = np.zeros(n)
+                queries = rng.poisson(sc.queries, n).astype(float)
+                wrong = rng.binomial(queries.astype(int), np.clip(p, 0, 1)).astype(float)
+            for name, v in (
+                ("arm", np.full(n, f"{arm}{k}")),
+                ("episode_id", np.arange(n, dtype=np.int64)),
+                ("steps", queries + 1),
+                ("queries", queries),
+                ("wrong", wrong),
+                ("not_optimal", wrong),
+                ("avoided", np.zeros(n)),
+                ("success", success),
+                ("expert_steps", queries),
+            ):
+                cols.setdefault(name, []).append(v)
+        arm_of[k] = {"A": f"A{k}", "B": f"B{k}"}
+    return pd.DataFrame({name: np.concatenate(v) for name, v in cols.items()}), arm_of
+
+
+def stats_of(sc: Scenario) -> dict:
+    """The statistic the scenario estimates."""
+    if sc.difference:
+        return difference_stats([("A", "B", sc.metric)])
+    return pooled_stats(["A"], [sc.metric])
+
+
+def report_interval(
+    per_ep: pd.DataFrame, arm_of: dict, sc: Scenario, n_resamples: int, seed: int
+) -> tuple[float, float]:
+    """The interval the report prints (`core.replicated.hierarchical`)."""
+    row = hierarchical(per_ep, arm_of, stats_of(sc), n_resamples=n_resamples, seed=seed).iloc[0]
+    return float(row.ci_low), float(row.ci_high)
+
+
+def old_interval(
+    per_ep: pd.DataFrame, arm_of: dict, sc: Scenario, n_resamples: int, seed: int
+) -> tuple[float, float]:
+    """HILQ's interval before it knew that replicates share episodes: R replicates drawn with
+    replacement, each drawn replicate's episodes resampled afresh, percentile bounds."""
+    rng = np.random.default_rng(seed)
+    num, den = {metrics.SUCCESS_RATE: ("success", None)}.get(sc.metric, ("wrong", "queries"))
+    per_rep = []
+    for k in sorted(arm_of):
+        cols = []
+        for arm in ("A", "B") if sc.difference else ("A",):
+            rows = per_ep[per_ep["arm"] == arm_of[k][arm]].sort_values("episode_id")
+            d = rows[den].to_numpy() if den else np.ones(len(rows))
+            cols += [rows[num].to_numpy(), d]
+        per_rep.append(np.column_stack(cols))
+    r, n = len(per_rep), per_rep[0].shape[0]
+    total = np.zeros(n_resamples)
+    for _ in range(r):
+        pick = rng.integers(0, r, n_resamples)
+        for i in range(r):
+            rows = np.flatnonzero(pick == i)
+            if rows.size:
+                sums = metrics.bootstrap_counts(n, rows.size, rng) @ per_rep[i]
+                with np.errstate(invalid="ignore", divide="ignore"):
+                    v = sums[:, 0] / sums[:, 1]
+                    if sc.difference:
+                        v = v - sums[:, 2] / sums[:, 3]
+                total[rows] += v
+    lo, hi = np.nanquantile(total / r, [0.025, 0.975])
+    return float(lo), float(hi)
+
+
+Interval = Callable[[pd.DataFrame, dict, Scenario, int, int], tuple[float, float]]
+
+
+def coverage(
+    sc: Scenario, interval: Interval, n_studies: int, n_resamples: int = 400, seed: int = 0
+) -> float:
+    """Share of `n_studies` simulated studies whose interval holds the truth."""
+    rng = np.random.default_rng(seed)
+    hits = 0
+    for k in range(n_studies):
+        per_ep, arm_of = simulate(sc, rng)
+        lo, hi = interval(per_ep, arm_of, sc, n_resamples, seed * 100_003 + k)
+        hits += int(lo <= sc.truth <= hi)
+    return hits / n_studies
+
+
+SCENARIOS: tuple[Scenario, ...] = tuple(
+    Scenario(f"{short} {'A - B' if diff else 'A'}, R = {r}", metric, r, diff)
+    for metric, short in (
+        (metrics.SUCCESS_RATE, "success"),
+        (metrics.QUERYING_ACCURACY, "accuracy"),
+    )
+    for r in (3, 6)
+    for diff in (False, True)
+)
+
+
+def main(n_studies: int = 400) -> None:
+    """Print the coverage of both intervals in every scenario (and agent-free variants)."""
+    extra = tuple(
+        Scenario(
+            f"{s.name}, no agent variance",
+            s.metric,
+            s.replicates,
+            s.difference,
+            agent_spread=0.0,
+            effect_spread=0.0,
+        )
+        for s in SCENARIOS
+    )
+    print(f"coverage of nominal 95% intervals over {n_studies} simulated studies each")
+    print(f"{'scenario':<45} {'report':>8} {'old':>8}")
+    for sc in SCENARIOS + extra:
+        new = coverage(sc, report_interval, n_studies)
+        old = coverage(sc, old_interval, n_studies)
+        print(f"{sc.name:<45} {new:8.3f} {old:8.3f}", flush=True)
+
+
+if __name__ == "__main__":
+    main(int(sys.argv[1]) if len(sys.argv) > 1 else 400)
