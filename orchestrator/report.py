@@ -570,17 +570,14 @@ def _human_expert_part(
 
 
 def read_validation_per_episode(root: Path, arm_ids: list[str]) -> pd.DataFrame:
-    """Per-episode sums of the chosen validation arms (`thresholds/` rows), episode ids negated
-    (-1 - id); any problem names the file."""
+    """Per-episode sums of those chosen validation arms that have rows (`thresholds/`), episode
+    ids negated (-1 - id); a corrupt shard names the file."""
     data = StudyPaths(root).validation_data
     try:
         steps = results.read_dataset(data, "steps", arm=arm_ids, split="validation")
         episodes = results.read_dataset(data, "episodes", arm=arm_ids, split="validation")
     except results.ResultsError as err:
         raise StudyDataError(str(err)) from err
-    missing = sorted(set(arm_ids) - set(steps.column("arm").to_pylist()))
-    if missing:
-        raise StudyDataError(f"{data}: no validation rows of the chosen arms {missing}")
     out = replicated.per_episode(steps.to_pandas(), episodes.to_pandas())
     # Episode ids count from 0 within each split: key validation episodes apart from the test
     # ones (-1, -2, ...), so that a statistic over both resamples the two splits independently.
@@ -607,11 +604,14 @@ def _replicates_part(
     claims = rr.claims(pooled, names, paper, n)
     metric = rr.RULE_METRIC[cfg.thresholds.rule]
     carried, carry_arms = rr.carry_over_arms(grid, arms)
-    carry = None
+    carry, lacking = None, []
     if carried:
         chosen = sorted({a for m in carry_arms.values() for k, a in m.items()
                          if k.startswith(rr.VALIDATION_PREFIX)})  # fmt: skip
-        both = pd.concat([per_ep, read_validation_per_episode(root, chosen)], ignore_index=True)
+        validation = read_validation_per_episode(root, chosen)
+        lacking = sorted(set(chosen) - set(validation["arm"]))
+    if carried and not lacking:
+        both = pd.concat([per_ep, validation], ignore_index=True)
         stat = rr.carry_over_stat(carried, metric)
         carry = replicated.hierarchical(both, carry_arms, stat, n_resamples=n, seed=seed).iloc[0]
     saved = pooled.rows if carry is None else pd.concat([pooled.rows, carry.to_frame().T])
@@ -619,7 +619,9 @@ def _replicates_part(
     atomic_write(out / "claims.parquet", lambda f: claims.to_parquet(f, index=False))
     labels = REPLICATE_LABELS
     reps = ", ".join(f"{r}: `{summary_agent(summary, m)}`" for r, m in arms.items())
-    if carry is None:
+    if lacking:
+        carry_text = f"No carry-over: the chosen arms {lacking} have no validation rows."
+    elif carry is None:
         carry_text = "(no thresholds stage output)"
     else:
         carry_text = (
