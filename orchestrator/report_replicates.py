@@ -397,7 +397,9 @@ def differences_table(
                 ci_text(metric, hit, signed=True),
                 p_text(hit.p_value),
                 str(int(hit.n_replicates)),
-                " / ".join(f"{100 * v:+.1f}" for v in hit.per_replicate),
+                " / ".join(
+                    f"{100 * v:+.1f}" if np.isfinite(v) else "n/a" for v in hit.per_replicate
+                ),
             ]
         )
     header = ["Difference", "Metric", "Points (95% CI)", "p", "Replicates", "Per replicate"]

@@ -15,8 +15,9 @@ population mean over agents and episodes) is known exactly:
   w = w0 + a_r + d_i (+ delta + b_r + f_i in arm A); the queries do not depend on w, so the
   per-agent ratio's expectation is w0 + a_r (+ delta + b_r).
 
-`python -m tests.core.coverage_sim` prints the coverage of the report's intervals and of the
-replicate-then-independent-episodes percentile bootstrap that HILQ used before (`old_interval`).
+`python -m tests.core.coverage_sim` prints the coverage of the report's intervals, of the
+replicate-then-independent-episodes percentile bootstrap that HILQ used before (`old_interval`)
+and of the plain shared-episode two-level percentile bootstrap (`naive_interval`).
 """
 
 from __future__ import annotations
@@ -116,6 +117,23 @@ def old_interval(
 ) -> tuple[float, float]:
     """HILQ's interval before it knew that replicates share episodes: R replicates drawn with
     replacement, each drawn replicate's episodes resampled afresh, percentile bounds."""
+    return _percentile_interval(per_ep, arm_of, sc, n_resamples, seed, shared=False)
+
+
+def naive_interval(
+    per_ep: pd.DataFrame, arm_of: dict, sc: Scenario, n_resamples: int, seed: int
+) -> tuple[float, float]:
+    """The plain two-level bootstrap that respects shared episodes: one episode resample per
+    draw for every replicate, R replicates drawn with replacement, percentile bounds (what
+    `tests.orchestrator.recompute_intervals` recomputes from a study's rows)."""
+    return _percentile_interval(per_ep, arm_of, sc, n_resamples, seed, shared=True)
+
+
+def _percentile_interval(
+    per_ep: pd.DataFrame, arm_of: dict, sc: Scenario, n_resamples: int, seed: int, shared: bool
+) -> tuple[float, float]:
+    """Replicates drawn with replacement; episodes resampled once per draw (`shared`) or
+    afresh for each drawn replicate; percentile bounds."""
     rng = np.random.default_rng(seed)
     num, den = {metrics.SUCCESS_RATE: ("success", None)}.get(sc.metric, ("wrong", "queries"))
     per_rep = []
@@ -128,12 +146,16 @@ def old_interval(
         per_rep.append(np.column_stack(cols))
     r, n = len(per_rep), per_rep[0].shape[0]
     total = np.zeros(n_resamples)
+    common = metrics.bootstrap_counts(n, n_resamples, rng) if shared else None
     for _ in range(r):
         pick = rng.integers(0, r, n_resamples)
         for i in range(r):
             rows = np.flatnonzero(pick == i)
             if rows.size:
-                sums = metrics.bootstrap_counts(n, rows.size, rng) @ per_rep[i]
+                counts = common[rows] if common is not None else None
+                if counts is None:
+                    counts = metrics.bootstrap_counts(n, rows.size, rng)
+                sums = counts @ per_rep[i]
                 with np.errstate(invalid="ignore", divide="ignore"):
                     v = sums[:, 0] / sums[:, 1]
                     if sc.difference:
@@ -184,11 +206,10 @@ def main(n_studies: int = 400) -> None:
         for s in SCENARIOS
     )
     print(f"coverage of nominal 95% intervals over {n_studies} simulated studies each")
-    print(f"{'scenario':<45} {'report':>8} {'old':>8}")
+    print(f"{'scenario':<45} {'report':>8} {'old':>8} {'naive':>8}")
     for sc in SCENARIOS + extra:
-        new = coverage(sc, report_interval, n_studies)
-        old = coverage(sc, old_interval, n_studies)
-        print(f"{sc.name:<45} {new:8.3f} {old:8.3f}", flush=True)
+        got = [coverage(sc, f, n_studies) for f in (report_interval, old_interval, naive_interval)]
+        print(f"{sc.name:<45} " + " ".join(f"{c:8.3f}" for c in got), flush=True)
 
 
 if __name__ == "__main__":
