@@ -37,6 +37,13 @@ if TYPE_CHECKING:  # a runtime import would load JAX for every loop user
     from estimators.base import Estimator, StepContext
 
 
+# Bounds of the loop's sizes (a larger value is a typo or a blow-up, not a study): an episode
+# lasts at most `envs.hazard_grid.MAX_STEPS` steps, so no hand-over needs more.
+MAX_HANDOVER_STEPS = 1000
+MAX_ORACLE_HORIZON = 64  # A* searches (x, y, direction, t) with the ball's cells up to t
+MAX_BATCH_SIZE = 4096
+
+
 class Handover(BaseModel):
     """How long the expert keeps control after a query (a switch of control).
 
@@ -50,14 +57,19 @@ class Handover(BaseModel):
     model_config = ConfigDict(extra="forbid", frozen=True, strict=True, allow_inf_nan=False)
 
     rule: Literal["steps", "until_safe"] = Field("steps", description="steps | until_safe")
-    steps: int = Field(1, ge=1, description="steps: expert steps per query")
+    steps: int = Field(1, ge=1, le=MAX_HANDOVER_STEPS, description="steps: expert steps per query")
     release_fraction: float = Field(
         0.5, ge=0, le=1, description="until_safe: hand back once the score is this far down"
     )
     agree_steps: int = Field(
-        2, ge=1, description="until_safe: or once the agent agreed with the expert this often"
+        2,
+        ge=1,
+        le=MAX_HANDOVER_STEPS,
+        description="until_safe: or once the agent agreed with the expert this often",
     )
-    max_steps: int = Field(8, ge=1, description="until_safe: the most expert steps per query")
+    max_steps: int = Field(
+        8, ge=1, le=MAX_HANDOVER_STEPS, description="until_safe: the most expert steps per query"
+    )
 
     def release_level(self, tau: float) -> float:
         """The score at or below which `until_safe` hands control back."""
@@ -74,19 +86,35 @@ class Handover(BaseModel):
 
 
 class LoopConfig(BaseModel):
-    """How the expert is consulted and how episodes are batched (the evaluation section)."""
+    """How the expert is consulted and how episodes are batched (the evaluation section).
 
-    model_config = ConfigDict(extra="forbid", frozen=True)
+    Strict wherever it is built (a study's evaluation section, stage 2's data, the console,
+    the benchmarks): a `true` is no 1, floats are finite, sizes are bounded.
+    """
+
+    model_config = ConfigDict(extra="forbid", frozen=True, strict=True, allow_inf_nan=False)
 
     oracle: Literal["astar", "optimal"] = Field("astar", description="the expert")
-    oracle_horizon: int = Field(DEFAULT_HORIZON, ge=1, description="A* ball-forecast horizon")
+    oracle_horizon: int = Field(
+        DEFAULT_HORIZON,
+        ge=1,
+        le=MAX_ORACLE_HORIZON,
+        description="A* ball-forecast horizon (its search grows with it)",
+    )
     handover_reset: bool = Field(True, description="reset the agent's GRU after the expert acts")
-    handover_steps: int = Field(1, ge=1, description="expert steps per query (paper: 1)")
+    handover_steps: int = Field(
+        1, ge=1, le=MAX_HANDOVER_STEPS, description="expert steps per query (paper: 1)"
+    )
     handover: Handover | None = Field(
         None, description="the hand-over rule (default: `handover_steps` steps)"
     )
-    batch_size: int = Field(64, ge=1, description="envs stepped in lock step per worker")
-    sample_seed: int = Field(0, ge=0, description="seeds the agent's action sampling")
+    batch_size: int = Field(
+        64,
+        ge=1,
+        le=MAX_BATCH_SIZE,
+        description="envs stepped in lock step per worker (each holds an env and GRU state)",
+    )
+    sample_seed: int = Field(0, ge=0, lt=2**31, description="seeds the agent's action sampling")
     greedy: bool = Field(False, description="the intended action is the most likely one")
 
     def handover_rule(self) -> Handover:

@@ -22,6 +22,10 @@ ACTION_NAMES = ("left", "right", "forward")
 # MiniGrid's direction convention: 0 east, 1 south, 2 west, 3 north (y grows downwards).
 DIR_TO_VEC: tuple[Cell, ...] = ((1, 0), (0, 1), (-1, 0), (0, -1))
 TERMINATIONS = ("goal", "lava", "ball", "timeout")
+# Upper bounds of the constructor's sizes: the paper's room is 7x7 with 100 steps; the exact
+# oracle's tables grow as (size - 2)^4 x max_steps (`oracle.exact_cells`).
+MAX_SIZE = 15
+MAX_STEPS = 1000
 HAZARDS = frozenset({"lava", "ball"})
 # What one step does: (agent_pos, agent_dir, ball_pos, ball_dir, cause), see `transition`.
 Outcome = tuple[Cell, int, Cell | None, int, str | None]
@@ -278,10 +282,13 @@ class HazardGridEnv(MiniGridEnv):
         agent_view_size: int = 5,
         **kwargs: Any,
     ):
-        if size < 5:
+        if not 5 <= size <= MAX_SIZE:
             raise ValueError(
-                f"size must be at least 5 (a 3x3 interior around the centre), got {size}"
+                f"size must be in 5..{MAX_SIZE} (a 3x3 interior around the centre at least; the "
+                f"paper's room is 7), got {size}"
             )
+        if not 1 <= max_steps <= MAX_STEPS:
+            raise ValueError(f"max_steps must be in 1..{MAX_STEPS} (paper: 100), got {max_steps}")
         mid = size // 2
         self.agent_start_pos: Cell = tuple(agent_start_pos) if agent_start_pos else (mid, 1)
         self.goal_pos: Cell = tuple(goal_pos) if goal_pos else (mid, size - 2)

@@ -412,9 +412,31 @@ def exact_tables(layout: _Layout, has_ball: bool, max_steps: int) -> ExactTables
     return ExactTables(agent_index, ball_index, values, masks)
 
 
+# The exact tables hold (max_steps + 1) x agent poses x ball poses values and masks: bounded so
+# that one table stays within a few hundred MB (the 7x7 room with 100 steps needs 1.0M).
+MAX_EXACT_CELLS = 2**25
+
+
+def exact_cells(size: int, has_ball: bool, max_steps: int) -> int:
+    """How many entries the exact tables of a `size` room with `max_steps` steps hold."""
+    poses = (size - 2) ** 2 * 4
+    return (max_steps + 1) * poses * (poses if has_ball else 1)
+
+
+def exact_feasible(**env_kwargs: Any) -> bool:
+    """Whether the env is small enough to be solved exactly (`MAX_EXACT_CELLS`)."""
+    env = HazardGridEnv(**env_kwargs)
+    return exact_cells(env.width, env.n_balls > 0, env.max_steps) <= MAX_EXACT_CELLS
+
+
 def optimal(state: HazardState) -> OracleAnswer:
     """The exact planner: a table look-up of the finite-horizon optimal actions."""
     layout = _layout(state)
+    cells = exact_cells(layout.width, state.ball_pos is not None, state.max_steps)
+    if cells > MAX_EXACT_CELLS:
+        raise ValueError(
+            f"the exact oracle's tables would hold {cells:_} entries, at most {MAX_EXACT_CELLS:_}"
+        )
     tables = exact_tables(layout, state.ball_pos is not None, state.max_steps)
     k = max(state.max_steps - state.step_count, 1)
     i = tables.agent_index[(*state.agent_pos, state.agent_dir)]
@@ -439,7 +461,10 @@ def _layouts(env: HazardGridEnv) -> Iterator[frozenset[Cell]]:
 
 def exact_success_rate(**env_kwargs: Any) -> float:
     """The exact probability that an optimal policy reaches the goal, over the env's start
-    distribution (uniform lava layout, ball cell and direction, and the random start direction)."""
+    distribution (uniform lava layout, ball cell and direction, and the random start direction);
+    NaN where the env is too large to solve exactly (`exact_feasible`)."""
+    if not exact_feasible(**env_kwargs):
+        return float("nan")
     env = HazardGridEnv(**env_kwargs)
     p_rand = env.random_start_dir_prob
     total, n_layouts = 0.0, 0

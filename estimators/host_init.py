@@ -14,10 +14,23 @@ from typing import Any
 import numpy as np
 
 
+MAX_LAYERS = 16
+MAX_WIDTH = 8192
+# Weights between consecutive hidden layers (float32: 64 MiB), so that no width or depth within
+# the bounds above can ask for gigabytes (the paper's epinet has 64-64, the risk net 256-256).
+MAX_HIDDEN_WEIGHTS = 1 << 24
+
+
 def check_layer_sizes(sizes: tuple[int, ...]) -> tuple[int, ...]:
     """A config's hidden-layer sizes, or a ValueError (for pydantic validators)."""
-    if len(sizes) > 64 or any(not 1 <= s <= 1 << 16 for s in sizes):
-        raise ValueError("layer sizes must be at most 64 ints in 1..65536")
+    if len(sizes) > MAX_LAYERS or any(not 1 <= s <= MAX_WIDTH for s in sizes):
+        raise ValueError(f"layer sizes must be at most {MAX_LAYERS} ints in 1..{MAX_WIDTH}")
+    weights = sum(a * b for a, b in zip(sizes, sizes[1:], strict=False))
+    if weights > MAX_HIDDEN_WEIGHTS:
+        raise ValueError(
+            f"layer sizes {sizes} hold {weights:_} weights between them, at most "
+            f"{MAX_HIDDEN_WEIGHTS:_} (a network this size does not fit a worker's memory)"
+        )
     return sizes
 
 

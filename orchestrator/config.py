@@ -15,7 +15,13 @@ from typing import Annotated, Any, Literal
 
 from pydantic import AfterValidator, BaseModel, ConfigDict, Field, field_validator, model_validator
 
-from core.arms import ENSEMBLE_WITH_ACTOR
+from core.arms import (
+    AGENT_ALONE,
+    ENSEMBLE_WITH_ACTOR,
+    ORACLE_ALONE,
+    UNREG_ALONE,
+    UNREG_EPINET,
+)
 from core.rollout import Handover, LoopConfig
 from envs.spec import EnvSpec
 from estimators import EstimatorError, known_methods, make_config
@@ -50,6 +56,18 @@ DEVELOPMENT_TEST_RANGES: tuple[tuple[int, int], ...] = ((1_000_000, 1_005_000),)
 CONFIRMATORY_TEST_START = 3_000_000  # first used at the commit that added `seeds.test_role`
 
 HANDOVER_NAME = re.compile(r"^[a-z0-9_]{1,24}$")  # arm ids `<method>+<name>`
+REPLICATE_LIKE = re.compile(r"^r[0-9]+$")  # reads like the `.r<k>` of a replicate's arm ids
+MAX_ACTORS = 512  # evaluation actors: each loads every model (more than a cluster's CPUs queue)
+MAX_SHARD_EPISODES = 10_000  # one shard's rows are held in memory (about 20 steps each)
+MAX_TRIALS = 300  # trained agents in one Tune run (the paper trains 7)
+MAX_GRID_ARMS = 50_000  # threshold arms in one study (replicates x tuned names x taus)
+# bootstrap resamples x episodes of one arm: the report's count matrix (8 bytes an entry)
+MAX_BOOTSTRAP_CELLS = 2**26
+
+# Arm names every study may hold: a hand-over rule must not be named like one of them.
+RESERVED_ARM_NAMES = frozenset(
+    {AGENT_ALONE, ORACLE_ALONE, UNREG_ALONE, UNREG_EPINET, ENSEMBLE_WITH_ACTOR, "random"}
+)
 
 _REPR = reprlib.Repr()
 _REPR.maxlevel, _REPR.maxstring, _REPR.maxother = 3, 60, 60
@@ -343,8 +361,12 @@ class EvaluationStage(LoopConfig):
     model_config = _STRICT  # LoopConfig's own fields too: strict, finite
 
     episodes: Episodes = Field(1000, ge=1, description="test episodes per method (paper: 1000)")
-    shard_episodes: Episodes = Field(100, ge=1, description="episodes per result shard")
-    num_actors: int = Field(2, ge=1, description="Ray evaluation actors")
+    shard_episodes: Annotated[
+        int, _at_most(MAX_SHARD_EPISODES, "a shard's rows are held in memory while it runs")
+    ] = Field(100, ge=1, description="episodes per result shard")
+    num_actors: Annotated[
+        int, _at_most(MAX_ACTORS, "each actor loads every model; more than the CPUs just wait")
+    ] = Field(2, ge=1, description="Ray evaluation actors")
     handovers: dict[str, Handover] = Field(
         default_factory=dict,
         description="more hand-over rules by name: each method also runs as `<method>+<name>`",
@@ -361,7 +383,27 @@ class EvaluationStage(LoopConfig):
             raise ValueError(
                 f"hand-over names {short_repr(bad)} must be 1-24 lower-case letters, digits or _"
             )
+        clash = [n for n in rules if n in known_methods() or n in RESERVED_ARM_NAMES]
+        if clash:
+            raise ValueError(
+                f"hand-over names {short_repr(clash)} are method or arm names: an arm "
+                "`<method>+<rule>` must not read as another method"
+            )
+        like = [n for n in rules if REPLICATE_LIKE.match(n)]
+        if like:
+            raise ValueError(
+                f"hand-over names {short_repr(like)} read like a replicate suffix (r<k>)"
+            )
         return rules
+
+    @field_validator("handover_methods")
+    @classmethod
+    def _handover_methods_listed_once(cls, methods: list[str] | None) -> list[str] | None:
+        if methods is not None and not methods:
+            raise ValueError("handover_methods is empty: leave it out for every tuned method")
+        if methods is not None and len(set(methods)) != len(methods):
+            raise ValueError("handover_methods lists a method twice")
+        return methods
 
     def loop(self) -> LoopConfig:
         """The rollout loop's own settings."""
@@ -497,6 +539,7 @@ class StudyConfig(_Strict):
                 )
             if not self.evaluation.handovers:
                 raise ValueError("evaluation.handover_methods is set but handovers is empty")
+        self._sizes_bounded()
         spans = self.seed_spans()
         t0, t1 = spans["test"]
         if self.seeds.test_role == "confirmatory":
@@ -520,6 +563,44 @@ class StudyConfig(_Strict):
                 if a0 < b1 and b0 < a1:
                     raise ValueError(f"seed ranges {a} {spans[a]} and {b} {spans[b]} overlap")
         return self
+
+    def _sizes_bounded(self) -> None:
+        """Products of sizes that the sections bound one by one (memory and Tune grids)."""
+        rep, train = self.replicates, self.train
+        per = 1 + train.members + train.unregularized
+        trials = per * (rep.count if rep.mode == "independent" else 1)
+        if trials > MAX_TRIALS:
+            raise ValueError(
+                f"replicates.count={rep.count} independent replicates of {per} agents each are "
+                f"{trials} training trials, at most {MAX_TRIALS}: use rotation or fewer replicates"
+            )
+        widest = max(
+            (len(t) if isinstance(t, list) else 10 for t in self.thresholds.grids.values()),
+            default=1,
+        )  # an auto grid spans about 10 taus (and refines once)
+        names = len(self.methods) + 2  # the ensemble with its actor, the unregularised epinet
+        names *= 1 + len(self.evaluation.handovers)
+        arms = rep.count * names * widest
+        if arms > MAX_GRID_ARMS:
+            raise ValueError(
+                f"the thresholds stage would run about {arms:_} arms ({rep.count} replicates x "
+                f"{names} tuned names x {widest} taus), at most {MAX_GRID_ARMS:_}"
+            )
+        cells = self.report.bootstrap * max(self.evaluation.episodes, self.thresholds.episodes)
+        if cells > MAX_BOOTSTRAP_CELLS:
+            raise ValueError(
+                f"report.bootstrap={self.report.bootstrap} resamples of "
+                f"{self.evaluation.episodes} episodes are {cells:_} bootstrap counts per arm, "
+                f"at most {MAX_BOOTSTRAP_CELLS:_} (held in memory): lower report.bootstrap"
+            )
+        if self.evaluation.oracle == "optimal":
+            from envs.oracle import exact_feasible
+
+            if not exact_feasible(**self.train.env_kwargs):
+                raise ValueError(
+                    "evaluation.oracle=optimal solves the env exactly, and this env's tables "
+                    "exceed envs.oracle.MAX_EXACT_CELLS: use astar or a smaller size/max_steps"
+                )
 
     def seed_spans(self) -> dict[str, tuple[int, int]]:
         """The episode seeds each stage uses, as half-open ranges [first, end)."""

@@ -1,0 +1,160 @@
+"""Every size a config sets is bounded: refused above the bound with the field named (exit 2,
+nothing created), accepted at it, and the loop runs at the largest sizes that are cheap."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import numpy as np
+import pytest
+import yaml
+
+from core.rollout import MAX_BATCH_SIZE, MAX_HANDOVER_STEPS, MAX_ORACLE_HORIZON, LoopConfig
+from envs.hazard_grid import MAX_SIZE, MAX_STEPS, HazardGridEnv
+from envs.oracle import MAX_EXACT_CELLS, exact_cells, exact_success_rate
+from orchestrator.cli import load_config, main
+from orchestrator.config import MAX_ACTORS, MAX_SHARD_EPISODES
+
+ROOT = Path(__file__).resolve().parents[2]
+
+
+def write(tmp_path: Path, mutate) -> Path:
+    """smoke.yaml, changed by `mutate`, with its storage under tmp_path."""
+    data = yaml.safe_load((ROOT / "tune_configs" / "smoke.yaml").read_text())
+    data["storage"] = str(tmp_path / "store")
+    mutate(data)
+    path = tmp_path / "bad.yaml"
+    path.write_text(yaml.safe_dump(data))
+    return path
+
+
+def evaluation(**values):
+    return lambda d: d["evaluation"].update(values)
+
+
+def handover(**rule):
+    return lambda d: d["evaluation"]["handovers"].update(h2={"rule": "until_safe", **rule})
+
+
+def env(**kwargs):
+    return lambda d: d["train"].update(env_kwargs=kwargs)
+
+
+@pytest.mark.parametrize(
+    ("mutate", "where", "why"),
+    [
+        (evaluation(num_actors=1_000_000), "evaluation.num_actors", f"at most {MAX_ACTORS}"),
+        (evaluation(batch_size=10**9), "evaluation.batch_size", str(MAX_BATCH_SIZE)),
+        (evaluation(oracle_horizon=10**9), "evaluation.oracle_horizon", str(MAX_ORACLE_HORIZON)),
+        (evaluation(handover_steps=10**6), "evaluation.handover_steps", "1000"),
+        (evaluation(shard_episodes=10**6), "evaluation.shard_episodes", "at most 10_000"),
+        (handover(max_steps=10**12), "evaluation.handovers.h2.max_steps", "1000"),
+        (handover(agree_steps=10**6), "evaluation.handovers.h2.agree_steps", "1000"),
+        (lambda d: d["risk"].update(network={"hiddens": [10**6]}), "risk", "layer sizes"),
+        (lambda d: d["risk"].update(network={"hiddens": [8192] * 3}), "risk", "weights"),
+        (lambda d: d["epinet"].update(network={"torso_hiddens": [4096] * 4}), "epinet", "weights"),
+        (
+            lambda d: d.update(replicates={"count": 100, "mode": "independent"}),
+            "replicates.count=100",
+            "training trials",
+        ),
+        (
+            lambda d: (d["evaluation"].update(episodes=1000), d["report"].update(bootstrap=10**5)),
+            "report.bootstrap",
+            "bootstrap counts",
+        ),
+        (
+            lambda d: (d["evaluation"].update(episodes=10**5), d["report"].update(bootstrap=2000)),
+            "report.bootstrap",
+            "at most 67_108_864",
+        ),
+        (
+            lambda d: (
+                d["thresholds"]["grids"].update(epinet=list(range(1, 1000))),
+                d["replicates"].update(count=3),
+            ),
+            "thresholds stage would run",
+            "at most 50_000",
+        ),
+        # hand-over rule names that read as another arm
+        (lambda d: d["evaluation"].update(handovers={"risk": {"steps": 2}}), "risk", "method"),
+        (lambda d: d["evaluation"].update(handovers={"random": {"steps": 2}}), "random", "arm"),
+        (lambda d: d["evaluation"].update(handovers={"agent": {"steps": 2}}), "agent", "arm"),
+        (lambda d: d["evaluation"].update(handovers={"r1": {"steps": 2}}), "r1", "replicate"),
+        (evaluation(handover_methods=[]), "evaluation.handover_methods", "empty"),
+        (evaluation(handover_methods=["risk", "risk"]), "handover_methods", "twice"),
+        # the environment's own sizes, and what the exact oracle can solve
+        (env(size=1000), "train.env_kwargs", f"size must be in 5..{MAX_SIZE}"),
+        (env(max_steps=10**6), "train.env_kwargs", f"max_steps must be in 1..{MAX_STEPS}"),
+        (
+            lambda d: (env(size=15)(d), d["evaluation"].update(oracle="optimal")),
+            "evaluation.oracle=optimal",
+            "MAX_EXACT_CELLS",
+        ),
+    ],
+)
+def test_sizes_above_their_bound_are_refused_with_the_field(tmp_path, capsys, mutate, where, why):
+    path = write(tmp_path, mutate)
+    before = sorted(tmp_path.rglob("*"))
+    for command in ("validate", "run"):
+        assert main([command, str(path)]) == 2
+        err = capsys.readouterr().err
+        assert str(path) in err and where in err and why in err, err
+        assert "Traceback" not in err
+    assert sorted(tmp_path.rglob("*")) == before
+
+
+def test_the_largest_accepted_sizes_validate(tmp_path):
+    def edge(d):
+        d["evaluation"].update(
+            num_actors=MAX_ACTORS,
+            batch_size=MAX_BATCH_SIZE,
+            oracle_horizon=MAX_ORACLE_HORIZON,
+            shard_episodes=MAX_SHARD_EPISODES,
+            handover_steps=MAX_HANDOVER_STEPS,
+        )
+        d["evaluation"]["handovers"]["safe"].update(
+            max_steps=MAX_HANDOVER_STEPS, agree_steps=MAX_HANDOVER_STEPS
+        )
+        d["train"].update(env_kwargs={"size": MAX_SIZE, "max_steps": MAX_STEPS})
+        d["risk"].update(network={"hiddens": [4096, 4096]})  # 16.8M weights: the bound
+
+    cfg = load_config(write(tmp_path, edge))
+    assert cfg.evaluation.num_actors == MAX_ACTORS and cfg.train.env_kwargs["size"] == MAX_SIZE
+
+
+def test_the_loop_runs_at_the_largest_cheap_sizes(tmp_path):
+    # The widest A* forecast and the longest hand-over, in a large room: episodes still end.
+    from agents.policy import Policy
+    from core.rollout import run_episodes
+    from envs.spec import EnvSpec
+    from tests.orchestrator.conftest import save_module
+
+    loop = LoopConfig(
+        oracle_horizon=MAX_ORACLE_HORIZON, handover_steps=MAX_HANDOVER_STEPS, batch_size=2
+    )
+    policy = Policy.from_checkpoint(save_module(tmp_path / "m", seed=0))
+    result = run_episodes(policy, None, [0, 1], -np.inf, loop, EnvSpec.of({"size": 11}))
+    assert set(result.steps["expert_acting"].tolist()) == {True}  # the expert held control
+    assert len(result.episodes["seed"]) == 2
+
+
+def test_the_exact_oracle_is_bounded_and_the_ceiling_reads_nan_beyond():
+    assert exact_cells(7, True, 100) <= MAX_EXACT_CELLS  # the paper's room
+    assert exact_cells(15, True, 100) > MAX_EXACT_CELLS
+    assert np.isnan(exact_success_rate(size=15))
+    with pytest.raises(ValueError, match="size must be in"):
+        HazardGridEnv(size=MAX_SIZE + 1)
+    with pytest.raises(ValueError, match="max_steps must be in"):
+        HazardGridEnv(max_steps=MAX_STEPS + 1)
+
+
+def test_loop_configs_are_strict_wherever_they_are_built():
+    with pytest.raises(ValueError, match="valid integer"):
+        LoopConfig(batch_size=True)
+    with pytest.raises(ValueError, match="valid integer"):
+        LoopConfig(batch_size="64")
+    with pytest.raises(ValueError, match="less than or equal"):
+        LoopConfig(batch_size=MAX_BATCH_SIZE + 1)
+    with pytest.raises(ValueError, match="sample_seed"):
+        LoopConfig(sample_seed=2**40)
