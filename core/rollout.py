@@ -183,6 +183,7 @@ class ExpertRequest:
     tau: float
     new_query: bool  # the first step of a hand-over (False: the expert keeps control)
     queries: int  # queries of this episode so far, this one included
+    control_step: int = 1  # which step of the current hand-over this is (1: the query's own)
 
 
 @dataclass(frozen=True)
@@ -321,7 +322,7 @@ def run_episodes(
                 if expert is not None:
                     request = ExpertRequest(
                         slot.env, slot.obs, slot.episode_id, slot.seed, slot.t, float(scores[b]),
-                        tau, queried, slot.n_queries + queried,
+                        tau, queried, slot.n_queries + queried, slot.control_steps + 1,
                     )  # fmt: skip
                     given = expert.act(request)
                     executed, latency = int(given.action), float(given.latency_s)

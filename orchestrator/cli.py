@@ -382,8 +382,9 @@ def build_parser() -> argparse.ArgumentParser:
         "`hilq report` adds a human-expert table.",
     )
     console.add_argument("study_dir", help="a study folder whose train/thresholds stages are done")
-    console.add_argument("--method", help="the estimator that decides when to ask (default: the "
-                         "study's first method other than random)")  # fmt: skip
+    console.add_argument("--method", help="the estimator that decides when to ask, or any tuned "
+                         "arm such as risk+safe (its hand-over rule too; default: the study's "
+                         "first method other than random)")  # fmt: skip
     console.add_argument("--episodes", type=_int_at_least(1), default=10, help="episodes to play")
     console.add_argument("--port", type=_int_at_least(1), default=8765, help="port to serve on")
     console.add_argument(

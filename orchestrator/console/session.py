@@ -165,13 +165,21 @@ class ConsoleSession:
         self.root, self.progress = Path(root).resolve(), progress
         self.cfg = cfg = read_study_config(self.root)
         self.paths = paths = StudyPaths(self.root)
+        study = Study(cfg, self.root, progress)
         methods = list(cfg.methods)
+        # Any arm name of replicate 0 that picks its own tau: a method, the ensemble with its
+        # actor, either under a hand-over rule (`risk+safe`: the person keeps control until
+        # safe, as the oracle does in the test arms).
+        playable = list(dict.fromkeys([*methods, *study.tuned_names()]))
         method = method or next((m for m in methods if m != "random"), methods[0])
-        if method not in methods:
-            raise ConsoleError(f"method {method!r} is not one of the study's methods {methods}")
+        if method not in playable:
+            raise ConsoleError(
+                f"method {method!r} is not one of the study's methods or tuned arms {playable}"
+            )
         if episodes < 1:
             raise ConsoleError(f"episodes must be at least 1, got {episodes}")
-        fitted = any(method in users for users in FITS.values())  # reads a stage-2 artefact
+        template = study.method_arm(study.replicates()[0], method)
+        fitted = any(template.method in users for users in FITS.values())  # a stage-2 artefact
         needs = ["train", *(["epinet"] if fitted else [])]
         if tau is None:
             needs.append("thresholds")
@@ -194,10 +202,9 @@ class ConsoleSession:
                     f"console seeds [{span[0]}, {span[1]}) overlap the study's {name} seeds "
                     f"[{a0}, {a1}): choose another --seed-start"
                 )
-        study = Study(cfg, self.root, progress)
         arm_id = arm_id or f"{HUMAN_PREFIX}{method}"
         try:
-            arm = dataclasses.replace(study.arm(arm_id, method, tau=tau), expert="human")
+            arm = dataclasses.replace(template.at(arm_id, tau), expert="human")
         except ValueError as err:
             raise ConsoleError(str(err)) from err
         self.arm, self.n_episodes, self.seed_start = arm, episodes, seed_start
@@ -212,9 +219,12 @@ class ConsoleSession:
             "artefacts": fingerprint(paths, needs),
             "stages": needs,
             "handover_steps": cfg.evaluation.handover_steps,
+            **({"handover": dict(arm.handover)} if arm.handover else {}),
         }
         self._check_manifest()
-        self.loop = cfg.evaluation.loop().model_copy(update={"batch_size": 1})
+        loop = cfg.evaluation.loop().with_handover(arm.handover)
+        self.loop = loop.model_copy(update={"batch_size": 1})
+        self.rule = self.loop.handover_rule()
         self.artifacts = study.artifacts()
         self._lock = threading.Lock()
         self._subscribers: list[Callable[[], None]] = []
@@ -305,6 +315,10 @@ class ConsoleSession:
                     "score_text": _tau_text(r.score),
                     "tau_text": _tau_text(r.tau),
                     "new_query": r.new_query,
+                    "control_step": r.control_step,
+                    "release_text": _tau_text(self.rule.release_level(r.tau))
+                    if self.rule.rule == "until_safe"
+                    else None,
                     "room": pending.room,
                     "view": pending.view,
                 }
@@ -316,7 +330,13 @@ class ConsoleSession:
                 "arm": self.arm.id,
                 "tau": self.arm.tau if math.isfinite(self.arm.tau) else None,
                 "tau_text": _tau_text(self.arm.tau),
-                "expert_handover_steps": self.loop.handover_steps,
+                "expert_handover_steps": self.rule.steps if self.rule.rule == "steps" else None,
+                "handover": {
+                    "rule": self.rule.rule,
+                    "label": self.rule.label(),
+                    "agree_steps": self.rule.agree_steps,
+                    "max_steps": self.rule.max_steps,
+                },
                 "episode": min(self.episode + 1, self.n_episodes),
                 "episodes": self.n_episodes,
                 "episodes_done": len(self.written),

@@ -111,6 +111,34 @@ def test_the_person_s_answers_are_executed_and_the_oracle_s_kept_as_shadow_label
             env.step(int(row.executed_action))
 
 
+def test_a_person_holds_control_under_the_until_safe_rule(study):
+    # smoke.yaml runs `risk` under `safe` too (until safe: at most 6 expert steps, released
+    # after 2 agreeing ones); the console plays that arm, the page says who holds control.
+    session = ConsoleSession(study, "risk+safe", 1, tau=-math.inf, progress=lambda _: None)
+    assert session.arm.handover["rule"] == "until_safe" and session.arm.method == "risk"
+    kinds, control_steps = set(), []
+    with TestClient(create_app(session)) as client:
+        session.start()
+        first = wait_for(client, lambda s: s["status"] == "query")
+        assert first["handover"]["rule"] == "until_safe" and first["handover"]["max_steps"] == 6
+        assert first["expert_handover_steps"] is None and first["query"]["control_step"] == 1
+        assert first["query"]["release_text"] == "-inf"
+        for _ in range(12):
+            state = wait_for(client, lambda s: s["status"] in ("query", "done"))
+            if state["status"] == "done":
+                break
+            kinds.add(state["query"]["new_query"])
+            control_steps.append(state["query"]["control_step"])
+            client.post("/api/answer", json={"query": state["query"]["id"], "action": "left"})
+    session.close()
+    # Turning left in place: the agent (sampling) rarely agrees twice running, so control stays
+    # with the person for several steps of one hand-over, and never past the rule's 6.
+    assert max(control_steps) >= 2 and max(control_steps) <= 6 and True in kinds
+    steps = results.read_dataset(study / "console", "steps", arm="human-risk+safe").to_pandas()
+    assert steps.expert_acting.all() and set(steps.expert) == {"human"}
+    assert steps.queried.sum() < len(steps)  # continued hand-overs are not new queries
+
+
 def test_an_answer_that_is_not_for_the_pending_query_is_refused(study):
     session = ConsoleSession(study, "entropy", 1, tau=-math.inf, progress=lambda _: None)
     with TestClient(create_app(session)) as client:

@@ -144,16 +144,28 @@
     }
     panel.hidden = false;
     waiting.hidden = true;
+    const h = state.handover ?? { rule: "steps" };
+    // Who holds control, and when it passes back to the agent.
+    const back =
+      h.rule === "until_safe"
+        ? `You keep control until the agent's score falls to ${q.release_text}, or the agent ` +
+          `would have done what you did ${plural(h.agree_steps, "step")} in a row, or after ` +
+          `${plural(h.max_steps, "step")}; then the agent takes over again.`
+        : Number.isInteger(state.expert_handover_steps)
+          ? `You hold control for ${plural(state.expert_handover_steps, "step")}; then the ` +
+            "agent takes over again."
+          : "";
     if (q.new_query) {
       setText("query-kind", "New query: the agent asks you");
-      setText("query-detail", `Step ${q.t}: the agent's uncertainty is above the threshold.`);
+      setText(
+        "query-detail",
+        `Step ${q.t}: the agent's uncertainty is above the threshold. ${back}`,
+      );
     } else {
-      const k = state.expert_handover_steps;
       setText("query-kind", "Hand-over continues: you keep control");
       setText(
         "query-detail",
-        `Step ${q.t}: you keep control for another step` +
-          (Number.isInteger(k) ? ` (hand-over of ${plural(k, "step")}).` : "."),
+        `Step ${q.t}: your step ${q.control_step} of this hand-over. ${back}`,
       );
     }
     const room = $("room");
