@@ -224,15 +224,20 @@ def test_the_agent_learns_the_easy_variant(ray_local, tmp_path):
     from core.rollout import LoopConfig, run_episodes
     from envs.spec import EnvSpec
 
+    from orchestrator.cli import load_config
+
+    # The shipped schedule (local.yaml's PPO settings: entropy 0.12 decaying to 0 over the
+    # budget); with a fixed 0.03 the agent went from 0.14 to only 0.21 in 60k steps.
+    shipped = load_config(Path(__file__).resolve().parents[2] / "tune_configs" / "local.yaml")
     cfg = TrainConfig(
         members=0,
         unregularized=0,
         env_steps=60_000,
         env_kwargs={"n_balls": 0},
         compute_dtype="auto",
-        ppo=PPOSettings(
-            lr=5e-4, lr_final=5e-5, entropy_coeff=0.03, entropy_coeff_final=0.0, minibatch_size=256
-        ),
+        max_seq_len=shipped.train.max_seq_len,
+        num_envs_per_env_runner=shipped.train.num_envs_per_env_runner,
+        ppo=shipped.train.ppo,
         checkpoint_every=100,
     )
     trained = Policy.from_checkpoint(run_training(cfg, tmp_path, progress=lambda _: None)["base"])
