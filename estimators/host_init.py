@@ -9,10 +9,10 @@ parameter, which took seconds on a busy 2-core machine. The first layer on conca
 from __future__ import annotations
 
 from collections.abc import Mapping
+from itertools import pairwise
 from typing import Any
 
 import numpy as np
-
 
 MAX_LAYERS = 16
 MAX_WIDTH = 8192
@@ -25,7 +25,7 @@ def check_layer_sizes(sizes: tuple[int, ...]) -> tuple[int, ...]:
     """A config's hidden-layer sizes, or a ValueError (for pydantic validators)."""
     if len(sizes) > MAX_LAYERS or any(not 1 <= s <= MAX_WIDTH for s in sizes):
         raise ValueError(f"layer sizes must be at most {MAX_LAYERS} ints in 1..{MAX_WIDTH}")
-    weights = sum(a * b for a, b in zip(sizes, sizes[1:], strict=False))
+    weights = sum(a * b for a, b in pairwise(sizes))
     if weights > MAX_HIDDEN_WEIGHTS:
         raise ValueError(
             f"layer sizes {sizes} hold {weights:_} weights between them, at most "
