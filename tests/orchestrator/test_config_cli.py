@@ -294,6 +294,23 @@ def test_a_directory_or_a_missing_file_as_config_exits_2(tmp_path, capsys):
     refused(tmp_path, capsys, tmp_path / "none.yaml", "no such config file")
 
 
+def test_a_fifo_as_config_is_refused_by_every_command_without_reading_it(tmp_path, capsys):
+    # Opening a FIFO for reading blocks until a writer comes: it must be refused unopened.
+    fifo = tmp_path / "config.yaml"
+    os.mkfifo(fifo)
+    for argv in (["validate"], ["run"], ["run", "--stages", "report"]):
+        assert main([argv[0], str(fifo), *argv[1:]]) == 2
+        err = capsys.readouterr().err
+        assert "not a regular file" in err and str(fifo) in err
+
+
+@pytest.mark.timeout(120)  # a guard against a hang, not a speed check
+def test_a_deeply_nested_document_is_refused(tmp_path, capsys):
+    # 100k levels of flow mappings: refused as too deep, by `validate` and `run` alike.
+    deep = write_text(tmp_path, "study: " + "{a: " * 100_000 + "1" + "}" * 100_000 + "\n")
+    refused(tmp_path, capsys, deep, "nested too deeply")
+
+
 # 8. error messages quote values cut short: a tiny file must not make a huge message
 
 

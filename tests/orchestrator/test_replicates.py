@@ -4,6 +4,7 @@ the smoke study's two replicates recomputed from their Parquet rows."""
 from __future__ import annotations
 
 import json
+import re
 
 import numpy as np
 import pandas as pd
@@ -291,6 +292,9 @@ def test_the_pooled_ci_and_the_claims_are_recomputed_from_the_rows(smoke_study):
     assert "## Table 2 over replicates" in text and "Do the chosen thresholds carry over" in text
     for verdict in table.verdict:
         assert f"**{verdict}**" in text
+    # An undefined figure (no queries in a replicate: entropy's in the smoke study) is a named
+    # n/a or a verdict's reason, never a bare NaN.
+    assert not re.search(r"\bnan\b", text, flags=re.IGNORECASE)
 
 
 def test_an_independent_recomputation_is_no_wider_than_the_report(smoke_study):

@@ -223,7 +223,6 @@ def test_the_agent_learns_the_easy_variant(ray_local, tmp_path):
     from agents.network import PPOGRUNet
     from core.rollout import LoopConfig, run_episodes
     from envs.spec import EnvSpec
-
     from orchestrator.cli import load_config
 
     # The shipped schedule (local.yaml's PPO settings: entropy 0.12 decaying to 0 over the
