@@ -515,8 +515,24 @@ def run_study(
     if rerun_from is not None and rerun_from not in STAGES:
         raise StudyError(f"unknown stage {rerun_from!r}; stages are {list(STAGES)}")
     root = resolve_storage(storage or cfg.storage) / cfg.study
+    _stages_to_run(cfg, root, wanted, fresh, rerun_from)  # refuse before the lock creates folders
     with study_lock(root):  # StudyLocked (a usage error) if another driver holds it
         return _run_locked(cfg, root, address, wanted, fresh, rerun_from, progress)
+
+
+def _stages_to_run(
+    cfg: StudyConfig, root: Path, wanted: list[str], fresh: bool, rerun_from: str | None
+) -> list[str]:
+    """The stages to run; refuses a changed config or a stage whose inputs no stage provides.
+    Reads the folder, writes nothing."""
+    check_folder(cfg, root, fresh, rerun_from)
+    done = planned_done(StudyPaths(root), fresh, rerun_from)
+    todo = [s for s in STAGES if s in wanted and (s == "report" or s not in done)]
+    for stage in todo:
+        missing = [n for n in NEEDS[stage] if n not in done and n not in todo]
+        if missing:
+            raise StudyError(f"stage {stage} needs {missing} first (run them, or all stages)")
+    return todo
 
 
 def _run_locked(
@@ -531,14 +547,7 @@ def _run_locked(
     """`run_study` once the lock is held: every check first, then the folder, then the stages."""
     from orchestrator.ray_session import ray_session
 
-    paths = StudyPaths(root)
-    check_folder(cfg, root, fresh, rerun_from)
-    done = planned_done(paths, fresh, rerun_from)
-    todo = [s for s in STAGES if s in wanted and (s == "report" or s not in done)]
-    for stage in todo:
-        missing = [n for n in NEEDS[stage] if n not in done and n not in todo]
-        if missing:
-            raise StudyError(f"stage {stage} needs {missing} first (run them, or all stages)")
+    todo = _stages_to_run(cfg, root, wanted, fresh, rerun_from)  # again, under the lock
     prepare_folder(cfg, root, fresh, rerun_from, progress)
     study = Study(cfg, root, progress)
     for stage in STAGES:

@@ -304,6 +304,13 @@ def test_a_fifo_as_config_is_refused_by_every_command_without_reading_it(tmp_pat
         assert "not a regular file" in err and str(fifo) in err
 
 
+def test_a_stage_without_its_inputs_is_refused_before_any_folder_appears(tmp_path, capsys):
+    path = write(tmp_path, lambda d: None)  # valid; its storage does not exist yet
+    assert main(["run", str(path), "--stages", "report"]) == 2
+    assert "needs ['evaluate'] first" in capsys.readouterr().err
+    assert not (tmp_path / "store").exists()
+
+
 @pytest.mark.timeout(120)  # a guard against a hang, not a speed check
 def test_a_deeply_nested_document_is_refused(tmp_path, capsys):
     # 100k levels of flow mappings: refused as too deep, by `validate` and `run` alike.
