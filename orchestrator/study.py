@@ -515,7 +515,8 @@ def run_study(
     if rerun_from is not None and rerun_from not in STAGES:
         raise StudyError(f"unknown stage {rerun_from!r}; stages are {list(STAGES)}")
     root = resolve_storage(storage or cfg.storage) / cfg.study
-    _stages_to_run(cfg, root, wanted, fresh, rerun_from)  # refuse before the lock creates folders
+    if not root.exists():  # refuse before the lock creates the study's folders
+        _stages_to_run(cfg, root, wanted, fresh, rerun_from)
     with study_lock(root):  # StudyLocked (a usage error) if another driver holds it
         return _run_locked(cfg, root, address, wanted, fresh, rerun_from, progress)
 

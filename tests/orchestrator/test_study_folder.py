@@ -178,6 +178,10 @@ def test_storage_expands_the_home_folder(tmp_path, monkeypatch, capsys):
 
     monkeypatch.setenv("HOME", str(tmp_path / "home"))
     monkeypatch.chdir(tmp_path)
+    from orchestrator.study import resolve_storage
+
+    assert resolve_storage("~/studies") == tmp_path / "home" / "studies"
     assert main(["run", SMOKE, "--storage", "~/studies", "--stages", "report"]) == 2
     assert "needs" in capsys.readouterr().err
-    assert (tmp_path / "home" / "studies").is_dir() and not (tmp_path / "~").exists()
+    assert not (tmp_path / "~").exists()  # and the refusal created nothing, at home either
+    assert not (tmp_path / "home").exists()
