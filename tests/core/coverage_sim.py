@@ -17,17 +17,21 @@ population mean over agents and episodes) is known exactly:
 
 `python -m tests.core.coverage_sim` prints the coverage of the report's intervals, of the
 replicate-then-independent-episodes percentile bootstrap that HILQ used before (`old_interval`)
-and of the plain shared-episode two-level percentile bootstrap (`naive_interval`).
+and of the plain shared-episode two-level percentile bootstrap (`naive_interval`);
+`python -m tests.core.coverage_sim N floors` the report's interval under each floor of
+`FLOORS`.
 """
 
 from __future__ import annotations
 
+import math
 import sys
 from collections.abc import Callable
 from dataclasses import dataclass
 
 import numpy as np
 import pandas as pd
+from scipy import stats
 
 from core import metrics
 from core.replicated import difference_stats, hierarchical, pooled_stats
@@ -167,6 +171,38 @@ def _percentile_interval(
 
 Interval = Callable[[pd.DataFrame, dict, Scenario, int, int], tuple[float, float]]
 
+# The floors measured against the report's (the episodes' own noise, V_e): none, and the
+# plain two-level bootstrap's normal variance V_e + (R-1)/R (s^2/R + V_e - c), which would keep
+# the report wider than a reader's recomputation of that bootstrap on every row.
+FLOORS: dict[str, Callable[[float, float, float, int], float]] = {
+    "episodes": lambda spread, shared, episodes, r: episodes,
+    "none": lambda spread, shared, episodes, r: 0.0,
+    "two-level": lambda spread, shared, episodes, r: (
+        episodes + (r - 1) / r * (spread + max(episodes - shared, 0.0))
+    ),
+}
+
+
+def floored_interval(floor: str) -> Interval:
+    """The report's interval with another floor: from the same variance parts, clipped to
+    the statistic's range."""
+
+    def interval(
+        per_ep: pd.DataFrame, arm_of: dict, sc: Scenario, n_resamples: int, seed: int
+    ) -> tuple[float, float]:
+        row = hierarchical(per_ep, arm_of, stats_of(sc), n_resamples=n_resamples, seed=seed)
+        row = row.iloc[0]
+        z, t = stats.norm.ppf(0.975), stats.t.ppf(0.975, sc.replicates - 1)
+        parts = (row.var_replicates, row.var_shared, row.var_episodes, sc.replicates)
+        half = max(
+            math.sqrt(t * t * row.var_replicates + z * z * row.var_shared),
+            z * math.sqrt(FLOORS[floor](*parts)),
+        )
+        low, high = (-1.0, 1.0) if sc.difference else (0.0, 1.0)
+        return max(row.value - half, low), min(row.value + half, high)
+
+    return interval
+
 
 def coverage(
     sc: Scenario, interval: Interval, n_studies: int, n_resamples: int = 400, seed: int = 0
@@ -212,5 +248,22 @@ def main(n_studies: int = 400) -> None:
         print(f"{sc.name:<45} " + " ".join(f"{c:8.3f}" for c in got), flush=True)
 
 
+def compare_floors(n_studies: int = 400) -> None:
+    """Print the coverage of the report's interval under each of `FLOORS`."""
+    print(f"coverage of nominal 95% intervals over {n_studies} simulated studies each, by floor")
+    print(f"{'scenario':<45} " + " ".join(f"{k:>10}" for k in FLOORS))
+    got = {k: [] for k in FLOORS}
+    for sc in SCENARIOS:
+        row = {k: coverage(sc, floored_interval(k), n_studies) for k in FLOORS}
+        for k, v in row.items():
+            got[k].append(v)
+        print(f"{sc.name:<45} " + " ".join(f"{v:10.3f}" for v in row.values()), flush=True)
+    print(f"{'mean':<45} " + " ".join(f"{np.mean(v):10.3f}" for v in got.values()))
+
+
 if __name__ == "__main__":
-    main(int(sys.argv[1]) if len(sys.argv) > 1 else 400)
+    n = int(sys.argv[1]) if len(sys.argv) > 1 else 400
+    if sys.argv[2:] == ["floors"]:
+        compare_floors(n)
+    else:
+        main(n)

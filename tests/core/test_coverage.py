@@ -14,8 +14,17 @@ from __future__ import annotations
 import math
 
 import numpy as np
+import pytest
 
-from tests.core.coverage_sim import SCENARIOS, Scenario, coverage, old_interval, report_interval
+from tests.core.coverage_sim import (
+    SCENARIOS,
+    Scenario,
+    coverage,
+    floored_interval,
+    old_interval,
+    report_interval,
+    simulate,
+)
 
 N_STUDIES = 300
 N_RESAMPLES = 300
@@ -44,3 +53,14 @@ def test_the_report_intervals_cover_95_percent_and_the_old_ones_do_not():
     assert (worst.metric, worst.replicates, worst.difference) == ("success_rate", 3, False)
     old = coverage(worst, old_interval, N_STUDIES, N_RESAMPLES, seed=1)
     assert old < NOMINAL - TOLERANCE, old
+
+
+def test_the_floor_comparison_rebuilds_the_report_interval():
+    # `compare_floors` (the README's floor figures) recomputes the interval from the variance
+    # parts; with the report's floor it must give the report's interval.
+    rng = np.random.default_rng(3)
+    for sc in SCENARIOS[::3]:
+        per_ep, arm_of = simulate(small(sc), rng)
+        want = report_interval(per_ep, arm_of, sc, 200, 5)
+        got = floored_interval("episodes")(per_ep, arm_of, sc, 200, 5)
+        assert got == pytest.approx(want, abs=1e-9), sc.name

@@ -297,17 +297,21 @@ def test_the_pooled_ci_and_the_claims_are_recomputed_from_the_rows(smoke_study):
     assert not re.search(r"\bnan\b", text, flags=re.IGNORECASE)
 
 
-def test_an_independent_recomputation_is_no_wider_than_the_report(smoke_study):
-    # From the Parquet rows, without core's statistics: one shared episode draw per resample,
-    # replicates resampled, percentile bounds. The report adds the small-R replicate level.
-    # With 20 test episodes a percentile interval is skewed where the normal one is not, so
-    # single rows may differ by a few tens of percent; a 3-replicate study of 1000 episodes is
-    # checked the same way in the README (`python -m tests.orchestrator.recompute_intervals`).
-    got = compare(smoke_study, n_resamples=300)
+def test_an_independent_recomputation_matches_the_report(smoke_study):
+    # From the Parquet rows, without core's statistics: one shared episode draw per resample.
+    # The report's method rebuilt from scratch must give the report's widths within Monte
+    # Carlo error; the plain two-level bootstrap (replicates resampled too, percentile
+    # bounds) is narrower on most rows (no Student's t) and its width follows the variance
+    # formula that says why it is wider on others (it counts own episode noise twice).
+    # The report drew 200 resamples (smoke.yaml), so a rare event's variance is noisy there.
+    got = compare(smoke_study, n_resamples=2000)
+    same = got[~got.clipped & ~got.replicates_agree]
+    assert len(same) >= 10
+    assert same.same_method_ratio.median() == pytest.approx(1.0, abs=0.1), same
+    assert same.same_method_ratio.between(0.7, 1.4).all(), same
     differ = got[~got.replicates_agree]
-    assert len(differ) >= 10
-    assert differ.width_ratio.median() > 1.5, differ
-    assert (got.width_ratio > 0.75).all(), got[got.width_ratio <= 0.75]
+    assert differ.width_ratio.median() > 1.2, differ
+    assert differ.predicted_two_level.median() == pytest.approx(1.0, abs=0.25), differ
 
 
 def test_claims_have_verdicts_that_follow_their_tests():
