@@ -50,3 +50,16 @@ def paper_methods_smoke(folder: Path) -> str:
     path = Path(folder) / "smoke-paper-methods.yaml"
     path.write_text(yaml.safe_dump(cfg, sort_keys=False))
     return str(path)
+
+
+def smoke_variant(folder: Path, mutate) -> Path:
+    """smoke.yaml changed in place by `mutate(data)`, its storage under `folder`, written to
+    `folder/bad.yaml` (for the tests of refusals)."""
+    import yaml
+
+    data = yaml.safe_load((ROOT / "tune_configs" / "smoke.yaml").read_text())
+    data["storage"] = str(Path(folder) / "store")
+    mutate(data)
+    path = Path(folder) / "bad.yaml"
+    path.write_text(yaml.safe_dump(data))
+    return path

@@ -7,25 +7,15 @@ from pathlib import Path
 
 import numpy as np
 import pytest
-import yaml
 
 from core.rollout import MAX_BATCH_SIZE, MAX_HANDOVER_STEPS, MAX_ORACLE_HORIZON, LoopConfig
 from envs.hazard_grid import MAX_SIZE, MAX_STEPS, HazardGridEnv
 from envs.oracle import MAX_EXACT_CELLS, exact_cells, exact_success_rate
 from orchestrator.cli import load_config, main
 from orchestrator.config import MAX_ACTORS, MAX_SHARD_EPISODES
+from tests.orchestrator.helpers import smoke_variant
 
 ROOT = Path(__file__).resolve().parents[2]
-
-
-def write(tmp_path: Path, mutate) -> Path:
-    """smoke.yaml, changed by `mutate`, with its storage under tmp_path."""
-    data = yaml.safe_load((ROOT / "tune_configs" / "smoke.yaml").read_text())
-    data["storage"] = str(tmp_path / "store")
-    mutate(data)
-    path = tmp_path / "bad.yaml"
-    path.write_text(yaml.safe_dump(data))
-    return path
 
 
 def evaluation(**values):
@@ -94,7 +84,7 @@ def env(**kwargs):
     ],
 )
 def test_sizes_above_their_bound_are_refused_with_the_field(tmp_path, capsys, mutate, where, why):
-    path = write(tmp_path, mutate)
+    path = smoke_variant(tmp_path, mutate)
     before = sorted(tmp_path.rglob("*"))
     for command in ("validate", "run"):
         assert main([command, str(path)]) == 2
@@ -119,7 +109,7 @@ def test_the_largest_accepted_sizes_validate(tmp_path):
         d["train"].update(env_kwargs={"size": MAX_SIZE, "max_steps": MAX_STEPS})
         d["risk"].update(network={"hiddens": [4096, 4096]})  # 16.8M weights: the bound
 
-    cfg = load_config(write(tmp_path, edge))
+    cfg = load_config(smoke_variant(tmp_path, edge))
     assert cfg.evaluation.num_actors == MAX_ACTORS and cfg.train.env_kwargs["size"] == MAX_SIZE
 
 

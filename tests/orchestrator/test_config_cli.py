@@ -13,6 +13,7 @@ import yaml
 
 from orchestrator.cli import load_config, main
 from orchestrator.config import StudyConfig
+from tests.orchestrator.helpers import smoke_variant
 
 ROOT = Path(__file__).resolve().parents[2]
 CONFIGS = sorted((ROOT / "tune_configs").glob("*.yaml"))
@@ -39,15 +40,6 @@ def test_paper_config_has_the_papers_values():
         assert load_config(ROOT / "tune_configs" / f"{name}.yaml").seeds.test_role == "confirmatory"
 
 
-def write(tmp_path: Path, mutate) -> Path:
-    data = yaml.safe_load((ROOT / "tune_configs" / "smoke.yaml").read_text())
-    data["storage"] = str(tmp_path / "store")
-    mutate(data)
-    path = tmp_path / "bad.yaml"
-    path.write_text(yaml.safe_dump(data))
-    return path
-
-
 @pytest.mark.parametrize(
     ("mutate", "field"),
     [
@@ -65,7 +57,7 @@ def write(tmp_path: Path, mutate) -> Path:
     ],
 )
 def test_bad_configs_exit_2_name_the_field_and_create_nothing(tmp_path, capsys, mutate, field):
-    path = write(tmp_path, mutate)
+    path = smoke_variant(tmp_path, mutate)
     for argv in (["validate", str(path)], ["run", str(path)]):
         assert main(argv) == 2
         err = capsys.readouterr().err
@@ -210,7 +202,7 @@ def test_out_of_range_and_mistyped_values_exit_2_with_the_reason(
     tmp_path, capsys, monkeypatch, mutate, where, why
 ):
     monkeypatch.chdir(tmp_path)  # nothing may appear next to the config either
-    refused(tmp_path, capsys, write(tmp_path, mutate), where, why)
+    refused(tmp_path, capsys, smoke_variant(tmp_path, mutate), where, why)
 
 
 def test_the_bounds_admit_their_limits_and_ints_for_floats(tmp_path):
@@ -225,7 +217,7 @@ def test_the_bounds_admit_their_limits_and_ints_for_floats(tmp_path):
         d["thresholds"].update(query_band=[0, 1])  # a YAML list for a tuple
         d["seeds"].update(test=2**31 - 20)  # 20 test episodes end exactly at 2**31
 
-    cfg = load_config(write(tmp_path, edge))
+    cfg = load_config(smoke_variant(tmp_path, edge))
     assert cfg.train.seed == MAX_TRAIN_SEED and cfg.train.ppo.lr == 1.0
     assert cfg.thresholds.query_band == (0.0, 1.0) and cfg.seeds.test + 20 == 2**31
 
@@ -305,7 +297,7 @@ def test_a_fifo_as_config_is_refused_by_every_command_without_reading_it(tmp_pat
 
 
 def test_a_stage_without_its_inputs_is_refused_before_any_folder_appears(tmp_path, capsys):
-    path = write(tmp_path, lambda d: None)  # valid; its storage does not exist yet
+    path = smoke_variant(tmp_path, lambda d: None)  # valid; its storage does not exist yet
     assert main(["run", str(path), "--stages", "report"]) == 2
     assert "needs ['evaluate'] first" in capsys.readouterr().err
     assert not (tmp_path / "store").exists()
@@ -351,12 +343,12 @@ def test_a_yaml_alias_bomb_in_env_kwargs_is_refused_in_a_short_message(
     ],
 )
 def test_long_values_are_cut_in_error_messages(tmp_path, capsys, mutate, where):
-    err = refused(tmp_path, capsys, write(tmp_path, mutate), where)
+    err = refused(tmp_path, capsys, smoke_variant(tmp_path, mutate), where)
     assert len(err) < 2000 and all(len(line) < 1000 for line in err.splitlines())
 
 
 def test_thousands_of_errors_are_summarised(tmp_path, capsys):
-    err = refused(tmp_path, capsys, write(tmp_path, lambda d: d.update(methods=[1] * 1000)))
+    err = refused(tmp_path, capsys, smoke_variant(tmp_path, lambda d: d.update(methods=[1] * 1000)))
     assert len(err.splitlines()) < 60 and "more problems" in err
 
 
