@@ -34,7 +34,7 @@ _STRICT = ConfigDict(extra="forbid", frozen=True, strict=True, allow_inf_nan=Fal
 
 MAX_EPISODES = 10_000_000
 MAX_ENV_STEPS = 1_000_000_000
-MAX_DATA_STEPS = 10_000_000
+MAX_DATA_STEPS = 2_000_000  # stage 2 holds its rollout data in memory: ~2 KiB a step, 4 GiB
 MAX_MEMBERS = 100
 MAX_TAUS = 1000
 MAX_BOOTSTRAP = 100_000
@@ -486,7 +486,7 @@ class StudyConfig(_Strict):
         if epinet.data_steps > MAX_DATA_STEPS:
             raise ValueError(
                 f"data_steps must be at most {MAX_DATA_STEPS:_}: the rollout data is held in "
-                "memory, about 2 KiB a step (the paper uses 50_000)"
+                "memory, about 2 KiB a step, 4 GiB at the bound (the paper uses 50_000)"
             )
         return epinet
 

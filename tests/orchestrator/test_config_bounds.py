@@ -12,7 +12,7 @@ from core.rollout import MAX_BATCH_SIZE, MAX_HANDOVER_STEPS, MAX_ORACLE_HORIZON,
 from envs.hazard_grid import MAX_SIZE, MAX_STEPS, HazardGridEnv
 from envs.oracle import MAX_EXACT_CELLS, exact_cells, exact_success_rate
 from orchestrator.cli import load_config, main
-from orchestrator.config import MAX_ACTORS, MAX_SHARD_EPISODES
+from orchestrator.config import MAX_ACTORS, MAX_DATA_STEPS, MAX_SHARD_EPISODES
 from tests.orchestrator.helpers import smoke_variant
 
 ROOT = Path(__file__).resolve().parents[2]
@@ -41,6 +41,16 @@ def env(**kwargs):
         (handover(max_steps=10**12), "evaluation.handovers.h2.max_steps", "1000"),
         (handover(agree_steps=10**6), "evaluation.handovers.h2.agree_steps", "1000"),
         (lambda d: d["risk"].update(network={"hiddens": [10**6]}), "risk", "layer sizes"),
+        (
+            lambda d: d["epinet"].update(data_steps=MAX_DATA_STEPS + 1),
+            "epinet",
+            f"at most {MAX_DATA_STEPS:_}",
+        ),
+        (
+            lambda d: d["risk"].update(data_steps=MAX_DATA_STEPS + 1),
+            "risk",
+            f"at most {MAX_DATA_STEPS:_}",
+        ),
         (lambda d: d["risk"].update(network={"hiddens": [8192] * 3}), "risk", "weights"),
         (lambda d: d["epinet"].update(network={"torso_hiddens": [4096] * 4}), "epinet", "weights"),
         (
@@ -108,9 +118,12 @@ def test_the_largest_accepted_sizes_validate(tmp_path):
         )
         d["train"].update(env_kwargs={"size": MAX_SIZE, "max_steps": MAX_STEPS})
         d["risk"].update(network={"hiddens": [4096, 4096]})  # 16.8M weights: the bound
+        d["epinet"].update(data_steps=MAX_DATA_STEPS)
+        d["seeds"]["epinet_data"] = 10_000_000  # a data range that long needs seeds of its own
 
     cfg = load_config(smoke_variant(tmp_path, edge))
     assert cfg.evaluation.num_actors == MAX_ACTORS and cfg.train.env_kwargs["size"] == MAX_SIZE
+    assert cfg.epinet.data_steps == MAX_DATA_STEPS
 
 
 def test_the_loop_runs_at_the_largest_cheap_sizes(tmp_path):
