@@ -14,7 +14,7 @@ one episode-id resample per draw shared by every replicate and arm, and then two
   the shared draw), so where the replicates' spread is about their own noise it is wider
   than the report's; its width is predicted from the report's variance parts, and printed
   beside the observed one. A report that stayed wider than it on every row covered 98.3%
-  on average in `tests/core/coverage_sim.py` (up to 99.3%), against 96.8%.
+  on average (up to 99.7%) against 97.1% (`python -m tests.core.coverage_sim 1000 floors`).
 
 `python -m tests.orchestrator.recompute_intervals STUDY_DIR` prints the comparison.
 """
