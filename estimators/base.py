@@ -15,7 +15,9 @@ the inputs passed since `reset`; any random draw derives from (config seed, epis
 from __future__ import annotations
 
 import abc
-from collections.abc import Mapping
+import re
+import types
+from collections.abc import Callable, Mapping, Sequence
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any, Protocol, Self, runtime_checkable
@@ -23,7 +25,7 @@ from typing import Any, Protocol, Self, runtime_checkable
 import numpy as np
 from pydantic import BaseModel, ConfigDict, ValidationError, field_validator
 
-from agents import StepOut
+from agents import Policy, StepOut
 from agents.network import NetworkConfig
 
 DEFAULT_OBS_SHAPE: tuple[int, int, int] = NetworkConfig().obs_shape
@@ -41,21 +43,111 @@ class ArtifactError(EstimatorError):
     """A study artefact that a method needs is missing or unreadable."""
 
 
-@dataclass(frozen=True)
-class StageOutputs:
-    """Paths to the study artefacts that estimators are built from (stages 1 and 2)."""
+# The built-in fits' names and the keyword each one had before fits were declared (tests and
+# old callers still pass `StageOutputs(epinet_params=...)`).
+LEGACY_PARAMS = {
+    "epinet_params": "epinet",
+    "epinet_ref_params": "epinet_ref",
+    "risk_params": "risk",
+}
 
-    member_checkpoints: tuple[Path, ...] = ()  # the ensemble members' RLlib checkpoints
-    epinet_params: Path | None = None  # the epinet's `.npz` parameter file
-    risk_params: Path | None = None  # the risk network's `.npz` parameter file
-    epinet_ref_params: Path | None = None  # the reference epinet's `.npz` parameter file
+
+class StageOutputs:
+    """Paths to the study artefacts that estimators are built from: the ensemble members'
+    checkpoints (stage 1) and, per fit name, the acting agent's fitted parameter file (stage 2)."""
+
+    __slots__ = ("member_checkpoints", "params")
+    member_checkpoints: tuple[Path, ...]
+    params: Mapping[str, Path]
+
+    def __init__(
+        self,
+        member_checkpoints: Sequence[str | Path] = (),
+        params: Mapping[str, str | Path] | None = None,
+        **legacy: str | Path | None,
+    ) -> None:
+        unknown = sorted(set(legacy) - set(LEGACY_PARAMS))
+        if unknown:
+            raise TypeError(f"StageOutputs got unexpected keyword arguments {unknown}")
+        files = {k: Path(v) for k, v in (params or {}).items()}
+        files |= {LEGACY_PARAMS[k]: Path(v) for k, v in legacy.items() if v is not None}
+        object.__setattr__(self, "member_checkpoints", tuple(Path(p) for p in member_checkpoints))
+        object.__setattr__(self, "params", types.MappingProxyType(files))
+
+    def __setattr__(self, name: str, value: Any) -> None:
+        raise AttributeError(f"StageOutputs is frozen (tried to set {name})")
+
+    def __eq__(self, other: object) -> bool:
+        if not isinstance(other, StageOutputs):
+            return NotImplemented
+        return (self.member_checkpoints, dict(self.params)) == (
+            other.member_checkpoints,
+            dict(other.params),
+        )
+
+    def __hash__(self) -> int:
+        return hash((self.member_checkpoints, tuple(sorted(self.params.items()))))
+
+    def __repr__(self) -> str:
+        return f"StageOutputs({self.member_checkpoints}, {dict(self.params)})"
+
+    def __reduce__(self) -> tuple[Any, ...]:
+        return (StageOutputs, (self.member_checkpoints, dict(self.params)))
+
+    def param_file(self, fit: str) -> Path | None:
+        """The parameter file of fit `fit`, or None."""
+        return self.params.get(fit)
+
+    @property
+    def epinet_params(self) -> Path | None:
+        """The epinet's `.npz` parameter file."""
+        return self.params.get("epinet")
+
+    @property
+    def epinet_ref_params(self) -> Path | None:
+        """The reference epinet's `.npz` parameter file."""
+        return self.params.get("epinet_ref")
+
+    @property
+    def risk_params(self) -> Path | None:
+        """The risk network's `.npz` parameter file."""
+        return self.params.get("risk")
+
+
+@dataclass(frozen=True)
+class FitJob:
+    """One fit of one acting agent: what a `FitSpec.run` gets."""
+
+    agent: str  # the acting agent's name
+    policy: Policy  # its frozen policy
+    out_path: Path  # where to publish the parameter file (atomically)
+    config: Any  # the fit's validated config section
+    first_seed: int  # the first episode seed of its data
+    loop: Any  # the study's evaluation loop (`core.rollout.LoopConfig`): expert, hand-over
+    env_spec: Any  # the study's env (`envs.spec.EnvSpec`)
+
+
+@dataclass(frozen=True)
+class FitSpec:
+    """A stage-2 fit, declared once: per acting agent it writes one parameter file from its own
+    config section and episode seeds; methods that read it name it (`MethodSpec.fit`)."""
+
+    name: str  # the artefact's name: a `StageOutputs.params` key and the config section
+    config_type: type[BaseModel]  # the section's model; it has `data_steps` (and its own seed)
+    run: Callable[[FitJob], dict[str, Any]]  # fit, publish `job.out_path`, return a summary
+    seeds: str = ""  # the `seeds.<field>` of its first episode seed (default `<name>_data`)
+    first_seed: int = 0  # that field's default (fits may share a field: the longest one counts)
+    suffix: str = ""  # file name `<agent><suffix>` (default `.<name>.npz`)
+    reads: tuple[str, ...] = ()  # other study sections its data depends on ("evaluation")
+    summary: str = ""  # one line for the config's description
 
     def __post_init__(self) -> None:
-        members = tuple(Path(p) for p in self.member_checkpoints)
-        object.__setattr__(self, "member_checkpoints", members)
-        for name in ("epinet_params", "risk_params", "epinet_ref_params"):
-            if getattr(self, name) is not None:
-                object.__setattr__(self, name, Path(getattr(self, name)))
+        if not re.fullmatch(r"[a-z][a-z0-9_]{0,31}", self.name):
+            raise EstimatorError(f"fit name {self.name!r}: lower-case letters, digits and _")
+        object.__setattr__(self, "seeds", self.seeds or f"{self.name}_data")
+        object.__setattr__(self, "suffix", self.suffix or f".{self.name}.npz")
+        if "data_steps" not in self.config_type.model_fields:
+            raise EstimatorError(f"fit {self.name!r}: its config needs a `data_steps` field")
 
 
 @dataclass(frozen=True)

@@ -1,5 +1,11 @@
 """Methods by name, so that a study config can list them: `methods: [random, ensemble, ...]`.
 
+Each method is declared once, as a `MethodSpec`: its config class, its builder, its label, what
+it reads (the ensemble members, a stage-2 fit, the agent's intended action). The built-in ones
+are declared below; other installed packages add theirs through the `hilq.methods` entry point
+group (an entry point names a `MethodSpec` or a sequence of them), loaded on the first lookup in
+every process, Ray workers included, so that nothing depends on a `register()` having run.
+
 `build_estimator(name, config, outputs)` validates the config (a mapping from YAML, an instance
 of the method's config class, or `None` for the defaults) and builds the estimator from the
 study's artefacts. An unknown name raises `UnknownMethodError` listing the known ones.
@@ -7,15 +13,19 @@ study's artefacts. An unknown name raises `UnknownMethodError` listing the known
 
 from __future__ import annotations
 
-from collections.abc import Callable, Mapping
+import threading
+from collections.abc import Callable, Iterable, Mapping
 from dataclasses import dataclass
+from importlib import metadata
 from typing import Any
 
 from estimators.base import (
+    LEGACY_PARAMS,
     ArtifactError,
     Estimator,
     EstimatorConfig,
     EstimatorError,
+    FitSpec,
     StageOutputs,
     UnknownMethodError,
 )
@@ -25,20 +35,36 @@ from estimators.risk import RiskConfig, RiskEpinetEstimator, RiskEstimator, Risk
 from estimators.simple import EntropyConfig, EntropyEstimator, RandomConfig, RandomEstimator
 
 Builder = Callable[[Any, StageOutputs], Estimator]
+ENTRY_POINT_GROUP = "hilq.methods"
 
 
 @dataclass(frozen=True)
 class MethodSpec:
-    """A registered method: its config class, its builder and the artefacts it reads."""
+    """A method, declared once: what the registry, the stages and the report derive from it."""
 
     name: str
     config_type: type[EstimatorConfig]
     build: Builder
-    needs: tuple[str, ...] = ()  # the StageOutputs fields it reads
+    label: str = ""  # how the report names it (default: the name)
+    fit: str | FitSpec | None = None  # the stage-2 fit it reads (a built-in's name, or a spec)
+    uses_members: bool = False  # it reads the ensemble members' checkpoints
+    reads_intended: bool = False  # its score reads the agent's intended action (report marks it)
     summary: str = ""
+
+    @property
+    def fit_name(self) -> str | None:
+        """The name of the fit it reads, if any."""
+        return self.fit.name if isinstance(self.fit, FitSpec) else self.fit
+
+    @property
+    def title(self) -> str:
+        """Its label, or its name."""
+        return self.label or self.name
 
 
 REGISTRY: dict[str, MethodSpec] = {}
+_plugins_loaded = False
+_plugins_lock = threading.Lock()
 
 
 def register(spec: MethodSpec) -> MethodSpec:
@@ -49,18 +75,59 @@ def register(spec: MethodSpec) -> MethodSpec:
     return spec
 
 
+def load_plugins() -> None:
+    """Register the methods of the `hilq.methods` entry points (once per process)."""
+    global _plugins_loaded
+    with _plugins_lock:
+        if _plugins_loaded:
+            return
+        _plugins_loaded = True  # a failing plugin raises once, then is left out
+        for point in sorted(metadata.entry_points(group=ENTRY_POINT_GROUP), key=lambda e: e.name):
+            try:
+                declared = point.load()
+            except Exception as err:
+                raise EstimatorError(
+                    f"the {ENTRY_POINT_GROUP} entry point {point.name!r} ({point.value}) "
+                    f"failed to load: {err}"
+                ) from err
+            specs = [declared] if isinstance(declared, MethodSpec) else declared
+            if not isinstance(specs, Iterable) or not all(isinstance(s, MethodSpec) for s in specs):
+                raise EstimatorError(
+                    f"the {ENTRY_POINT_GROUP} entry point {point.name!r} ({point.value}) must "
+                    f"name a MethodSpec or a sequence of them, got {type(declared).__name__}"
+                )
+            for spec in specs:
+                register(spec)
+
+
+def methods() -> dict[str, MethodSpec]:
+    """Every method (built-in and from plugins) by name."""
+    load_plugins()
+    return REGISTRY
+
+
 def known_methods() -> tuple[str, ...]:
     """The registered names, sorted."""
-    return tuple(sorted(REGISTRY))
+    return tuple(sorted(methods()))
 
 
 def method_spec(name: str) -> MethodSpec:
     """The spec of `name`, or `UnknownMethodError` listing the known names."""
     try:
-        return REGISTRY[name]
+        return methods()[name]
     except (KeyError, TypeError):
         known = ", ".join(known_methods())
         raise UnknownMethodError(f"unknown estimator method {name!r}; known: {known}") from None
+
+
+def plugin_fits() -> dict[str, FitSpec]:
+    """The fits that methods declare with a `FitSpec` of their own (plugins), by name."""
+    fits: dict[str, FitSpec] = {}
+    for spec in methods().values():
+        if isinstance(spec.fit, FitSpec):
+            if fits.setdefault(spec.fit.name, spec.fit) is not spec.fit:
+                raise EstimatorError(f"two different fits are named {spec.fit.name!r}")
+    return fits
 
 
 def make_config(name: str, config: EstimatorConfig | Mapping[str, Any] | None = None) -> Any:
@@ -87,10 +154,12 @@ def build_estimator(
     spec = method_spec(name)
     cfg = make_config(name, config)
     outputs = outputs or StageOutputs()
-    for field in spec.needs:
-        value = getattr(outputs, field)
-        if value is None or value == ():
-            raise ArtifactError(f"method {name!r} needs StageOutputs.{field}, which is not set")
+    if spec.uses_members and not outputs.member_checkpoints:
+        raise ArtifactError(f"method {name!r} needs StageOutputs.member_checkpoints, not set")
+    fit = spec.fit_name
+    if fit is not None and outputs.param_file(fit) is None:
+        legacy = {v: k for k, v in LEGACY_PARAMS.items()}.get(fit, f"params[{fit!r}]")
+        raise ArtifactError(f"method {name!r} needs StageOutputs.{legacy}, which is not set")
     return spec.build(cfg, outputs)
 
 
@@ -99,6 +168,7 @@ register(
         "random",
         RandomConfig,
         RandomEstimator.from_stage_outputs,
+        label="Random",
         summary="uniform [0, 1) scores (paper 4.3)",
     )
 )
@@ -107,6 +177,7 @@ register(
         "entropy",
         EntropyConfig,
         EntropyEstimator.from_stage_outputs,
+        label="Policy entropy",
         summary="the base policy's action entropy",
     )
 )
@@ -115,7 +186,8 @@ register(
         "ensemble",
         EnsembleConfig,
         lambda cfg, out: EnsembleEstimator.from_stage_outputs(cfg, out, space="logits"),
-        needs=("member_checkpoints",),
+        label="Deep ensemble",
+        uses_members=True,
         summary="variance of K members' logits (paper eq. 3)",
     )
 )
@@ -124,7 +196,8 @@ register(
         "ensemble_logprob",
         EnsembleConfig,
         lambda cfg, out: EnsembleEstimator.from_stage_outputs(cfg, out, space="logprob"),
-        needs=("member_checkpoints",),
+        label="Ensemble (log-softmax)",
+        uses_members=True,
         summary="variance of K members' log-softmax outputs",
     )
 )
@@ -133,7 +206,8 @@ register(
         "epinet",
         EpinetConfig,
         EpinetEstimator.from_stage_outputs,
-        needs=("epinet_params",),
+        label="Epinet",
+        fit="epinet",
         summary="std of the epinet's output over M indices (paper 3.5)",
     )
 )
@@ -142,7 +216,8 @@ register(
         "epinet_ref",
         EpinetRefConfig,
         lambda cfg, out: EpinetEstimator.from_reference_outputs(cfg, out, "epinet_ref"),
-        needs=("epinet_ref_params",),
+        label="Epinet (ENN reference, std)",
+        fit="epinet_ref",
         summary="std over M = 32 indices of an epinet trained as ENN trains it",
     )
 )
@@ -151,7 +226,8 @@ register(
         "epinet_mean",
         EpinetMeanConfig,
         lambda cfg, out: EpinetEstimator.from_reference_outputs(cfg, out, "epinet_mean"),
-        needs=("epinet_ref_params",),
+        label="Epinet (ENN reference, mean)",
+        fit="epinet_ref",
         summary="the mean output (predicted entropy) of that reference epinet",
     )
 )
@@ -160,7 +236,9 @@ register(
         "risk",
         RiskConfig,
         RiskEstimator.from_stage_outputs,
-        needs=("risk_params",),
+        label="Learned risk",
+        fit="risk",
+        reads_intended=True,
         summary="a classifier's probability that the intended action is a mistake",
     )
 )
@@ -169,7 +247,9 @@ register(
         "risk_epinet",
         RiskConfig,
         RiskEpinetEstimator.from_stage_outputs,
-        needs=("risk_params",),
+        label="Learned risk + epinet",
+        fit="risk",
+        reads_intended=True,
         summary="that probability averaged over M indices of an epinet on the classifier",
     )
 )
@@ -178,7 +258,9 @@ register(
         "risk_hazard",
         RiskHazardConfig,
         RiskEstimator.from_stage_outputs,
-        needs=("risk_params",),
+        label="Learned risk (hazard within k)",
+        fit="risk",
+        reads_intended=True,
         summary="the classifier's probability that the episode ends in a hazard within k steps",
     )
 )

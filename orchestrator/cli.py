@@ -322,6 +322,7 @@ def _int_at_least(low: int) -> Callable[[str], int]:
 def build_parser() -> argparse.ArgumentParser:
     """The argument parser of `hilq`."""
     from orchestrator.paths import STAGES
+    from orchestrator.stages import stage_name
 
     parser = argparse.ArgumentParser(
         prog="hilq",
@@ -336,7 +337,10 @@ def build_parser() -> argparse.ArgumentParser:
         "--storage",
         help="override the config's storage folder (on a cluster: a shared POSIX path, e.g. NFS)",
     )
-    run.add_argument("--stages", nargs="+", choices=STAGES, help="run only these stages")
+    run.add_argument(
+        "--stages", nargs="+", type=stage_name, choices=STAGES, metavar="STAGE",
+        help=f"run only these stages ({', '.join(STAGES)})",
+    )  # fmt: skip
     run.add_argument(
         "--fresh",
         action="store_true",
@@ -344,6 +348,7 @@ def build_parser() -> argparse.ArgumentParser:
     )
     run.add_argument(
         "--rerun-from",
+        type=stage_name,
         choices=STAGES,
         help="wipe and rerun this stage and the later ones, keeping the earlier ones (allowed "
         "when a config change does not affect the earlier stages)",

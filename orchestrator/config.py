@@ -13,7 +13,15 @@ import re
 import reprlib
 from typing import Annotated, Any, Literal
 
-from pydantic import AfterValidator, BaseModel, ConfigDict, Field, field_validator, model_validator
+from pydantic import (
+    AfterValidator,
+    BaseModel,
+    ConfigDict,
+    Field,
+    create_model,
+    field_validator,
+    model_validator,
+)
 
 from core.arms import (
     AGENT_ALONE,
@@ -22,11 +30,10 @@ from core.arms import (
     UNREG_ALONE,
     UNREG_EPINET,
 )
+from core.fits import fit_specs
 from core.rollout import Handover, LoopConfig
 from envs.spec import EnvSpec
-from estimators import EstimatorError, known_methods, make_config
-from estimators.epinet import EpinetRefStageConfig, EpinetStageConfig
-from estimators.risk import RiskStageConfig
+from estimators import EstimatorError, known_methods, make_config, method_spec
 
 # Strict: a YAML `true` is no 1 and "5" no 5 (ints still pass as floats); floats are finite, so
 # config.json (json.dumps) never holds the non-standard `Infinity` or `NaN`.
@@ -253,15 +260,10 @@ class TrainConfig(_Strict):
         return value
 
 
-class SeedRanges(_Strict):
-    """Disjoint episode-seed ranges, fixed by the config (validation and test never overlap)."""
+class _SeedRangesBase(_Strict):
+    """Disjoint episode-seed ranges, fixed by the config (validation and test never overlap);
+    each fit's field (`epinet_data`, `risk_data`, ...) comes from its declaration."""
 
-    epinet_data: EpisodeSeed = Field(
-        100_000, ge=0, description="first seed of the epinet's rollouts"
-    )
-    risk_data: EpisodeSeed = Field(
-        200_000, ge=0, description="first seed of the risk estimator's labelled rollouts"
-    )
     validation: EpisodeSeed = Field(500_000, ge=0, description="first seed of validation episodes")
     test: EpisodeSeed = Field(
         CONFIRMATORY_TEST_START, ge=0, description="first seed of test episodes"
@@ -274,6 +276,23 @@ class SeedRanges(_Strict):
             "have been (the report says so)"
         ),
     )
+
+
+def _fit_seed_fields() -> dict[str, Any]:
+    """One `seeds.<field>` per fit seed field (fits may share one), from the declarations."""
+    fields: dict[str, Any] = {}
+    for fit in fit_specs().values():
+        users = [f.name for f in fit_specs().values() if f.seeds == fit.seeds]
+        description = f"first seed of the rollouts of the {' and '.join(users)} fit"
+        fields.setdefault(
+            fit.seeds, (EpisodeSeed, Field(fit.first_seed, ge=0, description=description))
+        )
+    return fields
+
+
+SeedRanges = create_model(
+    "SeedRanges", __base__=_SeedRangesBase, __module__=__name__, **_fit_seed_fields()
+)
 
 
 class ThresholdStage(_Strict):
@@ -423,8 +442,9 @@ class ReportStage(_Strict):
     )
 
 
-class StudyConfig(_Strict):
-    """One whole study: train -> epinet -> thresholds -> evaluate -> report."""
+class _StudyConfigBase(_Strict):
+    """One whole study: train -> fit -> thresholds -> evaluate -> report (each fit's section,
+    `epinet`, `epinet_ref`, `risk` and those of plugins, comes from its declaration)."""
 
     study: str = Field(
         pattern=r"^[A-Za-z0-9][A-Za-z0-9_.-]*$",
@@ -435,20 +455,10 @@ class StudyConfig(_Strict):
     num_cpus: int | None = Field(None, ge=1, description="CPUs of the local Ray (default: all)")
     methods: list[str] = Field(
         default_factory=lambda: ["random", "ensemble", "epinet", "entropy"],
-        description="estimators compared (also: ensemble_logprob)",
+        description="estimators compared (`hilq methods` lists the installed ones)",
     )
     seeds: SeedRanges = Field(default_factory=SeedRanges, description="episode seed ranges")
     train: TrainConfig = Field(default_factory=TrainConfig, description="the train stage")
-    epinet: EpinetStageConfig = Field(
-        default_factory=EpinetStageConfig, description="the epinet stage"
-    )
-    epinet_ref: EpinetRefStageConfig = Field(
-        default_factory=EpinetRefStageConfig,
-        description="the epinet of `epinet_ref` / `epinet_mean`, trained as ENN trains it",
-    )
-    risk: RiskStageConfig = Field(
-        default_factory=RiskStageConfig, description="the learned risk estimator (`risk*`)"
-    )
     thresholds: ThresholdStage = Field(
         default_factory=ThresholdStage, description="the thresholds stage"
     )
@@ -477,21 +487,19 @@ class StudyConfig(_Strict):
             raise ValueError("methods lists a method twice")
         return methods
 
-    @field_validator("epinet", "epinet_ref", "risk")
-    @classmethod
-    def _data_bounded(
-        cls, epinet: EpinetStageConfig | RiskStageConfig
-    ) -> EpinetStageConfig | RiskStageConfig:
-        """A bound of the study's (the stage configs themselves have none)."""
-        if epinet.data_steps > MAX_DATA_STEPS:
-            raise ValueError(
-                f"data_steps must be at most {MAX_DATA_STEPS:_}: the rollout data is held in "
-                "memory, about 2 KiB a step, 4 GiB at the bound (the paper uses 50_000)"
-            )
-        return epinet
+    def fit_config(self, fit: str) -> Any:
+        """The config section of fit `fit`."""
+        return getattr(self, fit)
 
     @model_validator(mode="after")
-    def _consistent(self) -> StudyConfig:
+    def _consistent(self) -> _StudyConfigBase:
+        for fit in fit_specs():
+            if self.fit_config(fit).data_steps > MAX_DATA_STEPS:
+                raise ValueError(
+                    f"{fit}.data_steps must be at most {MAX_DATA_STEPS:_}: the rollout data is "
+                    "held in memory, about 2 KiB a step, 4 GiB at the bound (the paper uses "
+                    "50_000)"
+                )
         tuned = [m for m in self.methods if m != "random"]
         missing = [m for m in tuned if m not in self.thresholds.grids]
         if missing:
@@ -505,7 +513,7 @@ class StudyConfig(_Strict):
                 f"a tuned method ({tuned})"
             )
         _check_estimator_configs(self.estimators)
-        if any(m.startswith("ensemble") for m in self.methods) and self.train.members < 2:
+        if any(method_spec(m).uses_members for m in self.methods) and self.train.members < 2:
             raise ValueError("the ensemble methods need train.members >= 2")
         rep = self.replicates
         if rep.mode == "rotation" and rep.count > self.train.members + 1:
@@ -605,12 +613,13 @@ class StudyConfig(_Strict):
     def seed_spans(self) -> dict[str, tuple[int, int]]:
         """The episode seeds each stage uses, as half-open ranges [first, end)."""
         s, n = self.seeds, self.evaluation.episodes
+        spans: dict[str, tuple[int, int]] = {}
+        for fit in fit_specs().values():  # fits sharing a field: the longest data counts
+            first = getattr(s, fit.seeds)
+            end = first + self.fit_config(fit.name).data_steps
+            spans[fit.seeds] = (first, max(end, spans.get(fit.seeds, (0, 0))[1]))
         return {
-            "epinet_data": (
-                s.epinet_data,
-                s.epinet_data + max(self.epinet.data_steps, self.epinet_ref.data_steps),
-            ),
-            "risk_data": (s.risk_data, s.risk_data + self.risk.data_steps),
+            **spans,
             "validation": (s.validation, s.validation + self.thresholds.episodes),
             "test": (s.test, s.test + n),
         }
@@ -619,6 +628,19 @@ class StudyConfig(_Strict):
     def env_spec(self) -> EnvSpec:
         """The env every stage builds (training adds its regularisation to it)."""
         return EnvSpec.of(self.train.env_kwargs)
+
+
+def _fit_sections() -> dict[str, Any]:
+    """One top-level section per fit, from the declarations."""
+    return {
+        fit.name: (fit.config_type, Field(default_factory=fit.config_type, description=fit.summary))
+        for fit in fit_specs().values()
+    }
+
+
+StudyConfig = create_model(
+    "StudyConfig", __base__=_StudyConfigBase, __module__=__name__, **_fit_sections()
+)
 
 
 def _check_estimator_configs(configs: dict[str, dict[str, Any]]) -> None:

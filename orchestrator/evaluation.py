@@ -24,6 +24,7 @@ from core import results
 from core.arms import Arm
 from core.rollout import LoopConfig, LoopResult, run_episodes
 from envs.spec import EnvSpec
+from estimators.base import StageOutputs
 
 
 class EvaluationError(RuntimeError):
@@ -76,13 +77,11 @@ def make_shards(
 
 @dataclass(frozen=True)
 class Artifacts:
-    """What the workers load: agent checkpoints, ensemble members, epinet params per agent."""
+    """What the workers load: agent checkpoints, ensemble members, fitted parameter files."""
 
     agents: Mapping[str, str]  # agent name -> RLlib checkpoint (acting agents, named members)
     members: Sequence[str] = ()  # default ensemble members (an arm without `members`)
-    epinets: Mapping[str, str] = field(default_factory=dict)  # agent name -> epinet .npz
-    epinet_refs: Mapping[str, str] = field(default_factory=dict)  # -> reference epinet .npz
-    risks: Mapping[str, str] = field(default_factory=dict)  # agent name -> risk estimator .npz
+    params: Mapping[str, Mapping[str, str]] = field(default_factory=dict)  # fit -> agent -> file
 
     def member_checkpoints(self, names: Sequence[str] = ()) -> tuple[str, ...]:
         """The checkpoints of the named agents (an arm's ensemble), or the default members."""
@@ -93,18 +92,15 @@ class Artifacts:
             raise EvaluationError(f"no checkpoint for ensemble member(s) {missing}")
         return tuple(self.agents[n] for n in names)
 
+    def outputs(self, agent: str, members: Sequence[str] = ()) -> StageOutputs:
+        """What an estimator of `agent` is built from: its ensemble and its fitted files."""
+        files = {fit: by_agent[agent] for fit, by_agent in self.params.items() if agent in by_agent}
+        return StageOutputs(self.member_checkpoints(members), files)
+
     def key(self) -> str:
         """A stable text identity (workers are cached per artefacts, loop and env)."""
-        return json.dumps(
-            [
-                dict(self.agents),
-                list(self.members),
-                dict(self.epinets),
-                dict(self.epinet_refs),
-                dict(self.risks),
-            ],
-            sort_keys=True,
-        )
+        params = {fit: dict(files) for fit, files in self.params.items()}
+        return json.dumps([dict(self.agents), list(self.members), params], sort_keys=True)
 
 
 class EvalWorker:
@@ -134,17 +130,9 @@ class EvalWorker:
             [arm.agent, arm.method, arm.params, arm.members], sort_keys=True, default=str
         )
         if key not in self._estimators:
-            from estimators import StageOutputs, build_estimator
+            from estimators import build_estimator
 
-            def artefact(files: Mapping[str, str]) -> Path | None:
-                return Path(files[arm.agent]) if arm.agent in files else None
-
-            outputs = StageOutputs(
-                member_checkpoints=self.artifacts.member_checkpoints(arm.members),
-                epinet_params=artefact(self.artifacts.epinets),
-                epinet_ref_params=artefact(self.artifacts.epinet_refs),
-                risk_params=artefact(self.artifacts.risks),
-            )
+            outputs = self.artifacts.outputs(arm.agent, arm.members)
             self._estimators[key] = build_estimator(arm.method, arm.params, outputs)
         return self._estimators[key]
 

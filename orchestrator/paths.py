@@ -8,8 +8,10 @@ from pathlib import Path
 from typing import Any
 
 from core.atomic import atomic_write
+from core.fits import fit_specs
+from orchestrator.stages import RENAMED, STAGE_NAMES
 
-STAGES = ("train", "epinet", "thresholds", "evaluate", "report")
+STAGES = STAGE_NAMES
 CONFIG_FILE = "config.json"
 DONE_FILE = "_DONE"
 CHECKPOINTS_FILE = "checkpoints.json"  # in a Tune training experiment's folder
@@ -31,9 +33,13 @@ class StudyPaths:
 
     # ---------------------------------------------------------------- stages
     def stage(self, name: str) -> Path:
-        """The folder of one stage."""
+        """The folder of one stage (a study written before the fit stage was renamed keeps its
+        `epinet/` folder, and reads and resumes from it)."""
         if name not in STAGES:
             raise ValueError(f"unknown stage {name!r}; stages are {list(STAGES)}")
+        for old, new in RENAMED.items():
+            if new == name and not (self.root / name).exists() and (self.root / old).is_dir():
+                return self.root / old
         return self.root / name
 
     def done(self, name: str) -> bool:
@@ -69,17 +75,17 @@ class StudyPaths:
         """Train stage: per-iteration metrics of every trial."""
         return self.stage("train") / CURVES_FILE
 
-    def epinet_params(self, agent: str) -> Path:
-        """Epinet stage: one agent's fitted epinet."""
-        return self.stage("epinet") / f"{agent}.npz"
+    def fit_params(self, fit: str, agent: str) -> Path:
+        """Fit stage: one agent's parameter file of fit `fit` (`<agent><suffix>`)."""
+        return self.stage("fit") / f"{agent}{fit_specs()[fit].suffix}"
 
-    def epinet_ref_params(self, agent: str) -> Path:
-        """Epinet stage: one agent's epinet trained as the ENN reference trains it."""
-        return self.stage("epinet") / f"{agent}.reference.npz"
+    def epinet_params(self, agent: str) -> Path:
+        """Fit stage: one agent's fitted epinet."""
+        return self.fit_params("epinet", agent)
 
     def risk_params(self, agent: str) -> Path:
-        """Epinet stage: one agent's learned risk estimator (classifier and its epinet)."""
-        return self.stage("epinet") / f"{agent}.risk.npz"
+        """Fit stage: one agent's learned risk estimator (classifier and its epinet)."""
+        return self.fit_params("risk", agent)
 
     @property
     def validation_data(self) -> Path:

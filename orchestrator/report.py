@@ -28,6 +28,7 @@ import pyarrow as pa
 from core import metrics, replicated, results
 from core.arms import AGENT_ALONE, ENSEMBLE_WITH_ACTOR, ORACLE_ALONE, UNREG_ALONE, UNREG_EPINET
 from core.atomic import atomic_write, fsync_dir
+from estimators import methods
 from orchestrator import report_payoff as payoff
 from orchestrator import report_replicates as rr
 from orchestrator.config import StudyConfig, error_lines, short_text
@@ -82,17 +83,8 @@ METRIC_LABELS = {
     "success_rate": "Success rate",
     "queries_per_episode": "Queries per episode",
 }
-METHOD_LABELS = {
-    "random": "Random",
-    "ensemble": "Deep ensemble",
-    "ensemble_logprob": "Ensemble (log-softmax)",
-    "epinet": "Epinet",
-    "entropy": "Policy entropy",
-    "epinet_ref": "Epinet (ENN reference, std)",
-    "epinet_mean": "Epinet (ENN reference, mean)",
-    "risk": "Learned risk",
-    "risk_hazard": "Learned risk (hazard within k)",
-    "risk_epinet": "Learned risk + epinet",
+METHOD_LABELS = {  # each method's label is its declaration's (`MethodSpec.label`)
+    **{name: spec.title for name, spec in sorted(methods().items())},
     AGENT_ALONE: "Agent alone",
     ORACLE_ALONE: "A* oracle alone",
     UNREG_ALONE: "Unregularised agent alone",

@@ -22,10 +22,9 @@ import pandas as pd
 
 from core import metrics, replicated
 from core.arms import AGENT_ALONE, HANDOVER_SEP
+from estimators import methods
 from orchestrator.report_replicates import Pooled, Table, names_in, p_text
 
-# Methods whose score reads the agent's intended action (they may learn the oracle's ties).
-SEES_INTENDED = ("risk", "risk_hazard", "risk_epinet")
 PAYOFF_METRICS = (
     metrics.QUERYING_ACCURACY,
     metrics.QUERYING_NOT_OPTIMAL,
@@ -108,7 +107,9 @@ def payoff_table(
     for k, n in enumerate(names):
         base, _, rule = n.partition(HANDOVER_SEP)
         method = "ensemble" if base == "ensemble_with_actor" else base
-        label = labels.get(base, base) + ("*" if method in SEES_INTENDED else "")
+        # * : its score reads the agent's intended action (it may learn the oracle's ties)
+        spec = methods().get(method)  # None: a plugin's method that is no longer installed
+        label = labels.get(base, base) + ("*" if spec and spec.reads_intended else "")
         cells = [label, rule or "default"]
         for metric in PAYOFF_METRICS:
             rate = metric in (metrics.QUERIES_PER_EPISODE, metrics.EXPERT_STEPS_PER_EPISODE)

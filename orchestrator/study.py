@@ -1,4 +1,4 @@
-"""A whole study in five resumable stages: train -> epinet -> thresholds -> evaluate -> report.
+"""A whole study in five resumable stages: train -> fit -> thresholds -> evaluate -> report.
 
 Every stage writes under `<storage>/<study>/<stage>/` and marks completion (`_DONE`, with its
 wall time) only after its outputs are fully written, so rerunning the same command after an
@@ -36,25 +36,15 @@ from core.arms import (
     unregularized_agent,
 )
 from core.atomic import atomic_write
-from core.rollout import LoopConfig
+from core.fits import fit_specs, fits_of
+from estimators import FitJob, method_spec
+from orchestrator import stages
 from orchestrator.config import StudyConfig
 from orchestrator.interrupts import check, handle_signals
 from orchestrator.lock import study_lock
-from orchestrator.paths import STAGES, StudyError, StudyPaths
+from orchestrator.paths import DONE_FILE, STAGES, StudyError, StudyPaths
+from orchestrator.stages import stage_name
 
-NEEDS = {
-    "train": (),
-    "epinet": ("train",),
-    "thresholds": ("train", "epinet"),
-    "evaluate": ("train", "epinet", "thresholds"),
-    "report": ("evaluate",),
-}
-# Stage-2 artefacts and the methods that read them.
-FITS = {
-    "epinet": ("epinet",),
-    "epinet_ref": ("epinet_ref", "epinet_mean"),
-    "risk": ("risk", "risk_hazard", "risk_epinet"),
-}
 RUNTIME_KEYS = ("storage", "num_cpus")  # where and how fast, not what: not part of the identity
 
 
@@ -73,42 +63,11 @@ def config_diff(old: dict[str, Any], new: dict[str, Any]) -> str:
     return "\n".join(difflib.unified_diff(a, b, "saved config", "this config", lineterm=""))
 
 
-# The first stage that reads each top-level config section: a change there invalidates that
-# stage and every later one, never an earlier one.
-FIRST_READER = {
-    "study": "train",
-    "train": "train",
-    "epinet": "epinet",
-    "epinet_ref": "epinet",
-    "risk": "epinet",
-    "seeds": "epinet",
-    "estimators": "thresholds",
-    "methods": "thresholds",
-    "thresholds": "thresholds",
-    "evaluation": "thresholds",
-    "report": "report",
-    "replicates": "epinet",  # rotation: which agent acts; independent replicates train (below)
-}
-
-
-def _first_reader(key: str, old: dict[str, Any], new: dict[str, Any]) -> str:
-    """The first stage that reads section `key` under either config."""
-    if key == "replicates":
-        modes = {(c.get(key) or {}).get("mode", "rotation") for c in (old, new)}
-        if "independent" in modes:
-            return "train"
-    return FIRST_READER.get(key, "train")
-
-
 def first_affected_stage(old: dict[str, Any], new: dict[str, Any]) -> str | None:
-    """The earliest stage whose config sections differ between two identities (a section that
-    one of them lacks counts as its defaults: a study saved before the section existed)."""
+    """The earliest stage whose view of the config differs between two identities (a section
+    that one of them lacks counts as its defaults: a study saved before the section existed)."""
     defaults = StudyConfig.model_construct().model_dump(mode="json")
-    changed = {
-        k for k in set(old) | set(new) if old.get(k, defaults.get(k)) != new.get(k, defaults.get(k))
-    }
-    stages = [_first_reader(k, old, new) for k in changed]
-    return min(stages, key=STAGES.index) if stages else None
+    return stages.first_affected_stage({**defaults, **old}, {**defaults, **new})
 
 
 def check_folder(cfg: StudyConfig, root: Path, fresh: bool, rerun_from: str | None) -> None:
@@ -174,9 +133,13 @@ def prepare_folder(
     if fresh and root.exists():
         progress(f"study: --fresh: the previous {root.name} is kept as {move_aside(root)}")
     if rerun_from is not None:
+        paths = StudyPaths(root)
         for stage in STAGES[STAGES.index(rerun_from) :]:
-            if (root / stage).exists():
-                shutil.rmtree(root / stage)
+            folder = paths.stage(stage)
+            if stages.STAGES[stage].keeps_outputs:  # its runner redoes only what changed
+                (folder / DONE_FILE).unlink(missing_ok=True)
+            elif folder.exists():
+                shutil.rmtree(folder)
     text = json.dumps(cfg.model_dump(mode="json"), indent=2, sort_keys=True)
     atomic_write(StudyPaths(root).config, text)
 
@@ -269,20 +232,20 @@ class Study:
 
     def artifacts(self):
         """What evaluation workers load: every trained agent (actors and ensemble members), the
-        first replicate's members as the default ensemble, and the acting agents' epinets."""
+        first replicate's members as the default ensemble, and the acting agents' fitted files."""
         from orchestrator.evaluation import Artifacts
 
         ckpts = self.checkpoints()
-
-        def existing(path: Callable[[str], Path]) -> dict[str, str]:
-            return {a: str(path(a)) for a in self.agents if path(a).exists()}
-
+        params = {}
+        for fit in fit_specs():
+            files = {a: str(self.paths.fit_params(fit, a)) for a in self.agents}
+            files = {a: f for a, f in files.items() if Path(f).exists()}
+            if files:
+                params[fit] = files
         return Artifacts(
             agents=dict(sorted(ckpts.items())),
             members=[ckpts[k] for k in self.replicates()[0].members],
-            epinets=existing(self.paths.epinet_params),
-            epinet_refs=existing(self.paths.epinet_ref_params),
-            risks=existing(self.paths.risk_params),
+            params=params,
         )
 
     def worker_args(self, root: Path) -> tuple:
@@ -309,7 +272,7 @@ class Study:
         if base == ENSEMBLE_WITH_ACTOR:
             arm = self.arm(rep.arm_id(name), "ensemble", rep.agent, tau, rep.with_actor)
         else:
-            members = rep.members if base.startswith("ensemble") else ()
+            members = rep.members if method_spec(base).uses_members else ()
             arm = self.arm(rep.arm_id(name), base, rep.agent, tau, members)
         if not rule:
             return arm
@@ -344,63 +307,48 @@ class Study:
         return {"trials": sorted(ckpts)}
 
     def fits(self) -> list[str]:
-        """The stage-2 artefacts the study's methods read: `epinet`, `epinet_ref`, `risk`."""
-        return [f for f, users in FITS.items() if set(users) & set(self.cfg.methods)]
+        """The stage-2 fits the study's methods read (`epinet`, `epinet_ref`, `risk`, ...)."""
+        return fits_of(self.cfg.methods)
 
-    def run_epinet(self) -> dict[str, Any]:
-        """Stage 2: per acting agent, the epinets and the risk estimator its methods need, each
-        on its own seeds, through the rollout loop."""
+    def fit_identity(self, fit: str, agent: str) -> dict[str, Any]:
+        """What one fitted file depends on: the fit's view of the config and the agent."""
+        view = stages.fit_view(identity(self.cfg), fit)
+        checkpoint = os.path.relpath(self.checkpoints()[agent], self.paths.root)  # folder may move
+        return {"fit": fit, "agent": agent, "checkpoint": checkpoint, **view}
+
+    def run_fit(self) -> dict[str, Any]:
+        """Stage 2: per acting agent, each fit its methods read, on its own seeds, through the
+        rollout loop; a file whose recorded identity still matches is kept (a rerun after adding
+        a fitted method fits only that one)."""
         fits = self.fits()
         if not fits:
             return {"skipped": "no method needs a fitted estimator"}
         from agents.policy import Policy
-        from core.estimator_data import fit_epinet, fit_risk_stage
 
-        ckpts, out = self.checkpoints(), {}
+        ckpts, out, specs = self.checkpoints(), {}, fit_specs()
+        loop = self.cfg.evaluation.loop()
         for agent in self.agents:
-            policy = Policy.from_checkpoint(ckpts[agent])
+            policy = None
             for fit in fits:
-                t0 = time.perf_counter()
-                if fit == "risk":
-                    out[f"{agent}.risk"] = self._fit_risk(policy, agent, fit_risk_stage)
+                path, spec = self.paths.fit_params(fit, agent), specs[fit]
+                key = agent if fit == "epinet" else f"{agent}.{fit}"
+                wanted = json.dumps(self.fit_identity(fit, agent), sort_keys=True)
+                recorded = path.with_name(path.name + ".json")
+                if path.exists() and recorded.exists() and recorded.read_text() == wanted:
+                    self.progress(f"{fit}[{agent}]: unchanged, kept {path.name}")
+                    out[key] = {"kept": True}
                     continue
-                ep = self.cfg.epinet if fit == "epinet" else self.cfg.epinet_ref
-                path = self.paths.epinet_params if fit == "epinet" else self.paths.epinet_ref_params
-                # The agent alone, sampling its actions (as in training): the evaluation's
-                # expert and hand-over settings play no part; the batch size changes no row.
-                loop = LoopConfig(batch_size=self.cfg.evaluation.batch_size, sample_seed=ep.seed)
-                result = fit_epinet(
-                    policy, path(agent), ep, self.cfg.seeds.epinet_data, loop, self.cfg.env_spec
-                )
-                losses = [float(x) for x in result.loss_history]
-                out[agent if fit == "epinet" else f"{agent}.{fit}"] = {
-                    "final_loss": losses[-1],
-                    "first_loss": losses[0],
-                    "wall_s": result.wall_s,
-                }
-                self.progress(
-                    f"{fit}[{agent}]: {ep.data_steps} steps, {ep.epochs} epochs, loss "
-                    f"{losses[0]:.4f} -> {losses[-1]:.4f} ({time.perf_counter() - t0:.0f} s)"
-                )
+                policy = policy or Policy.from_checkpoint(ckpts[agent])
+                job = FitJob(
+                    agent, policy, path, self.cfg.fit_config(fit),
+                    getattr(self.cfg.seeds, spec.seeds), loop, self.cfg.env_spec,
+                )  # fmt: skip
+                summary = dict(spec.run(job))
+                message = summary.pop("message", "")
+                atomic_write(recorded, wanted)
+                out[key] = summary
+                self.progress(f"{fit}[{agent}]: {message}" if message else f"{fit}[{agent}]: done")
         return out
-
-    def _fit_risk(self, policy: Any, agent: str, fit: Callable[..., Any]) -> dict[str, Any]:
-        """Fit and publish one agent's risk estimator on in-loop data; its summary."""
-        t0, stage = time.perf_counter(), self.cfg.risk
-        # The evaluation's loop (expert, hand-over, GRU reset) with the stage's own sampling.
-        loop = self.cfg.evaluation.loop().model_copy(update={"sample_seed": stage.seed})
-        result = fit(
-            policy, self.paths.risk_params(agent), stage, self.cfg.seeds.risk_data, loop,
-            self.cfg.env_spec,
-        )  # fmt: skip
-        meta = result.params.meta
-        held = ", ".join(f"{k} {v:.3f}" for k, v in sorted(result.holdout.items()) if "auroc" in k)
-        self.progress(
-            f"risk[{agent}]: {meta['data_steps']} in-loop steps ({meta['episodes']} episodes, "
-            f"{meta['queries_per_episode']:.2f} queries/ep), held-out {held} "
-            f"({time.perf_counter() - t0:.0f} s)"
-        )
-        return {"holdout": dict(result.holdout), "wall_s": time.perf_counter() - t0}
 
     def threshold_templates(self) -> tuple[list[Arm], list[tuple[Arm, str]]]:
         """Per replicate, one template arm per tuned name (and the unregularised epinet), and
@@ -508,7 +456,8 @@ def run_study(
     Every check that can refuse (stages, storage, the lock, a changed config, missing earlier
     stages) runs before anything in the folder is moved, deleted or written.
     """
-    wanted = list(stages or STAGES)
+    wanted = [stage_name(s) for s in (stages or STAGES)]  # an old name (`epinet`) still works
+    rerun_from = None if rerun_from is None else stage_name(rerun_from)
     unknown = [s for s in wanted if s not in STAGES]
     if unknown:
         raise StudyError(f"unknown stages {unknown}; stages are {list(STAGES)}")
@@ -530,7 +479,7 @@ def _stages_to_run(
     done = planned_done(StudyPaths(root), fresh, rerun_from)
     todo = [s for s in STAGES if s in wanted and (s == "report" or s not in done)]
     for stage in todo:
-        missing = [n for n in NEEDS[stage] if n not in done and n not in todo]
+        missing = [n for n in stages.STAGES[stage].needs if n not in done and n not in todo]
         if missing:
             raise StudyError(f"stage {stage} needs {missing} first (run them, or all stages)")
     return todo
@@ -554,13 +503,13 @@ def _run_locked(
     for stage in STAGES:
         if stage in wanted and stage not in todo:
             progress(f"stage {stage}: already done, skipped")
-    needs_ray = any(s in ("train", "thresholds", "evaluate") for s in todo)
+    needs_ray = any(stages.STAGES[s].uses_ray for s in todo)
     session = ray_session(address, cfg.num_cpus) if needs_ray else contextlib.nullcontext()
     with session, handle_signals():  # after ray.init, which sets its own SIGTERM exit
         for stage in todo:
             t0 = time.perf_counter()
             progress(f"stage {stage}: running")
-            info = getattr(study, f"run_{stage}")()
+            info = stages.STAGES[stage].run(study)
             wall = time.perf_counter() - t0
             check(f"stage {stage}")  # a signal during the stage: never mark it done
             study.paths.mark_done(stage, {"wall_s": wall, "finished": time.time(), **info})

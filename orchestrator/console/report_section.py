@@ -10,6 +10,7 @@ import pandas as pd
 import pyarrow as pa
 
 from core import metrics, results
+from orchestrator.console.manifest import TWIN_SUFFIX, fingerprint
 from orchestrator.paths import StudyPaths
 
 # Long format, as metrics.parquet: the summary's metrics (expert steps per episode among them)
@@ -82,8 +83,6 @@ def _paired_rows(
     steps: pd.DataFrame, episodes: pd.DataFrame, n_resamples: int, seed: int
 ) -> list[list]:
     """Success of each human arm minus its oracle twin's, over the episodes both played."""
-    from orchestrator.console.session import TWIN_SUFFIX
-
     rows = []
     arms = set(episodes.arm)
     for arm in sorted(a for a in arms if a + TWIN_SUFFIX in arms):
@@ -102,8 +101,6 @@ def _paired_rows(
 
 def _stale_arms(root: Path, arms: list[str]) -> list[str]:
     """Human arms whose manifest names other trained artefacts than the study's current ones."""
-    from orchestrator.console.session import fingerprint
-
     paths, stale = StudyPaths(root), []
     for arm in arms:
         path = paths.console_manifest(arm)
@@ -142,8 +139,6 @@ def human_section(
         "Agreement with A*",
         "Median answer latency",
     ]
-    from orchestrator.console.session import TWIN_SUFFIX
-
     lines, compared, paired = [], set(), []
     arms = sorted(a for a in console.arm.unique() if not a.endswith(TWIN_SUFFIX))
     for arm in arms:

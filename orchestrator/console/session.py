@@ -16,7 +16,6 @@ compare the person with A* on the same episodes (paired), not only with the test
 from __future__ import annotations
 
 import dataclasses
-import hashlib
 import itertools
 import json
 import math
@@ -34,11 +33,12 @@ from core.arms import HUMAN_PREFIX, Arm
 from core.atomic import atomic_write
 from core.rollout import ExpertAnswer, ExpertRequest, run_episodes
 from envs.hazard_grid import ACTION_NAMES
-from orchestrator.paths import DONE_FILE, StudyError, StudyPaths
+from estimators import method_spec
+from orchestrator.console.manifest import TWIN_SUFFIX, fingerprint
+from orchestrator.paths import StudyError, StudyPaths
 
 ACTIONS: dict[str, int] = {name: k for k, name in enumerate(ACTION_NAMES)}
 SPLIT = "console"
-TWIN_SUFFIX = ".oracle"  # `<human arm>.oracle`: the same episodes with the A* oracle as expert
 DEFAULT_SEED_START = 2_000_000  # above the shipped configs' test seeds (1,000,000 + 1000)
 
 
@@ -130,15 +130,6 @@ class HumanExpert:
             self._cond.notify_all()
 
 
-def fingerprint(paths: StudyPaths, stages: list[str]) -> str:
-    """A hash of the stage markers this arm depends on: a rerun of any of them changes it."""
-    digest = hashlib.sha256()
-    for stage in stages:
-        marker = paths.stage(stage) / DONE_FILE
-        digest.update(stage.encode() + b"\0" + (marker.read_bytes() if marker.exists() else b""))
-    return digest.hexdigest()[:16]
-
-
 def _tau_text(tau: float) -> str:
     return f"{tau:.4g}" if math.isfinite(tau) else ("inf" if tau > 0 else "-inf")
 
@@ -159,7 +150,7 @@ class ConsoleSession:
     ):
         from orchestrator.config import SEED_LIMIT
         from orchestrator.report import read_study_config
-        from orchestrator.study import FITS, Study
+        from orchestrator.study import Study
         from orchestrator.thresholds import load_selected
 
         self.root, self.progress = Path(root).resolve(), progress
@@ -179,8 +170,8 @@ class ConsoleSession:
         if episodes < 1:
             raise ConsoleError(f"episodes must be at least 1, got {episodes}")
         template = study.method_arm(study.replicates()[0], method)
-        fitted = any(template.method in users for users in FITS.values())  # a stage-2 artefact
-        needs = ["train", *(["epinet"] if fitted else [])]
+        fitted = method_spec(template.method).fit is not None  # it reads a stage-2 file
+        needs = ["train", *(["fit"] if fitted else [])]
         if tau is None:
             needs.append("thresholds")
         elif math.isnan(tau):

@@ -78,5 +78,5 @@ def artifacts(tmp_path_factory):
     return Artifacts(
         agents={"base": base, "base_unregularized": members[0]},
         members=members,
-        epinets={"base": str(epinet)},
+        params={"epinet": {"base": str(epinet)}},
     )

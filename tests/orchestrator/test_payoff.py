@@ -108,8 +108,8 @@ def test_the_payoff_section_is_recomputed_from_the_rows(smoke_study):
     cfg = StudyConfig.model_validate(json.loads((root / "config.json").read_text()))
     for agent in ("base", "member_0"):  # stage 2 fitted what the smoke methods read
         for path in (
-            StudyPaths(root).epinet_ref_params(agent),
-            StudyPaths(root).risk_params(agent),
+            StudyPaths(root).fit_params("epinet_ref", agent),
+            StudyPaths(root).fit_params("risk", agent),
         ):
             assert path.is_file(), path
     steps = results.read_dataset(root / "evaluate", "steps", split="test").to_pandas()

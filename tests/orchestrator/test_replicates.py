@@ -161,7 +161,7 @@ def test_rotation_replicates_keep_the_trained_agents_independent_ones_do_not():
     old = identity(config())
     del old["replicates"]  # a study saved before replicates existed: the defaults
     assert first_affected_stage(old, identity(config())) is None
-    assert first_affected_stage(old, identity(config(count=3))) == "epinet"
+    assert first_affected_stage(old, identity(config(count=3))) == "fit"
     assert first_affected_stage(old, identity(config(count=2, mode="independent"))) == "train"
 
 

@@ -105,11 +105,15 @@ def test_a_study_folder_moved_elsewhere_still_resumes_and_reports(smoke, tmp_pat
 
     study = Study(load_config(ROOT / "tune_configs" / "smoke.yaml"), moved)
     artifacts = study.artifacts()
-    for path in [*artifacts.agents.values(), *artifacts.members, *artifacts.epinets.values()]:
+    for path in [
+        *artifacts.agents.values(),
+        *artifacts.members,
+        *artifacts.params["epinet"].values(),
+    ]:
         assert Path(path).is_relative_to(moved) and Path(path).exists(), path
     run = hilq("run", "tune_configs/smoke.yaml", "--storage", str(moved.parent))
     assert run.returncode == 0, run.stderr[-2000:]
-    for stage in ("train", "epinet", "thresholds", "evaluate"):
+    for stage in ("train", "fit", "thresholds", "evaluate"):
         assert f"stage {stage}: already done, skipped" in run.stdout
     assert (moved / "report" / "report.md").read_text() == (
         root / "report" / "report.md"
@@ -121,7 +125,7 @@ def test_rerun_skips_finished_stages_and_report_is_identical(smoke):
     before = (root / "report" / "report.md").read_text()
     run = hilq("run", "tune_configs/smoke.yaml", "--storage", str(root.parent))
     assert run.returncode == 0, run.stderr[-2000:]
-    for stage in ("train", "epinet", "thresholds", "evaluate"):
+    for stage in ("train", "fit", "thresholds", "evaluate"):
         assert f"stage {stage}: already done, skipped" in run.stdout
     assert (root / "report" / "report.md").read_text() == before
     again = hilq("report", str(root))
@@ -289,7 +293,7 @@ def test_signals_in_each_stage_mark_nothing_done_and_the_rerun_finishes(tmp_path
     finished = {t: len(pd.read_csv(train / t / "progress.csv")) for t in ("base", "member_0")}
     code, out = run_and_signal(tmp_path, lambda: shards(paths.validation_data) > 0, in_grid)
     assert code == codes[in_grid], out[-3000:]
-    assert paths.done("train") and paths.done("epinet") and not paths.done("thresholds")
+    assert paths.done("train") and paths.done("fit") and not paths.done("thresholds")
     # the trials that had finished before the interrupt were not trained again
     assert {t: len(pd.read_csv(train / t / "progress.csv")) for t in finished} == finished
     code, out = run_and_signal(tmp_path, lambda: shards(paths.test_data) > 0, in_eval)

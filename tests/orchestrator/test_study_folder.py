@@ -29,15 +29,45 @@ def test_the_earliest_affected_stage():
     assert first_affected_stage(base, base) is None
     assert first_affected_stage(base, identity(smoke(report={"bootstrap": 10}))) == "report"
     assert first_affected_stage(base, identity(smoke(evaluation={"episodes": 30}))) == "thresholds"
-    assert first_affected_stage(base, identity(smoke(epinet={"epochs": 3}))) == "epinet"
+    assert first_affected_stage(base, identity(smoke(epinet={"epochs": 3}))) == "fit"
     assert first_affected_stage(base, identity(smoke(train={"env_steps": 600}))) == "train"
     # where results live is not part of a study's identity
     assert first_affected_stage(base, identity(smoke(storage="elsewhere"))) is None
 
 
+def paper_methods(methods=("random", "ensemble", "epinet", "entropy"), **changes):
+    """smoke() with the paper's methods (or `methods`): no fit reads the evaluation's loop."""
+    grids = {"ensemble": [0.0001, 0.001], "epinet": [0.01, 0.1], "entropy": "auto", "risk": "auto"}
+    evaluation = {"handovers": {}, "handover_methods": None, **changes.pop("evaluation", {})}
+    thresholds = {"grids": {m: grids[m] for m in methods if m != "random"}}
+    return smoke(methods=list(methods), evaluation=evaluation, thresholds=thresholds, **changes)
+
+
+def test_a_change_reaches_every_stage_that_reads_it():
+    """Invalidation follows from what each stage reads (`orchestrator.stages`)."""
+    loop = {"handover_steps": 3}
+    # The risk fit plays the evaluation's loop: a change there re-fits it.
+    assert first_affected_stage(identity(smoke()), identity(smoke(evaluation=loop))) == "fit"
+    base = identity(paper_methods())
+    assert first_affected_stage(base, identity(paper_methods(evaluation=loop))) == "thresholds"
+    # A fitted method added is a change of the fit stage; one without a fit is not.
+    risk = paper_methods(("random", "ensemble", "epinet", "entropy", "risk"))
+    assert first_affected_stage(base, identity(risk)) == "fit"
+    no_entropy = paper_methods(("random", "ensemble", "epinet"))
+    assert first_affected_stage(identity(no_entropy), base) == "thresholds"
+    # Seeds reach the stage that plays them, and only a fit the methods read.
+    seeds = identity(paper_methods())["seeds"]
+    for key, stage in (("test", "evaluate"), ("validation", "thresholds"), ("epinet_data", "fit")):
+        changed = paper_methods(seeds={**seeds, key: seeds[key] + 1})
+        assert first_affected_stage(base, identity(changed)) == stage, key
+    # No stage of this study reads the risk fit's seeds.
+    changed = paper_methods(seeds={**seeds, "risk_data": seeds["risk_data"] + 1})
+    assert first_affected_stage(base, identity(changed)) is None
+
+
 def populate(root: Path) -> StudyPaths:
     paths = StudyPaths(root)
-    for stage in ("train", "epinet", "thresholds"):
+    for stage in ("train", "fit", "thresholds"):
         paths.mark_done(stage, {"wall_s": 1.0})
     return paths
 
@@ -53,7 +83,7 @@ def test_changes_are_refused_unless_fresh_or_rerun_from_a_stage_early_enough(tmp
         prepare_folder(changed, tmp_path, fresh=False, rerun_from="evaluate")  # too late
     assert paths.done("thresholds")  # nothing was touched by the refusals
     prepare_folder(changed, tmp_path, fresh=False, rerun_from="thresholds")
-    assert paths.done("train") and paths.done("epinet") and not paths.done("thresholds")
+    assert paths.done("train") and paths.done("fit") and not paths.done("thresholds")
     saved = json.loads((tmp_path / CONFIG_FILE).read_text())
     assert saved["thresholds"]["episodes"] == 12
     prepare_folder(smoke(train={"env_steps": 600}), tmp_path, fresh=True)
@@ -76,16 +106,28 @@ def test_the_epinet_stage_honours_the_env_kwargs(artifacts, tmp_path):
     study = Study(cfg, tmp_path, progress=lambda _: None)
     study.paths.checkpoints.parent.mkdir(parents=True)
     study.paths.checkpoints.write_text(json.dumps(dict(artifacts.agents)))  # absolute: allowed
-    info = study.run_epinet()
+    info = study.run_fit()
     # the smoke methods also read the reference epinet and the risk estimator: fitted too
     fits = {f"{a}{s}" for a in ("base", "base_unregularized") for s in ("", ".epinet_ref", ".risk")}
     assert set(info) == fits
     for agent in ("base", "base_unregularized"):
-        meta = load_params(study.paths.epinet_params(agent)).meta
+        meta = load_params(study.paths.fit_params("epinet", agent)).meta
         assert meta["env"] == {"n_balls": 0} and meta["data_steps"] == 256
-        assert load_params(study.paths.epinet_ref_params(agent)).meta["env"] == {"n_balls": 0}
-        risk = load_risk_params(study.paths.risk_params(agent)).meta
+        assert load_params(study.paths.fit_params("epinet_ref", agent)).meta["env"] == {
+            "n_balls": 0
+        }
+        risk = load_risk_params(study.paths.fit_params("risk", agent)).meta
         assert risk["env"] == {"n_balls": 0} and risk["data_steps"] >= 300
+    # Run again: every file's recorded identity matches, nothing is refitted.
+    assert all(v == {"kept": True} for v in study.run_fit().values())
+    # A changed risk section re-fits the risk files only.
+    risk = cfg.risk.model_copy(update={"epochs": 2})
+    changed = Study(cfg.model_copy(update={"risk": risk}), tmp_path, progress=lambda _: None)
+    again = changed.run_fit()
+    assert {k for k, v in again.items() if v != {"kept": True}} == {
+        "base.risk",
+        "base_unregularized.risk",
+    }
 
 
 SMOKE = str(ROOT / "tune_configs" / "smoke.yaml")

@@ -1,0 +1,103 @@
+"""A method from another package: `examples/knn_novelty`, installed into a folder of its own and
+found through its `hilq.methods` entry point by a real `hilq run` (driver and Ray workers)."""
+
+from __future__ import annotations
+
+import os
+import shutil
+import subprocess
+import sys
+
+import numpy as np
+import pandas as pd
+import pytest
+import yaml
+
+from core import results
+from tests.orchestrator.helpers import ROOT
+
+EXAMPLE = ROOT / "examples" / "knn_novelty"
+
+
+@pytest.fixture(scope="module")
+def plugin_site(tmp_path_factory):
+    """The example package built and installed (no dependencies: HILQ is here) into a folder
+    that only the plugin's runs put on their path, so the rest of the suite never sees it."""
+    tmp = tmp_path_factory.mktemp("plugin")
+    source, site = tmp / "source", tmp / "site"
+    shutil.copytree(EXAMPLE, source, ignore=shutil.ignore_patterns("build", "*.egg-info"))
+    subprocess.run(
+        [sys.executable, "-m", "pip", "install", "-q", "--no-deps", "--no-build-isolation",
+         "--target", str(site), str(source)],
+        check=True, capture_output=True, text=True, timeout=300,
+    )  # fmt: skip
+    return site
+
+
+def run_with_plugin(site, *args: str) -> subprocess.CompletedProcess:
+    """`hilq ARGS` with the plugin's folder on PYTHONPATH (Ray's workers inherit it)."""
+    env = {**os.environ, "PYTHONPATH": os.pathsep.join([str(site), str(ROOT)])}
+    return subprocess.run(
+        [sys.executable, "-m", "orchestrator", *args],
+        capture_output=True, text=True, timeout=900, cwd=ROOT, env=env,
+    )  # fmt: skip
+
+
+def test_without_the_plugin_its_method_is_unknown(tmp_path):
+    from estimators import known_methods
+
+    assert "knn_novelty" not in known_methods()
+
+
+def test_a_plugin_method_runs_end_to_end_and_its_figures_come_from_its_rows(
+    plugin_site, smoke_study, tmp_path
+):
+    # The session's smoke study with the plugin's method added: the fits it no longer reads
+    # are not needed, the epinet it still reads is kept, the plugin's bank is fitted.
+    storage = tmp_path / "studies"
+    root = storage / "smoke"
+    shutil.copytree(smoke_study, root, symlinks=True)
+    cfg = yaml.safe_load((ROOT / "tune_configs" / "smoke.yaml").read_text())
+    cfg["methods"] = ["random", "epinet", "knn_novelty"]
+    epinet_grid = cfg["thresholds"]["grids"]["epinet"]
+    cfg["thresholds"]["grids"] = {"epinet": epinet_grid, "knn_novelty": "auto"}
+    cfg["thresholds"]["random_matches"] = "knn_novelty"
+    cfg["knn"] = {"data_steps": 300}
+    cfg["replicates"]["ensemble_with_actor"] = False
+    for key in ("handovers", "handover_methods"):
+        cfg["evaluation"].pop(key)
+    path = tmp_path / "knn.yaml"
+    path.write_text(yaml.safe_dump(cfg))
+
+    refused = run_with_plugin(plugin_site, "run", str(path), "--storage", str(storage))
+    assert refused.returncode == 2, refused.stdout[-2000:] + refused.stderr[-2000:]
+    assert "affects stage 'fit'" in refused.stderr
+    run = run_with_plugin(
+        plugin_site, "run", str(path), "--storage", str(storage), "--rerun-from", "fit"
+    )
+    assert run.returncode == 0, run.stdout[-3000:] + run.stderr[-3000:]
+    for agent in ("base", "member_0"):  # replicate 1 acts with member_0
+        assert f"epinet[{agent}]: unchanged, kept {agent}.npz" in run.stdout
+        assert f"knn[{agent}]: " in run.stdout and (root / "fit" / f"{agent}.knn.npz").is_file()
+    assert "stage train: already done, skipped" in run.stdout
+
+    grid = pd.read_parquet(root / "thresholds" / "thresholds.parquet")
+    tuned = grid[grid.method == "knn_novelty"].arm
+    assert tuned.str.contains(".r1", regex=False).any() and not tuned.str.contains(".r1").all()
+    steps = results.read_dataset(root / "evaluate", "steps", split="test").to_pandas()
+    episodes = results.read_dataset(root / "evaluate", "episodes", split="test").to_pandas()
+    saved = pd.read_parquet(root / "report" / "metrics.parquet")
+    for arm in ("knn_novelty", "knn_novelty.r1"):
+        s, e = steps[steps.arm == arm], episodes[episodes.arm == arm]
+        assert len(e) == cfg["evaluation"]["episodes"] and (s.method == "knn_novelty").all()
+        queried = s[s.queried]
+        expected = {
+            "success_rate": e.success.mean(),
+            "queries_per_episode": s.queried.sum() / len(e),
+            "querying_accuracy": (~queried.agent_action_optimal).mean() if len(queried) else np.nan,
+        }
+        mine = saved[saved.arm == arm].set_index("metric").value
+        for metric, value in expected.items():
+            np.testing.assert_allclose(mine[metric], value, equal_nan=True, err_msg=metric)
+    report = (root / "report" / "report.md").read_text()
+    assert "k-NN novelty" in report
