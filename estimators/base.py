@@ -39,6 +39,10 @@ class UnknownMethodError(EstimatorError):
     """A method name is not in the registry."""
 
 
+class PluginError(EstimatorError):
+    """An installed `hilq.methods` entry point that does not load or declares no method."""
+
+
 class ArtifactError(EstimatorError):
     """A study artefact that a method needs is missing or unreadable."""
 

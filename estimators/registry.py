@@ -26,6 +26,7 @@ from estimators.base import (
     EstimatorConfig,
     EstimatorError,
     FitSpec,
+    PluginError,
     StageOutputs,
     UnknownMethodError,
 )
@@ -63,6 +64,7 @@ class MethodSpec:
 
 
 REGISTRY: dict[str, MethodSpec] = {}
+ORIGINS: dict[str, str] = {}  # a plugin method's name -> "<distribution> (<entry point>)"
 _plugins_loaded = False
 _plugins_lock = threading.Lock()
 
@@ -86,18 +88,25 @@ def load_plugins() -> None:
             try:
                 declared = point.load()
             except Exception as err:
-                raise EstimatorError(
+                raise PluginError(
                     f"the {ENTRY_POINT_GROUP} entry point {point.name!r} ({point.value}) "
                     f"failed to load: {err}"
                 ) from err
             specs = [declared] if isinstance(declared, MethodSpec) else declared
             if not isinstance(specs, Iterable) or not all(isinstance(s, MethodSpec) for s in specs):
-                raise EstimatorError(
+                raise PluginError(
                     f"the {ENTRY_POINT_GROUP} entry point {point.name!r} ({point.value}) must "
                     f"name a MethodSpec or a sequence of them, got {type(declared).__name__}"
                 )
+            dist = point.dist.name if point.dist else "?"
             for spec in specs:
+                if spec.name in REGISTRY:
+                    raise PluginError(
+                        f"the {ENTRY_POINT_GROUP} entry point {point.name!r} ({point.value}) "
+                        f"declares {spec.name!r}, a name already taken"
+                    )
                 register(spec)
+                ORIGINS[spec.name] = f"{dist} ({point.value})"
 
 
 def methods() -> dict[str, MethodSpec]:

@@ -182,6 +182,23 @@ def _report(args: argparse.Namespace) -> int:
     return 0
 
 
+def _methods(args: argparse.Namespace) -> int:
+    """`hilq methods`: every installed method, its label, the fit it reads and where it is from."""
+    from estimators import methods
+    from estimators.registry import ORIGINS
+
+    del args
+    rows = [
+        (name, spec.title, spec.fit_name or "-", ORIGINS.get(name, "hilq"), spec.summary)
+        for name, spec in sorted(methods().items())
+    ]
+    rows.insert(0, ("method", "label", "fit", "from", "what it scores"))
+    width = [max(len(r[k]) for r in rows) for k in range(4)]
+    for row in rows:
+        print("  ".join(c.ljust(w) for c, w in zip(row[:4], width, strict=True)) + f"  {row[4]}")
+    return 0
+
+
 def _status(args: argparse.Namespace) -> int:
     from orchestrator.lock import describe, holder_alive, read_holder
     from orchestrator.paths import DONE_FILE, STAGES, StudyError, StudyPaths
@@ -364,6 +381,9 @@ def build_parser() -> argparse.ArgumentParser:
     report.add_argument("study_dir")
     report.set_defaults(func=_report)
 
+    listing = sub.add_parser("methods", help="the installed methods (built-in and plugins)")
+    listing.set_defaults(func=_methods)
+
     status = sub.add_parser("status", help="which stages of a study are done")
     status.add_argument("study_dir")
     status.set_defaults(func=_status)
@@ -446,7 +466,8 @@ def _failed(err: BaseException) -> int:
 
 def main(argv: Sequence[str] | None = None) -> int:
     """Entry point of the `hilq` console script."""
-    from orchestrator.study import StudyError
+    from estimators.base import PluginError
+    from orchestrator.paths import StudyError
 
     try:
         args = build_parser().parse_args(argv)  # inside: `hilq --help | head` breaks a pipe too
@@ -456,7 +477,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     except ConfigError as err:
         print(f"hilq: invalid config:\n{err}", file=sys.stderr)
         return EXIT_USAGE
-    except StudyError as err:
+    except (StudyError, PluginError) as err:
         print(f"hilq: {err}", file=sys.stderr)
         return EXIT_USAGE
     except BrokenPipeError as err:

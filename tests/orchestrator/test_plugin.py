@@ -49,6 +49,25 @@ def test_without_the_plugin_its_method_is_unknown(tmp_path):
     assert "knn_novelty" not in known_methods()
 
 
+def test_hilq_methods_lists_the_plugin_with_its_distribution(plugin_site):
+    listing = run_with_plugin(plugin_site, "methods")
+    assert listing.returncode == 0, listing.stderr
+    row = next(line for line in listing.stdout.splitlines() if line.startswith("knn_novelty"))
+    assert "k-NN novelty" in row and " knn " in row and "hilq-knn-novelty" in row
+
+
+def test_a_broken_entry_point_is_a_clear_usage_error(tmp_path):
+    """An entry point that names no MethodSpec: every command refuses, naming it."""
+    info = tmp_path / "site" / "broken-0.1.dist-info"
+    info.mkdir(parents=True)
+    (info / "METADATA").write_text("Metadata-Version: 2.1\nName: broken\nVersion: 0.1\n")
+    (info / "entry_points.txt").write_text("[hilq.methods]\nbroken = json:dumps\n")
+    out = run_with_plugin(tmp_path / "site", "validate", "tune_configs/smoke.yaml")
+    assert out.returncode == 2, out.stderr
+    assert "entry point 'broken' (json:dumps) must name a MethodSpec" in out.stderr
+    assert "Traceback" not in out.stderr
+
+
 def test_a_plugin_method_runs_end_to_end_and_its_figures_come_from_its_rows(
     plugin_site, smoke_study, tmp_path
 ):
