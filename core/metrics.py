@@ -11,7 +11,7 @@ positions (a paired bootstrap when they ran the same episode ids).
 from __future__ import annotations
 
 from collections.abc import Sequence
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 
 import numpy as np
 import pandas as pd
@@ -76,7 +76,7 @@ _RANK_BLOCK_ELEMENTS = 2_000_000
 # Table access
 
 
-def _column(table: TableLike, name: str) -> np.ndarray:
+def column(table: TableLike, name: str) -> np.ndarray:
     """One column as numpy; a missing column or a null is an error naming it."""
     if isinstance(table, pa.Table):
         if name not in table.column_names:
@@ -111,16 +111,17 @@ def _num_rows(table: TableLike) -> int:
     return table.num_rows if isinstance(table, pa.Table) else len(table)
 
 
-def _require_single(table: TableLike, name: str) -> None:
-    """Pooling validation with test rows (or two studies) would be silently wrong."""
+def require_single(table: TableLike, name: str) -> None:
+    """Refuse rows from several values of `name` (pooling validation with test rows, or two
+    studies, would be silently wrong)."""
     if _has(table, name) and _num_rows(table):
-        values = np.unique(_column(table, name).astype(str))
+        values = np.unique(column(table, name).astype(str))
         if len(values) > 1:
             raise ValueError(f"rows from several {name}s {list(values)}; filter to one first")
 
 
 @dataclass(frozen=True)
-class _Group:
+class ArmGroup:
     """One arm's rows: its id, its (single) method, agent and tau, and its row indices."""
 
     arm: str
@@ -130,11 +131,11 @@ class _Group:
     rows: np.ndarray
 
 
-def _groups(table: TableLike) -> list[_Group]:
+def arm_groups(table: TableLike) -> list[ArmGroup]:
     """One group per arm, sorted by arm id."""
     if _num_rows(table) == 0:
         return []
-    arm = _column(table, "arm").astype(str)
+    arm = column(table, "arm").astype(str)
     arms, code = np.unique(arm, return_inverse=True)
     groups = []
     for c, name in enumerate(arms):
@@ -144,12 +145,12 @@ def _groups(table: TableLike) -> list[_Group]:
             if not _has(table, col):
                 values[col] = "" if col != "tau" else float("nan")
                 continue
-            v = np.unique(_column(table, col)[rows])
+            v = np.unique(column(table, col)[rows])
             if v.size != 1:
                 raise ValueError(f"arm {name!r} has several {col}s {list(v)}")
             values[col] = v[0]
         groups.append(
-            _Group(
+            ArmGroup(
                 str(name), str(values["method"]), str(values["agent"]), float(values["tau"]), rows
             )
         )
@@ -178,7 +179,8 @@ def _percentiles(values: np.ndarray, confidence: float) -> tuple[float, float]:
     return float(lo), float(hi)
 
 
-def _ratio(num: np.ndarray, den: np.ndarray) -> np.ndarray:
+def ratio(num: np.ndarray, den: np.ndarray) -> np.ndarray:
+    """num / den elementwise, NaN where den is 0 (undefined, not 0)."""
     with np.errstate(invalid="ignore", divide="ignore"):
         return np.where(den > 0, num / np.where(den > 0, den, 1.0), np.nan)
 
@@ -187,10 +189,10 @@ def _ratio_with_ci(
     num: np.ndarray, den: np.ndarray, counts: np.ndarray | None, confidence: float
 ) -> tuple[float, float, float]:
     """Point ratio sum(num)/sum(den) and its bootstrap interval under `counts`."""
-    value = float(_ratio(np.array(num.sum()), np.array(den.sum())))
+    value = float(ratio(np.array(num.sum()), np.array(den.sum())))
     if counts is None:
         return value, float("nan"), float("nan")
-    lo, hi = _percentiles(_ratio(counts @ num, counts @ den), confidence)
+    lo, hi = _percentiles(ratio(counts @ num, counts @ den), confidence)
     return value, lo, hi
 
 
@@ -372,7 +374,7 @@ def _ranking_with_ci(
 
 
 @dataclass(frozen=True)
-class _Episodes:
+class Episodes:
     """One arm's steps folded per episode (episodes sorted by episode_id)."""
 
     ids: np.ndarray
@@ -386,28 +388,28 @@ class _Episodes:
     expert_steps: np.ndarray | None  # steps the expert acted (a query's hand-over: its burden)
 
     @classmethod
-    def fold(cls, steps: TableLike, rows: np.ndarray) -> _Episodes:
+    def fold(cls, steps: TableLike, rows: np.ndarray) -> Episodes:
         """Per-episode sums with bincount (vectorised over all steps of the group)."""
-        ids, inverse = np.unique(_column(steps, "episode_id")[rows], return_inverse=True)
-        queried = _column(steps, "queried")[rows].astype(bool)
-        agent = _column(steps, "agent_action")[rows]
-        oracle = _column(steps, "oracle_action")[rows]
+        ids, inverse = np.unique(column(steps, "episode_id")[rows], return_inverse=True)
+        queried = column(steps, "queried")[rows].astype(bool)
+        agent = column(steps, "agent_action")[rows]
+        oracle = column(steps, "oracle_action")[rows]
 
         def per_episode(mask: np.ndarray) -> np.ndarray:
             return np.bincount(inverse, weights=mask.astype(np.float64), minlength=ids.size)
 
         not_optimal = avoided = None
         if _has(steps, "agent_action_optimal"):
-            optimal = _column(steps, "agent_action_optimal")[rows].astype(bool)
+            optimal = column(steps, "agent_action_optimal")[rows].astype(bool)
             not_optimal = per_episode(queried & ~optimal)
         if _has(steps, "agent_would_terminate"):
-            would = _column(steps, "agent_would_terminate")[rows].astype(bool)
+            would = column(steps, "agent_would_terminate")[rows].astype(bool)
             avoided = (per_episode(queried & would) > 0).astype(np.float64)
         success = expert_steps = None
         if _has(steps, "expert_acting"):
-            expert_steps = per_episode(_column(steps, "expert_acting")[rows].astype(bool))
+            expert_steps = per_episode(column(steps, "expert_acting")[rows].astype(bool))
         if _has(steps, "raw_reward"):  # only the goal step has a positive raw reward
-            raw = _column(steps, "raw_reward")[rows].astype(np.float64)
+            raw = column(steps, "raw_reward")[rows].astype(np.float64)
             success = (per_episode(raw > 0) > 0).astype(np.float64)
         return cls(
             ids=ids,
@@ -422,13 +424,25 @@ class _Episodes:
         )
 
 
+def fold_arm(steps: TableLike, episodes: TableLike | None, group: ArmGroup) -> Episodes:
+    """One arm's per-episode sums; success comes from `episodes` when given (checked against
+    the steps' raw reward where they have it)."""
+    ep = Episodes.fold(steps, group.rows)
+    if episodes is None:
+        return ep
+    success = _success_per_episode(episodes, group.arm, ep.ids)
+    if ep.success is not None and not np.array_equal(ep.success, success):
+        raise ValueError(f"arm={group.arm!r}: success differs from the steps")
+    return replace(ep, success=success)
+
+
 def _success_per_episode(episodes: TableLike, arm: str, ids: np.ndarray) -> np.ndarray:
     """Success of each episode in `ids` from the episodes table; the id sets must agree."""
     if _num_rows(episodes) == 0:
         raise ValueError(f"episodes table has no rows for arm={arm!r}")
-    mask = _column(episodes, "arm").astype(str) == arm
-    ep_ids = _column(episodes, "episode_id")[mask]
-    success = _column(episodes, "success")[mask].astype(bool)
+    mask = column(episodes, "arm").astype(str) == arm
+    ep_ids = column(episodes, "episode_id")[mask]
+    success = column(episodes, "success")[mask].astype(bool)
     if ep_ids.size != np.unique(ep_ids).size:
         raise ValueError(f"duplicate episode ids in episodes for arm={arm!r}")
     order = np.argsort(ep_ids)
@@ -449,14 +463,14 @@ def _success_per_episode(episodes: TableLike, arm: str, ids: np.ndarray) -> np.n
 def _group_metrics(
     steps: TableLike,
     episodes: TableLike | None,
-    group: _Group,
+    group: ArmGroup,
     counts: np.ndarray | None,
     confidence: float,
     ranking_ci: bool,
 ) -> list[tuple[str, _Stat, float]]:
     """(metric, (value, lo, hi), n) for one arm, in METRICS order."""
     rows = group.rows
-    ep = _Episodes.fold(steps, rows)
+    ep = fold_arm(steps, episodes, group)
     n_ep, n_queries, ones = ep.ids.size, ep.queries.sum(), np.ones(ep.ids.size)
     out: list[tuple[str, _Stat, float]] = [
         (QUERYING_ACCURACY, _ratio_with_ci(ep.wrong, ep.queries, counts, confidence), n_queries)
@@ -466,29 +480,23 @@ def _group_metrics(
         out.append((QUERYING_NOT_OPTIMAL, stat, n_queries))
     if ep.avoided is not None:
         out.append((TERMINAL_AVOIDANCE, _ratio_with_ci(ep.avoided, ones, counts, confidence), n_ep))
-    success = ep.success
-    if episodes is not None:
-        from_episodes = _success_per_episode(episodes, group.arm, ep.ids)
-        if success is not None and not np.array_equal(success, from_episodes):
-            raise ValueError(f"arm={group.arm!r}: success differs from the steps")
-        success = from_episodes
-    if success is not None:
-        out.append((SUCCESS_RATE, _ratio_with_ci(success, ones, counts, confidence), n_ep))
+    if ep.success is not None:
+        out.append((SUCCESS_RATE, _ratio_with_ci(ep.success, ones, counts, confidence), n_ep))
     out.append((QUERIES_PER_EPISODE, _ratio_with_ci(ep.queries, ones, counts, confidence), n_ep))
     if ep.expert_steps is not None:
         stat = _ratio_with_ci(ep.expert_steps, ones, counts, confidence)
         out.append((EXPERT_STEPS_PER_EPISODE, stat, n_ep))
     if not _has(steps, "score"):
         return out
-    scores = _column(steps, "score")[rows].astype(np.float64)
+    scores = column(steps, "score")[rows].astype(np.float64)
     labels = [
         ("agent_action_optimal", True, AUROC_NOT_OPTIMAL, AUPRC_NOT_OPTIMAL),
         ("agent_would_terminate", False, AUROC_WOULD_TERMINATE, AUPRC_WOULD_TERMINATE),
     ]
-    for column, negate, auc_name, ap_name in labels:
-        if not _has(steps, column):
+    for label_column, negate, auc_name, ap_name in labels:
+        if not _has(steps, label_column):
             continue
-        label = _column(steps, column)[rows].astype(bool)
+        label = column(steps, label_column)[rows].astype(bool)
         auc, ap = _ranking_with_ci(
             scores,
             ~label if negate else label,
@@ -512,13 +520,13 @@ def summary_table(
     """One row per (arm, metric): value, ci_low, ci_high, n (denominator), n_episodes."""
     for table in (steps, episodes):
         if table is not None:
-            _require_single(table, "split")
-            _require_single(table, "study")
+            require_single(table, "split")
+            require_single(table, "study")
     if n_resamples < 0 or not 0.0 < confidence < 1.0:
         raise ValueError("need n_resamples >= 0 and 0 < confidence < 1")
     records: list[dict[str, object]] = []
-    for group in _groups(steps):
-        n_ep = np.unique(_column(steps, "episode_id")[group.rows]).size
+    for group in arm_groups(steps):
+        n_ep = np.unique(column(steps, "episode_id")[group.rows]).size
         # A fresh generator per arm: results do not depend on which other arms are present.
         rng = np.random.default_rng(seed)
         counts = bootstrap_counts(n_ep, n_resamples, rng) if n_resamples else None
@@ -545,11 +553,11 @@ def summary_table(
 
 def threshold_table(steps: TableLike) -> pd.DataFrame:
     """Per arm of a tau grid: query rate, queries per episode and querying accuracy."""
-    _require_single(steps, "split")
-    _require_single(steps, "study")
+    require_single(steps, "split")
+    require_single(steps, "study")
     records = []
-    for group in _groups(steps):
-        ep = _Episodes.fold(steps, group.rows)
+    for group in arm_groups(steps):
+        ep = Episodes.fold(steps, group.rows)
         n_steps, n_queries = ep.steps.sum(), ep.queries.sum()
         record: dict[str, object] = dict(
             arm=group.arm,
@@ -558,13 +566,13 @@ def threshold_table(steps: TableLike) -> pd.DataFrame:
             n_episodes=ep.ids.size,
             n_steps=int(n_steps),
             n_queries=int(n_queries),
-            query_rate=float(_ratio(np.array(n_queries), np.array(n_steps))),
+            query_rate=float(ratio(np.array(n_queries), np.array(n_steps))),
             queries_per_episode=n_queries / ep.ids.size,
-            querying_accuracy=float(_ratio(np.array(ep.wrong.sum()), np.array(n_queries))),
+            querying_accuracy=float(ratio(np.array(ep.wrong.sum()), np.array(n_queries))),
         )
         if ep.not_optimal is not None:
             record[QUERYING_NOT_OPTIMAL] = float(
-                _ratio(np.array(ep.not_optimal.sum()), np.array(n_queries))
+                ratio(np.array(ep.not_optimal.sum()), np.array(n_queries))
             )
         records.append(record)
     return pd.DataFrame.from_records(records, columns=_THRESHOLD_COLUMNS)
@@ -591,12 +599,12 @@ def expert_table(
     (shadow) answer on those steps, with an episode-bootstrap CI, and the median answer latency
     (NaN where no person answered). Used for `hilq console`'s human arms."""
     records: list[dict[str, object]] = []
-    for group in _groups(steps):
+    for group in arm_groups(steps):
         rows = group.rows
-        ids, inverse = np.unique(_column(steps, "episode_id")[rows], return_inverse=True)
-        acting = _column(steps, "expert_acting")[rows].astype(bool)
+        ids, inverse = np.unique(column(steps, "episode_id")[rows], return_inverse=True)
+        acting = column(steps, "expert_acting")[rows].astype(bool)
         agree = acting & (
-            _column(steps, "executed_action")[rows] == _column(steps, "oracle_action")[rows]
+            column(steps, "executed_action")[rows] == column(steps, "oracle_action")[rows]
         )
 
         per_episode = [

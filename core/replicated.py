@@ -105,22 +105,16 @@ Stats = Mapping[str, Sequence[Term]]
 
 
 def per_episode(steps: TableLike, episodes: TableLike | None = None) -> pd.DataFrame:
-    """One row per (arm, episode_id), sorted so, with the per-episode sums of `_Episodes.fold`;
-    success comes from `episodes` when given (checked against the steps' raw reward, as in
-    `summary_table`), columns the steps table lacks are NaN."""
+    """One row per (arm, episode_id), sorted so, with the per-episode sums of
+    `metrics.fold_arm` (success from `episodes` when given, as in `summary_table`); columns the
+    steps table lacks are NaN."""
     for table in (steps, episodes):
         if table is not None:
-            metrics._require_single(table, "split")
-            metrics._require_single(table, "study")
+            metrics.require_single(table, "split")
+            metrics.require_single(table, "study")
     parts: list[pd.DataFrame] = []
-    for group in metrics._groups(steps):
-        ep = metrics._Episodes.fold(steps, group.rows)
-        success = ep.success
-        if episodes is not None:
-            from_episodes = metrics._success_per_episode(episodes, group.arm, ep.ids)
-            if success is not None and not np.array_equal(success, from_episodes):
-                raise ValueError(f"arm={group.arm!r}: success differs from the steps")
-            success = from_episodes
+    for group in metrics.arm_groups(steps):
+        ep = metrics.fold_arm(steps, episodes, group)
         nan = np.full(ep.ids.size, np.nan)
         columns = {
             "steps": ep.steps,
@@ -128,7 +122,7 @@ def per_episode(steps: TableLike, episodes: TableLike | None = None) -> pd.DataF
             "wrong": ep.wrong,
             "not_optimal": ep.not_optimal,
             "avoided": ep.avoided,
-            "success": success,
+            "success": ep.success,
             "expert_steps": ep.expert_steps,
         }
         frame = {name: nan if v is None else v for name, v in columns.items()}
@@ -169,8 +163,8 @@ class _Columns:
 
     def __init__(self, per_ep: pd.DataFrame):
         self.frame = per_ep
-        arms = metrics._column(per_ep, "arm").astype(str)
-        self.episode = metrics._column(per_ep, "episode_id").astype(np.int64)
+        arms = metrics.column(per_ep, "arm").astype(str)
+        self.episode = metrics.column(per_ep, "episode_id").astype(np.int64)
         order = np.argsort(arms, kind="stable")
         names, starts = np.unique(arms[order], return_index=True)
         ends = [*starts[1:], arms.size]
@@ -280,7 +274,7 @@ class _Replicate:
             return out
         num = np.column_stack([sums[g][:, c] for g, c in self.num])
         den = np.column_stack([sums[g][:, c] for g, c in self.den])
-        ratios = metrics._ratio(num, den)
+        ratios = metrics.ratio(num, den)
         for s, (idx, signs) in enumerate(self.terms):
             out[:, s] = (ratios[:, idx] * signs).sum(axis=1)
         return out
