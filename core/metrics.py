@@ -10,8 +10,9 @@ positions (a paired bootstrap when they ran the same episode ids).
 
 from __future__ import annotations
 
+import math
 from collections.abc import Sequence
-from dataclasses import dataclass, replace
+from dataclasses import dataclass, fields, replace
 
 import numpy as np
 import pandas as pd
@@ -30,18 +31,8 @@ AUROC_NOT_OPTIMAL = "auroc_not_optimal"
 AUPRC_NOT_OPTIMAL = "auprc_not_optimal"
 AUROC_WOULD_TERMINATE = "auroc_would_terminate"
 AUPRC_WOULD_TERMINATE = "auprc_would_terminate"
-METRICS: tuple[str, ...] = (
-    QUERYING_ACCURACY,
-    QUERYING_NOT_OPTIMAL,
-    TERMINAL_AVOIDANCE,
-    SUCCESS_RATE,
-    QUERIES_PER_EPISODE,
-    EXPERT_STEPS_PER_EPISODE,
-    AUROC_NOT_OPTIMAL,
-    AUPRC_NOT_OPTIMAL,
-    AUROC_WOULD_TERMINATE,
-    AUPRC_WOULD_TERMINATE,
-)
+AGREEMENT_WITH_ORACLE = "agreement_with_oracle"
+MEDIAN_LATENCY_S = "median_latency_s"
 SUMMARY_COLUMNS: tuple[str, ...] = (
     "arm",
     "method",
@@ -55,7 +46,8 @@ SUMMARY_COLUMNS: tuple[str, ...] = (
     "n_episodes",
 )
 
-_THRESHOLD_COLUMNS = [
+# Then every ratio metric's point value (`ratio_metrics`).
+_THRESHOLD_COLUMNS = (
     "arm",
     "method",
     "tau",
@@ -63,10 +55,8 @@ _THRESHOLD_COLUMNS = [
     "n_steps",
     "n_queries",
     "query_rate",
-    "queries_per_episode",
-    "querying_accuracy",
-    QUERYING_NOT_OPTIMAL,
-]
+    "mean_length",
+)
 
 # Bounds the (resamples x steps) weight blocks of the ranking bootstrap (~8-16 MB each).
 _RANK_BLOCK_ELEMENTS = 2_000_000
@@ -457,6 +447,136 @@ def _success_per_episode(episodes: TableLike, arm: str, ids: np.ndarray) -> np.n
 
 
 # ---------------------------------------------------------------------------------------------
+# Metric declarations: the summary and threshold tables, `core.replicated`'s ratios and every
+# report's formatting are derived from these, so a new ratio metric is one `Metric` line.
+
+PERCENT = "percent"  # a share in [0, 1]: printed as 100 x value with "%", or as points
+FRACTION = "fraction"  # a value in [0, 1] printed as is (AUROC, AUPRC)
+RATE = "rate"  # a count per episode (or per any other count), printed as is
+SECONDS = "seconds"  # a duration, printed with " s"
+UNITS = (PERCENT, FRACTION, RATE, SECONDS)
+EPISODE_SUMS = tuple(f.name for f in fields(Episodes) if f.name not in ("ids", "step_episode"))
+
+
+@dataclass(frozen=True)
+class Metric:
+    """One metric: the per-episode sums it divides, its unit, and how the report prints it."""
+
+    name: str
+    numerator: str | None  # an EPISODE_SUMS field; None: not a ratio of them (computed apart)
+    denominator: str | None  # an EPISODE_SUMS field; None: one per episode
+    unit: str  # one of UNITS
+    label: str
+    decimals: int  # as the report prints it (of 100 x value for PERCENT)
+
+    def __post_init__(self) -> None:
+        """A misspelt sum or unit fails at import, not in the report."""
+        if self.unit not in UNITS:
+            raise ValueError(f"metric {self.name!r}: unit {self.unit!r} not in {UNITS}")
+        for sum_ in (self.numerator, self.denominator):
+            if sum_ is not None and sum_ not in EPISODE_SUMS:
+                raise ValueError(f"metric {self.name!r}: {sum_!r} not in {EPISODE_SUMS}")
+        if self.numerator is None and self.denominator is not None:
+            raise ValueError(f"metric {self.name!r}: a denominator needs a numerator")
+
+    @property
+    def bounds(self) -> tuple[float, float]:
+        """The values it can take (an interval is clipped to them)."""
+        return (0.0, 1.0) if self.unit in (PERCENT, FRACTION) else (0.0, math.inf)
+
+
+# The summary table's metrics, in its order: the ratios, then the scores' ranking quality
+# (`_ranking_with_ci`).
+METRIC_DEFS: tuple[Metric, ...] = (
+    Metric(QUERYING_ACCURACY, "wrong", "queries", PERCENT,
+           "Querying accuracy (intended != oracle)", 1),
+    Metric(QUERYING_NOT_OPTIMAL, "not_optimal", "queries", PERCENT,
+           "Queried steps with a non-optimal intended action", 1),
+    Metric(TERMINAL_AVOIDANCE, "avoided", None, PERCENT, "Terminal-state avoidance", 1),
+    Metric(SUCCESS_RATE, "success", None, PERCENT, "Success rate", 1),
+    Metric(QUERIES_PER_EPISODE, "queries", None, RATE, "Queries per episode", 3),
+    Metric(EXPERT_STEPS_PER_EPISODE, "expert_steps", None, RATE, "Expert steps per episode", 3),
+    Metric(AUROC_NOT_OPTIMAL, None, None, FRACTION, "AUROC not optimal", 3),
+    Metric(AUPRC_NOT_OPTIMAL, None, None, FRACTION, "AUPRC not optimal", 3),
+    Metric(AUROC_WOULD_TERMINATE, None, None, FRACTION, "AUROC would terminate", 3),
+    Metric(AUPRC_WOULD_TERMINATE, None, None, FRACTION, "AUPRC would terminate", 3),
+)  # fmt: skip
+# What `expert_table` adds for `hilq console`'s arms (printed like the others).
+EXPERT_DEFS: tuple[Metric, ...] = (
+    Metric(AGREEMENT_WITH_ORACLE, None, None, PERCENT, "Agreement with A*", 1),
+    Metric(MEDIAN_LATENCY_S, None, None, SECONDS, "Median answer latency", 2),
+)
+METRICS: tuple[str, ...] = tuple(m.name for m in METRIC_DEFS)
+
+
+def ratio_metrics() -> tuple[Metric, ...]:
+    """The declared ratios of per-episode sums, in declaration order."""
+    return tuple(m for m in METRIC_DEFS if m.numerator is not None)
+
+
+def metric_def(name: str) -> Metric:
+    """The declaration of metric `name`; an undeclared name is an error."""
+    for m in (*METRIC_DEFS, *EXPERT_DEFS):
+        if m.name == name:
+            return m
+    raise ValueError(f"undeclared metric {name!r}")
+
+
+def _ratio_sums(ep: Episodes, metric: Metric) -> tuple[np.ndarray, np.ndarray] | None:
+    """A ratio metric's per-episode numerator and denominator; None if the steps lacked a
+    column that one needs."""
+    if metric.numerator is None:
+        raise ValueError(f"metric {metric.name!r} is not a ratio of per-episode sums")
+    num = getattr(ep, metric.numerator)
+    den = np.ones(ep.ids.size) if metric.denominator is None else getattr(ep, metric.denominator)
+    return None if num is None or den is None else (num, den)
+
+
+def format_value(
+    metric: str | Metric,
+    value: float | None,
+    *,
+    points: bool = False,
+    signed: bool = False,
+    decimals: int | None = None,
+) -> str:
+    """One value as the reports print it, in the metric's unit with its decimals: a PERCENT
+    metric as "12.3%", or with `points` as "12.3" (a difference: `signed`, "+1.2"); "n/a" if
+    undefined."""
+    m = metric if isinstance(metric, Metric) else metric_def(metric)
+    if value is None or not math.isfinite(value):
+        return "n/a"
+    spec = f"{'+' if signed else ''}.{m.decimals if decimals is None else decimals}f"
+    if m.unit == PERCENT:
+        text = format(100 * value, spec)
+        return text if points else f"{text}%"
+    text = format(value, spec)
+    return f"{text} s" if m.unit == SECONDS else text
+
+
+def format_interval(
+    metric: str | Metric,
+    value: float | None,
+    low: float | None,
+    high: float | None,
+    *,
+    points: bool = False,
+    signed: bool = False,
+    decimals: int | None = None,
+    suffix: str = "",
+) -> str:
+    """ "value`suffix` [low, high]", each as `format_value` prints it; "n/a" alone if the value
+    is undefined."""
+    if value is None or not math.isfinite(value):
+        return "n/a"
+
+    def one(x: float | None) -> str:
+        return format_value(metric, x, points=points, signed=signed, decimals=decimals)
+
+    return f"{one(value)}{suffix} [{one(low)}, {one(high)}]"
+
+
+# ---------------------------------------------------------------------------------------------
 # Public tables
 
 
@@ -468,24 +588,16 @@ def _group_metrics(
     confidence: float,
     ranking_ci: bool,
 ) -> list[tuple[str, _Stat, float]]:
-    """(metric, (value, lo, hi), n) for one arm, in METRICS order."""
+    """(metric, (value, lo, hi), n) for one arm: the ratio metrics in declaration order (n:
+    their denominator), then the ranking metrics (n: steps); those whose columns the steps
+    lack are left out."""
     rows = group.rows
     ep = fold_arm(steps, episodes, group)
-    n_ep, n_queries, ones = ep.ids.size, ep.queries.sum(), np.ones(ep.ids.size)
-    out: list[tuple[str, _Stat, float]] = [
-        (QUERYING_ACCURACY, _ratio_with_ci(ep.wrong, ep.queries, counts, confidence), n_queries)
-    ]
-    if ep.not_optimal is not None:
-        stat = _ratio_with_ci(ep.not_optimal, ep.queries, counts, confidence)
-        out.append((QUERYING_NOT_OPTIMAL, stat, n_queries))
-    if ep.avoided is not None:
-        out.append((TERMINAL_AVOIDANCE, _ratio_with_ci(ep.avoided, ones, counts, confidence), n_ep))
-    if ep.success is not None:
-        out.append((SUCCESS_RATE, _ratio_with_ci(ep.success, ones, counts, confidence), n_ep))
-    out.append((QUERIES_PER_EPISODE, _ratio_with_ci(ep.queries, ones, counts, confidence), n_ep))
-    if ep.expert_steps is not None:
-        stat = _ratio_with_ci(ep.expert_steps, ones, counts, confidence)
-        out.append((EXPERT_STEPS_PER_EPISODE, stat, n_ep))
+    out: list[tuple[str, _Stat, float]] = []
+    for metric in ratio_metrics():
+        sums = _ratio_sums(ep, metric)
+        if sums is not None:
+            out.append((metric.name, _ratio_with_ci(*sums, counts, confidence), sums[1].sum()))
     if not _has(steps, "score"):
         return out
     scores = column(steps, "score")[rows].astype(np.float64)
@@ -551,13 +663,18 @@ def summary_table(
     return frame.astype({"tau": "float64", "value": "float64", "n": "int64"})
 
 
-def threshold_table(steps: TableLike) -> pd.DataFrame:
-    """Per arm of a tau grid: query rate, queries per episode and querying accuracy."""
-    require_single(steps, "split")
-    require_single(steps, "study")
+def threshold_table(steps: TableLike, episodes: TableLike | None = None) -> pd.DataFrame:
+    """Per arm of a tau grid: step and query counts, query rate (per step), mean length and
+    the point value of every ratio metric (NaN where the steps lack its column; success from
+    `episodes` when given, as in `summary_table`)."""
+    for table in (steps, episodes):
+        if table is not None:
+            require_single(table, "split")
+            require_single(table, "study")
+    ratios = ratio_metrics()
     records = []
     for group in arm_groups(steps):
-        ep = Episodes.fold(steps, group.rows)
+        ep = fold_arm(steps, episodes, group)
         n_steps, n_queries = ep.steps.sum(), ep.queries.sum()
         record: dict[str, object] = dict(
             arm=group.arm,
@@ -567,15 +684,16 @@ def threshold_table(steps: TableLike) -> pd.DataFrame:
             n_steps=int(n_steps),
             n_queries=int(n_queries),
             query_rate=float(ratio(np.array(n_queries), np.array(n_steps))),
-            queries_per_episode=n_queries / ep.ids.size,
-            querying_accuracy=float(ratio(np.array(ep.wrong.sum()), np.array(n_queries))),
+            mean_length=float(n_steps / ep.ids.size),
         )
-        if ep.not_optimal is not None:
-            record[QUERYING_NOT_OPTIMAL] = float(
-                ratio(np.array(ep.not_optimal.sum()), np.array(n_queries))
-            )
+        for metric in ratios:
+            sums = _ratio_sums(ep, metric)
+            if sums is not None:
+                num, den = sums
+                record[metric.name] = float(ratio(np.array(num.sum()), np.array(den.sum())))
         records.append(record)
-    return pd.DataFrame.from_records(records, columns=_THRESHOLD_COLUMNS)
+    columns = [*_THRESHOLD_COLUMNS, *(m.name for m in ratios)]
+    return pd.DataFrame.from_records(records, columns=columns)
 
 
 EXPERT_COLUMNS: tuple[str, ...] = (

@@ -29,27 +29,9 @@ import numpy as np
 import pandas as pd
 
 from core import metrics
-from core.metrics import (
-    EXPERT_STEPS_PER_EPISODE,
-    QUERIES_PER_EPISODE,
-    QUERYING_ACCURACY,
-    QUERYING_NOT_OPTIMAL,
-    SUCCESS_RATE,
-    TERMINAL_AVOIDANCE,
-    TableLike,
-)
+from core.metrics import TableLike
 
-PER_EPISODE_COLUMNS: tuple[str, ...] = (
-    "arm",
-    "episode_id",
-    "steps",
-    "queries",
-    "wrong",
-    "not_optimal",
-    "avoided",
-    "success",
-    "expert_steps",
-)
+PER_EPISODE_COLUMNS: tuple[str, ...] = ("arm", "episode_id", *metrics.EPISODE_SUMS)
 HIERARCHICAL_COLUMNS: tuple[str, ...] = (
     "stat",
     "value",
@@ -64,25 +46,13 @@ HIERARCHICAL_COLUMNS: tuple[str, ...] = (
     "per_replicate",
     "n_episodes",
 )
-# metric -> (numerator column, denominator column; None: one per episode).
+# metric -> (numerator column, denominator column; None: one per episode), as declared.
 RATIOS: dict[str, tuple[str, str | None]] = {
-    QUERYING_ACCURACY: ("wrong", "queries"),
-    QUERYING_NOT_OPTIMAL: ("not_optimal", "queries"),
-    TERMINAL_AVOIDANCE: ("avoided", None),
-    SUCCESS_RATE: ("success", None),
-    QUERIES_PER_EPISODE: ("queries", None),
-    EXPERT_STEPS_PER_EPISODE: ("expert_steps", None),
+    m.name: (m.numerator, m.denominator) for m in metrics.METRIC_DEFS if m.numerator is not None
 }
 # The values each metric can take: an interval is clipped to its statistic's range (which
 # keeps its coverage and every verdict: the nulls tested lie inside the range).
-RANGES: dict[str, tuple[float, float]] = {
-    QUERYING_ACCURACY: (0.0, 1.0),
-    QUERYING_NOT_OPTIMAL: (0.0, 1.0),
-    TERMINAL_AVOIDANCE: (0.0, 1.0),
-    SUCCESS_RATE: (0.0, 1.0),
-    QUERIES_PER_EPISODE: (0.0, math.inf),
-    EXPERT_STEPS_PER_EPISODE: (0.0, math.inf),
-}
+RANGES: dict[str, tuple[float, float]] = {m.name: m.bounds for m in metrics.ratio_metrics()}
 CLAIMS: tuple[str, ...] = ("greater", "less", "not_less")
 SUPPORTED, REFUTED, INCONCLUSIVE = "supported", "refuted", "inconclusive"
 
@@ -116,16 +86,8 @@ def per_episode(steps: TableLike, episodes: TableLike | None = None) -> pd.DataF
     for group in metrics.arm_groups(steps):
         ep = metrics.fold_arm(steps, episodes, group)
         nan = np.full(ep.ids.size, np.nan)
-        columns = {
-            "steps": ep.steps,
-            "queries": ep.queries,
-            "wrong": ep.wrong,
-            "not_optimal": ep.not_optimal,
-            "avoided": ep.avoided,
-            "success": ep.success,
-            "expert_steps": ep.expert_steps,
-        }
-        frame = {name: nan if v is None else v for name, v in columns.items()}
+        sums = {name: getattr(ep, name) for name in metrics.EPISODE_SUMS}
+        frame = {name: nan if v is None else v for name, v in sums.items()}
         parts.append(
             pd.DataFrame({"arm": group.arm, "episode_id": ep.ids.astype(np.int64), **frame})
         )

@@ -409,3 +409,63 @@ def test_switches_and_expert_steps_are_counted_apart():
     assert got["queries_per_episode"].value == pytest.approx(3 / 3)
     assert got["expert_steps_per_episode"].value == pytest.approx(5 / 3)
     assert "expert_steps_per_episode" not in by_metric(summary_table(frame(rows), n_resamples=0))
+
+
+# ---------------------------------------------------------------------------------------------
+# Metric declarations and the one formatter
+
+
+def test_a_metric_declared_once_is_in_the_tables_and_prints_as_declared(monkeypatch):
+    # ep 0 (won): 3 expert steps; ep 1 (lost): 2; ep 2 (won): none -> 5 / 2 per success.
+    rows = [
+        (0, 0, 0.9, True, 0, 1, False, False),
+        (0, 1, 0.5, False, 1, 1, True, False),
+        (0, 2, 0.5, False, 1, 1, True, False),
+        (1, 0, 0.9, True, 0, 0, True, False),
+        (1, 1, 0.9, True, 0, 0, True, False),
+        (2, 0, 0.1, False, 0, 0, True, False),
+    ]
+    steps = frame(rows).assign(expert_acting=[True, True, True, True, True, False])
+    episodes = HAND_EPISODES.iloc[:3].assign(success=[True, False, True])
+    new = metrics.Metric(
+        "expert_steps_per_success", "expert_steps", "success", metrics.RATE, "Burden per win", 2
+    )
+    monkeypatch.setattr(metrics, "METRIC_DEFS", (*metrics.METRIC_DEFS, new))
+    got = by_metric(summary_table(steps, episodes, n_resamples=200))
+    row = got["expert_steps_per_success"]
+    assert (row.value, row.n, row.n_episodes) == (2.5, 2, 3)
+    assert row.ci_low <= row.value <= row.ci_high
+    assert threshold_table(steps, episodes)["expert_steps_per_success"].iloc[0] == 2.5
+    assert metrics.format_value(row.metric, row.value) == "2.50"
+    text = metrics.format_interval(row.metric, row.value, row.ci_low, row.ci_high)
+    assert text == f"2.50 [{row.ci_low:.2f}, {row.ci_high:.2f}]"
+    assert metrics.metric_def("expert_steps_per_success").label == "Burden per win"
+
+
+def test_format_value_prints_each_unit_as_the_reports_do():
+    f = metrics.format_value
+    assert f(metrics.SUCCESS_RATE, 0.7245) == "72.5%"
+    assert f(metrics.SUCCESS_RATE, 0.0125, points=True, signed=True) == "+1.2"
+    assert f(metrics.SUCCESS_RATE, -0.0125, points=True, signed=True, decimals=2) == "-1.25"
+    assert f(metrics.SUCCESS_RATE, 0.25, points=True) == "25.0"
+    assert f(metrics.QUERIES_PER_EPISODE, 0.25) == "0.250"
+    assert f(metrics.QUERIES_PER_EPISODE, 0.25, points=True) == "0.250"  # not a share
+    assert f(metrics.AUROC_NOT_OPTIMAL, 0.91666) == "0.917"
+    assert f(metrics.MEDIAN_LATENCY_S, 1.234) == "1.23 s"
+    assert f(metrics.AGREEMENT_WITH_ORACLE, 0.5) == "50.0%"
+    assert f(metrics.SUCCESS_RATE, float("nan")) == f(metrics.SUCCESS_RATE, None) == "n/a"
+    with pytest.raises(ValueError, match="undeclared metric 's'"):
+        f("s", 0.5)
+    g = metrics.format_interval
+    assert g(metrics.SUCCESS_RATE, 0.5, 0.25, 0.75) == "50.0% [25.0%, 75.0%]"
+    assert g(metrics.SUCCESS_RATE, 0.5, np.nan, np.nan) == "50.0% [n/a, n/a]"
+    assert g(metrics.SUCCESS_RATE, np.nan, 0.1, 0.2) == "n/a"
+    both = g(metrics.SUCCESS_RATE, 0.012, -0.001, 0.025, points=True, signed=True, suffix=" pts")
+    assert both == "+1.2 pts [-0.1, +2.5]"
+
+
+def test_a_misdeclared_metric_fails_at_once():
+    with pytest.raises(ValueError, match="'wins' not in"):
+        metrics.Metric("x", "wins", None, metrics.RATE, "x", 3)
+    with pytest.raises(ValueError, match="unit 'pct'"):
+        metrics.Metric("x", "success", None, "pct", "x", 1)
