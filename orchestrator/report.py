@@ -75,13 +75,6 @@ PAPER_TABLE2 = {
     UNREG_ALONE: 0.811,
     UNREG_EPINET: 0.639,
 }
-METRIC_LABELS = {
-    "querying_accuracy": "Querying accuracy (intended != oracle)",
-    "querying_not_optimal": "Queried steps with a non-optimal intended action",
-    "terminal_avoidance": "Terminal-state avoidance",
-    "success_rate": "Success rate",
-    "queries_per_episode": "Queries per episode",
-}
 METHOD_LABELS = {
     "random": "Random",
     "ensemble": "Deep ensemble",
@@ -99,7 +92,6 @@ METHOD_LABELS = {
     UNREG_EPINET: "Unregularised agent + epinet + oracle",
 }
 REPLICATE_LABELS = {**METHOD_LABELS, ENSEMBLE_WITH_ACTOR: "Ensemble incl. acting agent"}
-RATE_METRICS = {"queries_per_episode", "expert_steps_per_episode"}  # numbers, not percentages
 TEST_ROLES = {
     "confirmatory": "a confirmatory range, on which no method, rule or config was chosen",
     "development": "a development range: methods, rules or configs may have been chosen after "
@@ -222,21 +214,11 @@ def check_shards(data: Path) -> ShardCheck:
     return check
 
 
-def fmt(metric: str, value: float) -> str:
-    """One value as the report prints it."""
-    if value is None or (isinstance(value, float) and math.isnan(value)):
-        return "n/a"
-    if metric in RATE_METRICS or metric.startswith(("auroc", "auprc")):
-        return f"{value:.3f}"
-    return f"{100 * value:.1f}%"
-
-
 def cell(row: pd.Series) -> str:
-    """Value with its 95% CI."""
-    text = fmt(row.metric, row.value)
-    if not math.isnan(row.ci_low):
-        text += f" [{fmt(row.metric, row.ci_low)}, {fmt(row.metric, row.ci_high)}]"
-    return text
+    """Value with its 95% CI (the value alone without one)."""
+    if math.isnan(row.ci_low):
+        return metrics.format_value(row.metric, row.value)
+    return metrics.format_interval(row.metric, row.value, row.ci_low, row.ci_high)
 
 
 def _table(header: list[str], rows: list[list[str]]) -> str:
@@ -315,19 +297,13 @@ def table1(summary: pd.DataFrame, methods: list[str]) -> str:
     by = _by_arm(summary)
     header = ["Metric", *[METHOD_LABELS.get(m, m) for m in methods]]
     rows = []
-    for metric in (
-        "querying_accuracy",
-        "querying_not_optimal",
-        "terminal_avoidance",
-        "success_rate",
-        "queries_per_episode",
-    ):
-        row = [METRIC_LABELS[metric]]
+    for metric in rr.METRICS:
+        row = [metrics.metric_def(metric).label]
         for m in methods:
             text = cell(by[(m, metric)]) if (m, metric) in by else "n/a"
             paper = PAPER_TABLE1.get(m, {}).get(metric)
             if paper is not None:
-                text += f" (paper {fmt(metric, paper)})"
+                text += f" (paper {metrics.format_value(metric, paper)})"
             row.append(text)
         rows.append(row)
     return _table(header, rows)
@@ -340,7 +316,8 @@ def reference_rows(summary: pd.DataFrame, ceiling: float) -> str:
     for arm in (AGENT_ALONE, ORACLE_ALONE):
         if (arm, "success_rate") in by:
             rows.append([METHOD_LABELS[arm], cell(by[(arm, "success_rate")])])
-    rows.append(["Exact ceiling (value iteration, expected over all starts)", fmt("s", ceiling)])
+    ceiling_text = metrics.format_value(metrics.SUCCESS_RATE, ceiling)
+    rows.append(["Exact ceiling (value iteration, expected over all starts)", ceiling_text])
     return _table(["Reference", "Success rate"], rows)
 
 
@@ -355,7 +332,8 @@ def table2(summary: pd.DataFrame) -> str:
         ("epinet", "Base model + Epinet + Oracle"),
     ):
         if (arm, "success_rate") in by:
-            rows.append([label, cell(by[(arm, "success_rate")]), fmt("s", PAPER_TABLE2[arm])])
+            paper = metrics.format_value(metrics.SUCCESS_RATE, PAPER_TABLE2[arm])
+            rows.append([label, cell(by[(arm, "success_rate")]), paper])
     return _table(["Configuration", "Success rate (95% CI)", "Paper"], rows)
 
 
@@ -363,23 +341,16 @@ def ranking_table(summary: pd.DataFrame, methods: list[str]) -> str:
     """Threshold-free quality of each score: AUROC / AUPRC for two labels."""
     by = _by_arm(summary)
     names = (
-        "auroc_not_optimal",
-        "auprc_not_optimal",
-        "auroc_would_terminate",
-        "auprc_would_terminate",
+        metrics.AUROC_NOT_OPTIMAL,
+        metrics.AUPRC_NOT_OPTIMAL,
+        metrics.AUROC_WOULD_TERMINATE,
+        metrics.AUPRC_WOULD_TERMINATE,
     )
     rows = [
         [METHOD_LABELS.get(m, m), *[cell(by[(m, n)]) if (m, n) in by else "n/a" for n in names]]
         for m in methods
     ]
-    header = [
-        "Method",
-        "AUROC not optimal",
-        "AUPRC not optimal",
-        "AUROC would terminate",
-        "AUPRC would terminate",
-    ]
-    return _table(header, rows)
+    return _table(["Method", *[metrics.metric_def(n).label for n in names]], rows)
 
 
 def thresholds_table(grid: pd.DataFrame | None) -> str:
@@ -392,8 +363,8 @@ def thresholds_table(grid: pd.DataFrame | None) -> str:
             METHOD_LABELS.get(r.name, r.name),
             f"{r.tau:.4g}",
             r.arm,
-            f"{r.queries_per_episode:.3f}",
-            fmt("querying_accuracy", r.querying_accuracy),
+            metrics.format_value(metrics.QUERIES_PER_EPISODE, r.queries_per_episode),
+            metrics.format_value(metrics.QUERYING_ACCURACY, r.querying_accuracy),
             r.phase,
         ]
         for r in chosen.sort_values("name").itertuples(index=False)
@@ -408,7 +379,8 @@ def rescue_table(episodes: pd.DataFrame, methods: list[str]) -> str:
     for m in methods:
         e = episodes[episodes["arm"] == m]
         saved = e[e["terminal_avoided"]]
-        share = fmt("s", saved["success"].mean()) if len(saved) else "n/a"
+        won = saved["success"].mean() if len(saved) else None  # "n/a": none avoided
+        share = metrics.format_value(metrics.SUCCESS_RATE, won)
         causes = saved["termination"].value_counts().to_dict()
         rows.append([METHOD_LABELS.get(m, m), str(len(saved)), share, str(causes or "-")])
     return _table(
@@ -624,12 +596,13 @@ def _replicates_part(
     elif carry is None:
         carry_text = "(no thresholds stage output)"
     else:
+        percent = metrics.metric_def(metric).unit == metrics.PERCENT  # a difference in points
         carry_text = (
             f"Mean (validation - test) {metric.replace('_', ' ')} over the "
             f"{len(carried)} tuned arms of each replicate ({', '.join(carried)}), the metric "
             f"rule `{cfg.thresholds.rule}` chose tau by: "
-            f"{rr.ci_text(metric, carry, signed=metric != metrics.QUERIES_PER_EPISODE)}"
-            f"{' points' if metric != metrics.QUERIES_PER_EPISODE else ''} (95% CI, "
+            f"{rr.ci_text(metric, carry, signed=percent)}"
+            f"{' points' if percent else ''} (95% CI, "
             f"{rr.p_clause(carry.p_value)}; the validation and test episodes resampled apart). "
             "Positive: validation promised more than the test gave (the winner's curse of "
             "picking the best tau on the validation episodes)."

@@ -75,20 +75,13 @@ def won_lost(
     return (wins, losses) if found else None
 
 
-def _pct(x: float) -> str:
-    return "n/a" if not np.isfinite(x) else f"{100 * x:.1f}%"
-
-
-def _cell(pooled: Pooled, key: str, rate: bool, signed: bool = False) -> str:
-    """`value [lo, hi]` of one pooled statistic (percent, or a plain number for rates)."""
+def _cell(pooled: Pooled, key: str, metric: str, signed: bool = False) -> str:
+    """`value [lo, hi]` of one pooled statistic (shares in points, without "%")."""
     hit = pooled.get(key)
-    if hit is None or not np.isfinite(hit.value):
+    if hit is None:
         return "n/a"
-    if rate:
-        return f"{hit.value:.3f} [{hit.ci_low:.3f}, {hit.ci_high:.3f}]"
-    sign = "+" if signed else ""
-    return (
-        f"{100 * hit.value:{sign}.1f} [{100 * hit.ci_low:{sign}.1f}, {100 * hit.ci_high:{sign}.1f}]"
+    return metrics.format_interval(
+        metric, hit.value, hit.ci_low, hit.ci_high, points=True, signed=signed
     )
 
 
@@ -111,9 +104,9 @@ def payoff_table(
         label = labels.get(base, base) + ("*" if method in SEES_INTENDED else "")
         cells = [label, rule or "default"]
         for metric in PAYOFF_METRICS:
-            rate = metric in (metrics.QUERIES_PER_EPISODE, metrics.EXPERT_STEPS_PER_EPISODE)
-            cells.append(_cell(pooled, f"{n}:{metric}", rate))
-        cells.append(_cell(pooled, f"{n}-{AGENT_ALONE}:{metrics.SUCCESS_RATE}", False, True))
+            cells.append(_cell(pooled, f"{n}:{metric}", metric))
+        success = metrics.SUCCESS_RATE
+        cells.append(_cell(pooled, f"{n}-{AGENT_ALONE}:{success}", success, signed=True))
         counts = won_lost(per_ep, arms, n, AGENT_ALONE)
         cells.append(f"{counts[0]} / {counts[1]}" if counts else "n/a")
         cells.append(f"{p_text(p[k])} ({p_text(p_holm[k])})")

@@ -167,8 +167,8 @@ def paper_claims(methods: list[str], paper: Mapping[str, float]) -> list[Claim]:
     """The paper's claims that this study's methods can test, as the paper states them."""
     out = []
 
-    def pts(x: float) -> str:
-        return f"{100 * x:+.2f} pts"
+    def pts(metric: str, x: float) -> str:
+        return f"{metrics.format_value(metric, x, points=True, signed=True, decimals=2)} pts"
 
     for metric, label in (
         (metrics.QUERYING_ACCURACY, "Querying accuracy"),
@@ -182,7 +182,7 @@ def paper_claims(methods: list[str], paper: Mapping[str, float]) -> list[Claim]:
             if a in methods and b in methods:
                 gap = paper.get(f"{a}:{metric}", np.nan) - paper.get(f"{b}:{metric}", np.nan)
                 out.append(Claim(f"{label}: {la} > {lb}", (_diff_key(a, b, metric),), "greater",
-                                 pts(gap)))  # fmt: skip
+                                 pts(metric, gap)))  # fmt: skip
     if "epinet" not in methods:
         return out
     success = metrics.SUCCESS_RATE
@@ -197,6 +197,7 @@ def paper_claims(methods: list[str], paper: Mapping[str, float]) -> list[Claim]:
             )
         )
     alone = _diff_key("epinet", AGENT_ALONE, success)
+    margin = metrics.format_value(success, NON_INFERIORITY_MARGIN, points=True, decimals=0)
     out += [
         Claim("Success: Epinet + oracle > agent alone", (alone,), "greater", "+1.30 pts"),
         Claim(
@@ -206,7 +207,7 @@ def paper_claims(methods: list[str], paper: Mapping[str, float]) -> list[Claim]:
             "-17.20 pts",
         ),
         Claim(
-            f"Table 2: ... not the regularised one ({100 * NON_INFERIORITY_MARGIN:.0f}-pt margin)",
+            f"Table 2: ... not the regularised one ({margin}-pt margin)",
             (alone,),
             "not_less",
             "+1.30 pts",
@@ -256,29 +257,12 @@ def claims(
     return pd.DataFrame.from_records(records, columns=list(CLAIM_COLUMNS))
 
 
-def _pct(value: float) -> str:
-    return "n/a" if not np.isfinite(value) else f"{100 * value:.1f}%"
-
-
-def _num(value: float) -> str:
-    return "n/a" if not np.isfinite(value) else f"{value:.3f}"
-
-
-def _fmt(metric: str, value: float) -> str:
-    return _num(value) if metric == metrics.QUERIES_PER_EPISODE else _pct(value)
-
-
 def ci_text(metric: str, row: pd.Series, signed: bool = False) -> str:
-    """value [low, high]; "n/a" where the value is undefined (no queries in some replicate)."""
-    if not np.isfinite(row.value):
-        return "n/a"
-    if signed:
-
-        def f(x: float) -> str:
-            return "n/a" if not np.isfinite(x) else f"{100 * x:+.1f}"
-
-        return f"{f(row.value)} [{f(row.ci_low)}, {f(row.ci_high)}]"
-    return f"{_fmt(metric, row.value)} [{_fmt(metric, row.ci_low)}, {_fmt(metric, row.ci_high)}]"
+    """value [low, high] (`signed`: a difference, in points); "n/a" where the value is
+    undefined (no queries in some replicate)."""
+    return metrics.format_interval(
+        metric, row.value, row.ci_low, row.ci_high, points=signed, signed=signed
+    )
 
 
 Table = Callable[[list[str], list[list[str]]], str]
@@ -311,8 +295,18 @@ def claims_table(frame: pd.DataFrame, table: Table, labels: Mapping[str, str]) -
     """The claims as markdown; a claim over several comparisons names the one that decided."""
     rows = []
     for r in frame.itertuples(index=False):
-        a, _, b = r.stat.partition(":")[0].partition("-")
-        shown = f"{100 * r.value:+.2f} pts [{100 * r.ci_low:+.2f}, {100 * r.ci_high:+.2f}]"
+        pair, _, metric = r.stat.partition(":")
+        a, _, b = pair.partition("-")
+        shown = metrics.format_interval(
+            metric,
+            r.value,
+            r.ci_low,
+            r.ci_high,
+            points=True,
+            signed=True,
+            decimals=2,
+            suffix=" pts",
+        )
         if r.n_comparisons > 1:
             shown += f" (decided by {labels.get(a, a)} - {labels.get(b, b)})"
         rows.append(
@@ -352,7 +346,7 @@ def pooled_table1(
             hit = pooled.get(f"{n}:{metric}")
             text = ci_text(metric, hit) if hit is not None else "n/a"
             if f"{n}:{metric}" in paper:
-                text += f" (paper {_fmt(metric, paper[f'{n}:{metric}'])})"
+                text += f" (paper {metrics.format_value(metric, paper[f'{n}:{metric}'])})"
             row.append(text)
         rows.append(row)
     return table(header, rows)
@@ -374,7 +368,7 @@ def per_replicate_table(
         cells = [str(r), agent.agent if agent is not None else "?"]
         for n in names:
             hit = by.get((m.get(n, ""), metric))
-            cells.append(_fmt(metric, hit.value) if hit is not None else "n/a")
+            cells.append(metrics.format_value(metric, hit.value) if hit is not None else "n/a")
         rows.append(cells)
     return table(["Replicate", "Acting agent", *[labels.get(n, n) for n in names]], rows)
 
@@ -398,7 +392,8 @@ def differences_table(
                 p_text(hit.p_value),
                 str(int(hit.n_replicates)),
                 " / ".join(
-                    f"{100 * v:+.1f}" if np.isfinite(v) else "n/a" for v in hit.per_replicate
+                    metrics.format_value(metric, v, points=True, signed=True)
+                    for v in hit.per_replicate
                 ),
             ]
         )
@@ -418,25 +413,28 @@ TABLE2_ROWS = (
 def table2_pooled(pooled: Pooled, paper: Mapping[str, float], table: Table) -> str:
     """The paper's Table 2 over replicates: success of each configuration [95% CI], how many
     replicates (agents) it rests on, and the two paired effects of the oracle's queries."""
+    success = metrics.SUCCESS_RATE
     rows = []
     for name, label in TABLE2_ROWS:
-        hit = pooled.get(f"{name}:{metrics.SUCCESS_RATE}")
+        hit = pooled.get(f"{name}:{success}")
         if hit is None:
             continue
         rows.append(
-            [label, ci_text(metrics.SUCCESS_RATE, hit), str(int(hit.n_replicates)),
-             _pct(paper.get(name, np.nan))]
+            [label, ci_text(success, hit), str(int(hit.n_replicates)),
+             metrics.format_value(success, paper.get(name))]
         )  # fmt: skip
     for a, b, label in (
         (UNREG_EPINET, UNREG_ALONE, "Queries' effect, unregularised (paired)"),
         ("epinet", AGENT_ALONE, "Queries' effect, regularised (paired)"),
     ):
-        hit = pooled.get(_diff_key(a, b, metrics.SUCCESS_RATE))
+        hit = pooled.get(_diff_key(a, b, success))
         if hit is not None:
-            gap = paper.get(a, np.nan) - paper.get(b, np.nan)
+            gap = metrics.format_value(
+                success, paper.get(a, np.nan) - paper.get(b, np.nan), points=True, signed=True
+            )
             rows.append(
-                [label, f"{ci_text(metrics.SUCCESS_RATE, hit, signed=True)} pts, "
-                 f"{p_clause(hit.p_value)}", str(int(hit.n_replicates)), f"{100 * gap:+.1f} pts"]
+                [label, f"{ci_text(success, hit, signed=True)} pts, "
+                 f"{p_clause(hit.p_value)}", str(int(hit.n_replicates)), f"{gap} pts"]
             )  # fmt: skip
     return table(["Configuration (Table 2)", "Success rate (95% CI)", "Replicates", "Paper"], rows)
 
@@ -494,6 +492,7 @@ def carry_over_table(
     if grid is None or "selected" not in grid:
         return "(no thresholds stage output)"
     by = {(r.arm, r.metric): r for r in summary.itertuples(index=False)}
+    qpe = metrics.QUERIES_PER_EPISODE
     rows = []
     for r in grid[grid["selected"]].sort_values("name").itertuples(index=False):
         name, rep = split_replicate(str(r.name))
@@ -511,10 +510,11 @@ def carry_over_table(
                 label,
                 str(rep),
                 f"{r.tau:.4g}",
-                _fmt(metric, val),
-                _fmt(metric, test.value) if test is not None else "n/a",
+                metrics.format_value(metric, val),
+                metrics.format_value(metric, test.value) if test is not None else "n/a",
                 f"{n_val} / {test_acc.n}" if test_acc is not None else "n/a",
-                f"{r.queries_per_episode:.3f} / {test_q.value:.3f}"
+                f"{metrics.format_value(qpe, r.queries_per_episode)} / "
+                f"{metrics.format_value(qpe, test_q.value)}"
                 if test_q is not None
                 else "n/a",
             ]

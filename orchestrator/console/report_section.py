@@ -14,7 +14,7 @@ from orchestrator.paths import StudyPaths
 
 # Long format, as metrics.parquet: the summary's metrics (expert steps per episode among them)
 # plus what the expert did.
-EXPERT_METRICS = ("agreement_with_oracle", "median_latency_s")
+EXPERT_METRICS = tuple(m.name for m in metrics.EXPERT_DEFS)
 # A human arm's success minus its oracle twin's, on the same episodes (paired bootstrap).
 PAIRED_SUCCESS = "success_minus_oracle_same_episodes"
 
@@ -47,7 +47,7 @@ def expert_rows(steps: pd.DataFrame, n_resamples: int, seed: int) -> pd.DataFram
         for name in EXPERT_METRICS:
             value = getattr(e, name)
             lo, hi = np.nan, np.nan
-            if name == "agreement_with_oracle":
+            if name == metrics.AGREEMENT_WITH_ORACLE:
                 lo, hi = e.agreement_ci_low, e.agreement_ci_high
             rows.append(
                 [e.arm, e.method, agent, e.tau, name, value, lo, hi, e.expert_steps, e.n_episodes]
@@ -149,11 +149,11 @@ def human_section(
     for arm in arms:
         method = str(console.loc[console.arm == arm, "method"].iloc[0])
         n_ep = int(by[(arm, "success_rate")].n_episodes)
-        latency = by[(arm, "median_latency_s")].value
+        latency = by[(arm, metrics.MEDIAN_LATENCY_S)].value
         lines.append(
             [f"`{arm}`", "person", str(n_ep)]
             + [cell(by[(arm, m)]) if (arm, m) in by else "n/a" for m in shown]
-            + [f"{latency:.2f} s" if np.isfinite(latency) else "n/a"]
+            + [metrics.format_value(metrics.MEDIAN_LATENCY_S, latency)]
         )
         twin = arm + TWIN_SUFFIX
         if (twin, "success_rate") in by:
@@ -164,10 +164,16 @@ def human_section(
             )
         if (arm, PAIRED_SUCCESS) in by:
             r = by[(arm, PAIRED_SUCCESS)]
-            paired.append(
-                f"- `{arm}`: {100 * r.value:+.1f} points [{100 * r.ci_low:+.1f}, "
-                f"{100 * r.ci_high:+.1f}] over {r.n} episodes"
+            diff = metrics.format_interval(
+                metrics.SUCCESS_RATE,
+                r.value,
+                r.ci_low,
+                r.ci_high,
+                points=True,
+                signed=True,
+                suffix=" points",
             )
+            paired.append(f"- `{arm}`: {diff} over {r.n} episodes")
         if (method, "success_rate") in by_test and method not in compared:
             compared.add(method)
             n_test = int(by_test[(method, "success_rate")].n_episodes)

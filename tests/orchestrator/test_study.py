@@ -12,7 +12,6 @@ import yaml
 
 from core import metrics, results
 from orchestrator.paths import STAGES, StudyPaths
-from orchestrator.report import fmt
 from tests.orchestrator.helpers import hilq, paper_methods_smoke, start_hilq
 
 ROOT = Path(__file__).resolve().parents[2]
@@ -87,9 +86,11 @@ def test_report_numbers_equal_metrics_on_the_datasets(smoke):
             "queries_per_episode",
         ):
             row = summary[(summary.arm == method) & (summary.metric == metric)].iloc[0]
-            assert fmt(metric, row.value) in table1, (method, metric)
+            assert metrics.format_value(metric, row.value) in table1, (method, metric)
     agent = summary[(summary.arm == "agent") & (summary.metric == "success_rate")].iloc[0]
-    assert re.search(rf"Agent alone \| {re.escape(fmt('success_rate', agent.value))}", text)
+    assert re.search(
+        rf"Agent alone \| {re.escape(metrics.format_value('success_rate', agent.value))}", text
+    )
 
 
 def test_a_study_folder_moved_elsewhere_still_resumes_and_reports(smoke, tmp_path):
