@@ -4,7 +4,8 @@ A tau grid is a list of arms (`core.arms.grid_arms`): ids `<name>-grid00`, `<nam
 carrying their taus as values. One Tune trial per arm runs its validation episodes through the
 same `EvalWorker` code as the test evaluation and writes the same `steps`/`episodes` shards
 under its own `arm=<id>` folder; its row of the grid table is recomputed from exactly those
-rows (`metrics.threshold_table`), so every number is auditable and no float is a key.
+rows (`metrics.threshold_table`, the summary's per-episode fold), so every number is auditable
+and no float is a key.
 
 Selection rules:
 - `paper`: among the arms whose queries per episode fall in the band (paper: [0.2, 0.4]), the
@@ -121,16 +122,8 @@ def grid_row(root: Path, point: GridPoint) -> dict[str, Any]:
     steps, episodes = arm_rows(root, point.arm.id)
     if steps.empty:
         raise ThresholdError(f"arm {point.arm.id} has no validation rows in {root}")
-    row = metrics.threshold_table(steps).iloc[0].to_dict()
-    row.update(
-        name=point.name,
-        phase=point.phase,
-        success_rate=float(episodes["success"].mean()),
-        mean_length=float(episodes["length"].mean()),
-        terminal_avoidance=float(episodes["terminal_avoided"].mean()),
-        expert_steps_per_episode=float(steps["expert_acting"].sum() / len(episodes)),
-    )
-    return row
+    row = metrics.threshold_table(steps, episodes).iloc[0].to_dict()
+    return {**row, "name": point.name, "phase": point.phase}
 
 
 def _trainable(config: dict[str, Any], validation: Validation, by_id: dict[str, GridPoint]):
