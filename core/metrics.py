@@ -6,6 +6,10 @@ EPISODES (steps of one episode are not independent): per-episode numerators and 
 summed under a matrix of resample counts, so all metrics of one arm share the same resamples,
 and a fresh generator per arm means arms with the same episode count draw the same episode
 positions (a paired bootstrap when they ran the same episode ids).
+
+Each metric is declared once (`METRIC_DEFS`: the per-episode sums it divides, its unit, label
+and decimals); the summary and threshold tables, `core.replicated`'s ratios and every report's
+numbers (`format_value`, `format_interval`) are derived from the declarations.
 """
 
 from __future__ import annotations
