@@ -6,12 +6,17 @@ EPISODES (steps of one episode are not independent): per-episode numerators and 
 summed under a matrix of resample counts, so all metrics of one arm share the same resamples,
 and a fresh generator per arm means arms with the same episode count draw the same episode
 positions (a paired bootstrap when they ran the same episode ids).
+
+Each metric is declared once (`METRIC_DEFS`: the per-episode sums it divides, its unit, label
+and decimals); the summary and threshold tables, `core.replicated`'s ratios and every report's
+numbers (`format_value`, `format_interval`) are derived from the declarations.
 """
 
 from __future__ import annotations
 
+import math
 from collections.abc import Sequence
-from dataclasses import dataclass
+from dataclasses import dataclass, fields, replace
 
 import numpy as np
 import pandas as pd
@@ -30,18 +35,8 @@ AUROC_NOT_OPTIMAL = "auroc_not_optimal"
 AUPRC_NOT_OPTIMAL = "auprc_not_optimal"
 AUROC_WOULD_TERMINATE = "auroc_would_terminate"
 AUPRC_WOULD_TERMINATE = "auprc_would_terminate"
-METRICS: tuple[str, ...] = (
-    QUERYING_ACCURACY,
-    QUERYING_NOT_OPTIMAL,
-    TERMINAL_AVOIDANCE,
-    SUCCESS_RATE,
-    QUERIES_PER_EPISODE,
-    EXPERT_STEPS_PER_EPISODE,
-    AUROC_NOT_OPTIMAL,
-    AUPRC_NOT_OPTIMAL,
-    AUROC_WOULD_TERMINATE,
-    AUPRC_WOULD_TERMINATE,
-)
+AGREEMENT_WITH_ORACLE = "agreement_with_oracle"
+MEDIAN_LATENCY_S = "median_latency_s"
 SUMMARY_COLUMNS: tuple[str, ...] = (
     "arm",
     "method",
@@ -55,7 +50,8 @@ SUMMARY_COLUMNS: tuple[str, ...] = (
     "n_episodes",
 )
 
-_THRESHOLD_COLUMNS = [
+# Then every ratio metric's point value (`ratio_metrics`).
+_THRESHOLD_COLUMNS = (
     "arm",
     "method",
     "tau",
@@ -63,10 +59,8 @@ _THRESHOLD_COLUMNS = [
     "n_steps",
     "n_queries",
     "query_rate",
-    "queries_per_episode",
-    "querying_accuracy",
-    QUERYING_NOT_OPTIMAL,
-]
+    "mean_length",
+)
 
 # Bounds the (resamples x steps) weight blocks of the ranking bootstrap (~8-16 MB each).
 _RANK_BLOCK_ELEMENTS = 2_000_000
@@ -76,7 +70,7 @@ _RANK_BLOCK_ELEMENTS = 2_000_000
 # Table access
 
 
-def _column(table: TableLike, name: str) -> np.ndarray:
+def column(table: TableLike, name: str) -> np.ndarray:
     """One column as numpy; a missing column or a null is an error naming it."""
     if isinstance(table, pa.Table):
         if name not in table.column_names:
@@ -111,16 +105,17 @@ def _num_rows(table: TableLike) -> int:
     return table.num_rows if isinstance(table, pa.Table) else len(table)
 
 
-def _require_single(table: TableLike, name: str) -> None:
-    """Pooling validation with test rows (or two studies) would be silently wrong."""
+def require_single(table: TableLike, name: str) -> None:
+    """Refuse rows from several values of `name` (pooling validation with test rows, or two
+    studies, would be silently wrong)."""
     if _has(table, name) and _num_rows(table):
-        values = np.unique(_column(table, name).astype(str))
+        values = np.unique(column(table, name).astype(str))
         if len(values) > 1:
             raise ValueError(f"rows from several {name}s {list(values)}; filter to one first")
 
 
 @dataclass(frozen=True)
-class _Group:
+class ArmGroup:
     """One arm's rows: its id, its (single) method, agent and tau, and its row indices."""
 
     arm: str
@@ -130,11 +125,11 @@ class _Group:
     rows: np.ndarray
 
 
-def _groups(table: TableLike) -> list[_Group]:
+def arm_groups(table: TableLike) -> list[ArmGroup]:
     """One group per arm, sorted by arm id."""
     if _num_rows(table) == 0:
         return []
-    arm = _column(table, "arm").astype(str)
+    arm = column(table, "arm").astype(str)
     arms, code = np.unique(arm, return_inverse=True)
     groups = []
     for c, name in enumerate(arms):
@@ -144,12 +139,12 @@ def _groups(table: TableLike) -> list[_Group]:
             if not _has(table, col):
                 values[col] = "" if col != "tau" else float("nan")
                 continue
-            v = np.unique(_column(table, col)[rows])
+            v = np.unique(column(table, col)[rows])
             if v.size != 1:
                 raise ValueError(f"arm {name!r} has several {col}s {list(v)}")
             values[col] = v[0]
         groups.append(
-            _Group(
+            ArmGroup(
                 str(name), str(values["method"]), str(values["agent"]), float(values["tau"]), rows
             )
         )
@@ -178,7 +173,8 @@ def _percentiles(values: np.ndarray, confidence: float) -> tuple[float, float]:
     return float(lo), float(hi)
 
 
-def _ratio(num: np.ndarray, den: np.ndarray) -> np.ndarray:
+def ratio(num: np.ndarray, den: np.ndarray) -> np.ndarray:
+    """num / den elementwise, NaN where den is 0 (undefined, not 0)."""
     with np.errstate(invalid="ignore", divide="ignore"):
         return np.where(den > 0, num / np.where(den > 0, den, 1.0), np.nan)
 
@@ -187,10 +183,10 @@ def _ratio_with_ci(
     num: np.ndarray, den: np.ndarray, counts: np.ndarray | None, confidence: float
 ) -> tuple[float, float, float]:
     """Point ratio sum(num)/sum(den) and its bootstrap interval under `counts`."""
-    value = float(_ratio(np.array(num.sum()), np.array(den.sum())))
+    value = float(ratio(np.array(num.sum()), np.array(den.sum())))
     if counts is None:
         return value, float("nan"), float("nan")
-    lo, hi = _percentiles(_ratio(counts @ num, counts @ den), confidence)
+    lo, hi = _percentiles(ratio(counts @ num, counts @ den), confidence)
     return value, lo, hi
 
 
@@ -372,7 +368,7 @@ def _ranking_with_ci(
 
 
 @dataclass(frozen=True)
-class _Episodes:
+class Episodes:
     """One arm's steps folded per episode (episodes sorted by episode_id)."""
 
     ids: np.ndarray
@@ -386,28 +382,28 @@ class _Episodes:
     expert_steps: np.ndarray | None  # steps the expert acted (a query's hand-over: its burden)
 
     @classmethod
-    def fold(cls, steps: TableLike, rows: np.ndarray) -> _Episodes:
+    def fold(cls, steps: TableLike, rows: np.ndarray) -> Episodes:
         """Per-episode sums with bincount (vectorised over all steps of the group)."""
-        ids, inverse = np.unique(_column(steps, "episode_id")[rows], return_inverse=True)
-        queried = _column(steps, "queried")[rows].astype(bool)
-        agent = _column(steps, "agent_action")[rows]
-        oracle = _column(steps, "oracle_action")[rows]
+        ids, inverse = np.unique(column(steps, "episode_id")[rows], return_inverse=True)
+        queried = column(steps, "queried")[rows].astype(bool)
+        agent = column(steps, "agent_action")[rows]
+        oracle = column(steps, "oracle_action")[rows]
 
         def per_episode(mask: np.ndarray) -> np.ndarray:
             return np.bincount(inverse, weights=mask.astype(np.float64), minlength=ids.size)
 
         not_optimal = avoided = None
         if _has(steps, "agent_action_optimal"):
-            optimal = _column(steps, "agent_action_optimal")[rows].astype(bool)
+            optimal = column(steps, "agent_action_optimal")[rows].astype(bool)
             not_optimal = per_episode(queried & ~optimal)
         if _has(steps, "agent_would_terminate"):
-            would = _column(steps, "agent_would_terminate")[rows].astype(bool)
+            would = column(steps, "agent_would_terminate")[rows].astype(bool)
             avoided = (per_episode(queried & would) > 0).astype(np.float64)
         success = expert_steps = None
         if _has(steps, "expert_acting"):
-            expert_steps = per_episode(_column(steps, "expert_acting")[rows].astype(bool))
+            expert_steps = per_episode(column(steps, "expert_acting")[rows].astype(bool))
         if _has(steps, "raw_reward"):  # only the goal step has a positive raw reward
-            raw = _column(steps, "raw_reward")[rows].astype(np.float64)
+            raw = column(steps, "raw_reward")[rows].astype(np.float64)
             success = (per_episode(raw > 0) > 0).astype(np.float64)
         return cls(
             ids=ids,
@@ -422,13 +418,25 @@ class _Episodes:
         )
 
 
+def fold_arm(steps: TableLike, episodes: TableLike | None, group: ArmGroup) -> Episodes:
+    """One arm's per-episode sums; success comes from `episodes` when given (checked against
+    the steps' raw reward where they have it)."""
+    ep = Episodes.fold(steps, group.rows)
+    if episodes is None:
+        return ep
+    success = _success_per_episode(episodes, group.arm, ep.ids)
+    if ep.success is not None and not np.array_equal(ep.success, success):
+        raise ValueError(f"arm={group.arm!r}: success differs from the steps")
+    return replace(ep, success=success)
+
+
 def _success_per_episode(episodes: TableLike, arm: str, ids: np.ndarray) -> np.ndarray:
     """Success of each episode in `ids` from the episodes table; the id sets must agree."""
     if _num_rows(episodes) == 0:
         raise ValueError(f"episodes table has no rows for arm={arm!r}")
-    mask = _column(episodes, "arm").astype(str) == arm
-    ep_ids = _column(episodes, "episode_id")[mask]
-    success = _column(episodes, "success")[mask].astype(bool)
+    mask = column(episodes, "arm").astype(str) == arm
+    ep_ids = column(episodes, "episode_id")[mask]
+    success = column(episodes, "success")[mask].astype(bool)
     if ep_ids.size != np.unique(ep_ids).size:
         raise ValueError(f"duplicate episode ids in episodes for arm={arm!r}")
     order = np.argsort(ep_ids)
@@ -443,52 +451,168 @@ def _success_per_episode(episodes: TableLike, arm: str, ids: np.ndarray) -> np.n
 
 
 # ---------------------------------------------------------------------------------------------
+# Metric declarations: the summary and threshold tables, `core.replicated`'s ratios and every
+# report's formatting are derived from these, so a new ratio metric is one `Metric` line.
+
+PERCENT = "percent"  # a share in [0, 1]: printed as 100 x value with "%", or as points
+FRACTION = "fraction"  # a value in [0, 1] printed as is (AUROC, AUPRC)
+RATE = "rate"  # a count per episode (or per any other count), printed as is
+SECONDS = "seconds"  # a duration, printed with " s"
+UNITS = (PERCENT, FRACTION, RATE, SECONDS)
+EPISODE_SUMS = tuple(f.name for f in fields(Episodes) if f.name not in ("ids", "step_episode"))
+
+
+@dataclass(frozen=True)
+class Metric:
+    """One metric: the per-episode sums it divides, its unit, and how the report prints it."""
+
+    name: str
+    numerator: str | None  # an EPISODE_SUMS field; None: not a ratio of them (computed apart)
+    denominator: str | None  # an EPISODE_SUMS field; None: one per episode
+    unit: str  # one of UNITS
+    label: str
+    decimals: int  # as the report prints it (of 100 x value for PERCENT)
+
+    def __post_init__(self) -> None:
+        """A misspelt sum or unit fails at import, not in the report."""
+        if self.unit not in UNITS:
+            raise ValueError(f"metric {self.name!r}: unit {self.unit!r} not in {UNITS}")
+        for sum_ in (self.numerator, self.denominator):
+            if sum_ is not None and sum_ not in EPISODE_SUMS:
+                raise ValueError(f"metric {self.name!r}: {sum_!r} not in {EPISODE_SUMS}")
+        if self.numerator is None and self.denominator is not None:
+            raise ValueError(f"metric {self.name!r}: a denominator needs a numerator")
+
+    @property
+    def bounds(self) -> tuple[float, float]:
+        """The values it can take (an interval is clipped to them)."""
+        return (0.0, 1.0) if self.unit in (PERCENT, FRACTION) else (0.0, math.inf)
+
+
+# The summary table's metrics, in its order: the ratios, then the scores' ranking quality
+# (`_ranking_with_ci`).
+METRIC_DEFS: tuple[Metric, ...] = (
+    Metric(QUERYING_ACCURACY, "wrong", "queries", PERCENT,
+           "Querying accuracy (intended != oracle)", 1),
+    Metric(QUERYING_NOT_OPTIMAL, "not_optimal", "queries", PERCENT,
+           "Queried steps with a non-optimal intended action", 1),
+    Metric(TERMINAL_AVOIDANCE, "avoided", None, PERCENT, "Terminal-state avoidance", 1),
+    Metric(SUCCESS_RATE, "success", None, PERCENT, "Success rate", 1),
+    Metric(QUERIES_PER_EPISODE, "queries", None, RATE, "Queries per episode", 3),
+    Metric(EXPERT_STEPS_PER_EPISODE, "expert_steps", None, RATE, "Expert steps per episode", 3),
+    Metric(AUROC_NOT_OPTIMAL, None, None, FRACTION, "AUROC not optimal", 3),
+    Metric(AUPRC_NOT_OPTIMAL, None, None, FRACTION, "AUPRC not optimal", 3),
+    Metric(AUROC_WOULD_TERMINATE, None, None, FRACTION, "AUROC would terminate", 3),
+    Metric(AUPRC_WOULD_TERMINATE, None, None, FRACTION, "AUPRC would terminate", 3),
+)  # fmt: skip
+# What `expert_table` adds for `hilq console`'s arms (printed like the others).
+EXPERT_DEFS: tuple[Metric, ...] = (
+    Metric(AGREEMENT_WITH_ORACLE, None, None, PERCENT, "Agreement with A*", 1),
+    Metric(MEDIAN_LATENCY_S, None, None, SECONDS, "Median answer latency", 2),
+)
+METRICS: tuple[str, ...] = tuple(m.name for m in METRIC_DEFS)
+
+
+def ratio_metrics() -> tuple[Metric, ...]:
+    """The declared ratios of per-episode sums, in declaration order."""
+    return tuple(m for m in METRIC_DEFS if m.numerator is not None)
+
+
+def metric_def(name: str) -> Metric:
+    """The declaration of metric `name`; an undeclared name is an error."""
+    for m in (*METRIC_DEFS, *EXPERT_DEFS):
+        if m.name == name:
+            return m
+    raise ValueError(f"undeclared metric {name!r}")
+
+
+def _ratio_sums(ep: Episodes, metric: Metric) -> tuple[np.ndarray, np.ndarray] | None:
+    """A ratio metric's per-episode numerator and denominator; None if the steps lacked a
+    column that one needs."""
+    if metric.numerator is None:
+        raise ValueError(f"metric {metric.name!r} is not a ratio of per-episode sums")
+    num = getattr(ep, metric.numerator)
+    den = np.ones(ep.ids.size) if metric.denominator is None else getattr(ep, metric.denominator)
+    return None if num is None or den is None else (num, den)
+
+
+def format_value(
+    metric: str | Metric,
+    value: float | None,
+    *,
+    points: bool = False,
+    signed: bool = False,
+    decimals: int | None = None,
+) -> str:
+    """One value as the reports print it, in the metric's unit with its decimals: a PERCENT
+    metric as "12.3%", or with `points` as "12.3" (a difference: `signed`, "+1.2"); "n/a" if
+    undefined."""
+    m = metric if isinstance(metric, Metric) else metric_def(metric)
+    if value is None or not math.isfinite(value):
+        return "n/a"
+    spec = f"{'+' if signed else ''}.{m.decimals if decimals is None else decimals}f"
+    if m.unit == PERCENT:
+        text = format(100 * value, spec)
+        return text if points else f"{text}%"
+    text = format(value, spec)
+    return f"{text} s" if m.unit == SECONDS else text
+
+
+def format_interval(
+    metric: str | Metric,
+    value: float | None,
+    low: float | None,
+    high: float | None,
+    *,
+    points: bool = False,
+    signed: bool = False,
+    decimals: int | None = None,
+    suffix: str = "",
+) -> str:
+    """ "value`suffix` [low, high]", each as `format_value` prints it; "n/a" alone if the value
+    is undefined."""
+    if value is None or not math.isfinite(value):
+        return "n/a"
+
+    def one(x: float | None) -> str:
+        return format_value(metric, x, points=points, signed=signed, decimals=decimals)
+
+    return f"{one(value)}{suffix} [{one(low)}, {one(high)}]"
+
+
+# ---------------------------------------------------------------------------------------------
 # Public tables
 
 
 def _group_metrics(
     steps: TableLike,
     episodes: TableLike | None,
-    group: _Group,
+    group: ArmGroup,
     counts: np.ndarray | None,
     confidence: float,
     ranking_ci: bool,
 ) -> list[tuple[str, _Stat, float]]:
-    """(metric, (value, lo, hi), n) for one arm, in METRICS order."""
+    """(metric, (value, lo, hi), n) for one arm: the ratio metrics in declaration order (n:
+    their denominator), then the ranking metrics (n: steps); those whose columns the steps
+    lack are left out."""
     rows = group.rows
-    ep = _Episodes.fold(steps, rows)
-    n_ep, n_queries, ones = ep.ids.size, ep.queries.sum(), np.ones(ep.ids.size)
-    out: list[tuple[str, _Stat, float]] = [
-        (QUERYING_ACCURACY, _ratio_with_ci(ep.wrong, ep.queries, counts, confidence), n_queries)
-    ]
-    if ep.not_optimal is not None:
-        stat = _ratio_with_ci(ep.not_optimal, ep.queries, counts, confidence)
-        out.append((QUERYING_NOT_OPTIMAL, stat, n_queries))
-    if ep.avoided is not None:
-        out.append((TERMINAL_AVOIDANCE, _ratio_with_ci(ep.avoided, ones, counts, confidence), n_ep))
-    success = ep.success
-    if episodes is not None:
-        from_episodes = _success_per_episode(episodes, group.arm, ep.ids)
-        if success is not None and not np.array_equal(success, from_episodes):
-            raise ValueError(f"arm={group.arm!r}: success differs from the steps")
-        success = from_episodes
-    if success is not None:
-        out.append((SUCCESS_RATE, _ratio_with_ci(success, ones, counts, confidence), n_ep))
-    out.append((QUERIES_PER_EPISODE, _ratio_with_ci(ep.queries, ones, counts, confidence), n_ep))
-    if ep.expert_steps is not None:
-        stat = _ratio_with_ci(ep.expert_steps, ones, counts, confidence)
-        out.append((EXPERT_STEPS_PER_EPISODE, stat, n_ep))
+    ep = fold_arm(steps, episodes, group)
+    out: list[tuple[str, _Stat, float]] = []
+    for metric in ratio_metrics():
+        sums = _ratio_sums(ep, metric)
+        if sums is not None:
+            out.append((metric.name, _ratio_with_ci(*sums, counts, confidence), sums[1].sum()))
     if not _has(steps, "score"):
         return out
-    scores = _column(steps, "score")[rows].astype(np.float64)
+    scores = column(steps, "score")[rows].astype(np.float64)
     labels = [
         ("agent_action_optimal", True, AUROC_NOT_OPTIMAL, AUPRC_NOT_OPTIMAL),
         ("agent_would_terminate", False, AUROC_WOULD_TERMINATE, AUPRC_WOULD_TERMINATE),
     ]
-    for column, negate, auc_name, ap_name in labels:
-        if not _has(steps, column):
+    for label_column, negate, auc_name, ap_name in labels:
+        if not _has(steps, label_column):
             continue
-        label = _column(steps, column)[rows].astype(bool)
+        label = column(steps, label_column)[rows].astype(bool)
         auc, ap = _ranking_with_ci(
             scores,
             ~label if negate else label,
@@ -512,13 +636,13 @@ def summary_table(
     """One row per (arm, metric): value, ci_low, ci_high, n (denominator), n_episodes."""
     for table in (steps, episodes):
         if table is not None:
-            _require_single(table, "split")
-            _require_single(table, "study")
+            require_single(table, "split")
+            require_single(table, "study")
     if n_resamples < 0 or not 0.0 < confidence < 1.0:
         raise ValueError("need n_resamples >= 0 and 0 < confidence < 1")
     records: list[dict[str, object]] = []
-    for group in _groups(steps):
-        n_ep = np.unique(_column(steps, "episode_id")[group.rows]).size
+    for group in arm_groups(steps):
+        n_ep = np.unique(column(steps, "episode_id")[group.rows]).size
         # A fresh generator per arm: results do not depend on which other arms are present.
         rng = np.random.default_rng(seed)
         counts = bootstrap_counts(n_ep, n_resamples, rng) if n_resamples else None
@@ -543,13 +667,18 @@ def summary_table(
     return frame.astype({"tau": "float64", "value": "float64", "n": "int64"})
 
 
-def threshold_table(steps: TableLike) -> pd.DataFrame:
-    """Per arm of a tau grid: query rate, queries per episode and querying accuracy."""
-    _require_single(steps, "split")
-    _require_single(steps, "study")
+def threshold_table(steps: TableLike, episodes: TableLike | None = None) -> pd.DataFrame:
+    """Per arm of a tau grid: step and query counts, query rate (per step), mean length and
+    the point value of every ratio metric (NaN where the steps lack its column; success from
+    `episodes` when given, as in `summary_table`)."""
+    for table in (steps, episodes):
+        if table is not None:
+            require_single(table, "split")
+            require_single(table, "study")
+    ratios = ratio_metrics()
     records = []
-    for group in _groups(steps):
-        ep = _Episodes.fold(steps, group.rows)
+    for group in arm_groups(steps):
+        ep = fold_arm(steps, episodes, group)
         n_steps, n_queries = ep.steps.sum(), ep.queries.sum()
         record: dict[str, object] = dict(
             arm=group.arm,
@@ -558,16 +687,17 @@ def threshold_table(steps: TableLike) -> pd.DataFrame:
             n_episodes=ep.ids.size,
             n_steps=int(n_steps),
             n_queries=int(n_queries),
-            query_rate=float(_ratio(np.array(n_queries), np.array(n_steps))),
-            queries_per_episode=n_queries / ep.ids.size,
-            querying_accuracy=float(_ratio(np.array(ep.wrong.sum()), np.array(n_queries))),
+            query_rate=float(ratio(np.array(n_queries), np.array(n_steps))),
+            mean_length=float(n_steps / ep.ids.size),
         )
-        if ep.not_optimal is not None:
-            record[QUERYING_NOT_OPTIMAL] = float(
-                _ratio(np.array(ep.not_optimal.sum()), np.array(n_queries))
-            )
+        for metric in ratios:
+            sums = _ratio_sums(ep, metric)
+            if sums is not None:
+                num, den = sums
+                record[metric.name] = float(ratio(np.array(num.sum()), np.array(den.sum())))
         records.append(record)
-    return pd.DataFrame.from_records(records, columns=_THRESHOLD_COLUMNS)
+    columns = [*_THRESHOLD_COLUMNS, *(m.name for m in ratios)]
+    return pd.DataFrame.from_records(records, columns=columns)
 
 
 EXPERT_COLUMNS: tuple[str, ...] = (
@@ -591,12 +721,12 @@ def expert_table(
     (shadow) answer on those steps, with an episode-bootstrap CI, and the median answer latency
     (NaN where no person answered). Used for `hilq console`'s human arms."""
     records: list[dict[str, object]] = []
-    for group in _groups(steps):
+    for group in arm_groups(steps):
         rows = group.rows
-        ids, inverse = np.unique(_column(steps, "episode_id")[rows], return_inverse=True)
-        acting = _column(steps, "expert_acting")[rows].astype(bool)
+        ids, inverse = np.unique(column(steps, "episode_id")[rows], return_inverse=True)
+        acting = column(steps, "expert_acting")[rows].astype(bool)
         agree = acting & (
-            _column(steps, "executed_action")[rows] == _column(steps, "oracle_action")[rows]
+            column(steps, "executed_action")[rows] == column(steps, "oracle_action")[rows]
         )
 
         per_episode = [
