@@ -14,7 +14,7 @@ from estimators.epinet.config import (
     EpinetStageConfig,
     EpinetTrainConfig,
 )
-from estimators.epinet.estimator import EpinetEstimator, default_name, draw_index_bank
+from estimators.epinet.estimator import EpinetEstimator, default_name
 from estimators.epinet.network import (
     EpinetParams,
     index_mean,
@@ -37,6 +37,7 @@ from estimators.epinet.train import (
     fit,
     match_prior_scale,
 )
+from estimators.index_bank import draw_index_bank
 
 __all__ = [
     "FORMAT_VERSION",

@@ -17,14 +17,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from agents import StepOut
-from estimators.base import (
-    ArtifactError,
-    BaseEstimator,
-    EstimatorError,
-    StageOutputs,
-    StepContext,
-    per_step_hash,
-)
+from estimators.base import ArtifactError, BaseEstimator, EstimatorError, StageOutputs, StepContext
 from estimators.epinet.config import (
     EpinetConfig,
     EpinetMeanConfig,
@@ -34,6 +27,7 @@ from estimators.epinet.config import (
 )
 from estimators.epinet.network import EpinetParams, index_mean, index_std, make_epinet, predict
 from estimators.epinet.params_io import load_params
+from estimators.index_bank import IndexBank
 
 _STATISTICS = {"std": index_std, "mean": index_mean}
 
@@ -51,12 +45,6 @@ def _compiled(
         return reduce(predict(net, train, prior, h, z))
 
     return jax.jit(scores), jax.jit(functools.partial(predict, net))
-
-
-def draw_index_bank(config: EpinetConfig, index_dim: int) -> np.ndarray:
-    """float32 [bank, M, index_dim] standard normal indices from numpy's `default_rng(seed)`."""
-    shape = (config.index_bank_size, config.n_index_samples, index_dim)
-    return np.random.default_rng(config.seed).standard_normal(shape, dtype=np.float32)
 
 
 def default_name(config: EpinetConfig) -> str:
@@ -85,7 +73,7 @@ class EpinetEstimator(BaseEstimator):
         self.config = config or EpinetConfig()
         self.name = name or default_name(self.config)
         self.feature_dim = params.config.feature_dim
-        self._bank = draw_index_bank(self.config, params.config.index_dim)
+        self._bank = IndexBank(self.config, params.config.index_dim)
         self._train = jax.tree.map(jnp.asarray, params.train)
         self._prior = jax.tree.map(jnp.asarray, params.prior)
         self._scores, self._predict = _compiled(params.config, self.config.statistic)
@@ -131,19 +119,12 @@ class EpinetEstimator(BaseEstimator):
     ) -> np.ndarray:
         """float64 [B] scores of features [B, F], row b with bank set `index_sets[b]` (0)."""
         h = self._check_features(features)
-        sets = np.zeros(h.shape[0], np.int64) if index_sets is None else np.asarray(index_sets)
-        if sets.shape != (h.shape[0],):
-            raise EstimatorError(f"index_sets must be [{h.shape[0]}], got {sets.shape}")
-        if self._bank.shape[0] == 1:  # one fixed set: shared by the batch (a faster product)
-            z = self._bank[0][:, None, :]
-        else:
-            z = np.swapaxes(self._bank[sets % self._bank.shape[0]], 0, 1)  # [M, B, D]
+        z = self._bank.indices(h.shape[0], index_sets)
         return np.asarray(self._scores(self._train, self._prior, h, z), dtype=np.float64)
 
     def index_sets(self, context: StepContext) -> np.ndarray:
         """int64 [B]: the bank set each env's step uses."""
-        n = np.uint64(self.config.index_bank_size)
-        return (per_step_hash(self.config.seed, context) % n).astype(np.int64)
+        return self._bank.index_sets(context)
 
     def _check_features(self, features: np.ndarray) -> np.ndarray:
         """float32 [B, F] features, or a clear error."""

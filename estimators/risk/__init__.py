@@ -1,5 +1,6 @@
 """The risk estimator: a classifier of the frozen agent's mistakes, with an epinet on top."""
 
+from estimators.index_bank import draw_index_bank
 from estimators.risk.config import (
     RiskConfig,
     RiskHazardConfig,
@@ -8,7 +9,7 @@ from estimators.risk.config import (
     RiskTrainConfig,
 )
 from estimators.risk.data import TARGETS, RiskData, Target
-from estimators.risk.estimator import RiskEpinetEstimator, RiskEstimator, draw_index_bank
+from estimators.risk.estimator import RiskEpinetEstimator, RiskEstimator
 from estimators.risk.network import (
     RiskParams,
     init_params,

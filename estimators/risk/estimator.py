@@ -12,14 +12,8 @@ import jax.numpy as jnp
 import numpy as np
 
 from agents import StepOut
-from estimators.base import (
-    ArtifactError,
-    BaseEstimator,
-    EstimatorError,
-    StageOutputs,
-    StepContext,
-    per_step_hash,
-)
+from estimators.base import ArtifactError, BaseEstimator, EstimatorError, StageOutputs, StepContext
+from estimators.index_bank import IndexBank
 from estimators.risk.config import RiskConfig, RiskHazardConfig, RiskNetworkConfig
 from estimators.risk.data import TARGETS
 from estimators.risk.network import RiskParams, classify, make_risk_network, predict
@@ -36,12 +30,6 @@ def _compiled(config: RiskNetworkConfig) -> tuple[Callable, Callable]:
         return jax.nn.sigmoid(classify(net, classifier, features, logits, intended).logits)
 
     return jax.jit(probabilities), jax.jit(functools.partial(predict, net))
-
-
-def draw_index_bank(config: RiskConfig, index_dim: int) -> np.ndarray:
-    """float32 [bank, M, index_dim] standard normal indices from numpy's `default_rng(seed)`."""
-    shape = (config.index_bank_size, config.n_index_samples, index_dim)
-    return np.random.default_rng(config.seed).standard_normal(shape, dtype=np.float32)
 
 
 class _RiskBase(BaseEstimator):
@@ -131,7 +119,7 @@ class RiskEpinetEstimator(_RiskBase):
 
     def __init__(self, params: RiskParams, config: RiskConfig | None = None):
         super().__init__(params, config)
-        self._bank = draw_index_bank(self.config, params.config.index_dim)
+        self._bank = IndexBank(self.config, params.config.index_dim)
 
     def index_logits(
         self,
@@ -142,20 +130,12 @@ class RiskEpinetEstimator(_RiskBase):
     ) -> np.ndarray:
         """float32 [M, B, T]: logit(x, z) of row b with the bank's set `index_sets[b]` (0)."""
         inputs = self._check_inputs(features, logits, intended)
-        batch = features.shape[0]
-        sets = np.zeros(batch, np.int64) if index_sets is None else np.asarray(index_sets)
-        if sets.shape != (batch,):
-            raise EstimatorError(f"index_sets must be [{batch}], got {sets.shape}")
-        if self._bank.shape[0] == 1:  # one fixed set: shared by the batch (a faster product)
-            z = self._bank[0][:, None, :]
-        else:
-            z = np.swapaxes(self._bank[sets % self._bank.shape[0]], 0, 1)  # [M, B, D]
+        z = self._bank.indices(features.shape[0], index_sets)
         return np.asarray(self._predict(self._parts, *inputs, z))
 
     def index_sets(self, context: StepContext) -> np.ndarray:
         """int64 [B]: the bank set each env's step uses."""
-        n = np.uint64(self.config.index_bank_size)
-        return (per_step_hash(self.config.seed, context) % n).astype(np.int64)
+        return self._bank.index_sets(context)
 
     def _score(self, obs: np.ndarray, step_out: StepOut, context: StepContext) -> np.ndarray:
         """The mean target probability over each step's index set."""
