@@ -76,7 +76,7 @@ class NpzFormat(Generic[C]):
             raise self.error(f"{path} is not a readable .npz file: {err}") from err
         fmt = self._scalar(arrays, "__format__", path)
         if fmt != self.name:
-            raise self.error(f"{path} is not a {self.label} parameter file (format {fmt!r})")
+            raise self.error(f"{path} is not {self._a_label} parameter file (format {fmt!r})")
         version = int(self._scalar(arrays, "__version__", path))
         if version != self.version:
             raise self.error(
@@ -93,10 +93,15 @@ class NpzFormat(Generic[C]):
         self._check_against_config(parts, config, path)
         return Decoded(config, parts, meta)
 
+    @property
+    def _a_label(self) -> str:
+        """The label with its article, for messages ("a risk", "an epinet")."""
+        return f"{'an' if self.label[:1] in 'aeiou' else 'a'} {self.label}"
+
     def _scalar(self, arrays: dict[str, np.ndarray], key: str, path: Path) -> Any:
         """A 0-d entry as a Python value, or a clear error."""
         if key not in arrays or arrays[key].shape != ():
-            raise self.error(f"{path} lacks the {key} entry of a {self.label} parameter file")
+            raise self.error(f"{path} lacks the {key} entry of {self._a_label} parameter file")
         return arrays[key].item()
 
     def _unflatten(

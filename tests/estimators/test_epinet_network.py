@@ -3,7 +3,9 @@
 from __future__ import annotations
 
 import functools
+import io
 import json
+from pathlib import Path
 
 import jax
 import jax.numpy as jnp
@@ -177,6 +179,34 @@ def test_parameters_round_trip(tmp_path):
         EpinetEstimator(params, SCORING).score_features(h),
         EpinetEstimator(loaded, SCORING).score_features(h),
     )
+
+
+V1_FILE = Path(__file__).resolve().parents[1] / "data" / "epinet_params_v1.npz"
+V1_CONFIG = EpinetNetworkConfig(
+    feature_dim=3,
+    torso_hiddens=(4,),
+    index_dim=2,
+    train_hiddens=(3,),
+    prior_hiddens=(2,),
+    prior_scale=2.5,
+)
+
+
+def test_a_file_of_the_writer_before_npzformat_loads_and_encodes_back_alike():
+    # tests/data/epinet_params_v1.npz: initial_params(V1_CONFIG, seed=5), written by params_io's
+    # own encoder before it moved onto estimators.params_npz (studies on disk hold such files).
+    loaded = load_params(V1_FILE)
+    assert loaded.config == V1_CONFIG
+    assert loaded.meta == {"writer": "params_io before NpzFormat", "epochs": 1}
+    with np.load(V1_FILE) as data:
+        stored = {k: data[k] for k in data.files}
+    with np.load(io.BytesIO(encode_params(loaded))) as again:
+        assert again.files == list(stored)
+        for key, value in stored.items():
+            assert again[key].dtype == value.dtype, key
+            np.testing.assert_array_equal(again[key], value)
+    h = np.random.default_rng(0).normal(size=(4, 3)).astype(np.float32)
+    assert np.isfinite(EpinetEstimator(loaded, SCORING).score_features(h)).all()
 
 
 def rewrite(src, dst, **changes):
