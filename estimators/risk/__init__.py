@@ -1,6 +1,7 @@
 """The risk estimator: a classifier of the frozen agent's mistakes, with an epinet on top."""
 
 from estimators.index_bank import draw_index_bank
+from estimators.ranking import auroc, average_precision
 from estimators.risk.config import (
     RiskConfig,
     RiskHazardConfig,
@@ -23,7 +24,7 @@ from estimators.risk.params_io import (
     encode_risk_params,
     load_risk_params,
 )
-from estimators.risk.train import RiskFitResult, auroc, average_precision, fit_risk
+from estimators.risk.train import RiskFitResult, fit_risk
 
 __all__ = [
     "FORMAT_VERSION",

@@ -24,6 +24,7 @@ import numpy as np
 import optax
 
 from estimators.base import EstimatorError
+from estimators.ranking import ranking_metrics
 from estimators.risk.config import RiskNetworkConfig, RiskTrainConfig
 from estimators.risk.data import TARGETS, RiskData
 from estimators.risk.loss import classifier_loss, epinet_loss, positive_weights
@@ -46,47 +47,8 @@ class RiskFitResult:
 
     params: RiskParams
     loss_history: dict[str, np.ndarray]  # per phase: float64 [epochs]
-    holdout: dict[str, float]  # e.g. "auroc_terminate", "auprc_terminate_epinet"; NaN: one class
+    holdout: dict[str, float]  # "auroc_<target>[_epinet]", "auprc_..."; NaN: one class or NaN p
     wall_s: float
-
-
-def auroc(scores: np.ndarray, labels: np.ndarray) -> float:
-    """Mann-Whitney AUROC of scores [N] for bool labels [N], ties averaged; NaN if one class."""
-    labels = np.asarray(labels, bool)
-    n_pos = int(labels.sum())
-    n_neg = labels.size - n_pos
-    if n_pos == 0 or n_neg == 0:
-        return float("nan")
-    ranks = _average_ranks(np.asarray(scores, np.float64))
-    return float((ranks[labels].sum() - n_pos * (n_pos + 1) / 2) / (n_pos * n_neg))
-
-
-def average_precision(scores: np.ndarray, labels: np.ndarray) -> float:
-    """Average precision (sklearn's: step-wise over distinct thresholds, ties grouped); NaN if
-    one class."""
-    labels = np.asarray(labels, bool)
-    n_pos = int(labels.sum())
-    if n_pos == 0 or n_pos == labels.size:
-        return float("nan")
-    scores = np.asarray(scores, np.float64)
-    order = np.argsort(-scores, kind="stable")
-    s, y = scores[order], labels[order]
-    last = np.r_[s[1:] != s[:-1], True]  # the last row of each group of tied scores
-    tp = np.cumsum(y)[last]
-    seen = np.flatnonzero(last) + 1
-    recall_step = np.diff(np.r_[0, tp]) / n_pos
-    return float(np.sum(recall_step * tp / seen))
-
-
-def _average_ranks(x: np.ndarray) -> np.ndarray:
-    """1-based ranks of x [N], tied values sharing their mean rank."""
-    order = np.argsort(x, kind="stable")
-    s = x[order]
-    starts = np.flatnonzero(np.r_[True, s[1:] != s[:-1]])
-    ends = np.r_[starts[1:], s.size]
-    ranks = np.empty(x.size, np.float64)
-    ranks[order] = np.repeat((starts + ends + 1) / 2.0, ends - starts)
-    return ranks
 
 
 def _optimizer(learning_rate: float, weight_decay: float) -> optax.GradientTransformation:
@@ -205,8 +167,11 @@ def holdout_metrics(params: RiskParams, data: RiskData, seed: int = 0) -> dict[s
     out: dict[str, float] = {}
     for t, target in enumerate(TARGETS):
         for suffix, p in zip(("", "_epinet"), probs, strict=True):
-            out[f"auroc_{target}{suffix}"] = auroc(p[:, t], data.labels[:, t])
-            out[f"auprc_{target}{suffix}"] = average_precision(p[:, t], data.labels[:, t])
+            scores, labels = p[:, t], data.labels[:, t]
+            # The ranking rejects NaN scores: a diverged fit's probabilities get no figures.
+            nan = np.isnan(scores).any()
+            auc, ap = (np.nan, np.nan) if nan else ranking_metrics(scores, labels)
+            out[f"auroc_{target}{suffix}"], out[f"auprc_{target}{suffix}"] = auc, ap
     return {k: out[k] for k in keys}
 
 

@@ -37,7 +37,8 @@ from estimators.risk import (
     load_risk_params,
 )
 from estimators.risk.loss import bce_loss, classifier_loss, epinet_loss, positive_weights
-from estimators.risk.network import classify, make_risk_network
+from estimators.risk.network import RiskParams, classify, make_risk_network
+from estimators.risk.train import holdout_metrics
 from tests.estimators.helpers import TINY_NETWORK, fake_step_out
 
 FEATURES = TINY_NETWORK.gru_hidden  # 32: the tiny policy's GRU size
@@ -215,6 +216,63 @@ def test_ranking_metrics_match_their_definitions():
     assert np.isnan(auroc(s, np.zeros(4, bool))) and np.isnan(
         average_precision(s, np.ones(4, bool))
     )
+
+
+def risk_fit_ranking_before_issue_23(scores, labels) -> tuple[float, float]:
+    """(AUROC, AP) as `estimators.risk.train` computed them before it used `estimators.ranking`."""
+    labels, scores = np.asarray(labels, bool), np.asarray(scores, np.float64)
+    n_pos = int(labels.sum())
+    n_neg = labels.size - n_pos
+    if n_pos == 0 or n_neg == 0:
+        return float("nan"), float("nan")
+    order = np.argsort(scores, kind="stable")  # average ranks, ties sharing their mean rank
+    s = scores[order]
+    starts = np.flatnonzero(np.r_[True, s[1:] != s[:-1]])
+    ends = np.r_[starts[1:], s.size]
+    ranks = np.empty(scores.size, np.float64)
+    ranks[order] = np.repeat((starts + ends + 1) / 2.0, ends - starts)
+    auc = float((ranks[labels].sum() - n_pos * (n_pos + 1) / 2) / (n_pos * n_neg))
+    order = np.argsort(-scores, kind="stable")
+    s, y = scores[order], labels[order]
+    last = np.r_[s[1:] != s[:-1], True]
+    tp = np.cumsum(y)[last]
+    seen = np.flatnonzero(last) + 1
+    return auc, float(np.sum(np.diff(np.r_[0, tp]) / n_pos * tp / seen))
+
+
+def test_the_shared_ranking_gives_the_risk_fit_s_figures_of_before():
+    rng = np.random.default_rng(1)
+    for k in range(60):
+        n = int(rng.integers(2, 2000))
+        if k % 2:  # heavy ties
+            scores = rng.integers(0, 8, n) / 8
+        else:  # float32 sigmoid probabilities, as the fit's
+            scores = np.asarray(jax.nn.sigmoid(rng.normal(size=n).astype(np.float32)), np.float64)
+        labels = rng.random(n) < rng.uniform(0.05, 0.95)
+        old_auc, old_ap = risk_fit_ranking_before_issue_23(scores, labels)
+        np.testing.assert_equal(auroc(scores, labels), old_auc)  # the same, bit for bit
+        # AP adds the same terms in another order: equal but for the last bits.
+        assert average_precision(scores, labels) == pytest.approx(old_ap, rel=1e-14, nan_ok=True)
+
+
+def test_held_out_figures_of_nan_probabilities_are_nan():
+    params = initial_params(SMALL, seed=0)
+    broken = RiskParams(
+        SMALL,
+        jax.tree.map(lambda w: np.full_like(w, np.nan), params.classifier),
+        params.epinet,
+        params.prior,
+    )
+    rng = np.random.default_rng(0)
+    data = RiskData(
+        rng.normal(size=(8, 12)).astype(np.float32),
+        np.zeros((8, 3), np.float32),
+        np.zeros(8, np.int64),
+        rng.random((8, len(TARGETS))) < 0.5,
+        np.arange(8, dtype=np.int64),
+    )
+    figures = holdout_metrics(broken, data)
+    assert figures and all(np.isnan(v) for v in figures.values())
 
 
 def test_losses_weight_positives_stop_the_prior_and_check_shapes():
