@@ -22,6 +22,7 @@ import numpy as np
 from agents.policy import Policy
 from core.atomic import atomic_write
 from core.rollout import LoopConfig, LoopResult, StepBatch, run_episodes
+from envs.hazard_grid import HAZARDS
 from envs.spec import EnvSpec
 from estimators.base import EstimatorError
 from estimators.epinet import EpinetStageConfig, FitResult, encode_params, fit
@@ -34,8 +35,6 @@ from estimators.risk import (
     fit_risk,
 )
 from estimators.simple import RandomConfig, RandomEstimator
-
-HAZARDS = ("lava", "ball")  # the terminations the `hazard` target counts
 
 
 @dataclass(frozen=True, eq=False)
@@ -173,7 +172,8 @@ def risk_labels(
     ends = {e: i for i, e in enumerate(episodes["episode_id"].tolist())}
     where = np.array([ends[e] for e in steps["episode_id"].tolist()], dtype=np.int64)
     length = episodes["length"][where].astype(np.int64)
-    hazard_end = np.isin(episodes["termination"].astype(str), HAZARDS)[where]
+    # The terminations the `hazard` target counts (np.isin takes a sequence, not a set).
+    hazard_end = np.isin(episodes["termination"].astype(str), sorted(HAZARDS))[where]
     columns = {
         "not_optimal": ~steps["agent_action_optimal"].astype(bool),
         "terminate": steps["agent_would_terminate"].astype(bool),

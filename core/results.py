@@ -27,6 +27,7 @@ import pyarrow.compute as pc
 import pyarrow.parquet as pq
 
 from core.atomic import atomic_write
+from envs.hazard_grid import TERMINATIONS
 
 Kind = Literal["steps", "episodes"]
 TableLike = pa.Table | pd.DataFrame | Mapping[str, Any]
@@ -37,7 +38,6 @@ KINDS: tuple[str, ...] = ("steps", "episodes")
 # "console": episodes a person played as the expert (`hilq console`), from their own seed range.
 SPLITS: tuple[str, ...] = ("validation", "test", "console")
 EXPERTS: tuple[str, ...] = ("oracle", "human")  # who acts when the agent asks
-TERMINATIONS: tuple[str, ...] = ("goal", "lava", "ball", "timeout")
 PARTITION_COLUMNS: tuple[str, ...] = ("arm", "split")
 # steps/2 added raw_reward (so success is recomputable from steps alone) and expert_acting;
 # steps/3 and episodes/2 key rows by arm id (with method, agent and tau as values);

@@ -6,13 +6,10 @@ from typing import Any
 
 from ray.rllib.callbacks.callbacks import RLlibCallback
 
-OUTCOMES = ("goal", "lava", "ball", "timeout")
-METRIC_NAMES = {
-    "goal": "hilq_success",
-    "lava": "hilq_lava",
-    "ball": "hilq_ball",
-    "timeout": "hilq_timeout",
-}
+from envs.hazard_grid import TERMINATIONS
+
+# The metric of each termination: hilq_success (a goal), hilq_lava, hilq_ball, hilq_timeout.
+METRIC_NAMES = {t: "hilq_success" if t == "goal" else f"hilq_{t}" for t in TERMINATIONS}
 
 
 class HazardMetricsCallback(RLlibCallback):

@@ -241,7 +241,7 @@ def _status(args: argparse.Namespace) -> int:
 
 def _demo(args: argparse.Namespace) -> int:
     """Run the oracle alone on seeded episodes and compare with the exact ceiling."""
-    from envs import HazardGridEnv
+    from envs import TERMINATIONS, HazardGridEnv
     from envs.oracle import exact_success_rate, query
 
     env = HazardGridEnv()
@@ -264,7 +264,7 @@ def _demo(args: argparse.Namespace) -> int:
     wall = time.perf_counter() - start
     n = args.episodes
     print(f"oracle={args.oracle}: {n} episodes, {steps} steps in {wall:.1f} s")
-    for cause in ("goal", "lava", "ball", "timeout"):
+    for cause in TERMINATIONS:
         print(f"  {cause:8s} {causes[cause]:5d}  ({100 * causes[cause] / n:.1f}%)")
     print(f"exact success ceiling (value iteration): {100 * exact_success_rate():.2f}%")
     return 0

@@ -26,6 +26,7 @@ from agents.rl_module import ModuleConfig, PPOGRUModule
 from core.arms import replicate_arm, unregularized_agent
 from core.atomic import atomic_write
 from envs.spec import EnvSpec
+from orchestrator.callbacks import METRIC_NAMES, HazardMetricsCallback, IdleCoreThreads
 from orchestrator.config import TrainConfig
 from orchestrator.interrupts import Interrupted, tune_fit
 from orchestrator.paths import CHECKPOINTS_FILE, CURVES_FILE
@@ -101,8 +102,6 @@ def build_ppo_config(cfg: TrainConfig, spec: TrialSpec):
     """The RLlib PPOConfig of one trial (the same for all trials but for seed and switches)."""
     from ray.rllib.algorithms.ppo import PPOConfig
     from ray.rllib.core.rl_module.rl_module import RLModuleSpec
-
-    from orchestrator.callbacks import HazardMetricsCallback, IdleCoreThreads
 
     ppo = cfg.ppo
     return (
@@ -356,10 +355,8 @@ CURVE_COLUMNS = {
     STEPS_KEY: "env_steps",
     "env_runners/episode_return_mean": "return_mean",
     "env_runners/episode_len_mean": "episode_len_mean",
-    "env_runners/hilq_success": "success_rate",
-    "env_runners/hilq_lava": "lava_rate",
-    "env_runners/hilq_ball": "ball_rate",
-    "env_runners/hilq_timeout": "timeout_rate",
+    # hilq_success -> success_rate, hilq_lava -> lava_rate, ... (one per termination)
+    **{f"env_runners/{m}": f"{m.removeprefix('hilq_')}_rate" for m in METRIC_NAMES.values()},
     "learners/default_policy/padded_share": "padded_share",
     "hilq_torch_threads": "torch_threads",
     "time_this_iter_s": "iteration_s",
