@@ -75,10 +75,6 @@ def won_lost(
     return (wins, losses) if found else None
 
 
-def _pct(x: float) -> str:
-    return "n/a" if not np.isfinite(x) else f"{100 * x:.1f}%"
-
-
 def _cell(pooled: Pooled, key: str, rate: bool, signed: bool = False) -> str:
     """`value [lo, hi]` of one pooled statistic (percent, or a plain number for rates)."""
     hit = pooled.get(key)

@@ -118,9 +118,7 @@ def difference_pairs(methods: list[str], names: list[str]) -> list[tuple[str, st
             pairs.append(("epinet", "ensemble", metric))
         if "ensemble" in methods and ENSEMBLE_WITH_ACTOR in names:
             pairs.append((ENSEMBLE_WITH_ACTOR, "ensemble", metric))
-    ranked = [
-        m for m in [*methods, *([ENSEMBLE_WITH_ACTOR] if ENSEMBLE_WITH_ACTOR in names else [])]
-    ]
+    ranked = [*methods, *([ENSEMBLE_WITH_ACTOR] if ENSEMBLE_WITH_ACTOR in names else [])]
     pairs += [(m, AGENT_ALONE, metrics.SUCCESS_RATE) for m in ranked]
     if "epinet" in methods:
         pairs += [("epinet", m, metrics.SUCCESS_RATE) for m in ranked if m != "epinet"]
