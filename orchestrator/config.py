@@ -288,10 +288,13 @@ class ThresholdStage(_Strict):
         "paper",
         pattern="^(paper|lcb|success|budget)$",
         description="paper: best accuracy in the band; lcb: best lower 95% bound of it; "
-        "success: best validation success in the band",
+        "success: best validation success in the band; budget: the tau whose queries per "
+        "episode match target_queries",
     )
     query_band: tuple[float, float] = Field(
-        (0.2, 0.4), description="paper rule: allowed queries per episode (paper 3.3)"
+        (0.2, 0.4),
+        description="allowed queries per episode (paper 3.3): the band of paper, lcb and success, "
+        "auto grids and the report's payoff goals",
     )
     target_queries: float = Field(0.3, gt=0, description="budget rule: target queries per episode")
     random_matches: str = Field(
@@ -435,7 +438,7 @@ class StudyConfig(_Strict):
     num_cpus: int | None = Field(None, ge=1, description="CPUs of the local Ray (default: all)")
     methods: list[str] = Field(
         default_factory=lambda: ["random", "ensemble", "epinet", "entropy"],
-        description="estimators compared (also: ensemble_logprob)",
+        description=f"estimators compared, of: {', '.join(known_methods())}",
     )
     seeds: SeedRanges = Field(default_factory=SeedRanges, description="episode seed ranges")
     train: TrainConfig = Field(default_factory=TrainConfig, description="the train stage")
