@@ -718,7 +718,8 @@ def _payoff_part(
     )
     atomic_write(out / "payoff.parquet", lambda f: pooled.rows.to_parquet(f, index=False))
     labels = REPLICATE_LABELS
-    figure = payoff.payoff_figure(out, grid, labels, _save)
+    band = cfg.thresholds.query_band
+    figure = payoff.payoff_figure(out, grid, labels, _save, band)
     rules = "; ".join(f"`{k}`: {v.label()}" for k, v in cfg.evaluation.handovers.items()) or "none"
     lines = [
         "## Does asking pay off? Every method under every hand-over rule",
@@ -736,11 +737,11 @@ def _payoff_part(
         "",
         payoff.payoff_table(pooled, per_ep, arms, names, labels, _table),
         "",
-        "Against the goals (0.2-0.4 switches per episode, tie-aware accuracy >= 90%, "
-        "terminal-state avoidance above the paper's 4.12%, success +5 points over the agent "
-        "alone):",
+        f"Against the goals ({payoff.band_text(band)} switches per episode, tie-aware accuracy "
+        ">= 90%, terminal-state avoidance above the paper's 4.12%, success +5 points over the "
+        "agent alone):",
         "",
-        *payoff.goal_lines(pooled, names),
+        *payoff.goal_lines(pooled, names, band),
         "",
     ]
     return lines, [figure] if figure else []

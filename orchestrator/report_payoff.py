@@ -22,6 +22,7 @@ import pandas as pd
 
 from core import metrics, replicated
 from core.arms import AGENT_ALONE, HANDOVER_SEP
+from orchestrator.config import ThresholdStage
 from orchestrator.report_replicates import Pooled, Table, names_in, p_text
 
 # Methods whose score reads the agent's intended action (they may learn the oracle's ties).
@@ -35,6 +36,7 @@ PAYOFF_METRICS = (
     metrics.EXPERT_STEPS_PER_EPISODE,
 )
 PAPER_BEST_AVOIDANCE = 0.0412  # the paper's epinet, its best terminal-state avoidance
+PAPER_BAND: tuple[float, float] = ThresholdStage.model_fields["query_band"].default  # paper 3.3
 
 
 def payoff_names(arms: Mapping[int, Mapping[str, str]], methods: list[str]) -> list[str]:
@@ -132,10 +134,16 @@ def payoff_table(
     return table(header, rows)
 
 
-def goal_lines(pooled: Pooled, names: list[str]) -> list[str]:
-    """Which names meet the issue's goals at once: 0.2-0.4 switches per episode, tie-aware
-    accuracy >= 90%, avoidance above the paper's 4.12%, success >= 5 points over the agent
-    alone with a CI above 0."""
+def band_text(band: tuple[float, float]) -> str:
+    """A query band as the report writes it, e.g. "0.2-0.4"."""
+    return f"{band[0]:g}-{band[1]:g}"
+
+
+def goal_lines(pooled: Pooled, names: list[str], band: tuple[float, float]) -> list[str]:
+    """Which names meet the issue's goals at once: switches per episode in the study's query
+    `band`, tie-aware accuracy >= 90%, avoidance above the paper's 4.12%, success >= 5 points
+    over the agent alone with a CI above 0."""
+    lo, hi = band
     out = []
     for n in names:
         q = pooled.get(f"{n}:{metrics.QUERIES_PER_EPISODE}")
@@ -145,7 +153,7 @@ def goal_lines(pooled: Pooled, names: list[str]) -> list[str]:
         if any(x is None for x in (q, acc, ta, diff)):
             continue
         checks = {
-            "0.2-0.4 switches/ep": 0.2 <= q.value <= 0.4,
+            f"{band_text(band)} switches/ep": lo <= q.value <= hi,
             "tie-aware accuracy >= 90%": acc.value >= 0.9,
             "avoidance > 4.12%": ta.value > PAPER_BEST_AVOIDANCE,
             "success +5 points, CI > 0": diff.value >= 0.05 and diff.ci_low > 0,
@@ -160,9 +168,11 @@ def payoff_figure(
     grid: pd.DataFrame | None,
     labels: Mapping[str, str],
     save: Callable[[Any, Path], None],
+    band: tuple[float, float],
 ) -> str | None:
     """`payoff.png`: validation success vs switches and vs expert steps per episode, a point
-    per tau of each name's grid (replicate 0), or None without the columns."""
+    per tau of each name's grid (replicate 0), the query `band` shaded, or None without the
+    columns."""
     need = {"queries_per_episode", "expert_steps_per_episode", "success_rate", "name", "phase"}
     if grid is None or not need <= set(grid.columns):
         return None
@@ -190,12 +200,13 @@ def payoff_figure(
                 g2[x], g2["success_rate"], marker="o", ms=3, ls=dashes[rule],
                 color=colours[base], label=label,
             )  # fmt: skip
-    axes[0].set_xlabel("switches (queries) per episode; shaded: the paper's 0.2-0.4 band")
+    whose = "the paper's" if tuple(band) == PAPER_BAND else "the study's"
+    axes[0].set_xlabel(f"switches (queries) per episode; shaded: {whose} {band_text(band)} band")
     axes[1].set_xlabel("expert steps per episode (the burden)")
     axes[0].set_ylabel("success rate (validation, replicate 0)")
     for ax in axes:
         ax.set_xscale("symlog", linthresh=0.1)
-    axes[0].axvspan(0.2, 0.4, color="0.92", zorder=0)
+    axes[0].axvspan(*band, color="0.92", zorder=0)
     axes[1].legend(fontsize=6, ncol=2)
     fig.tight_layout()
     save(fig, out / "payoff.png")
