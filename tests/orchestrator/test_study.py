@@ -32,9 +32,10 @@ def test_every_stage_ran_and_wrote_its_outputs(smoke):
     ckpts = json.loads((root / "train" / "checkpoints.json").read_text())
     assert set(ckpts) == {"base", "member_0", "member_1", "base_unregularized"}
     assert (root / "train" / "learning_curves.parquet").exists()
-    assert (root / "epinet" / "base.npz").exists()
-    assert (root / "epinet" / "base_unregularized.npz").exists()
-    assert (root / "epinet" / "member_0.npz").exists()  # replicate 1's acting agent
+    assert (root / "fit" / "base.npz").exists()
+    assert (root / "fit" / "base_unregularized.npz").exists()
+    assert (root / "fit" / "member_0.npz").exists()  # replicate 1's acting agent
+    assert not (root / "epinet").exists()  # the stage's old folder name: only old studies
     grid = pd.read_parquet(root / "thresholds" / "thresholds.parquet")
     assert set(grid["method"]) >= {"ensemble", "epinet", "entropy", "random"}
     assert grid["selected"].sum() >= 4
