@@ -290,7 +290,7 @@ def test_a_failure_while_writing_leaves_no_partial_report(study, capsys, monkeyp
     def broken(**_):
         raise RuntimeError("ceiling failed")
 
-    # metrics.parquet and the figures are written by then: only the staging folder has them.
+    # metrics.parquet and the claims tables are written by then: only the staging folder has them.
     monkeypatch.setattr("envs.oracle.exact_success_rate", broken)
     assert main(["report", str(study)]) == 1
     assert "ceiling failed" in capsys.readouterr().err

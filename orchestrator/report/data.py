@@ -1,0 +1,286 @@
+"""Reading a study's files for the report, every problem a `StudyDataError`, and `StudyData`.
+
+`load` reads every input the sections use, once and before any write: a corrupt or foreign
+file fails the report before its staging folder holds anything. The checks that `hilq status`
+runs on a study's files live here too.
+"""
+
+from __future__ import annotations
+
+import json
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import pandas as pd
+import pyarrow as pa
+
+from core import metrics, replicated, results
+from orchestrator import report_replicates as rr
+from orchestrator.config import StudyConfig, error_lines, short_text
+from orchestrator.paths import DONE_FILE, StudyError, StudyPaths
+
+MAX_CONFIG_ERRORS = 10  # a foreign config.json fails on every field: the first few say enough
+# What the report reads from the two optional tables (a foreign file lacks some).
+GRID_COLUMNS = (
+    "name",
+    "arm",
+    "tau",
+    "phase",
+    "selected",
+    "queries_per_episode",
+    "querying_accuracy",
+    "success_rate",
+    "terminal_avoidance",
+)
+CURVE_COLUMNS = ("trial", "env_steps", "success_rate", "return_mean")
+
+
+class StudyDataError(StudyError):
+    """A study file that is corrupt or foreign (the message names the file and the reason)."""
+
+
+def read_study_config(root: Path) -> StudyConfig:
+    """The config saved in a study folder; a missing, corrupt or foreign one names the file."""
+    from pydantic import ValidationError
+
+    path = StudyPaths(root).config
+    if not path.exists():
+        raise StudyError(f"{root} is not a study folder (no {path.name})")
+    try:
+        data = json.loads(path.read_text(encoding="utf-8"))
+    except OSError as err:
+        raise StudyDataError(f"{path}: cannot be read: {err.strerror or err}") from err
+    except (ValueError, RecursionError) as err:  # JSONDecodeError and UnicodeDecodeError
+        why = "empty file" if not path.stat().st_size else short_text(str(err))
+        raise StudyDataError(f"{path}: corrupt study config (not JSON: {why})") from err
+    if not isinstance(data, dict):
+        raise StudyDataError(f"{path}: corrupt study config (not a JSON object)")
+    try:
+        return StudyConfig.model_validate(data)
+    except ValidationError as err:
+        lines = [f"{path}: not a valid study config:", *error_lines(err, "  ", MAX_CONFIG_ERRORS)]
+        raise StudyDataError("\n".join(lines)) from err
+
+
+def read_marker(path: Path) -> dict[str, Any]:
+    """A stage's `_DONE` marker; an unreadable one is "corrupt marker: <path> (<why>)"."""
+    try:
+        text = path.read_text(encoding="utf-8")
+        info = json.loads(text)
+    except OSError as err:
+        raise StudyDataError(f"corrupt marker: {path} ({err.strerror or err})") from err
+    except (ValueError, RecursionError) as err:  # JSONDecodeError and UnicodeDecodeError
+        why = "empty file" if not path.stat().st_size else f"not JSON: {short_text(str(err))}"
+        raise StudyDataError(f"corrupt marker: {path} ({why})") from err
+    if not isinstance(info, dict):
+        raise StudyDataError(f"corrupt marker: {path} (not a JSON object)")
+    return info
+
+
+@dataclass
+class ShardCheck:
+    """Every entry of one folder's `steps`/`episodes` datasets, each checked on its own."""
+
+    found: dict[str, int] = field(default_factory=dict)  # kind -> entries seen
+    bad: list[str] = field(default_factory=list)  # one message per bad entry, naming it
+
+    @property
+    def total(self) -> int:
+        """How many entries were checked."""
+        return sum(self.found.values())
+
+
+def _visible(folder: Path) -> list[Path]:
+    # As core.results: hidden entries are in-flight or abandoned temporary files, never shards.
+    return sorted(p for p in folder.iterdir() if not p.name.startswith("."))
+
+
+def _partition_entries(base: Path, bad: list[str]) -> list[Path]:
+    """The candidate shard files under `<base>/arm=*/split=*/`; stray entries go to `bad`."""
+    files: list[Path] = []
+    for a_dir in _visible(base):
+        if not (a_dir.is_dir() and a_dir.name.startswith("arm=")):
+            bad.append(f"{a_dir}: not an 'arm=...' partition folder")
+            continue
+        for s_dir in _visible(a_dir):
+            split = s_dir.name.removeprefix("split=")
+            if not (s_dir.is_dir() and s_dir.name.startswith("split=")):
+                bad.append(f"{s_dir}: not a 'split=...' partition folder")
+            elif split not in results.SPLITS:
+                bad.append(f"{s_dir}: split {split!r} not in {results.SPLITS}")
+            else:
+                files += _visible(s_dir)
+    return files
+
+
+def check_shards(data: Path) -> ShardCheck:
+    """Validate every shard of the datasets under `data` with `core.results.read_shard`.
+
+    Unlike `read_dataset`, which stops at the first problem, this goes on and lists them all.
+    """
+    check = ShardCheck()
+    for kind in results.KINDS:
+        base = data / kind
+        if not base.exists():
+            continue
+        if not base.is_dir():
+            check.found[kind] = 1
+            check.bad.append(f"{base}: not a folder")
+            continue
+        bad: list[str] = []  # stray folders first, then the shards that fail
+        try:
+            files = _partition_entries(base, bad)
+        except OSError as err:
+            files, bad = [], [*bad, f"{base}: cannot be listed: {err.strerror or err}"]
+        check.found[kind] = len(bad) + len(files)
+        for f in files:
+            if not (f.is_file() and f.suffix == ".parquet"):
+                bad.append(f"{f}: not a .parquet shard file")
+                continue
+            try:
+                results.read_shard(f, kind)
+            except (results.ResultsError, pa.ArrowException, OSError) as err:
+                # read_shard's messages name the file; a bare OSError may not.
+                bad.append(str(err) if str(f) in str(err) else f"{f}: {err}")
+        check.bad += bad
+    return check
+
+
+def read_test_data(root: Path, cfg: StudyConfig) -> tuple[pa.Table, pa.Table]:
+    """The test `steps` and `episodes` of a finished evaluation, each shard validated, read once
+    (the tables and figures all use these rows); any problem names the file."""
+    paths = StudyPaths(root)
+    marker = paths.stage("evaluate") / DONE_FILE
+    if not marker.exists():
+        # Its datasets may be partial: a report of them would look complete and not be.
+        raise StudyDataError(
+            f"{root}: the evaluate stage is not done (no {marker}): `hilq run` finishes it"
+        )
+    read_marker(marker)
+    data = paths.test_data
+    try:
+        steps = results.read_dataset(data, "steps", split="test")
+        episodes = results.read_dataset(data, "episodes", split="test")
+    except results.ResultsError as err:
+        raise StudyDataError(str(err)) from err
+    if steps.num_rows == 0:
+        raise StudyDataError(f"{data}: no test episodes in the steps dataset")
+    for kind, table in (("steps", steps), ("episodes", episodes)):
+        foreign = sorted(set(table.column("study").to_pylist()) - {cfg.study})
+        if foreign:
+            raise StudyDataError(_foreign_study_shard(data, kind, cfg.study, foreign))
+    try:
+        results.check_episodes_match_steps(steps, episodes)
+    except results.ResultsError as err:
+        raise StudyDataError(f"{data}: the steps and episodes datasets disagree: {err}") from err
+    return steps, episodes
+
+
+def _foreign_study_shard(data: Path, kind: str, study: str, foreign: list[str]) -> str:
+    """The message for rows of another study: names the first shard that holds them."""
+    for path in results.list_shards(data, kind, split="test"):
+        studies = set(results.read_shard(path, kind).column("study").to_pylist())
+        if studies - {study}:
+            return f"{path}: rows of study {sorted(studies - {study})}, not of {study!r}"
+    return f"{data / kind}: rows of study {foreign}, not of {study!r}"
+
+
+def read_optional_table(path: Path, columns: tuple[str, ...]) -> pd.DataFrame | None:
+    """A stage's optional Parquet table (None when absent); unreadable or foreign names it."""
+    if not path.exists():
+        return None
+    try:
+        frame = pd.read_parquet(path)
+    except (pa.ArrowException, OSError, ValueError) as err:
+        raise StudyDataError(f"{path}: unreadable Parquet file: {short_text(str(err))}") from err
+    missing = [c for c in columns if c not in frame.columns]
+    if missing:
+        raise StudyDataError(f"{path}: foreign file (missing column(s) {missing})")
+    return frame
+
+
+def compute_metrics(steps: pd.DataFrame, episodes: pd.DataFrame, cfg: StudyConfig) -> pd.DataFrame:
+    """The test-split summary of every arm (one row per arm and metric), from the rows."""
+    return metrics.summary_table(
+        steps, episodes, n_resamples=cfg.report.bootstrap, seed=cfg.report.seed
+    )
+
+
+def read_validation_per_episode(root: Path, arm_ids: list[str]) -> pd.DataFrame:
+    """Per-episode sums of those chosen validation arms that have rows (`thresholds/`), episode
+    ids negated (-1 - id); a corrupt shard names the file."""
+    data = StudyPaths(root).validation_data
+    try:
+        steps = results.read_dataset(data, "steps", arm=arm_ids, split="validation")
+        episodes = results.read_dataset(data, "episodes", arm=arm_ids, split="validation")
+    except results.ResultsError as err:
+        raise StudyDataError(str(err)) from err
+    out = replicated.per_episode(steps.to_pandas(), episodes.to_pandas())
+    # Episode ids count from 0 within each split: key validation episodes apart from the test
+    # ones (-1, -2, ...), so that a statistic over both resamples the two splits independently.
+    return out.assign(episode_id=-1 - out["episode_id"])
+
+
+def chosen_validation_arms(carry_arms: dict[int, dict[str, str]]) -> list[str]:
+    """The validation arms a carry-over compares with the test (`rr.carry_over_arms`' map)."""
+    return sorted({a for m in carry_arms.values() for k, a in m.items()
+                   if k.startswith(rr.VALIDATION_PREFIX)})  # fmt: skip
+
+
+@dataclass(frozen=True)
+class StudyData:
+    """Everything the report's sections read, read once by `load`."""
+
+    root: Path
+    cfg: StudyConfig
+    paths: StudyPaths
+    steps: pd.DataFrame  # the test split's rows
+    episodes: pd.DataFrame
+    summary: pd.DataFrame  # compute_metrics: one row per test arm and metric
+    grid: pd.DataFrame | None  # thresholds/ grid, None without the stage's output
+    curves: pd.DataFrame | None  # train/ learning curves, likewise
+    present: set[str]  # the arm ids with test rows
+    methods: list[str]  # the config's methods with test rows, in its order
+    arms: dict[int, dict[str, str]]  # rr.arm_map: replicate -> name -> arm id
+    per_ep: pd.DataFrame  # replicated.per_episode of the test rows (both pooled sections)
+    validation: pd.DataFrame | None  # per-episode rows of the carried-over validation arms
+    console: tuple[pd.DataFrame, pd.DataFrame] | None  # `hilq console` steps and episodes
+
+
+def load(root: Path, cfg: StudyConfig) -> StudyData:
+    """Read and check every input of the report (any problem a StudyDataError naming the file)."""
+    from orchestrator.console import report_section as rs
+
+    paths = StudyPaths(root)
+    steps_table, episodes_table = read_test_data(root, cfg)
+    grid = read_optional_table(paths.threshold_grid, GRID_COLUMNS)
+    curves = read_optional_table(paths.learning_curves, CURVE_COLUMNS)
+    steps, episodes = steps_table.to_pandas(), episodes_table.to_pandas()
+    summary = compute_metrics(steps, episodes, cfg)
+    present = set(summary["arm"])
+    arms = rr.arm_map(sorted(present))
+    carried, carry_arms = rr.carry_over_arms(grid, arms)
+    validation = None
+    if carried:
+        validation = read_validation_per_episode(root, chosen_validation_arms(carry_arms))
+    try:
+        console = rs.read_console_data(root, cfg.study)
+    except results.ResultsError as err:
+        raise StudyDataError(str(err)) from err
+    return StudyData(
+        root=root,
+        cfg=cfg,
+        paths=paths,
+        steps=steps,
+        episodes=episodes,
+        summary=summary,
+        grid=grid,
+        curves=curves,
+        present=present,
+        methods=[m for m in cfg.methods if m in present],
+        arms=arms,
+        per_ep=replicated.per_episode(steps, episodes),
+        validation=validation,
+        console=None if console is None else (console[0].to_pandas(), console[1].to_pandas()),
+    )

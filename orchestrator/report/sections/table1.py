@@ -1,0 +1,58 @@
+"""The paper's Table 1 on replicate 0, and the reference success rates beside it."""
+
+from __future__ import annotations
+
+import pandas as pd
+
+from core import metrics
+from core.arms import AGENT_ALONE, ORACLE_ALONE
+from orchestrator import report_replicates as rr
+from orchestrator.report.common import METHOD_LABELS, PAPER_TABLE1, by_arm, cell, table
+from orchestrator.report.data import StudyData
+from orchestrator.report.writer import ReportWriter
+
+
+def table1(summary: pd.DataFrame, methods: list[str]) -> str:
+    """The paper's Table 1: four metrics per method, with 95% CIs and the paper's figures."""
+    by = by_arm(summary)
+    header = ["Metric", *[METHOD_LABELS.get(m, m) for m in methods]]
+    rows = []
+    for metric in rr.METRICS:
+        row = [metrics.metric_def(metric).label]
+        for m in methods:
+            text = cell(by[(m, metric)]) if (m, metric) in by else "n/a"
+            paper = PAPER_TABLE1.get(m, {}).get(metric)
+            if paper is not None:
+                text += f" (paper {metrics.format_value(metric, paper)})"
+            row.append(text)
+        rows.append(row)
+    return table(header, rows)
+
+
+def reference_rows(summary: pd.DataFrame, ceiling: float) -> str:
+    """Success of the agent alone, the oracle alone and the exact ceiling."""
+    by = by_arm(summary)
+    rows = []
+    for arm in (AGENT_ALONE, ORACLE_ALONE):
+        if (arm, "success_rate") in by:
+            rows.append([METHOD_LABELS[arm], cell(by[(arm, "success_rate")])])
+    ceiling_text = metrics.format_value(metrics.SUCCESS_RATE, ceiling)
+    rows.append(["Exact ceiling (value iteration, expected over all starts)", ceiling_text])
+    return table(["Reference", "Success rate"], rows)
+
+
+def render(data: StudyData, out: ReportWriter) -> list[str]:
+    """Table 1 and the references, with the exact ceiling of the study's environment."""
+    from envs.oracle import exact_success_rate  # looked up at call time (tests replace it)
+
+    cfg = data.cfg
+    ceiling = exact_success_rate(**cfg.train.env_kwargs)
+    first = "; replicate 0, the base agent" if cfg.replicates.count > 1 else ""
+    return [
+        f"## Table 1: uncertainty-aware querying (test split{first})",
+        "",
+        table1(data.summary, data.methods),
+        "",
+        reference_rows(data.summary, ceiling),
+        "",
+    ]
