@@ -110,6 +110,7 @@ def test_a_plugin_method_runs_end_to_end_and_its_figures_come_from_its_rows(
         s, e = steps[steps.arm == arm], episodes[episodes.arm == arm]
         assert len(e) == cfg["evaluation"]["episodes"] and (s.method == "knn_novelty").all()
         queried = s[s.queried]
+        assert len(queried), arm  # the budget rule asks about 0.3 times an episode
         expected = {
             "success_rate": e.success.mean(),
             "queries_per_episode": s.queried.sum() / len(e),
@@ -117,7 +118,6 @@ def test_a_plugin_method_runs_end_to_end_and_its_figures_come_from_its_rows(
             "querying_accuracy": (queried.agent_action != queried.oracle_action).mean(),
             "querying_not_optimal": (~queried.agent_action_optimal).mean(),  # tie-aware
         }
-        assert len(queried), arm  # the budget rule asks about 0.3 times an episode
         mine = saved[saved.arm == arm].set_index("metric").value
         for metric, value in expected.items():
             np.testing.assert_allclose(mine[metric], value, equal_nan=True, err_msg=metric)
