@@ -136,7 +136,9 @@ def prepare_folder(
         paths = StudyPaths(root)
         for stage in STAGES[STAGES.index(rerun_from) :]:
             folder = paths.stage(stage)
-            if stages.STAGES[stage].keeps_outputs:  # its runner redoes only what changed
+            # A stage that keeps outputs redoes only what changed, unless a stage before it
+            # reruns too (retrained agents may reuse a checkpoint path: their fits are stale).
+            if stages.STAGES[stage].keeps_outputs and stage == rerun_from:
                 (folder / DONE_FILE).unlink(missing_ok=True)
             elif folder.exists():
                 shutil.rmtree(folder)

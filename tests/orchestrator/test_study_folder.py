@@ -86,6 +86,13 @@ def test_changes_are_refused_unless_fresh_or_rerun_from_a_stage_early_enough(tmp
     assert paths.done("train") and paths.done("fit") and not paths.done("thresholds")
     saved = json.loads((tmp_path / CONFIG_FILE).read_text())
     assert saved["thresholds"]["episodes"] == 12
+    # Rerun from fit keeps the fitted files (their identities decide); from train, it does not.
+    paths.mark_done("fit", {"wall_s": 1.0})
+    (tmp_path / "fit" / "base.npz").write_bytes(b"fitted")
+    prepare_folder(changed, tmp_path, fresh=False, rerun_from="fit")
+    assert not paths.done("fit") and (tmp_path / "fit" / "base.npz").exists()
+    prepare_folder(changed, tmp_path, fresh=False, rerun_from="train")
+    assert not (tmp_path / "fit").exists()
     prepare_folder(smoke(train={"env_steps": 600}), tmp_path, fresh=True)
     assert not paths.done("train")
 
