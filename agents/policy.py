@@ -136,6 +136,17 @@ class Policy:
         """A copy of `state` with the rows where `mask` is true put back to the initial state."""
         return _zero_rows(state, mask, batch_dim=0)
 
+    def row(self, state: torch.Tensor, b: int) -> np.ndarray:
+        """Env `b`'s recurrent state [L, H] (a copy)."""
+        return state[b].numpy().copy()
+
+    def put_rows(self, state: torch.Tensor, rows: dict[int, np.ndarray]) -> torch.Tensor:
+        """A copy of `state` with env `b`'s state set to `rows[b]` (from `row`)."""
+        state = state.clone()
+        for b, value in rows.items():
+            state[b] = torch.from_numpy(value)
+        return state
+
     @torch.no_grad()
     def step(self, obs: np.ndarray, state: torch.Tensor) -> StepOut:
         """One step for a batch of environments: obs uint8 [B, 5, 5, 3]."""

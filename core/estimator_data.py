@@ -193,19 +193,25 @@ def collect_risk_data(
     tau = 1.0 - stage.query_prob  # random scores are U[0, 1)
     result = run_episodes(policy, querying, seeds, tau, loop, env_spec, recorders=[recorder])
     rec = recorder.data()
-    # The loop writes its rows in the recorder's order (lock step, then slot) and leaves out
-    # the episodes the stop cut short: the recorded rows of the finished ones are its rows.
+    # The loop leaves out the episodes the stop cut short and sorts its rows by (episode, t),
+    # here (seed, t): the recorded rows of the finished ones, so sorted, are its rows. The
+    # data keep the recorder's order (lock step, then slot), in which the fit has always
+    # drawn its minibatches.
     rows = np.flatnonzero(np.isin(rec.episode_seed, result.episodes["seed"]))
+    order = np.lexsort((rec.t[rows], rec.episode_seed[rows]))
     if not (
-        np.array_equal(rec.episode_seed[rows], result.steps["seed"])
-        and np.array_equal(rec.t[rows], result.steps["t"])
+        np.array_equal(rec.episode_seed[rows][order], result.steps["seed"])
+        and np.array_equal(rec.t[rows][order], result.steps["t"])
     ):
         raise EstimatorError("the recorded steps do not line up with the loop's rows")
+    sorted_labels = risk_labels(result.steps, result.episodes, stage.hazard_k)
+    labels = np.empty_like(sorted_labels)
+    labels[order] = sorted_labels
     data = RiskData(
         features=rec.features[rows],
         logits=rec.logits[rows],
         intended=rec.intended[rows],
-        labels=risk_labels(result.steps, result.episodes, stage.hazard_k),
+        labels=labels,
         episode_seed=rec.episode_seed[rows],
     )
     return data, result

@@ -17,13 +17,18 @@ oracle's answer is then still recorded, as a shadow label the person never sees.
 
 Finished envs are refilled with the next episode seed, so one batched policy call and one
 batched estimator call serve the whole batch. Every random choice derives from the episode's
-seed (and t), so an episode's rows do not depend on the batch size or on which worker ran it.
+seed (and t), and the batch is padded to a multiple of `COMPUTE_BLOCK` rows (CPU matmul
+kernels round a row differently with the batch's size), so an episode's rows do not depend,
+bit for bit, on the batch size or on which worker ran it. An episode may also start from a
+`Resume` (its full state before some step t) rather than from its seed: `core.replay` runs
+only what differs from the agent-alone episode that way. Rows come out sorted by
+(episode_id, t), whatever order the slots finished in.
 """
 
 from __future__ import annotations
 
-from collections.abc import Mapping, Sequence
-from dataclasses import dataclass
+from collections.abc import Callable, Mapping, Sequence
+from dataclasses import dataclass, field
 from typing import TYPE_CHECKING, Any, Literal, Protocol
 
 import numpy as np
@@ -42,6 +47,10 @@ if TYPE_CHECKING:  # a runtime import would load JAX for every loop user
 MAX_HANDOVER_STEPS = 1000
 MAX_ORACLE_HORIZON = 64  # A* searches (x, y, direction, t) with the ball's cells up to t
 MAX_BATCH_SIZE = 4096
+# Every batched network call runs on a multiple of this many rows (padding rows are inactive
+# slots): measured on this project's CPUs, a row's logits, GRU state and epinet score are then
+# bit-identical at any batch size and position (`tests/core/test_replay.py` checks it).
+COMPUTE_BLOCK = 32
 
 
 class Handover(BaseModel):
@@ -210,12 +219,29 @@ class Recorder(Protocol):
         ...
 
 
+@dataclass(frozen=True)
+class Resume:
+    """An episode's full state before step `t`: a run started from it continues the episode
+    exactly as a run from its seed would have, had the agent acted alone up to `t`."""
+
+    episode_id: int
+    seed: int
+    t: int
+    env: Any  # the env's `snapshot()` before step t
+    rng: dict[str, Any]  # the agent's sampling stream before step t's draw
+    policy_state: Any  # the agent's recurrent state fed into step t (`Policy.row`)
+    estimator_state: Any  # the estimator's per-env state before step t (`env_state`)
+    ret: float  # the return so far (a running sum, in the loop's order)
+
+
 @dataclass
 class LoopResult:
-    """Column arrays for the `steps` and `episodes` datasets (without the arm columns)."""
+    """Column arrays for the `steps` and `episodes` datasets (without the arm columns), and
+    what the run cost (`stats`: env steps, policy and estimator rows, oracle queries)."""
 
     steps: dict[str, np.ndarray]
     episodes: dict[str, np.ndarray]
+    stats: dict[str, int] = field(default_factory=dict)
 
     @property
     def n_episodes(self) -> int:
@@ -232,15 +258,39 @@ class _Slot:
         self.obs = np.zeros(self.env.observation_space.shape, dtype=np.uint8)
         self.episode_id, self.seed, self.t = -1, -1, 0
 
-    def start(self, episode_id: int, seed: int, sample_seed: int) -> None:
-        self.obs, _ = self.env.reset(seed=seed)
-        self.episode_id, self.seed, self.t = episode_id, seed, 0
-        self.rng = np.random.default_rng([sample_seed, seed])
-        self.ret, self.n_queries, self.avoided = 0.0, 0, False
+    def start(self, item: tuple[int, int] | Resume, sample_seed: int) -> Resume | None:
+        """Begin an episode from its seed, or from a `Resume` (returned, for the caller to put
+        the policy's and the estimator's rows back)."""
+        if isinstance(item, Resume):
+            self.obs = self.env.restore(item.env)
+            self.episode_id, self.seed, self.t = item.episode_id, item.seed, item.t
+            self.rng = np.random.default_rng([sample_seed, item.seed])
+            self.rng.bit_generator.state = item.rng
+            self.ret = item.ret
+        else:
+            episode_id, seed = item
+            self.obs, _ = self.env.reset(seed=seed)
+            self.episode_id, self.seed, self.t = episode_id, seed, 0
+            self.rng = np.random.default_rng([sample_seed, seed])
+            self.ret = 0.0
+        self.n_queries, self.avoided = 0, False
         # The hand-over in progress: the expert in control, its steps so far, and the
         # agent's current run of intended actions that matched the expert's.
         self.control, self.control_steps, self.agreed = False, 0, 0
         self.active = True
+        return item if isinstance(item, Resume) else None
+
+
+@dataclass(frozen=True)
+class _Watch:
+    """A shared pass's view of one lock step, for `core.replay` (after scoring, before the
+    envs move): the extra scorers' scores, their per-env states and the slots' sampling
+    streams before this step, and the policy's input state."""
+
+    scores: list[np.ndarray]  # per extra scorer: float64 [B]
+    scorer_states: list[Any]  # per extra scorer: `env_states()` before this step
+    rng_states: list[dict[str, Any] | None]  # per slot
+    policy_state: Any  # the state fed into this step
 
 
 def run_episodes(
@@ -254,14 +304,37 @@ def run_episodes(
     episode_ids: Sequence[int] | None = None,
     recorders: Sequence[Recorder] = (),
     expert: Expert | None = None,
+    resumes: Sequence[Resume] = (),
 ) -> LoopResult:
-    """Run one episode per seed and record every step.
+    """Run one episode per seed (and one per `Resume`, continued from its step) and record
+    every step.
 
     With `estimator=None` every score is 0, so `tau=inf` never queries (the agent alone) and
     `tau=-inf` always does (the expert alone). A recorder that asks to stop ends the run at
     once; episodes still running then are left out of the result. `expert` (default: the
     oracle, `loop.oracle`) is who acts on the expert's steps.
     """
+    return _run(policy, estimator, seeds, tau, loop, env_spec, episode_ids, recorders, expert,
+                resumes)  # fmt: skip
+
+
+def _run(
+    policy: Policy,
+    estimator: Estimator | None,
+    seeds: Sequence[int],
+    tau: float,
+    loop: LoopConfig,
+    env_spec: EnvSpec | None,
+    episode_ids: Sequence[int] | None,
+    recorders: Sequence[Recorder],
+    expert: Expert | None,
+    resumes: Sequence[Resume],
+    scorers: Sequence[Estimator] = (),
+    watch: Callable[[list[_Slot], _Watch], None] | None = None,
+) -> LoopResult:
+    """`run_episodes`, and for `core.replay`'s shared pass: `scorers` score every step beside
+    the estimator (their scores come back as `score:<k>` step columns), and `watch` sees each
+    lock step after scoring."""
     from estimators.base import StepContext
 
     if np.isnan(tau):
@@ -270,44 +343,65 @@ def run_episodes(
     ids = list(range(len(seeds))) if episode_ids is None else list(episode_ids)
     if len(ids) != len(seeds):
         raise ValueError("episode_ids and seeds differ in length")
-    queue = list(zip(ids, seeds, strict=True))[::-1]
-    n_slots = max(1, min(loop.batch_size, len(queue)))
-    slots = [_Slot(env_spec) for _ in range(n_slots)]
-    for slot in slots:
-        if queue:
-            slot.start(*queue.pop(), loop.sample_seed)
+    queue: list[tuple[int, int] | Resume] = [*zip(ids, seeds, strict=True), *resumes][::-1]
+    n_envs = max(1, min(loop.batch_size, len(queue)))
+    n_slots = -(-n_envs // COMPUTE_BLOCK) * COMPUTE_BLOCK  # the rest are padding rows
+    slots = [_Slot(env_spec) for _ in range(n_envs)]
+    pad = np.zeros((n_slots - n_envs, *slots[0].obs.shape), dtype=np.uint8)
     state = policy.initial_state(n_slots)
     rule = loop.handover_rule()
     release = rule.release_level(tau) if np.isfinite(tau) else -np.inf
-    if estimator is not None:
-        estimator.reset(n_slots)
+    scoring = [e for e in (estimator, *scorers) if e is not None]
+    for e in scoring:
+        e.reset(n_slots)
+    started = [slot.start(queue.pop(), loop.sample_seed) for slot in slots if queue]
+    state = _put_back(policy, state, estimator, dict(enumerate(started)))
     steps: dict[str, list] = {k: [] for k in STEP_DTYPES}
+    extra: list[list[float]] = [[] for _ in scorers]
     episodes: dict[str, list] = {k: [] for k in EPISODE_DTYPES}
+    stats = dict.fromkeys(("env_steps", "policy_rows", "policy_calls", "estimator_rows"), 0)
+    stats["oracle_queries"] = 0
 
     while any(s.active for s in slots):
-        obs = np.stack([s.obs for s in slots])
+        obs = np.concatenate([np.stack([s.obs for s in slots]), pad])
         out = policy.step(obs, state)
-        active = np.array([s.active for s in slots])
-        uniforms = np.array([s.rng.random() if s.active else 0.0 for s in slots])
+        active = np.zeros(n_slots, dtype=bool)
+        active[:n_envs] = [s.active for s in slots]
+        rng_states = [s.rng.bit_generator.state if s.active else None for s in slots]
+        if watch is None:
+            rng_states = []
+        uniforms = np.zeros(n_slots)
+        uniforms[:n_envs] = [s.rng.random() if s.active else 0.0 for s in slots]
         intended = out.logits.argmax(axis=1) if loop.greedy else sample_actions(out.probs, uniforms)
         context = StepContext(
-            episode_seed=np.array([s.seed for s in slots], dtype=np.int64),
-            t=np.array([s.t for s in slots], dtype=np.int64),
+            episode_seed=np.array([s.seed for s in slots] + [-1] * len(pad), dtype=np.int64),
+            t=np.array([s.t for s in slots] + [0] * len(pad), dtype=np.int64),
             intended=intended.astype(np.int64),
         )
+        n_active = int(active.sum())
+        stats["policy_calls"] += 1
+        stats["policy_rows"] += n_active
+        stats["estimator_rows"] += n_active * len(scoring)
         scores = (
             np.zeros(n_slots)
             if estimator is None
             else np.asarray(estimator.score(obs, out, context), dtype=np.float64)
         )
+        if watch is not None:
+            before = [_env_states(e) for e in scorers]
+            extras = [np.asarray(e.score(obs, out, context), dtype=np.float64) for e in scorers]
+            watch(slots, _Watch(extras, before, rng_states, state))
         batch = StepBatch(active, obs, out, context, scores)
         if any([r.on_step(batch) for r in recorders]):  # a list: every recorder sees the step
             break
         expert_acted = np.zeros(n_slots, dtype=bool)
         refill = np.zeros(n_slots, dtype=bool)
+        restarted: dict[int, Resume | None] = {}
         for b, slot in enumerate(slots):
             if not slot.active:
                 continue
+            stats["oracle_queries"] += 1
+            stats["env_steps"] += 1
             answer = query(slot.env, loop.oracle, horizon=loop.oracle_horizon)
             agent_action = int(intended[b])
             would_die = slot.env.would_terminate(agent_action)
@@ -355,6 +449,9 @@ def run_episodes(
                 ("truncated", truncated),
             ):
                 steps[key].append(value)
+            if watch is not None:
+                for k, column in enumerate(extra):
+                    column.append(extras[k][b])
             slot.t += 1
             if terminated or truncated:
                 for key, value in (
@@ -371,18 +468,48 @@ def run_episodes(
                 slot.active = False
                 refill[b] = True
                 if queue:
-                    slot.start(*queue.pop(), loop.sample_seed)
+                    restarted[b] = slot.start(queue.pop(), loop.sample_seed)
         # The agent's GRU restarts after each expert step (paper 4.6) and with a new episode.
         reset_rows = refill | (expert_acted if loop.handover_reset else False)
         state = policy.reset_state(out.state, reset_rows) if reset_rows.any() else out.state
-        if estimator is not None and reset_rows.any():
-            estimator.reset_envs(reset_rows)
+        if reset_rows.any():
+            for e in scoring:
+                e.reset_envs(reset_rows)
+        state = _put_back(policy, state, estimator, restarted)
 
     step_cols = _columns(steps, STEP_DTYPES)
+    for k, column in enumerate(extra):
+        step_cols[f"score:{k}"] = np.asarray(column, dtype=np.float64)
     finished = np.isin(step_cols["episode_id"], np.asarray(episodes["episode_id"], np.int64))
     if not finished.all():  # a recorder stopped the run: drop the unfinished episodes
         step_cols = {k: v[finished] for k, v in step_cols.items()}
-    return LoopResult(steps=step_cols, episodes=_columns(episodes, EPISODE_DTYPES))
+    episode_cols = _columns(episodes, EPISODE_DTYPES)
+    order = np.lexsort((step_cols["t"], step_cols["episode_id"]))
+    first = np.argsort(episode_cols["episode_id"], kind="stable")
+    return LoopResult(
+        steps={k: v[order] for k, v in step_cols.items()},
+        episodes={k: v[first] for k, v in episode_cols.items()},
+        stats=stats,
+    )
+
+
+def _put_back(
+    policy: Policy, state: Any, estimator: Estimator | None, resumed: Mapping[int, Resume | None]
+) -> Any:
+    """`state` with the rows of slots started from a `Resume` set to its recurrent state, and
+    the estimator's rows to its per-env state."""
+    rows = {b: r for b, r in resumed.items() if r is not None}
+    if not rows:
+        return state
+    if estimator is not None:
+        for b, r in rows.items():
+            estimator.set_env_state(b, r.estimator_state)
+    return policy.put_rows(state, {b: r.policy_state for b, r in rows.items()})
+
+
+def _env_states(estimator: Estimator) -> Any:
+    """The estimator's per-env states now (None for a method that keeps none)."""
+    return estimator.env_states()
 
 
 def _hands_back(rule: Handover, slot: _Slot, score: float, release: float) -> bool:

@@ -57,6 +57,20 @@ class HazardState:
         return ball_can_enter(self.width, self.height, self.goal, self.lava, cell)
 
 
+@dataclass(frozen=True, slots=True)
+class EnvSnapshot:
+    """An episode's full state at one step, RNG included: `restore` continues it exactly."""
+
+    lava: frozenset[Cell]
+    agent_pos: Cell
+    agent_dir: int
+    ball_pos: Cell | None
+    ball_dir: int
+    step_count: int
+    termination: str | None
+    rng: dict[str, Any]  # the env RNG's bit-generator state (bounces still to draw)
+
+
 # ------------------------------------------------------------------------- the rules, pure
 # The env and the oracles both call these, so the dynamics are written down exactly once.
 def is_interior(width: int, height: int, cell: Cell) -> bool:
@@ -251,7 +265,9 @@ class HazardGridEnv(MiniGridEnv):
     All randomness (lava, ball placement and direction, bounces, the random start direction)
     goes through `self.np_random`, so `reset(seed=s)` followed by the same actions replays an
     episode exactly. `would_terminate(action)` answers whether `action` would end the episode
-    in a hazard this step, without changing the environment or its RNG state.
+    in a hazard this step, without changing the environment or its RNG state. `snapshot()`
+    returns the episode's full state (RNG state included) and `restore(snapshot)` puts any env
+    of the same kwargs in it, so an episode can be continued from any step (`core.replay`).
 
     ## Options
 
@@ -425,6 +441,41 @@ class HazardGridEnv(MiniGridEnv):
             step_count=self.step_count,
             max_steps=self.max_steps,
         )
+
+    def snapshot(self) -> EnvSnapshot:
+        """The episode's full state now (random state included), for `restore`."""
+        return EnvSnapshot(
+            lava=self.lava,
+            agent_pos=(int(self.agent_pos[0]), int(self.agent_pos[1])),
+            agent_dir=int(self.agent_dir),
+            ball_pos=self.ball_pos,
+            ball_dir=self.ball_dir,
+            step_count=self.step_count,
+            termination=self.termination,
+            rng=self.np_random.bit_generator.state,
+        )
+
+    def restore(self, snap: EnvSnapshot) -> np.ndarray:
+        """Put the env in the state `snap` was taken in (any env of the same constructor
+        kwargs) and return its observation; stepping on replays the episode exactly."""
+        width, height = self.width, self.height
+        self.grid = Grid(width, height)
+        self.grid.wall_rect(0, 0, width, height)
+        self.put_obj(Goal(), *self.goal_pos)
+        self.lava = snap.lava
+        for cell in sorted(self.lava):
+            self.put_obj(Lava(), *cell)
+        self.ball_pos, self.ball_dir = snap.ball_pos, snap.ball_dir
+        if self.ball_pos is not None:
+            self.put_obj(Ball(), *self.ball_pos)
+        self.agent_pos, self.agent_dir = snap.agent_pos, snap.agent_dir
+        self.step_count, self.termination = snap.step_count, snap.termination
+        self.carrying = None
+        self.mission = self._gen_mission()
+        self._options = {}
+        self.np_random.bit_generator.state = snap.rng
+        self._encode_static()
+        return self.gen_obs()
 
     @staticmethod
     def _check_action(action: Any) -> int:

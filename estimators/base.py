@@ -218,6 +218,36 @@ class Estimator(Protocol):
         ...
 
 
+class Resumable(Protocol):
+    """An estimator whose per-env state can be read and put back, so that an episode can be
+    continued from any step (`core.replay`'s shared prefixes). `BaseEstimator` implements it;
+    a method with per-env state (one that overrides `_reset_envs`) must override all three."""
+
+    def env_states(self) -> Any:
+        """Every env's per-episode state now, as a value later steps do not change (or None)."""
+        ...
+
+    def env_state(self, states: Any, b: int) -> Any:
+        """Env `b`'s part of `states` (from `env_states`)."""
+        ...
+
+    def set_env_state(self, b: int, state: Any) -> None:
+        """Put env `b` back in `state` (from `env_state`)."""
+        ...
+
+
+def resumable(estimator: object) -> bool:
+    """Whether an episode scored by `estimator` can be continued from a mid-episode state:
+    its per-env state round-trips (`Resumable`), or it keeps none."""
+    if not isinstance(estimator, BaseEstimator):
+        return False
+    kind = type(estimator)
+    keeps_state = kind._reset_envs is not BaseEstimator._reset_envs
+    names = ("env_states", "env_state", "set_env_state")
+    overrides = all(getattr(kind, n) is not getattr(BaseEstimator, n) for n in names)
+    return overrides or not keeps_state
+
+
 class EstimatorConfig(BaseModel):
     """Base of the per-method configs: frozen pydantic models with strict keys and types."""
 
@@ -338,6 +368,19 @@ class BaseEstimator(abc.ABC):
         scores = self._score(obs, step_out, context)
         assert scores.shape == (batch,) and scores.dtype == np.float64, scores
         return scores
+
+    def env_states(self) -> Any:
+        """Every env's per-episode state (`Resumable`); stateless methods keep none."""
+        return None
+
+    def env_state(self, states: Any, b: int) -> Any:
+        """Env `b`'s part of `states` (`Resumable`)."""
+        del b
+        return states
+
+    def set_env_state(self, b: int, state: Any) -> None:
+        """Put env `b` back in `state` (`Resumable`); stateless methods have nothing to do."""
+        del b, state
 
     def _require_batch(self) -> int:
         """The run's batch size, or a clear error when `reset` was not called."""

@@ -114,6 +114,20 @@ class EnsembleEstimator(BaseEstimator):
         assert self._state is not None
         self._state = self.batch.reset_state(self._state, mask)
 
+    def env_states(self) -> Tensor | None:
+        """The members' GRU states (a new tensor each step, so a reference is a snapshot)."""
+        return self._state
+
+    def env_state(self, states: Tensor, b: int) -> Tensor:
+        """Env `b`'s members' states [K, layers, H]."""
+        return states[:, b].clone()
+
+    def set_env_state(self, b: int, state: Tensor) -> None:
+        """Put env `b`'s members' states back."""
+        assert self._state is not None
+        self._state = self._state.clone()
+        self._state[:, b] = state
+
     def member_logits(self, obs: np.ndarray) -> np.ndarray:
         """Advance every member one step on obs [B, 5, 5, 3]; float32 logits [K, B, A]."""
         assert self._state is not None

@@ -396,6 +396,11 @@ class EvaluationStage(LoopConfig):
     handover_methods: list[str] | None = Field(
         None, description="the methods run under `handovers` (default: every tuned one)"
     )
+    share_prefixes: bool = Field(
+        True,
+        description="play the agent alone once per seed and only each arm's suffix after its "
+        "first query (the rows are identical; false: every arm's whole episodes)",
+    )
 
     @field_validator("handovers")
     @classmethod

@@ -4,6 +4,10 @@ Episodes of a split are cut into shards by seed range; an `EvalWorker` (a Ray ac
 trial's process, with the models loaded once) runs a shard through `core.rollout` and writes
 its `steps` and `episodes` rows with `core.results` under `arm=<id>/split=<split>/seeds-A-B`,
 so a retried shard overwrites and a rerun skips the shards already written.
+
+The shards of one seed range whose arms share the acting agent (`shard_groups`) are one task:
+`core.replay` plays the agent alone once and each arm only after its first query, and writes
+the same rows as running every shard in full (`share_prefixes: false`).
 """
 
 from __future__ import annotations
@@ -22,6 +26,7 @@ import numpy as np
 from agents.policy import Policy
 from core import results
 from core.arms import Arm
+from core.replay import Play, prefix_key, run_shared
 from core.rollout import LoopConfig, LoopResult, run_episodes
 from envs.spec import EnvSpec
 from estimators.base import StageOutputs
@@ -73,6 +78,24 @@ def make_shards(
         for arm in arms
         for first in range(0, n_episodes, shard_episodes)
     ]
+
+
+def shard_groups(
+    shards: Sequence[Shard], loop: LoopConfig, share: bool = True
+) -> list[list[Shard]]:
+    """The shards one agent-alone pass serves (same agent, split and seeds, the oracle as the
+    expert), in order of first appearance; each shard alone when `share` is false."""
+    if not share:
+        return [[s] for s in shards]
+    groups: dict[tuple[Any, ...], list[Shard]] = {}
+    for s in shards:
+        arm = s.arm
+        prefix = prefix_key(loop.with_handover(arm.handover))
+        key = (arm.agent, s.split, s.first_episode, s.n_episodes, s.seed_start, prefix)
+        if arm.expert != "oracle":
+            key = (*key, arm.id)  # a person's episodes are never replayed
+        groups.setdefault(key, []).append(s)
+    return list(groups.values())
 
 
 @dataclass(frozen=True)
@@ -149,22 +172,45 @@ class EvalWorker:
             episode_ids=shard.episode_ids,
         )
 
-    def run_and_write(self, shard: Shard) -> dict[str, Any]:
-        """Run a shard (unless it is on disk already) and write its two datasets."""
+    def run_group(self, shards: Sequence[Shard]) -> tuple[list[LoopResult], dict[str, int]]:
+        """Run shards of one `shard_groups` group: one agent-alone pass and each arm's
+        suffixes (a single shard runs in full); and what was run (`LoopResult.stats`)."""
+        if len(shards) == 1:
+            out = self.run(shards[0])
+            return [out], dict(out.stats)
+        first = shards[0]
+        plays = [
+            Play(self.estimator(s.arm), s.arm.tau, self.loop.with_handover(s.arm.handover))
+            for s in shards
+        ]
+        return run_shared(
+            self.policy(first.arm.agent), plays, first.seeds, self.env_spec,
+            episode_ids=first.episode_ids,
+        )  # fmt: skip
+
+    def run_and_write(self, shard: Shard | Sequence[Shard]) -> dict[str, Any]:
+        """Run a shard or a group of them (those not on disk already) and write their
+        datasets; a summary of the work (arm, shard, episodes, steps, successes, run cost)."""
         t0 = time.perf_counter()
-        if shard_done(self.root, shard):
-            return {"arm": shard.arm.id, "shard": shard.name, "episodes": 0, "skipped": True}
-        out = self.run(shard)
-        write_result(self.root, self.study, shard, out)
+        group = [shard] if isinstance(shard, Shard) else list(shard)
+        todo = [s for s in group if not shard_done(self.root, s)]
+        name = ",".join(dict.fromkeys(s.arm.id for s in group))
+        if not todo:
+            return {"arm": name, "shard": group[0].name, "episodes": 0, "skipped": True}
+        outs, stats = self.run_group(todo)
+        for s, out in zip(todo, outs, strict=True):
+            write_result(self.root, self.study, s, out)
         return {
-            "arm": shard.arm.id,
-            "shard": shard.name,
+            "arm": name,
+            "shard": group[0].name,
+            "shards": len(todo),
             "pid": os.getpid(),
             "node": _node_id(),
-            "episodes": out.n_episodes,
-            "steps": len(out.steps["t"]),
-            "success": int(out.episodes["success"].sum()),
+            "episodes": sum(o.n_episodes for o in outs),
+            "steps": sum(len(o.steps["t"]) for o in outs),
+            "success": sum(int(o.episodes["success"].sum()) for o in outs),
             "seconds": time.perf_counter() - t0,
+            "stats": stats,
         }
 
 
@@ -215,8 +261,11 @@ def evaluate(
     progress: Callable[[str], None] = print,
     max_retries: int = 2,
     on_shard: Callable[[dict[str, Any]], None] | None = None,
+    share: bool = True,
 ) -> dict[str, Any]:
     """Run every shard not yet on disk on `num_actors` Ray actors; raise if any fails for good.
+
+    With `share`, each task is a `shard_groups` group (one agent-alone pass for its arms).
 
     `worker_args` are `EvalWorker`'s (artifacts, loop, env spec, study, root). A shard whose
     task fails (its actor died, or its node was lost: "may or may not have been executed") is
@@ -228,60 +277,67 @@ def evaluate(
     import ray
 
     root = Path(worker_args[-1])
-    todo = [s for s in shards if not shard_done(root, s)]
-    skipped = len(shards) - len(todo)
-    total = sum(s.n_episodes for s in todo)
+    pending_shards = [s for s in shards if not shard_done(root, s)]
+    skipped = len(shards) - len(pending_shards)
+    total = sum(s.n_episodes for s in pending_shards)
     if skipped:
         progress(f"evaluate: {skipped} of {len(shards)} shards already written, skipped")
-    if not todo:
-        return {"shards": 0, "episodes": 0, "skipped": skipped, "seconds": 0.0}
+    if not pending_shards:
+        return {"shards": 0, "episodes": 0, "skipped": skipped, "seconds": 0.0, "stats": {}}
+    todo = shard_groups(pending_shards, worker_args[1], share)
     Actor = ray.remote(num_cpus=1, max_restarts=max_retries, max_task_retries=max_retries)(
         EvalWorker
     )
     actors = [Actor.remote(*worker_args) for _ in range(max(1, min(num_actors, len(todo))))]
     queue, idle = collections.deque(todo), list(range(len(actors)))
-    pending: dict[Any, tuple[Shard, int]] = {}  # task -> (shard, actor slot)
+    pending: dict[Any, tuple[list[Shard], int]] = {}  # task -> (shard group, actor slot)
     attempts: collections.Counter[tuple[str, str]] = collections.Counter()
     t0, done_eps, failures = time.perf_counter(), 0, []
+    stats: dict[str, int] = {}
     while queue or pending:
         while queue and idle:
-            shard, slot = queue.popleft(), idle.pop()
-            pending[actors[slot].run_and_write.remote(shard)] = (shard, slot)
+            group, slot = queue.popleft(), idle.pop()
+            pending[actors[slot].run_and_write.remote(group)] = (group, slot)
         (ready,), _ = ray.wait(list(pending), num_returns=1)
-        shard, slot = pending.pop(ready)
+        group, slot = pending.pop(ready)
         idle.append(slot)
         try:
             summary = ray.get(ready)
         except ray.exceptions.RayError as err:
-            key = (shard.arm.id, shard.name)
+            where = f"{','.join(s.arm.id for s in group)}/{group[0].name}"
+            key = (where, group[0].name)
             attempts[key] += 1
             reason = str(err).splitlines()[0]
             if attempts[key] > max_retries:
-                failures.append(f"{shard.arm.id}/{shard.name}: {reason}")
+                failures.append(f"{where}: {reason}")
                 continue
-            progress(f"evaluate: {shard.arm.id}/{shard.name} failed ({reason}); retrying")
+            progress(f"evaluate: {where} failed ({reason}); retrying")
             # Its actor died, or is unreachable with its node: a new actor, placed on a live
             # node, takes the slot (waiting for the old one's restart could fail again).
             ray.kill(actors[slot], no_restart=True)
             actors[slot] = Actor.remote(*worker_args)
-            queue.append(shard)
+            queue.append(group)
             continue
         done_eps += summary["episodes"]
+        for k, v in summary.get("stats", {}).items():
+            stats[k] = stats.get(k, 0) + v
         if on_shard is not None:
             on_shard(summary)
         rate = done_eps / max(time.perf_counter() - t0, 1e-9)
+        arms = summary["arm"] if len(summary["arm"]) <= 60 else f"{summary['arm'][:57]}..."
         progress(
             f"evaluate: {done_eps}/{total} episodes ({rate:.1f} episodes/s), "
-            f"last shard {summary['arm']}: {summary.get('success', 0)}/{summary['episodes']} "
-            f"successes (node {summary.get('node', '?')})"
+            f"last {summary.get('shards', 1)} shard(s) {arms}: {summary.get('success', 0)}/"
+            f"{summary['episodes']} successes (node {summary.get('node', '?')})"
         )
     for actor in actors:
         ray.kill(actor)
     if failures:
         raise EvaluationError(f"{len(failures)} evaluation shard(s) failed: {failures[0]}")
     return {
-        "shards": len(todo),
+        "shards": len(pending_shards),
         "episodes": done_eps,
         "skipped": skipped,
         "seconds": time.perf_counter() - t0,
+        "stats": stats,
     }

@@ -87,7 +87,11 @@ def _fit_view(cfg: Identity) -> Any:
 def _thresholds_view(cfg: Identity) -> Any:
     seeds = cfg.get("seeds") or {}
     keys = ("methods", "estimators", "thresholds", "evaluation", "replicates")
-    return {**{k: cfg.get(k) for k in keys}, "seed": seeds.get("validation")}
+    view = {k: cfg.get(k) for k in keys}
+    evaluation = view["evaluation"]
+    if isinstance(evaluation, Mapping):  # shared prefixes change no row
+        view["evaluation"] = {k: v for k, v in evaluation.items() if k != "share_prefixes"}
+    return {**view, "seed": seeds.get("validation")}
 
 
 def _evaluate_view(cfg: Identity) -> Any:

@@ -376,6 +376,7 @@ class Study:
             n_episodes=cfg.episodes,
             seed_start=self.cfg.seeds.validation,
             shard_episodes=self.cfg.evaluation.shard_episodes,
+            share=self.cfg.evaluation.share_prefixes,
         )
         tuned, randoms = self.threshold_templates()
         grid, selected = th.run_thresholds(
@@ -432,6 +433,7 @@ class Study:
             self.worker_args(self.paths.test_data),
             num_actors=ev.num_actors,
             progress=self.progress,
+            share=ev.share_prefixes,
         )
 
     def run_report(self) -> dict[str, Any]:

@@ -1,11 +1,14 @@
 """The thresholds stage: a Ray Tune grid of arms per method, on validation episodes only.
 
 A tau grid is a list of arms (`core.arms.grid_arms`): ids `<name>-grid00`, `<name>-grid01`, ...
-carrying their taus as values. One Tune trial per arm runs its validation episodes through the
-same `EvalWorker` code as the test evaluation and writes the same `steps`/`episodes` shards
+carrying their taus as values. Each arm's validation episodes run through the same
+`EvalWorker` code as the test evaluation and are written as the same `steps`/`episodes` shards
 under its own `arm=<id>` folder; its row of the grid table is recomputed from exactly those
 rows (`metrics.threshold_table`, the summary's per-episode fold), so every number is auditable
-and no float is a key.
+and no float is a key. One Tune trial runs one validation shard of every arm of a phase that
+one agent acts in (`evaluation.shard_groups`): the agent alone is played once for all of them
+and each arm only after its first query (`core.replay`); `share_prefixes: false` gives each
+arm's shard its own full run, with the same rows.
 
 Selection rules:
 - `paper`: among the arms whose queries per episode fall in the band (paper: [0.2, 0.4]), the
@@ -45,11 +48,12 @@ from core.arms import Arm, grid_arms
 from core.atomic import atomic_write
 from core.rollout import LoopConfig
 from envs.spec import EnvSpec
-from orchestrator.evaluation import Artifacts, EvalWorker, make_shards, shard_done, write_result
+from orchestrator.evaluation import Artifacts, EvalWorker, Shard, make_shards, shard_groups
 from orchestrator.interrupts import Interrupted, tune_fit
 
 AUTO = "auto"
 SPLIT = "validation"
+PHASE_ORDER = ("pilot", "grid", "refine", "check")  # the phases, in the order they run
 GRID_COLUMNS = ("name", "arm", "phase", "tau")  # then the metrics of `grid_row`
 
 
@@ -83,6 +87,7 @@ class Validation:
     n_episodes: int
     seed_start: int
     shard_episodes: int
+    share: bool = True
 
     def worker(self) -> EvalWorker:
         """This process's worker (models stay loaded across the trials it runs)."""
@@ -96,14 +101,23 @@ class Validation:
             )
         return _WORKERS[key]
 
+    def shards(self, points_: Sequence[GridPoint]) -> list[Shard]:
+        """The validation shards of these points' arms."""
+        arms = [p.arm for p in points_]
+        return make_shards(arms, SPLIT, self.n_episodes, self.seed_start, self.shard_episodes)
+
+    def groups(self, points_: Sequence[GridPoint]) -> list[list[Shard]]:
+        """The shards that one trial runs together (one agent-alone pass each)."""
+        return shard_groups(self.shards(points_), self.loop, self.share)
+
+    def run_group(self, group: Sequence[Shard]) -> dict[str, Any]:
+        """Run (or reuse) one group's validation shards; the work's summary."""
+        return self.worker().run_and_write(group)
+
     def run_point(self, point: GridPoint) -> dict[str, Any]:
         """Run (or reuse) one point's validation shards and return its grid row."""
-        worker = self.worker()
-        for shard in make_shards(
-            [point.arm], SPLIT, self.n_episodes, self.seed_start, self.shard_episodes
-        ):
-            if not shard_done(self.root, shard):
-                write_result(self.root, self.study, shard, worker.run(shard))
+        for group in self.groups([point]):
+            self.run_group(group)
         return grid_row(self.root, point)
 
 
@@ -126,15 +140,31 @@ def grid_row(root: Path, point: GridPoint) -> dict[str, Any]:
     return {**row, "name": point.name, "phase": point.phase}
 
 
-def _trainable(config: dict[str, Any], validation: Validation, by_id: dict[str, GridPoint]):
+def _trainable(config: dict[str, Any], validation: Validation, groups: dict[str, list[Shard]]):
     from ray import tune
 
-    row = validation.run_point(by_id[config["arm"]])
-    tune.report({k: v for k, v in row.items() if isinstance(v, int | float)})
+    group = groups[config["group"]]
+    summary = validation.run_group(group)
+    stats = summary.get("stats", {})
+    tune.report(
+        {
+            "arms": len(group),
+            "episodes": summary["episodes"],
+            "env_steps": stats.get("env_steps", 0),
+            "suffix_episodes": stats.get("suffix_episodes", 0),
+            "done": 1,
+        }
+    )
+
+
+def group_name(group: Sequence[Shard]) -> str:
+    """A trial's name: the acting agent and the seed range of its shards."""
+    return f"{group[0].arm.agent}-{group[0].name}"
 
 
 def run_grid(points_: Sequence[GridPoint], validation: Validation, name: str) -> pd.DataFrame:
-    """One Tune trial per grid point (keyed by arm id); returns the grid rows from disk."""
+    """One Tune trial per shard group (an agent's arms on one seed range); the grid rows,
+    read back from disk."""
     from ray import tune
 
     from orchestrator.training import legacy_tune_output
@@ -142,28 +172,33 @@ def run_grid(points_: Sequence[GridPoint], validation: Validation, name: str) ->
     by_id = {p.arm.id: p for p in points_}
     if len(by_id) != len(points_):
         raise ThresholdError(f"grid arm ids repeat: {[p.arm.id for p in points_]}")
+    groups: dict[str, list[Shard]] = {}
+    for group in validation.groups(points_):
+        key = group_name(group)
+        key = key if key not in groups else f"{key}-{len(groups)}"
+        groups[key] = group
     trainable = tune.with_resources(
-        tune.with_parameters(_trainable, validation=validation, by_id=by_id), {"cpu": 1}
+        tune.with_parameters(_trainable, validation=validation, groups=groups), {"cpu": 1}
     )
     tuner = tune.Tuner(
         trainable,
-        param_space={"arm": tune.grid_search(list(by_id))},
+        param_space={"group": tune.grid_search(list(groups))},
         tune_config=tune.TuneConfig(
             reuse_actors=True,
-            trial_name_creator=lambda t: str(t.config["arm"]),
-            trial_dirname_creator=lambda t: f"{t.config['arm']}_{t.trial_id}",
+            trial_name_creator=lambda t: str(t.config["group"]),
+            trial_dirname_creator=lambda t: f"{t.config['group']}_{t.trial_id}",
         ),
         run_config=tune.RunConfig(
             name=name,
             storage_path=str(Path(validation.root).parent / "tune"),
             progress_reporter=tune.CLIReporter(
                 metric_columns={
-                    "tau": "tau",
-                    "queries_per_episode": "queries/ep",
-                    "querying_accuracy": "accuracy",
-                    "success_rate": "success",
+                    "arms": "arms",
+                    "episodes": "episodes",
+                    "env_steps": "env steps",
+                    "suffix_episodes": "suffixes",
                 },
-                parameter_columns={"arm": "arm"},
+                parameter_columns={"group": "agent-seeds"},
                 max_report_frequency=30,
             ),
             verbose=1,
@@ -172,16 +207,17 @@ def run_grid(points_: Sequence[GridPoint], validation: Validation, name: str) ->
     with legacy_tune_output():
         grid = tune_fit(tuner)
 
-    def arm_of(result: Any) -> str:
-        return str(result.config["arm"]) if result.config else "(not started)"
+    def group_of(result: Any) -> str:
+        return str(result.config["group"]) if result.config else "(not started)"
 
-    failed = [arm_of(r) for r in grid if r.error is not None]
+    failed = [group_of(r) for r in grid if r.error is not None]
     if failed:
         raise ThresholdError(f"threshold trials failed for {sorted(failed)}")
-    done = (r for r in grid if (r.metrics or {}).get("n_episodes", 0) >= validation.n_episodes)
-    unfinished = len(points_) - sum(1 for _ in done)
-    if unfinished:  # Tune returns normally after its first SIGINT: never take that for done
-        raise Interrupted(f"the {name} grid stopped with {unfinished} of {len(points_)} arms unrun")
+    done = sum(1 for r in grid if (r.metrics or {}).get("done"))
+    if done < len(groups):  # Tune returns normally after its first SIGINT: never take that for done
+        raise Interrupted(
+            f"the {name} grid stopped with {len(groups) - done} of {len(groups)} trials unrun"
+        )
     return pd.DataFrame([grid_row(validation.root, p) for p in points_])
 
 

@@ -84,6 +84,48 @@ def test_pickle_round_trip_mid_episode():
             break
 
 
+@pytest.mark.parametrize("kwargs", [{}, {"random_start_dir_prob": 0.5}, {"n_balls": 0}])
+def test_snapshot_restore_continues_the_episode_exactly(kwargs):
+    rng = np.random.default_rng(11)
+    continued = 0
+    for seed in range(40):
+        actions = rng.integers(0, 3, size=100).tolist()
+        env = HazardGridEnv(**kwargs)
+        env.reset(seed=seed)
+        k = int(rng.integers(0, 8))
+        snap, alive = None, True
+        for i, a in enumerate(actions):
+            if i == k:
+                snap = env.snapshot()
+                break
+            _, _, term, trunc, _ = env.step(a)
+            if term or trunc:
+                alive = False
+                break
+        if not alive:
+            continue
+        assert snap is not None
+        other = HazardGridEnv(**kwargs)  # a fresh env, and one mid-way through another episode
+        used = HazardGridEnv(**kwargs)
+        used.reset(seed=seed + 1000)
+        used.step(FORWARD)
+        for clone in (other, used):
+            obs = clone.restore(snap)
+            np.testing.assert_array_equal(obs, env.gen_obs())
+            assert clone.state() == env.state()
+        continued += 1
+        for a in actions[k:]:
+            assert {used.would_terminate(b) for b in (a,)} == {env.would_terminate(a)}
+            o1, r1, t1, tr1, i1 = env.step(a)
+            for clone in (other, used):
+                o2, r2, t2, tr2, i2 = clone.step(a)
+                np.testing.assert_array_equal(o1, o2)
+                assert (r1, t1, tr1, i1) == (r2, t2, tr2, i2)
+            if t1 or tr1:
+                break
+    assert continued > 20
+
+
 def test_observation_equals_minigrids_own_encoding():
     env = HazardGridEnv()
     rng = np.random.default_rng(1)

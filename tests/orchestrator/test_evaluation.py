@@ -247,10 +247,9 @@ def test_rows_do_not_depend_on_the_batch_size_or_the_shard(worker, method):
     split = pd.concat([sorted_steps(h) for h in halves]).reset_index(drop=True)
     assert whole["queried"].any() and not whole["queried"].all()
     # Every score (random draws and epinet index sets included) depends only on its episode
-    # and step; the ensemble's batched members agree across batch sizes to float rounding.
-    exact = [c for c in whole.columns if c != "score"]
-    pd.testing.assert_frame_equal(whole[exact], split[exact])
-    np.testing.assert_allclose(whole["score"], split["score"], rtol=1e-5, atol=1e-7)
+    # and step, bit for bit: the loop pads every network call to `COMPUTE_BLOCK` rows, at
+    # which size the CPU kernels round a row the same wherever it sits in the batch.
+    pd.testing.assert_frame_equal(whole, split, check_exact=True)
 
 
 def test_shards_are_byte_identical_on_a_rerun(worker, tmp_path):
