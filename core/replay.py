@@ -129,19 +129,41 @@ def _play_shared(
     )  # fmt: skip
     _add(stats, alone.stats)
     stats["shared_episodes"] += alone.n_episodes
+    # The suffixes of the plays that share an estimator (and the GRU reset) run as one batch,
+    # each episode under its own play's tau and hand-over rule.
+    batches: dict[tuple[int, bool], list[int]] = {}
     for i, p in enumerate(shared):
-        resumes = finder.resumes(i)
-        suffix = (
-            run_episodes(policy, p.estimator, [], p.tau, p.loop, env_spec, resumes=resumes)
-            if resumes
-            else None
-        )
-        if suffix is not None:
-            _add(stats, suffix.stats)
-            stats["suffix_episodes"] += suffix.n_episodes
+        batches.setdefault((id(p.estimator), p.loop.handover_reset), []).append(i)
+    suffixes: dict[int, LoopResult | None] = {}
+    for members in batches.values():
+        tagged = [(r, j) for j, i in enumerate(members) for r in finder.resumes(i)]
+        if not tagged:
+            suffixes.update(dict.fromkeys(members))
+            continue
+        first = shared[members[0]]
+        variants = [(shared[i].tau, shared[i].loop.handover_rule()) for i in members]
+        run = _run(
+            policy, first.estimator, [], float("inf"), first.loop, env_spec, None, (), None, (),
+            variants=variants, tagged=tagged,
+        )  # fmt: skip
+        _add(stats, run.stats)
+        stats["suffix_episodes"] += run.n_episodes
+        for j, i in enumerate(members):
+            suffixes[i] = _variant_rows(run, j)
+    for i, p in enumerate(shared):
         k = scorer_of[i]
         scores = alone.steps[f"score:{k}"] if k is not None else np.zeros(len(alone.steps["t"]))
-        out[id(p)] = _splice(alone, scores, {r.episode_id: r.t for r in resumes}, suffix)
+        first_steps = {e: t for e, t in finder.first[i].items()}
+        out[id(p)] = _splice(alone, scores, first_steps, suffixes[i])
+
+
+def _variant_rows(run: LoopResult, k: int) -> LoopResult:
+    """The rows of variant `k` of a batched suffix run (the `variant` column dropped)."""
+    steps, episodes = run.steps["variant"] == k, run.episodes["variant"] == k
+    return LoopResult(
+        steps={c: v[steps] for c, v in run.steps.items() if c != "variant"},
+        episodes={c: v[episodes] for c, v in run.episodes.items() if c != "variant"},
+    )
 
 
 class _FirstQueries:

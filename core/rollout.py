@@ -258,9 +258,14 @@ class _Slot:
         self.obs = np.zeros(self.env.observation_space.shape, dtype=np.uint8)
         self.episode_id, self.seed, self.t = -1, -1, 0
 
-    def start(self, item: tuple[int, int] | Resume, sample_seed: int) -> Resume | None:
+    def start(self, item: _Item, sample_seed: int, variants: Sequence[_Variant]) -> Resume | None:
         """Begin an episode from its seed, or from a `Resume` (returned, for the caller to put
-        the policy's and the estimator's rows back)."""
+        the policy's and the estimator's rows back), under variant `k` of the run."""
+        if isinstance(item, tuple) and isinstance(item[0], Resume):
+            item, self.variant = item
+        else:
+            self.variant = 0
+        self.tau, self.rule, self.release = variants[self.variant]
         if isinstance(item, Resume):
             self.obs = self.env.restore(item.env)
             self.episode_id, self.seed, self.t = item.episode_id, item.seed, item.t
@@ -279,6 +284,18 @@ class _Slot:
         self.control, self.control_steps, self.agreed = False, 0, 0
         self.active = True
         return item if isinstance(item, Resume) else None
+
+
+# A queue item: (episode id, seed), a `Resume`, or a `Resume` under variant k of the run.
+_Item = tuple[int, int] | Resume | tuple[Resume, int]
+_Variant = tuple[float, Handover, float]  # tau, the hand-over rule, its release level
+
+
+def _variant(tau: float, rule: Handover) -> _Variant:
+    """A (tau, rule) pair with its release level."""
+    if np.isnan(tau):
+        raise ValueError(f"tau must be a number or +-inf, got {tau}")
+    return tau, rule, rule.release_level(tau) if np.isfinite(tau) else -np.inf
 
 
 @dataclass(frozen=True)
@@ -331,36 +348,41 @@ def _run(
     resumes: Sequence[Resume],
     scorers: Sequence[Estimator] = (),
     watch: Callable[[list[_Slot], _Watch], None] | None = None,
+    variants: Sequence[tuple[float, Handover]] = (),
+    tagged: Sequence[tuple[Resume, int]] = (),
 ) -> LoopResult:
-    """`run_episodes`, and for `core.replay`'s shared pass: `scorers` score every step beside
-    the estimator (their scores come back as `score:<k>` step columns), and `watch` sees each
-    lock step after scoring."""
+    """`run_episodes`, and for `core.replay`: `scorers` score every step beside the
+    estimator (their scores come back as `score:<k>` step columns) and `watch` sees each lock
+    step after scoring (the shared pass); `tagged` resumes run under `variants[k]` (tau, rule)
+    instead of (tau, the loop's rule), their rows marked by a `variant` column (suffixes of
+    several arms in one batch)."""
     from estimators.base import StepContext
 
-    if np.isnan(tau):
-        raise ValueError(f"tau must be a number or +-inf, got {tau}")
     env_spec = env_spec or EnvSpec()
     ids = list(range(len(seeds))) if episode_ids is None else list(episode_ids)
     if len(ids) != len(seeds):
         raise ValueError("episode_ids and seeds differ in length")
-    queue: list[tuple[int, int] | Resume] = [*zip(ids, seeds, strict=True), *resumes][::-1]
+    rules = [_variant(tau, loop.handover_rule())]
+    rules += [_variant(v_tau, v_rule) for v_tau, v_rule in variants]
+    tagged = [(r, k + 1) for r, k in tagged]
+    queue: list[_Item] = [*zip(ids, seeds, strict=True), *resumes, *tagged][::-1]
     n_envs = max(1, min(loop.batch_size, len(queue)))
     n_slots = -(-n_envs // COMPUTE_BLOCK) * COMPUTE_BLOCK  # the rest are padding rows
     slots = [_Slot(env_spec) for _ in range(n_envs)]
     pad = np.zeros((n_slots - n_envs, *slots[0].obs.shape), dtype=np.uint8)
     state = policy.initial_state(n_slots)
-    rule = loop.handover_rule()
-    release = rule.release_level(tau) if np.isfinite(tau) else -np.inf
     scoring = [e for e in (estimator, *scorers) if e is not None]
     for e in scoring:
         e.reset(n_slots)
-    started = [slot.start(queue.pop(), loop.sample_seed) for slot in slots if queue]
+    started = [slot.start(queue.pop(), loop.sample_seed, rules) for slot in slots if queue]
     state = _put_back(policy, state, estimator, dict(enumerate(started)))
     steps: dict[str, list] = {k: [] for k in STEP_DTYPES}
     extra: list[list[float]] = [[] for _ in scorers]
     episodes: dict[str, list] = {k: [] for k in EPISODE_DTYPES}
     stats = dict.fromkeys(("env_steps", "policy_rows", "policy_calls", "estimator_rows"), 0)
     stats["oracle_queries"] = 0
+    step_variant: list[int] = []
+    episode_variant: list[int] = []
 
     while any(s.active for s in slots):
         obs = np.concatenate([np.stack([s.obs for s in slots]), pad])
@@ -405,9 +427,10 @@ def _run(
             answer = query(slot.env, loop.oracle, horizon=loop.oracle_horizon)
             agent_action = int(intended[b])
             would_die = slot.env.would_terminate(agent_action)
-            if slot.control and _hands_back(rule, slot, float(scores[b]), release):
+            rule = slot.rule
+            if slot.control and _hands_back(rule, slot, float(scores[b]), slot.release):
                 slot.control = False
-            queried = bool(scores[b] > tau) and not slot.control
+            queried = bool(scores[b] > slot.tau) and not slot.control
             if queried:
                 slot.control, slot.control_steps, slot.agreed = True, 0, 0
             executed, latency = agent_action, np.nan
@@ -416,7 +439,7 @@ def _run(
                 if expert is not None:
                     request = ExpertRequest(
                         slot.env, slot.obs, slot.episode_id, slot.seed, slot.t, float(scores[b]),
-                        tau, queried, slot.n_queries + queried, slot.control_steps + 1,
+                        slot.tau, queried, slot.n_queries + queried, slot.control_steps + 1,
                     )  # fmt: skip
                     given = expert.act(request)
                     executed, latency = int(given.action), float(given.latency_s)
@@ -452,6 +475,7 @@ def _run(
             if watch is not None:
                 for k, column in enumerate(extra):
                     column.append(extras[k][b])
+            step_variant.append(slot.variant)
             slot.t += 1
             if terminated or truncated:
                 for key, value in (
@@ -465,10 +489,11 @@ def _run(
                     ("termination", info["termination"]),
                 ):
                     episodes[key].append(value)
+                episode_variant.append(slot.variant)
                 slot.active = False
                 refill[b] = True
                 if queue:
-                    restarted[b] = slot.start(queue.pop(), loop.sample_seed)
+                    restarted[b] = slot.start(queue.pop(), loop.sample_seed, rules)
         # The agent's GRU restarts after each expert step (paper 4.6) and with a new episode.
         reset_rows = refill | (expert_acted if loop.handover_reset else False)
         state = policy.reset_state(out.state, reset_rows) if reset_rows.any() else out.state
@@ -480,12 +505,18 @@ def _run(
     step_cols = _columns(steps, STEP_DTYPES)
     for k, column in enumerate(extra):
         step_cols[f"score:{k}"] = np.asarray(column, dtype=np.float64)
-    finished = np.isin(step_cols["episode_id"], np.asarray(episodes["episode_id"], np.int64))
+    episode_cols = _columns(episodes, EPISODE_DTYPES)
+    if variants:
+        step_cols["variant"] = np.asarray(step_variant, dtype=np.int64) - 1
+        episode_cols["variant"] = np.asarray(episode_variant, dtype=np.int64) - 1
+    finished = np.isin(step_cols["episode_id"], episode_cols["episode_id"])
     if not finished.all():  # a recorder stopped the run: drop the unfinished episodes
         step_cols = {k: v[finished] for k, v in step_cols.items()}
-    episode_cols = _columns(episodes, EPISODE_DTYPES)
-    order = np.lexsort((step_cols["t"], step_cols["episode_id"]))
-    first = np.argsort(episode_cols["episode_id"], kind="stable")
+    tag = step_cols.get("variant", np.zeros(len(step_cols["t"]), dtype=np.int64))
+    order = np.lexsort((step_cols["t"], step_cols["episode_id"], tag))
+    no_tag = np.zeros(len(episode_cols["episode_id"]), dtype=np.int64)
+    episode_tag = episode_cols.get("variant", no_tag)
+    first = np.lexsort((episode_cols["episode_id"], episode_tag))
     return LoopResult(
         steps={k: v[order] for k, v in step_cols.items()},
         episodes={k: v[first] for k, v in episode_cols.items()},
