@@ -33,10 +33,14 @@ def start_hilq(*args: str, capture: bool = True) -> subprocess.Popen:
     )
 
 
-def paper_methods_smoke(folder: Path) -> str:
+def paper_methods_smoke(folder: Path, train: dict | None = None) -> str:
     """A copy of smoke.yaml (written to `folder`) with the paper's four methods only: no
     reference-epinet or risk fits, no extra hand-over arms. For the tests of orchestration
-    (signals, a cluster) that the method list does not change; the smoke study runs them all."""
+    (signals, a cluster) that the method list does not change; the smoke study runs them all.
+    `train` overrides keys of the train section.
+
+    Its fits are a subset of the smoke study's: on a copy of the session's smoke study,
+    `--rerun-from fit` keeps the epinet files and reruns only the thresholds and evaluation."""
     import yaml
 
     cfg = yaml.safe_load((ROOT / "tune_configs" / "smoke.yaml").read_text())
@@ -47,6 +51,7 @@ def paper_methods_smoke(folder: Path) -> str:
         cfg.pop(key, None)
     for key in ("handovers", "handover_methods"):
         cfg["evaluation"].pop(key, None)
+    cfg["train"].update(train or {})
     path = Path(folder) / "smoke-paper-methods.yaml"
     path.write_text(yaml.safe_dump(cfg, sort_keys=False))
     return str(path)
@@ -63,3 +68,17 @@ def smoke_variant(folder: Path, mutate) -> Path:
     path = Path(folder) / "bad.yaml"
     path.write_text(yaml.safe_dump(data))
     return path
+
+
+def copy_study(study: Path, storage: Path, stages=("train", "fit")) -> Path:
+    """A private copy of a study folder (e.g. the session's smoke study) under `storage`: its
+    config and the folders of `stages` (the later stages' files are left out, so a rerun of
+    them writes every shard anew)."""
+    import shutil
+
+    root = Path(storage) / study.name
+    root.mkdir(parents=True)
+    shutil.copy2(study / "config.json", root / "config.json")
+    for stage in stages:
+        shutil.copytree(study / stage, root / stage, symlinks=True)
+    return root

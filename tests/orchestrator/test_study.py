@@ -12,7 +12,7 @@ import yaml
 
 from core import metrics, results
 from orchestrator.paths import STAGES, StudyPaths
-from tests.orchestrator.helpers import hilq, paper_methods_smoke, start_hilq
+from tests.orchestrator.helpers import copy_study, hilq, paper_methods_smoke, start_hilq
 
 ROOT = Path(__file__).resolve().parents[2]
 
@@ -249,12 +249,13 @@ def test_killing_the_driver_mid_study_then_rerunning_completes_without_duplicate
     assert (episodes.groupby("arm").size() == n).all()
 
 
-def run_and_signal(storage: Path, ready, sig: int, timeout: float = 600):
-    """Start a smoke study, send `sig` once `ready()` holds, and return (exit code, output)."""
+def run_and_signal(storage: Path, ready, sig: int, *extra: str, timeout: float = 600, config=None):
+    """Start a smoke study (the paper's methods, or `config`) with `extra` arguments, send
+    `sig` once `ready()` holds, and return (exit code, output)."""
     import time
 
-    args = ["run", paper_methods_smoke(storage), "--storage", str(storage)]
-    proc = start_hilq(*args)
+    config = config or paper_methods_smoke(storage)
+    proc = start_hilq("run", config, "--storage", str(storage), *extra)
     deadline = time.time() + timeout
     while proc.poll() is None and not ready() and time.time() < deadline:
         time.sleep(0.2)
@@ -264,6 +265,80 @@ def run_and_signal(storage: Path, ready, sig: int, timeout: float = 600):
     return proc.returncode, out
 
 
+def shards(folder: Path) -> int:
+    """How many steps shards an evaluation folder holds."""
+    return len(list(folder.glob("steps/*/*/*.parquet")))
+
+
+def test_a_signal_in_training_marks_it_not_done_and_the_rerun_trains_only_what_is_left(
+    tmp_path,
+):
+    """SIGINT while the second wave of trials trains (Tune's graceful stop): exit 130, the
+    stage not done; the rerun retrains no finished trial and repeats no iteration. Training
+    only (`--stages train`): the later stages' signals are the next test's; the whole matrix,
+    each signal in each stage of one study, is the slow test below."""
+    import signal
+
+    # Three trials on 2 CPUs: base and member_0, then member_1 alone.
+    config = paper_methods_smoke(tmp_path, train={"unregularized": 0})
+    root = tmp_path / "smoke"
+    paths = StudyPaths(root)
+    train = root / "train"
+    last = train / "member_1"
+    code, out = run_and_signal(
+        tmp_path, lambda: any(last.glob("checkpoint_*")), signal.SIGINT, "--stages", "train",
+        config=config,
+    )  # fmt: skip
+    assert code == 130, out[-3000:]
+    assert not paths.done("train") and "rerun the same command to resume" in out
+    finished = {t: len(pd.read_csv(train / t / "progress.csv")) for t in ("base", "member_0")}
+    assert all(finished.values()), finished
+    run = hilq("run", config, "--storage", str(tmp_path), "--stages", "train")
+    assert run.returncode == 0, run.stdout[-3000:] + run.stderr[-3000:]
+    assert paths.done("train") and not paths.done("fit")
+    assert {t: len(pd.read_csv(train / t / "progress.csv")) for t in finished} == finished
+    # Resumed from its checkpoint: no iteration trained twice (result.json: one line each;
+    # its progress.csv gains columns on restore, so it is not read as one table).
+    lines = (last / "result.json").read_text().splitlines()
+    iterations = [json.loads(line)["training_iteration"] for line in lines]
+    assert iterations == sorted(set(iterations)) and len(iterations) >= 2, iterations
+    ckpts = json.loads((train / "checkpoints.json").read_text())
+    assert set(ckpts) == {"base", "member_0", "member_1"}
+
+
+def test_signals_in_the_grid_and_in_evaluation_mark_nothing_done_and_the_rerun_finishes(
+    smoke_study, tmp_path
+):
+    """On a copy of the session's smoke study, the paper's methods (`--rerun-from fit` keeps
+    its epinet files): SIGINT in the threshold grid (a Tune run: Tune's own SIGINT handler
+    must not take it), SIGTERM in evaluation (no Tune): exit 130 / 143, the stage not done;
+    the rerun trains and fits nothing again and writes every test episode exactly once."""
+    import signal
+
+    root = copy_study(smoke_study, tmp_path)
+    paths = StudyPaths(root)
+    code, out = run_and_signal(
+        tmp_path, lambda: shards(paths.validation_data) > 0, signal.SIGINT, "--rerun-from", "fit"
+    )
+    assert code == 130, out[-3000:]
+    assert "rerun the same command to resume" in out
+    assert paths.done("train") and paths.done("fit") and not paths.done("thresholds")
+    code, out = run_and_signal(tmp_path, lambda: shards(paths.test_data) > 0, signal.SIGTERM)
+    assert code == 143, out[-3000:]
+    assert paths.done("thresholds") and not paths.done("evaluate")
+    run = hilq("run", paper_methods_smoke(tmp_path), "--storage", str(tmp_path))
+    assert run.returncode == 0, run.stdout[-3000:] + run.stderr[-3000:]
+    for stage in ("train", "fit", "thresholds"):
+        assert f"stage {stage}: already done, skipped" in run.stdout, stage
+    episodes = results.read_dataset(paths.test_data, "episodes").to_pandas()
+    assert not episodes[["arm", "episode_id"]].duplicated().any()
+    assert {"random", "ensemble", "epinet", "entropy", "agent"} <= set(episodes["arm"])
+    assert not set(episodes["arm"]) & {"risk", "epinet_ref", "risk+safe"}  # the new config's
+    n = yaml.safe_load((ROOT / "tune_configs" / "smoke.yaml").read_text())["evaluation"]["episodes"]
+    assert (episodes.groupby("arm").size() == n).all()
+
+
+@pytest.mark.slow
 @pytest.mark.parametrize(
     "signals",
     [("SIGINT", "SIGTERM", "SIGINT"), ("SIGTERM", "SIGINT", "SIGTERM")],
@@ -271,8 +346,9 @@ def run_and_signal(storage: Path, ready, sig: int, timeout: float = 600):
 )
 def test_signals_in_each_stage_mark_nothing_done_and_the_rerun_finishes(tmp_path, signals):
     """Each signal in training (while the second pair of trials runs), in the threshold grid
-    and in evaluation: exit 130 / 143, the stage not done; the rerun retrains no finished
-    trial and writes every test episode exactly once."""
+    and in evaluation, of one study from scratch: exit 130 / 143, the stage not done; the
+    rerun retrains no finished trial and writes every test episode exactly once. (Slow: two
+    studies; the two tests above check one signal in each stage at a fraction of the cost.)"""
     import signal
 
     in_train, in_grid, in_eval = (getattr(signal, name) for name in signals)
@@ -280,9 +356,6 @@ def test_signals_in_each_stage_mark_nothing_done_and_the_rerun_finishes(tmp_path
     root = tmp_path / "smoke"
     paths = StudyPaths(root)
     train = root / "train"
-
-    def shards(folder: Path) -> int:
-        return len(list(folder.glob("steps/*/*/*.parquet")))
 
     def second_pair_started() -> bool:
         return any(
