@@ -14,7 +14,7 @@ import yaml
 
 from core import results
 from orchestrator.paths import StudyPaths
-from tests.orchestrator.helpers import paper_methods_smoke, start_hilq
+from tests.orchestrator.helpers import copy_study, paper_methods_smoke, start_hilq
 
 ROOT = Path(__file__).resolve().parents[2]
 
@@ -39,10 +39,13 @@ def cluster(monkeypatch):
         shutil.rmtree(temp, ignore_errors=True)
 
 
-def test_a_study_on_three_nodes_survives_losing_a_worker_node(cluster, tmp_path):
+def lose_a_worker_node_mid_evaluation(cluster, tmp_path, *extra: str) -> None:
+    """`hilq run` of the paper's methods (`extra` arguments) on the cluster, one of whose
+    worker nodes is lost while it runs evaluation actors: the study still finishes, each test
+    episode written once, the rest of the shards run elsewhere."""
     c, workers = cluster
     config = paper_methods_smoke(tmp_path)
-    args = ["run", config, "--address", c.address, "--storage", str(tmp_path)]
+    args = ["run", config, "--address", c.address, "--storage", str(tmp_path), *extra]
     proc = start_hilq(*args)
     lines: list[str] = []
     reader = threading.Thread(target=lambda: lines.extend(proc.stdout), daemon=True)
@@ -74,3 +77,16 @@ def test_a_study_on_three_nodes_survives_losing_a_worker_node(cluster, tmp_path)
     assert (episodes.groupby("arm").size() == n).all()
     steps = results.read_dataset(paths.test_data, "steps")
     results.check_episodes_match_steps(steps, results.read_dataset(paths.test_data, "episodes"))
+
+
+def test_a_study_on_three_nodes_survives_losing_a_worker_node(smoke_study, cluster, tmp_path):
+    """The session's smoke study, its thresholds and evaluation rerun on the cluster (the
+    paper's methods: `--rerun-from fit` keeps its trained agents and epinet files)."""
+    copy_study(smoke_study, tmp_path)
+    lose_a_worker_node_mid_evaluation(cluster, tmp_path, "--rerun-from", "fit")
+
+
+@pytest.mark.slow
+def test_a_study_from_scratch_on_three_nodes_survives_losing_a_worker_node(cluster, tmp_path):
+    """Every stage on the cluster, training included (slow: a study of its own)."""
+    lose_a_worker_node_mid_evaluation(cluster, tmp_path)
