@@ -16,12 +16,16 @@ with the *set* of optimal first actions, so that an agent's action can be scored
 
 from __future__ import annotations
 
+import hashlib
 import heapq
+import json
 import math
+import os
 from collections.abc import Callable, Iterator
 from dataclasses import dataclass
 from functools import lru_cache
 from itertools import combinations
+from pathlib import Path
 from typing import Any, Literal
 
 import numpy as np
@@ -459,7 +463,40 @@ def _layouts(env: HazardGridEnv) -> Iterator[frozenset[Cell]]:
         yield frozenset(combo)
 
 
+CACHE_ENV = "HILQ_CACHE_DIR"  # where computed ceilings are kept (default ~/.cache/hilq)
+
+
+def _cache_file(env_kwargs: dict[str, Any]) -> Path:
+    """The ceiling's cache file: keyed by the env kwargs and the source of the rules and of
+    the value iteration (any change to either computes afresh)."""
+    here = Path(__file__).resolve().parent
+    digest = hashlib.sha256(json.dumps(env_kwargs, sort_keys=True, default=str).encode())
+    for module in ("oracle.py", "hazard_grid.py"):
+        digest.update((here / module).read_bytes())
+    root = Path(os.environ.get(CACHE_ENV) or Path.home() / ".cache" / "hilq")
+    return root / "exact_success_rate" / f"{digest.hexdigest()[:32]}.json"
+
+
 def exact_success_rate(**env_kwargs: Any) -> float:
+    """`compute_exact_success_rate`, kept on disk (`HILQ_CACHE_DIR`, default ~/.cache/hilq):
+    the value iteration takes ~15 s, and every report of a study reads it."""
+    path = _cache_file(env_kwargs)
+    try:
+        return float(json.loads(path.read_text())["value"])
+    except (OSError, ValueError, KeyError, TypeError):
+        pass
+    value = compute_exact_success_rate(**env_kwargs)
+    try:  # a read-only home only costs the recomputation next time
+        path.parent.mkdir(parents=True, exist_ok=True)
+        tmp = path.with_name(f".{path.name}.{os.getpid()}")
+        tmp.write_text(json.dumps({"value": value, "env_kwargs": env_kwargs}, default=str))
+        tmp.replace(path)
+    except OSError:
+        pass
+    return value
+
+
+def compute_exact_success_rate(**env_kwargs: Any) -> float:
     """The exact probability that an optimal policy reaches the goal, over the env's start
     distribution (uniform lava layout, ball cell and direction, and the random start direction);
     NaN where the env is too large to solve exactly (`exact_feasible`)."""

@@ -157,11 +157,23 @@ def test_query_reads_through_wrappers_and_rejects_other_envs():
         query(env, horizon=0)
 
 
-def test_exact_ceiling():
-    assert 0.955 < exact_success_rate() < 0.97
-    assert exact_success_rate(n_balls=0) == pytest.approx(1.0)
+def test_exact_ceiling(tmp_path, monkeypatch):
+    from envs.oracle import CACHE_ENV, compute_exact_success_rate
+
+    ceiling = compute_exact_success_rate()
+    assert 0.955 < ceiling < 0.97
+    assert compute_exact_success_rate(n_balls=0) == pytest.approx(1.0)
     # a random start direction costs a few steps, never success with 100 steps and no ball
-    assert exact_success_rate(n_balls=0, random_start_dir_prob=1.0) == pytest.approx(1.0)
+    assert compute_exact_success_rate(n_balls=0, random_start_dir_prob=1.0) == pytest.approx(1.0)
+    # kept on disk per env kwargs: the second read is the file's, and other kwargs miss it
+    monkeypatch.setenv(CACHE_ENV, str(tmp_path))
+    assert exact_success_rate() == ceiling
+    (path,) = (tmp_path / "exact_success_rate").glob("*.json")
+    path.write_text('{"value": 0.5}')
+    assert exact_success_rate() == 0.5
+    assert exact_success_rate(n_balls=0) == pytest.approx(1.0)
+    path.write_text("not json")  # a corrupt file is recomputed
+    assert exact_success_rate() == ceiling
 
 
 def test_exact_value_agrees_with_monte_carlo_of_its_own_policy():
