@@ -61,12 +61,7 @@ class HazardState:
 class EnvSnapshot:
     """An episode's full state at one step, RNG included: `restore` continues it exactly."""
 
-    lava: frozenset[Cell]
-    agent_pos: Cell
-    agent_dir: int
-    ball_pos: Cell | None
-    ball_dir: int
-    step_count: int
+    state: HazardState
     termination: str | None
     rng: dict[str, Any]  # the env RNG's bit-generator state (bounces still to draw)
 
@@ -444,32 +439,26 @@ class HazardGridEnv(MiniGridEnv):
 
     def snapshot(self) -> EnvSnapshot:
         """The episode's full state now (random state included), for `restore`."""
-        return EnvSnapshot(
-            lava=self.lava,
-            agent_pos=(int(self.agent_pos[0]), int(self.agent_pos[1])),
-            agent_dir=int(self.agent_dir),
-            ball_pos=self.ball_pos,
-            ball_dir=self.ball_dir,
-            step_count=self.step_count,
-            termination=self.termination,
-            rng=self.np_random.bit_generator.state,
-        )
+        return EnvSnapshot(self.state(), self.termination, self.np_random.bit_generator.state)
 
     def restore(self, snap: EnvSnapshot) -> np.ndarray:
         """Put the env in the state `snap` was taken in (any env of the same constructor
         kwargs) and return its observation; stepping on replays the episode exactly."""
-        width, height = self.width, self.height
+        state, width, height = snap.state, self.width, self.height
+        if (state.width, state.height, state.goal) != (width, height, self.goal_pos):
+            raise ValueError(f"a snapshot of a {state.width}x{state.height} room with the goal "
+                             f"at {state.goal} does not fit this env")  # fmt: skip
         self.grid = Grid(width, height)
         self.grid.wall_rect(0, 0, width, height)
         self.put_obj(Goal(), *self.goal_pos)
-        self.lava = snap.lava
+        self.lava = state.lava
         for cell in sorted(self.lava):
             self.put_obj(Lava(), *cell)
-        self.ball_pos, self.ball_dir = snap.ball_pos, snap.ball_dir
+        self.ball_pos, self.ball_dir = state.ball_pos, state.ball_dir
         if self.ball_pos is not None:
             self.put_obj(Ball(), *self.ball_pos)
-        self.agent_pos, self.agent_dir = snap.agent_pos, snap.agent_dir
-        self.step_count, self.termination = snap.step_count, snap.termination
+        self.agent_pos, self.agent_dir = state.agent_pos, state.agent_dir
+        self.step_count, self.termination = state.step_count, snap.termination
         self.carrying = None
         self.mission = self._gen_mission()
         self._options = {}

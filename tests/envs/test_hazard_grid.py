@@ -126,6 +126,13 @@ def test_snapshot_restore_continues_the_episode_exactly(kwargs):
     assert continued > 20
 
 
+def test_a_snapshot_of_another_room_is_refused():
+    env = HazardGridEnv(size=9)
+    env.reset(seed=0)
+    with pytest.raises(ValueError, match="does not fit"):
+        HazardGridEnv().restore(env.snapshot())
+
+
 def test_observation_equals_minigrids_own_encoding():
     env = HazardGridEnv()
     rng = np.random.default_rng(1)
