@@ -81,21 +81,45 @@ def make_shards(
 
 
 def shard_groups(
-    shards: Sequence[Shard], loop: LoopConfig, share: bool = True
+    shards: Sequence[Shard], loop: LoopConfig, share: bool = True, tasks: int = 4
 ) -> list[list[Shard]]:
-    """The shards one agent-alone pass serves (same agent, split and seeds, the oracle as the
-    expert), in order of first appearance; each shard alone when `share` is false."""
+    """The shards that one agent-alone pass serves (same agent and split, the oracle as the
+    expert), in order of first appearance; each shard alone when `share` is false.
+
+    The seed ranges of an agent whose arms are the same run as one pass (fuller batches: fewer
+    lock steps for the same episodes), cut so that there are at least `tasks` groups where the
+    ranges allow (the workers' parallelism).
+    """
     if not share:
         return [[s] for s in shards]
-    groups: dict[tuple[Any, ...], list[Shard]] = {}
+    by_range: dict[tuple[Any, ...], list[Shard]] = {}
     for s in shards:
         arm = s.arm
-        prefix = prefix_key(loop.with_handover(arm.handover))
-        key = (arm.agent, s.split, s.first_episode, s.n_episodes, s.seed_start, prefix)
+        line = (arm.agent, s.split, s.seed_start, prefix_key(loop.with_handover(arm.handover)))
         if arm.expert != "oracle":
-            key = (*key, arm.id)  # a person's episodes are never replayed
-        groups.setdefault(key, []).append(s)
-    return list(groups.values())
+            line = (*line, arm.id)  # a person's episodes are never replayed
+        by_range.setdefault((*line, s.first_episode, s.n_episodes), []).append(s)
+    lines: dict[tuple[Any, ...], list[list[Shard]]] = {}
+    for key, group in by_range.items():
+        lines.setdefault(key[:-2], []).append(group)
+    chunks = max(1, -(-tasks // len(lines)))
+    out: list[list[Shard]] = []
+    for ranges in lines.values():
+        per = max(1, -(-len(ranges) // chunks))
+        merged: list[list[Shard]] = []
+        for group in ranges:
+            arms = [s.arm.id for s in group]
+            if merged and len(merged[-1]) < per * len(arms) and _arm_ids(merged[-1]) == arms:
+                merged[-1] += group
+            else:
+                merged.append(list(group))
+        out += merged
+    return out
+
+
+def _arm_ids(group: Sequence[Shard]) -> list[str]:
+    """The arms of a group, in order (each once)."""
+    return list(dict.fromkeys(s.arm.id for s in group))
 
 
 @dataclass(frozen=True)
@@ -175,18 +199,25 @@ class EvalWorker:
     def run_group(self, shards: Sequence[Shard]) -> tuple[list[LoopResult], dict[str, int]]:
         """Run shards of one `shard_groups` group: one agent-alone pass and each arm's
         suffixes (a single shard runs in full); and what was run (`LoopResult.stats`)."""
-        if len(shards) == 1:
-            out = self.run(shards[0])
-            return [out], dict(out.stats)
-        first = shards[0]
+        arms = {s.arm.id: s.arm for s in shards}
+        if len(arms) == 1:  # nothing to share
+            outs = [self.run(s) for s in shards]
+            stats: dict[str, int] = {}
+            for out in outs:
+                for k, v in out.stats.items():
+                    stats[k] = stats.get(k, 0) + v
+            return outs, stats
+        ranges = sorted({(s.first_episode, s.n_episodes): s for s in shards}.items())
+        seeds = [seed for _, s in ranges for seed in s.seeds]
+        ids = [i for _, s in ranges for i in s.episode_ids]
         plays = [
-            Play(self.estimator(s.arm), s.arm.tau, self.loop.with_handover(s.arm.handover))
-            for s in shards
+            Play(self.estimator(a), a.tau, self.loop.with_handover(a.handover))
+            for a in arms.values()
         ]
-        return run_shared(
-            self.policy(first.arm.agent), plays, first.seeds, self.env_spec,
-            episode_ids=first.episode_ids,
-        )  # fmt: skip
+        agent = shards[0].arm.agent
+        played, stats = run_shared(self.policy(agent), plays, seeds, self.env_spec, episode_ids=ids)
+        by_arm = dict(zip(arms, played, strict=True))
+        return [_episodes_of(by_arm[s.arm.id], s) for s in shards], stats
 
     def run_and_write(self, shard: Shard | Sequence[Shard]) -> dict[str, Any]:
         """Run a shard or a group of them (those not on disk already) and write their
@@ -212,6 +243,17 @@ class EvalWorker:
             "seconds": time.perf_counter() - t0,
             "stats": stats,
         }
+
+
+def _episodes_of(out: LoopResult, shard: Shard) -> LoopResult:
+    """The rows of `shard`'s episodes in a run over several seed ranges."""
+    lo, hi = shard.first_episode, shard.first_episode + shard.n_episodes
+    steps = (out.steps["episode_id"] >= lo) & (out.steps["episode_id"] < hi)
+    episodes = (out.episodes["episode_id"] >= lo) & (out.episodes["episode_id"] < hi)
+    return LoopResult(
+        steps={k: v[steps] for k, v in out.steps.items()},
+        episodes={k: v[episodes] for k, v in out.episodes.items()},
+    )
 
 
 def _node_id() -> str:
@@ -284,7 +326,7 @@ def evaluate(
         progress(f"evaluate: {skipped} of {len(shards)} shards already written, skipped")
     if not pending_shards:
         return {"shards": 0, "episodes": 0, "skipped": skipped, "seconds": 0.0, "stats": {}}
-    todo = shard_groups(pending_shards, worker_args[1], share)
+    todo = shard_groups(pending_shards, worker_args[1], share, tasks=2 * num_actors)
     Actor = ray.remote(num_cpus=1, max_restarts=max_retries, max_task_retries=max_retries)(
         EvalWorker
     )

@@ -16,7 +16,7 @@ from estimators.simple import EntropyEstimator
 from orchestrator.evaluation import EvalWorker, make_shards, shard_groups
 from orchestrator.study import Study, load_study_config
 
-EPISODES = 4
+EPISODES = 4  # two shards of two
 
 
 @pytest.fixture(scope="module")
@@ -51,10 +51,12 @@ def test_shared_rows_are_byte_identical_to_full_runs(smoke_study, tmp_path, spli
     # oracle alone).
     assert {a.method for a in arms} >= {*study.cfg.methods, *([None] if split == "test" else [])}
     assert any(a.handover.get("rule") == "until_safe" for a in arms)
-    shards = make_shards(arms, split, EPISODES, seed_start, EPISODES)
+    shards = make_shards(arms, split, EPISODES, seed_start, EPISODES // 2)
     loop = study.cfg.evaluation.loop()
-    groups = shard_groups(shards, loop)
-    assert len(groups) < len(shards)  # arms of one agent share one pass
+    groups = shard_groups(shards, loop, tasks=1)
+    # The arms of one agent share one pass, over both seed ranges.
+    assert len(groups) < len(shards) // 2
+    assert any(len({s.first_episode for s in g}) == 2 for g in groups)
     shared = EvalWorker(*study.worker_args(tmp_path / "shared"))
     full = EvalWorker(*study.worker_args(tmp_path / "full"))
     cost = {"shared": 0, "full": 0}
@@ -140,3 +142,22 @@ def test_plays_must_agree_on_what_the_prefix_depends_on(worker):
     plays = [Play(None, 0.0, LoopConfig()), Play(None, 0.0, LoopConfig(oracle_horizon=3))]
     with pytest.raises(ValueError, match="oracle_horizon"):
         run_shared(policy, plays, [1, 2])
+
+
+def test_shard_groups_merge_seed_ranges_but_keep_enough_tasks(artifacts):
+    arms = [Arm("a", "entropy", "base", 1.0), Arm("b", "epinet", "base", 0.1)]
+    other = [Arm("c", "entropy", "base_unregularized", 1.0)]
+    shards = make_shards([*arms, *other], "test", 40, 0, 10)  # four seed ranges
+    loop = LoopConfig()
+    one = shard_groups(shards, loop, tasks=1)
+    assert [len(g) for g in one] == [8, 4]  # each agent's ranges as one pass
+    four = shard_groups(shards, loop, tasks=4)
+    assert [len(g) for g in four] == [4, 4, 2, 2]  # two passes of two ranges per agent
+    assert all(len({s.arm.agent for s in g}) == 1 for g in four)
+    assert sorted(s.arm.id + s.name for g in four for s in g) == sorted(
+        s.arm.id + s.name for s in shards
+    )
+    assert shard_groups(shards, loop, share=False) == [[s] for s in shards]
+    person = Arm("human-entropy", "entropy", "base", 1.0, expert="human")
+    alone = shard_groups(make_shards([person, *arms], "test", 10, 0, 10), loop)
+    assert sorted(len(g) for g in alone) == [1, 2]  # a person's episodes are never replayed
