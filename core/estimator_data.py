@@ -204,9 +204,12 @@ def collect_risk_data(
         and np.array_equal(rec.t[rows][order], result.steps["t"])
     ):
         raise EstimatorError("the recorded steps do not line up with the loop's rows")
-    sorted_labels = risk_labels(result.steps, result.episodes, stage.hazard_k)
-    labels = np.empty_like(sorted_labels)
-    labels[order] = sorted_labels
+    inverse = np.empty_like(order)
+    inverse[order] = np.arange(len(order))
+    # the loop's rows in the data's order (what the caller lines up with the data)
+    result = LoopResult({k: v[inverse] for k, v in result.steps.items()}, result.episodes,
+                        result.stats)  # fmt: skip
+    labels = risk_labels(result.steps, result.episodes, stage.hazard_k)
     data = RiskData(
         features=rec.features[rows],
         logits=rec.logits[rows],
