@@ -49,7 +49,8 @@ MAX_ORACLE_HORIZON = 64  # A* searches (x, y, direction, t) with the ball's cell
 MAX_BATCH_SIZE = 4096
 # Every batched network call runs on a multiple of this many rows (padding rows are inactive
 # slots): measured on this project's CPUs, a row's logits, GRU state and epinet score are then
-# bit-identical at any batch size and position (`tests/core/test_replay.py` checks it).
+# bit-identical at any batch size and position (`tests/orchestrator/test_replay.py` and
+# `test_evaluation.py::test_rows_do_not_depend_on_the_batch_size_or_the_shard` check it).
 COMPUTE_BLOCK = 32
 
 
@@ -389,9 +390,9 @@ def _run(
         out = policy.step(obs, state)
         active = np.zeros(n_slots, dtype=bool)
         active[:n_envs] = [s.active for s in slots]
-        rng_states = [s.rng.bit_generator.state if s.active else None for s in slots]
-        if watch is None:
-            rng_states = []
+        rng_states = (  # a shared pass keeps the sampling streams from before this step
+            [s.rng.bit_generator.state if s.active else None for s in slots] if watch else []
+        )
         uniforms = np.zeros(n_slots)
         uniforms[:n_envs] = [s.rng.random() if s.active else 0.0 for s in slots]
         intended = out.logits.argmax(axis=1) if loop.greedy else sample_actions(out.probs, uniforms)

@@ -114,12 +114,6 @@ class Validation:
         """Run (or reuse) one group's validation shards; the work's summary."""
         return self.worker().run_and_write(group)
 
-    def run_point(self, point: GridPoint) -> dict[str, Any]:
-        """Run (or reuse) one point's validation shards and return its grid row."""
-        for group in self.groups([point]):
-            self.run_group(group)
-        return grid_row(self.root, point)
-
 
 _WORKERS: dict[str, EvalWorker] = {}  # per trial process
 
