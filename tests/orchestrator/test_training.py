@@ -132,9 +132,7 @@ def test_the_learner_replays_exactly_the_resets_drawn_at_rollout(ray_local, lear
 
 def test_tune_trains_trials_with_loadable_checkpoints_and_resumes(ray_local, tmp_path):
     cfg = tiny()
-    t0 = time.perf_counter()
     checkpoints = run_training(cfg, tmp_path, progress=lambda _: None)
-    first = time.perf_counter() - t0
     assert list(checkpoints) == ["base", "member_0"]
     for path in checkpoints.values():
         out = Policy.from_checkpoint(path).step(
@@ -155,13 +153,16 @@ def test_tune_trains_trials_with_loadable_checkpoints_and_resumes(ray_local, tmp
 
     # A rerun restores the finished experiment instead of training again.
     messages: list[str] = []
-    t0 = time.perf_counter()
+    progress_csv = tmp_path / "train" / "base" / "progress.csv"
+    before = pd.read_csv(progress_csv)
+    saved = sorted(p.name for p in (tmp_path / "train" / "base").glob("checkpoint_*"))
     again = run_training(cfg, tmp_path, progress=messages.append)
     assert any("resuming" in m for m in messages)
     assert again == checkpoints
-    assert time.perf_counter() - t0 < first
-    rows = pd.read_csv(tmp_path / "train" / "base" / "progress.csv")
+    rows = pd.read_csv(progress_csv)
     assert rows["training_iteration"].is_unique  # no iteration was trained twice
+    assert len(rows) == len(before)  # and none was added
+    assert sorted(p.name for p in (tmp_path / "train" / "base").glob("checkpoint_*")) == saved
 
 
 def test_an_unschedulable_trial_fails_fast(ray_local, tmp_path):
