@@ -207,8 +207,7 @@ def collect_risk_data(
     inverse = np.empty_like(order)
     inverse[order] = np.arange(len(order))
     # the loop's rows in the data's order (what the caller lines up with the data)
-    result = LoopResult({k: v[inverse] for k, v in result.steps.items()}, result.episodes,
-                        result.stats)  # fmt: skip
+    result = result.take(inverse, np.arange(result.n_episodes))
     labels = risk_labels(result.steps, result.episodes, stage.hazard_k)
     data = RiskData(
         features=rec.features[rows],

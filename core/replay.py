@@ -40,6 +40,7 @@ from core.rollout import (
     _run,
     _Slot,
     _Watch,
+    add_stats,
     run_episodes,
 )
 from envs.spec import EnvSpec
@@ -85,7 +86,7 @@ def run_shared(
     keys = {prefix_key(p.loop) for p in plays}
     if len(keys) > 1:
         raise ValueError(f"plays differ in loop settings {PREFIX_FIELDS}: {sorted(keys)}")
-    loop = plays[0].loop.with_handover(None)
+    loop = plays[0].loop  # its hand-over rule never acts: the agent plays alone
     shared = [p for p in plays if p.estimator is None or resumable(p.estimator)]
     scorers: list[Estimator] = []
     for p in shared:
@@ -104,7 +105,7 @@ def run_shared(
         if id(p) not in out:  # its estimator cannot resume: the whole episodes
             full = run_episodes(policy, p.estimator, seeds, p.tau, p.loop, env_spec,
                                 episode_ids=episode_ids)  # fmt: skip
-            _add(stats, full.stats)
+            add_stats(stats, full.stats)
             out[id(p)] = full
     return [out[id(p)] for p in plays], stats
 
@@ -127,7 +128,7 @@ def _play_shared(
         policy, None, seeds, float("inf"), loop, env_spec, episode_ids, (), None, (),
         scorers=scorers, watch=finder,
     )  # fmt: skip
-    _add(stats, alone.stats)
+    add_stats(stats, alone.stats)
     stats["shared_episodes"] += alone.n_episodes
     # The suffixes of the plays that share an estimator (and the GRU reset) run as one batch,
     # each episode under its own play's tau and hand-over rule.
@@ -146,24 +147,21 @@ def _play_shared(
             policy, first.estimator, [], float("inf"), first.loop, env_spec, None, (), None, (),
             variants=variants, tagged=tagged,
         )  # fmt: skip
-        _add(stats, run.stats)
+        add_stats(stats, run.stats)
         stats["suffix_episodes"] += run.n_episodes
         for j, i in enumerate(members):
             suffixes[i] = _variant_rows(run, j)
     for i, p in enumerate(shared):
         k = scorer_of[i]
         scores = alone.steps[f"score:{k}"] if k is not None else np.zeros(len(alone.steps["t"]))
-        first_steps = {e: t for e, t in finder.first[i].items()}
-        out[id(p)] = _splice(alone, scores, first_steps, suffixes[i])
+        out[id(p)] = _splice(alone, scores, finder.first[i], suffixes[i])
 
 
 def _variant_rows(run: LoopResult, k: int) -> LoopResult:
     """The rows of variant `k` of a batched suffix run (the `variant` column dropped)."""
-    steps, episodes = run.steps["variant"] == k, run.episodes["variant"] == k
-    return LoopResult(
-        steps={c: v[steps] for c, v in run.steps.items() if c != "variant"},
-        episodes={c: v[episodes] for c, v in run.episodes.items() if c != "variant"},
-    )
+    rows = run.take(run.steps["variant"] == k, run.episodes["variant"] == k)
+    del rows.steps["variant"], rows.episodes["variant"]
+    return rows
 
 
 class _FirstQueries:
@@ -247,8 +245,3 @@ def _splice(
         steps={k: v[order] for k, v in prefix.items()},
         episodes={k: v[first_ep] for k, v in kept.items()},
     )
-
-
-def _add(total: dict[str, int], more: dict[str, int]) -> None:
-    for k, v in more.items():
-        total[k] = total.get(k, 0) + v

@@ -249,6 +249,20 @@ class LoopResult:
         """How many episodes finished."""
         return len(self.episodes["episode_id"])
 
+    def take(self, steps: np.ndarray, episodes: np.ndarray) -> LoopResult:
+        """The rows selected (or ordered) by `steps` and `episodes` (masks or indices); the
+        cost stays with the whole run (`stats` empty)."""
+        return LoopResult(
+            {k: v[steps] for k, v in self.steps.items()},
+            {k: v[episodes] for k, v in self.episodes.items()},
+        )
+
+
+def add_stats(total: dict[str, int], more: Mapping[str, int]) -> None:
+    """Add one run's cost (`LoopResult.stats`) to a running total, in place."""
+    for k, v in more.items():
+        total[k] = total.get(k, 0) + v
+
 
 class _Slot:
     """One env of the batch and the bookkeeping of the episode it is running."""
@@ -411,7 +425,7 @@ def _run(
             else np.asarray(estimator.score(obs, out, context), dtype=np.float64)
         )
         if watch is not None:
-            before = [_env_states(e) for e in scorers]
+            before = [e.env_states() for e in scorers]
             extras = [np.asarray(e.score(obs, out, context), dtype=np.float64) for e in scorers]
             watch(slots, _Watch(extras, before, rng_states, state))
         batch = StepBatch(active, obs, out, context, scores)
@@ -537,11 +551,6 @@ def _put_back(
         for b, r in rows.items():
             estimator.set_env_state(b, r.estimator_state)
     return policy.put_rows(state, {b: r.policy_state for b, r in rows.items()})
-
-
-def _env_states(estimator: Estimator) -> Any:
-    """The estimator's per-env states now (None for a method that keeps none)."""
-    return estimator.env_states()
 
 
 def _hands_back(rule: Handover, slot: _Slot, score: float, release: float) -> bool:

@@ -27,7 +27,7 @@ from agents.policy import Policy
 from core import results
 from core.arms import Arm
 from core.replay import Play, prefix_key, run_shared
-from core.rollout import LoopConfig, LoopResult, run_episodes
+from core.rollout import LoopConfig, LoopResult, add_stats, run_episodes
 from envs.spec import EnvSpec
 from estimators.base import StageOutputs
 
@@ -204,8 +204,7 @@ class EvalWorker:
             outs = [self.run(s) for s in shards]
             stats: dict[str, int] = {}
             for out in outs:
-                for k, v in out.stats.items():
-                    stats[k] = stats.get(k, 0) + v
+                add_stats(stats, out.stats)
             return outs, stats
         ranges = sorted({(s.first_episode, s.n_episodes): s for s in shards}.items())
         seeds = [seed for _, s in ranges for seed in s.seeds]
@@ -248,12 +247,11 @@ class EvalWorker:
 def _episodes_of(out: LoopResult, shard: Shard) -> LoopResult:
     """The rows of `shard`'s episodes in a run over several seed ranges."""
     lo, hi = shard.first_episode, shard.first_episode + shard.n_episodes
-    steps = (out.steps["episode_id"] >= lo) & (out.steps["episode_id"] < hi)
-    episodes = (out.episodes["episode_id"] >= lo) & (out.episodes["episode_id"] < hi)
-    return LoopResult(
-        steps={k: v[steps] for k, v in out.steps.items()},
-        episodes={k: v[episodes] for k, v in out.episodes.items()},
-    )
+
+    def inside(ids: np.ndarray) -> np.ndarray:
+        return (ids >= lo) & (ids < hi)
+
+    return out.take(inside(out.steps["episode_id"]), inside(out.episodes["episode_id"]))
 
 
 def _node_id() -> str:
@@ -361,8 +359,7 @@ def evaluate(
             queue.append(group)
             continue
         done_eps += summary["episodes"]
-        for k, v in summary.get("stats", {}).items():
-            stats[k] = stats.get(k, 0) + v
+        add_stats(stats, summary.get("stats", {}))
         if on_shard is not None:
             on_shard(summary)
         rate = done_eps / max(time.perf_counter() - t0, 1e-9)
