@@ -36,6 +36,7 @@ TERMINAL_AVOIDANCE = "terminal_avoidance"
 SUCCESS_RATE = "success_rate"
 QUERIES_PER_EPISODE = "queries_per_episode"
 EXPERT_STEPS_PER_EPISODE = "expert_steps_per_episode"
+RAW_RETURN_PER_EPISODE = "raw_return_per_episode"
 AUROC_NOT_OPTIMAL = "auroc_not_optimal"
 AUPRC_NOT_OPTIMAL = "auprc_not_optimal"
 AUROC_WOULD_TERMINATE = "auroc_would_terminate"
@@ -262,6 +263,7 @@ class Episodes:
     avoided: np.ndarray | None  # 1.0 if any queried step would have terminated
     success: np.ndarray | None  # 1.0 if the episode's raw reward reached +1 (the goal)
     expert_steps: np.ndarray | None  # steps the expert acted (a query's hand-over: its burden)
+    raw_return: np.ndarray | None = None  # the env's own reward, summed (unshaped)
 
     @classmethod
     def fold(cls, steps: TableLike, rows: np.ndarray) -> Episodes:
@@ -281,12 +283,13 @@ class Episodes:
         if _has(steps, "agent_would_terminate"):
             would = column(steps, "agent_would_terminate")[rows].astype(bool)
             avoided = (per_episode(queried & would) > 0).astype(np.float64)
-        success = expert_steps = None
+        success = expert_steps = raw_return = None
         if _has(steps, "expert_acting"):
             expert_steps = per_episode(column(steps, "expert_acting")[rows].astype(bool))
         if _has(steps, "raw_reward"):  # only the goal step has a positive raw reward
             raw = column(steps, "raw_reward")[rows].astype(np.float64)
             success = (per_episode(raw > 0) > 0).astype(np.float64)
+            raw_return = np.bincount(inverse, weights=raw, minlength=ids.size)
         return cls(
             ids=ids,
             step_episode=inverse,
@@ -297,6 +300,7 @@ class Episodes:
             avoided=avoided,
             success=success,
             expert_steps=expert_steps,
+            raw_return=raw_return,
         )
 
 
@@ -340,7 +344,8 @@ PERCENT = "percent"  # a share in [0, 1]: printed as 100 x value with "%", or as
 FRACTION = "fraction"  # a value in [0, 1] printed as is (AUROC, AUPRC)
 RATE = "rate"  # a count per episode (or per any other count), printed as is
 SECONDS = "seconds"  # a duration, printed with " s"
-UNITS = (PERCENT, FRACTION, RATE, SECONDS)
+REWARD = "reward"  # a sum of rewards per episode (of either sign), printed as is
+UNITS = (PERCENT, FRACTION, RATE, SECONDS, REWARD)
 EPISODE_SUMS = tuple(f.name for f in fields(Episodes) if f.name not in ("ids", "step_episode"))
 
 
@@ -368,6 +373,8 @@ class Metric:
     @property
     def bounds(self) -> tuple[float, float]:
         """The values it can take (an interval is clipped to them)."""
+        if self.unit == REWARD:
+            return (-math.inf, math.inf)
         return (0.0, 1.0) if self.unit in (PERCENT, FRACTION) else (0.0, math.inf)
 
 
@@ -382,6 +389,7 @@ METRIC_DEFS: tuple[Metric, ...] = (
     Metric(SUCCESS_RATE, "success", None, PERCENT, "Success rate", 1),
     Metric(QUERIES_PER_EPISODE, "queries", None, RATE, "Queries per episode", 3),
     Metric(EXPERT_STEPS_PER_EPISODE, "expert_steps", None, RATE, "Expert steps per episode", 3),
+    Metric(RAW_RETURN_PER_EPISODE, "raw_return", None, REWARD, "Return per episode (unshaped)", 3),
     Metric(AUROC_NOT_OPTIMAL, None, None, FRACTION, "AUROC not optimal", 3),
     Metric(AUPRC_NOT_OPTIMAL, None, None, FRACTION, "AUPRC not optimal", 3),
     Metric(AUROC_WOULD_TERMINATE, None, None, FRACTION, "AUROC would terminate", 3),

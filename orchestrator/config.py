@@ -305,10 +305,10 @@ class ThresholdStage(_Strict):
     )
     rule: str = Field(
         "paper",
-        pattern="^(paper|lcb|success|budget)$",
+        pattern="^(paper|lcb|success|budget|cost)$",
         description="paper: best accuracy in the band; lcb: best lower 95% bound of it; "
         "success: best validation success in the band; budget: the tau whose queries per "
-        "episode match target_queries",
+        "episode match target_queries; cost: the best net return at cost_alpha (no band)",
     )
     query_band: tuple[float, float] = Field(
         (0.2, 0.4),
@@ -316,6 +316,13 @@ class ThresholdStage(_Strict):
         "auto grids and the report's payoff goals",
     )
     target_queries: float = Field(0.3, gt=0, description="budget rule: target queries per episode")
+    cost_alpha: float = Field(
+        0.5,
+        ge=0,
+        le=1,
+        description="cost rule: an expert step costs cost_alpha x the expert's own return per "
+        "step (YRC-Bench's alpha)",
+    )
     random_matches: str = Field(
         "epinet", description="random gets the query rate of this method's chosen tau"
     )
@@ -438,6 +445,18 @@ class EvaluationStage(LoopConfig):
         return LoopConfig(**fields)
 
 
+class HindsightStage(_Strict):
+    """The hindsight stage: each acting agent's test episodes replayed from every step with the
+    expert in control (the ceiling of asking, `core.ceiling`)."""
+
+    episodes: int = Field(
+        0,
+        ge=0,
+        description="test episodes per acting agent replayed from every step with help (0: off; "
+        "at most evaluation.episodes: they are the agent-alone arm's first ones)",
+    )
+
+
 class ReportStage(_Strict):
     """The report stage."""
 
@@ -472,6 +491,9 @@ class _StudyConfigBase(_Strict):
     )
     evaluation: EvaluationStage = Field(
         default_factory=EvaluationStage, description="the evaluate stage"
+    )
+    hindsight: HindsightStage = Field(
+        default_factory=HindsightStage, description="the hindsight stage (the ceiling of asking)"
     )
     report: ReportStage = Field(default_factory=ReportStage, description="the report stage")
     replicates: ReplicateConfig = Field(
@@ -555,6 +577,17 @@ class _StudyConfigBase(_Strict):
                 )
             if not self.evaluation.handovers:
                 raise ValueError("evaluation.handover_methods is set but handovers is empty")
+        hindsight = self.hindsight.episodes
+        if hindsight > self.evaluation.episodes:
+            raise ValueError(
+                f"hindsight.episodes={hindsight} replays the agent-alone arm's test episodes: at "
+                f"most evaluation.episodes={self.evaluation.episodes}"
+            )
+        if hindsight and self.evaluation.loop().handover_rule().rule != "steps":
+            raise ValueError(
+                "hindsight replays hand over for a fixed number of steps: evaluation.handover "
+                "must be a `steps` rule (until_safe reads a method's score)"
+            )
         self._sizes_bounded()
         spans = self.seed_spans()
         t0, t1 = spans["test"]

@@ -108,6 +108,11 @@ class StudyPaths:
         return self.stage("evaluate")
 
     @property
+    def help_data(self) -> Path:
+        """Hindsight stage: the `help` dataset (`core.help_data`)."""
+        return self.stage("hindsight")
+
+    @property
     def console_data(self) -> Path:
         """`hilq console`: the human expert's `steps`/`episodes` datasets (not a stage: no rerun
         removes a person's answers)."""

@@ -20,11 +20,11 @@ from typing import Any
 import numpy as np
 import pandas as pd
 
-from core import metrics, replicated
-from core.arms import AGENT_ALONE, HANDOVER_SEP
+from core import cost, metrics, replicated
+from core.arms import AGENT_ALONE, HANDOVER_SEP, ORACLE_ALONE
 from estimators import methods
 from orchestrator.config import ThresholdStage
-from orchestrator.report_replicates import Pooled, Table, names_in, p_text
+from orchestrator.report_replicates import Pooled, Table, names_in, p_text, where_present
 
 PAYOFF_METRICS = (
     metrics.QUERYING_ACCURACY,
@@ -86,6 +86,29 @@ def _cell(pooled: Pooled, key: str, metric: str, signed: bool = False) -> str:
     )
 
 
+def net_return_pooled(
+    per_ep: pd.DataFrame,
+    arms: Mapping[int, Mapping[str, str]],
+    names: list[str],
+    n_resamples: int,
+    seed: int,
+) -> tuple[float, Pooled | None]:
+    """The expert's reward per step `c` (the oracle alone's test rows) and each name's net
+    return area over alpha in [0, 1] (`core.cost`), pooled over replicates; (nan, None)
+    without the oracle-alone arm or raw rewards."""
+    c = cost.expert_reward_per_step(per_ep, ORACLE_ALONE)
+    if not np.isfinite(c):
+        return c, None
+    frames = []
+    for name in names:
+        present = where_present(arms, [name])
+        if present:
+            stats = cost.net_return_stats([name], c)
+            frames.append(replicated.hierarchical(per_ep, present, stats, n_resamples=n_resamples,
+                                                  seed=seed))  # fmt: skip
+    return c, Pooled(pd.concat(frames, ignore_index=True)) if frames else None
+
+
 def payoff_table(
     pooled: Pooled,
     per_ep: pd.DataFrame,
@@ -93,8 +116,10 @@ def payoff_table(
     names: list[str],
     labels: Mapping[str, str],
     table: Table,
+    net: Pooled | None = None,
 ) -> str:
-    """One row per name: the pooled metrics and the paired success difference vs the agent."""
+    """One row per name: the pooled metrics and the paired success difference vs the agent
+    (and, with `net`, its net return area)."""
     diffs = [pooled.get(f"{n}-{AGENT_ALONE}:{metrics.SUCCESS_RATE}") for n in names]
     p = [d.p_value if d is not None else np.nan for d in diffs]
     p_holm = replicated.holm(p)
@@ -114,6 +139,15 @@ def payoff_table(
         cells.append(f"{counts[0]} / {counts[1]}" if counts else "n/a")
         cells.append(f"{p_text(p[k])} ({p_text(p_holm[k])})")
         cells.append(str(int(diffs[k].n_replicates)) if diffs[k] is not None else "0")
+        if net is not None:
+            hit = net.get(f"{n}:{cost.NET_RETURN_AREA}")
+            cells.append(
+                "n/a"
+                if hit is None
+                else metrics.format_interval(
+                    metrics.RAW_RETURN_PER_EPISODE, hit.value, hit.ci_low, hit.ci_high
+                )
+            )
         rows.append(cells)
     header = [
         "Method",
@@ -129,7 +163,29 @@ def payoff_table(
         "p (Holm over the rows)",
         "Replicates",
     ]
+    if net is not None:
+        header.append("Net return, area over alpha in [0, 1]")
     return table(header, rows)
+
+
+def net_return_lines(c: float, net: Pooled | None) -> list[str]:
+    """What the net return column means, and the agent alone's value (nothing without it)."""
+    if net is None:
+        return []
+    alone = net.get(f"{AGENT_ALONE}:{cost.NET_RETURN_AREA}")
+    value = "n/a"
+    if alone is not None:
+        value = metrics.format_interval(
+            metrics.RAW_RETURN_PER_EPISODE, alone.value, alone.ci_low, alone.ci_high
+        )
+    return [
+        "Net return (YRC-Bench's cost-aware metric): the unshaped return per episode minus "
+        f"alpha x c per expert step, with c = {c:.4f}, the A* oracle alone's return per step "
+        "on the test episodes, averaged over alpha in [0, 1] (the area under the curve: the "
+        f"return minus c/2 per expert step; c is held fixed in the interval). Agent alone: "
+        f"{value}.",
+        "",
+    ]
 
 
 def band_text(band: tuple[float, float]) -> str:

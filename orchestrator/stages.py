@@ -1,4 +1,4 @@
-"""The five stages, declared once: what each needs, what of the config it reads, its runner.
+"""The six stages, declared once: what each needs, what of the config it reads, its runner.
 
 A stage's *view* is the part of the study's identity (the resolved config as JSON) it reads; a
 changed config invalidates the first stage whose view changed and every later one, so a change
@@ -24,6 +24,7 @@ class Study(Protocol):
     def run_fit(self) -> dict[str, Any]: ...
     def run_thresholds(self) -> dict[str, Any]: ...
     def run_evaluate(self) -> dict[str, Any]: ...
+    def run_hindsight(self) -> dict[str, Any]: ...
     def run_report(self) -> dict[str, Any]: ...
 
 
@@ -98,6 +99,16 @@ def _evaluate_view(cfg: Identity) -> Any:
     return {"seed": (cfg.get("seeds") or {}).get("test")}
 
 
+def _hindsight_view(cfg: Identity) -> Any:
+    evaluation = cfg.get("evaluation")
+    if isinstance(evaluation, Mapping):  # the loop the agent-alone arm ran (any batch size)
+        evaluation = {k: evaluation.get(k) for k in sorted(LoopConfig.model_fields)
+                      if k != "batch_size"}  # fmt: skip
+    seed = (cfg.get("seeds") or {}).get("test")
+    hindsight = cfg.get("hindsight")
+    return {"hindsight": hindsight, "seed": seed, "agents": _acting(cfg), "loop": evaluation}
+
+
 def _report_view(cfg: Identity) -> Any:
     return {"report": cfg.get("report"), "role": (cfg.get("seeds") or {}).get("test_role")}
 
@@ -107,6 +118,7 @@ STAGE_LIST: tuple[Stage, ...] = (
     Stage("fit", ("train",), _fit_view, lambda study: study.run_fit(), False, True),
     Stage("thresholds", ("train", "fit"), _thresholds_view, lambda s: s.run_thresholds()),
     Stage("evaluate", ("train", "fit", "thresholds"), _evaluate_view, lambda s: s.run_evaluate()),
+    Stage("hindsight", ("train",), _hindsight_view, lambda s: s.run_hindsight()),
     Stage("report", ("evaluate",), _report_view, lambda study: study.run_report(), False),
 )
 STAGES: dict[str, Stage] = {stage.name: stage for stage in STAGE_LIST}

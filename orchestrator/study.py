@@ -388,6 +388,8 @@ class Study:
             cfg.target_queries,
             lambda points, phase: th.run_grid(points, validation, phase),
             lambda arm_id: th.pilot_scores(root, arm_id),
+            expert=self.arm(ORACLE_ALONE, None, tau=-math.inf),
+            alpha=cfg.cost_alpha,
         )
         th.save(self.paths.threshold_grid, self.paths.selected, grid, selected)
         for name, chosen in sorted(selected.items()):
@@ -436,8 +438,24 @@ class Study:
             share=ev.share_prefixes,
         )
 
+    def run_hindsight(self) -> dict[str, Any]:
+        """Stage 5: each acting agent's test episodes replayed from every step with help (the
+        ceiling of asking), on Ray tasks; nothing with `hindsight.episodes: 0`."""
+        from orchestrator.hindsight import help_shards, run_hindsight
+
+        n, ev = self.cfg.hindsight.episodes, self.cfg.evaluation
+        if n == 0:
+            self.progress("hindsight: off (hindsight.episodes: 0)")
+            return {"episodes": 0}
+        agents = [rep.agent for rep in self.replicates()]
+        shards = help_shards(agents, n, self.cfg.seeds.test, ev.shard_episodes)
+        return run_hindsight(
+            shards, self.checkpoints(), ev.loop(), self.cfg.env_spec, self.paths.help_data,
+            self.progress,
+        )  # fmt: skip
+
     def run_report(self) -> dict[str, Any]:
-        """Stage 5: tables, metrics.parquet and figures from the datasets."""
+        """Stage 6: tables, metrics.parquet and figures from the datasets."""
         from orchestrator.report import write_report
 
         out = write_report(self.paths.root, self.cfg)

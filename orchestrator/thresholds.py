@@ -23,6 +23,10 @@ Selection rules:
   (asking that pays off: the test split then says whether the winner carries over).
 - `budget`: the tau whose queries per episode best match a target, interpolated (in log query
   rate) between the two grid points around the target and checked by one more validation run.
+- `cost`: the tau with the best net return on validation (`core.cost`: the unshaped return
+  minus `cost_alpha` x c per expert step, c the expert's own return per step, measured by an
+  oracle-alone validation arm in the pilot phase); no band: the cost sets the trade-off, among
+  the grid's taus.
 - `auto` grids (`thresholds.grids.<method>: auto`): a `pilot` arm (the agent alone, tau = +inf)
   records the method's scores on the same validation episodes, and the grid is the taus whose
   expected queries per episode, read off those scores, span the band from half its low end to
@@ -43,7 +47,7 @@ from typing import Any
 import numpy as np
 import pandas as pd
 
-from core import metrics, results
+from core import cost, metrics, results
 from core.arms import Arm, grid_arms
 from core.atomic import atomic_write
 from core.rollout import LoopConfig
@@ -265,6 +269,22 @@ def select_success(table: pd.DataFrame, band: tuple[float, float]) -> pd.Series:
     return inside.sort_values(order, ascending=ascending).iloc[0]
 
 
+def expert_reward_per_step(row: pd.Series) -> float:
+    """c: an oracle-alone validation arm's raw return per step (its grid row)."""
+    return float(row[metrics.RAW_RETURN_PER_EPISODE] / max(row["mean_length"], 1e-9))
+
+
+def select_cost(table: pd.DataFrame, alpha: float, c: float) -> pd.Series:
+    """The best validation net return at `alpha` (`core.cost.net_return`); ties go to the
+    fewer expert steps, then the higher tau."""
+    scored = table.copy()
+    scored["net_return"] = cost.net_return(
+        scored[metrics.RAW_RETURN_PER_EPISODE], scored["expert_steps_per_episode"], c, alpha
+    )
+    order = ["net_return", "expert_steps_per_episode", "tau"]
+    return scored.sort_values(order, ascending=[False, True, False]).iloc[0]
+
+
 BAND_RULES: dict[str, Callable[[pd.DataFrame, tuple[float, float]], pd.Series]] = {
     "paper": select_paper,
     "lcb": select_lcb,
@@ -351,6 +371,8 @@ def run_thresholds(
     target: float,
     run: RunPhase,
     scores: Callable[[str], tuple[np.ndarray, int]] | None = None,
+    expert: Arm | None = None,
+    alpha: float = 0.5,
 ) -> tuple[pd.DataFrame, dict[str, dict[str, Any]]]:
     """(Pilot,) grid, select, then check the calibrated taus (budget rule and random) by a run.
 
@@ -358,17 +380,25 @@ def run_thresholds(
     grid is `grids[id]`, else `grids[method]`); `randoms` holds random's template arms, each
     with the tuned name whose chosen query rate it matches; `run(points, phase)` evaluates grid
     points on validation and returns their rows; `scores(arm_id)` reads a pilot arm's
-    (scores, episodes) back from disk. Every name's phase runs in one Tune grid.
+    (scores, episodes) back from disk. Every name's phase runs in one Tune grid. The `cost`
+    rule needs `expert`, the oracle-alone template arm (tau -inf), run in the pilot phase.
     """
     if not tuned and not randoms:
         raise ThresholdError("no methods to select thresholds for")
     lookup = {t.id: grids.get(t.id) or grids.get(t.method or "") for t in tuned}
     auto = [p for t in tuned if lookup[t.id] == AUTO for p in points(t.id, "pilot", t, [math.inf])]
-    if auto:
-        if scores is None:
+    if rule == "cost" and expert is None:
+        raise ThresholdError("the cost rule needs the oracle-alone arm (its return per step)")
+    experts = points(expert.id, "pilot", expert, [-math.inf]) if rule == "cost" and expert else []
+    pilots = pd.DataFrame(columns=list(GRID_COLUMNS))
+    if auto or experts:
+        if auto and scores is None:
             raise ThresholdError(f"auto tau grids for {[p.name for p in auto]} need pilot scores")
-        run(auto, "pilot")
-        lookup.update({p.name: auto_grid(*scores(p.arm.id), band) for p in auto})
+        pilots = run([*auto, *experts], "pilot")
+        lookup.update({p.name: auto_grid(*scores(p.arm.id), band) for p in auto if scores})
+    c = 0.0
+    if experts:
+        c = expert_reward_per_step(pilots[pilots.arm == experts[0].arm.id].iloc[0])
     grid_points = []
     for template in tuned:
         taus = lookup[template.id]
@@ -376,6 +406,8 @@ def run_thresholds(
             raise ThresholdError(f"no tau grid for {template.id!r}")
         grid_points += points(template.id, "grid", template, taus)
     grid = run(grid_points, "grid") if grid_points else pd.DataFrame(columns=list(GRID_COLUMNS))
+    if experts:  # the expert's row stays in the grid table, as the cost rule's evidence
+        grid = pd.concat([pilots[pilots.arm == experts[0].arm.id], grid], ignore_index=True)
     if rule in BAND_RULES and grid_points:
         extra = []
         for t in tuned:
@@ -387,8 +419,8 @@ def run_thresholds(
     checks = []
     for t in tuned:
         table = grid[grid.name == t.id]
-        if rule in BAND_RULES:
-            row = BAND_RULES[rule](table, band)
+        if rule in BAND_RULES or rule == "cost":
+            row = select_cost(table, alpha, c) if rule == "cost" else BAND_RULES[rule](table, band)
             selected[t.id] = {"arm": str(row["arm"]), "tau": float(row["tau"])}
         else:
             tau = interpolate_budget(table, target)

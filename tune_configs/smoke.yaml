@@ -35,4 +35,7 @@ evaluation:
   batch_size: 10
   handovers: {safe: {rule: until_safe, release_fraction: 0.5, agree_steps: 2, max_steps: 6}}
   handover_methods: [risk]
+# The ceiling of asking: every step of each acting agent's first 10 test episodes replayed
+# with the expert in control.
+hindsight: {episodes: 10}
 report: {bootstrap: 200}

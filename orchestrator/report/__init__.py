@@ -42,6 +42,7 @@ from orchestrator.report.data import (
     read_validation_per_episode,
 )
 from orchestrator.report.sections import (
+    ceiling,
     claims,
     figures,
     header,
@@ -60,6 +61,7 @@ SECTIONS: tuple[ModuleType, ...] = (
     header,
     claims,
     payoff,
+    ceiling,
     table1,
     table2,
     ranking,

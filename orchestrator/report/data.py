@@ -15,7 +15,7 @@ from typing import Any
 import pandas as pd
 import pyarrow as pa
 
-from core import metrics, replicated, results
+from core import help_data, metrics, replicated, results
 from orchestrator import report_replicates as rr
 from orchestrator.config import StudyConfig, error_lines, short_text
 from orchestrator.paths import DONE_FILE, StudyError, StudyPaths
@@ -246,6 +246,7 @@ class StudyData:
     per_ep: pd.DataFrame  # replicated.per_episode of the test rows (both pooled sections)
     validation: pd.DataFrame | None  # per-episode rows of the carried-over validation arms
     console: tuple[pd.DataFrame, pd.DataFrame] | None  # `hilq console` steps and episodes
+    help: pd.DataFrame | None = None  # hindsight/: the help table (`core.help_data`), if run
 
 
 def load(root: Path, cfg: StudyConfig) -> StudyData:
@@ -266,6 +267,7 @@ def load(root: Path, cfg: StudyConfig) -> StudyData:
         validation = read_validation_per_episode(root, chosen_validation_arms(carry_arms))
     try:
         console = rs.read_console_data(root, cfg.study)
+        help_rows = help_data.read_help(paths.help_data)
     except results.ResultsError as err:
         raise StudyDataError(str(err)) from err
     return StudyData(
@@ -283,4 +285,5 @@ def load(root: Path, cfg: StudyConfig) -> StudyData:
         per_ep=replicated.per_episode(steps, episodes),
         validation=validation,
         console=None if console is None else (console[0].to_pandas(), console[1].to_pandas()),
+        help=help_rows,
     )

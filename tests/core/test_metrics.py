@@ -298,6 +298,11 @@ def synthetic(n_episodes: int, seed: int) -> tuple[pd.DataFrame, pd.DataFrame]:
             "success": rng.random(n_episodes) < 0.7,
         }
     )
+    # The env's raw reward: +1 on the goal (the last step of a success), -1 on a failure's end.
+    last = np.cumsum(lengths) - 1
+    raw = np.zeros(n)
+    raw[last] = np.where(episodes["success"], 1.0, -1.0)
+    steps["raw_reward"] = raw
     return steps, episodes
 
 

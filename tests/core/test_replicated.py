@@ -60,7 +60,7 @@ def synthetic(arm: str, n: int, rng: np.random.Generator, p_wrong: float = 0.3) 
     """Per-episode rows of one arm with random queries, errors and outcomes."""
     queries = rng.integers(0, 4, n).astype(np.float64)
     wrong = rng.binomial(queries.astype(int), p_wrong).astype(np.float64)
-    return pd.DataFrame(
+    frame = pd.DataFrame(
         {
             "arm": arm,
             "episode_id": np.arange(n, dtype=np.int64),
@@ -73,6 +73,8 @@ def synthetic(arm: str, n: int, rng: np.random.Generator, p_wrong: float = 0.3) 
             "expert_steps": queries + rng.integers(0, 3, n),
         }
     )
+    frame["raw_return"] = 2 * frame["success"] - 1  # +1 on the goal, -1 otherwise
+    return frame
 
 
 def rates(arm: str, success: list[int]) -> pd.DataFrame:
@@ -90,6 +92,7 @@ def rates(arm: str, success: list[int]) -> pd.DataFrame:
             "avoided": ones * 0,
             "success": np.asarray(success, dtype=np.float64),
             "expert_steps": ones,
+            "raw_return": 2 * np.asarray(success, dtype=np.float64) - 1,
         }
     )
 
@@ -115,9 +118,11 @@ def test_per_episode_hand_counts_and_types():
         "avoided",
         "success",
         "expert_steps",
+        "raw_return",
     ]
     assert list(got["arm"]) == ["aaa-0.5"] * 2 + ["epinet-0.5"] * 4
     assert list(got["episode_id"]) == [0, 1, 0, 1, 2, 3]
+    assert list(got["raw_return"]) == [1.0, 0.0, 1.0, 0.0, 1.0, 0.0]  # the goal's +1
     assert got["episode_id"].dtype == np.int64
     assert all(got[c].dtype == np.float64 for c in got.columns[2:])
     hand = got[got["arm"] == "epinet-0.5"]

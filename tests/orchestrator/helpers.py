@@ -35,8 +35,9 @@ def start_hilq(*args: str, capture: bool = True) -> subprocess.Popen:
 
 def paper_methods_smoke(folder: Path, train: dict | None = None) -> str:
     """A copy of smoke.yaml (written to `folder`) with the paper's four methods only: no
-    reference-epinet or risk fits, no extra hand-over arms. For the tests of orchestration
-    (signals, a cluster) that the method list does not change; the smoke study runs them all.
+    reference-epinet or risk fits, no extra hand-over arms, no hindsight replays. For the
+    tests of orchestration (signals, a cluster) that the method list does not change; the
+    smoke study runs them all.
     `train` overrides keys of the train section.
 
     Its fits are a subset of the smoke study's: on a copy of the session's smoke study,
@@ -47,7 +48,7 @@ def paper_methods_smoke(folder: Path, train: dict | None = None) -> str:
     cfg["methods"] = ["random", "ensemble", "epinet", "entropy"]
     grids = cfg["thresholds"]["grids"]
     cfg["thresholds"]["grids"] = {m: grids[m] for m in cfg["methods"] if m in grids}
-    for key in ("epinet_ref", "risk"):
+    for key in ("epinet_ref", "risk", "hindsight"):
         cfg.pop(key, None)
     for key in ("handovers", "handover_methods"):
         cfg["evaluation"].pop(key, None)

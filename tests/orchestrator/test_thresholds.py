@@ -220,3 +220,36 @@ def test_random_needs_a_tuned_partner():
             0.3,
             lambda points, phase: rows_of(points, lambda p: 0.3),
         )
+
+
+def test_the_cost_rule_takes_the_best_net_return_with_the_expert_measured_first():
+    calls: list[str] = []
+
+    def run(points, phase):
+        calls.append(phase)
+        # More asking: more expert steps and a better return, with diminishing gains.
+        frame = rows_of(points, lambda p: 0.0 if p.name == "oracle" else 3.0 / (1.0 + p.arm.tau))
+        expert = frame["name"] == "oracle"
+        frame["expert_steps_per_episode"] = np.where(expert, 10.0, frame["queries_per_episode"])
+        q = frame["queries_per_episode"]
+        frame["raw_return_per_episode"] = np.where(expert, 1.0, -0.5 + 0.6 * np.sqrt(q))
+        frame.loc[expert, "mean_length"] = 2.0  # c: 0.5 per step
+        return frame
+
+    tuned = [Arm("epinet", "epinet")]
+    taus = [0.0, 1.0, 3.0, 9.0, 29.0]  # q = 3, 1.5, 0.75, 0.3, 0.1
+    oracle = Arm("oracle", None, tau=-math.inf)
+    chosen = {}
+    for alpha in (0.0, 1.0):
+        table, selected = run_thresholds(tuned, [], {"epinet": taus}, "cost", (0.2, 0.4), 0.3,
+                                         run, expert=oracle, alpha=alpha)  # fmt: skip
+        chosen[alpha] = selected["epinet"]["tau"]
+        # net = -0.5 + 0.6 sqrt(q) - alpha c q, best by hand:
+        q = 3.0 / (1.0 + np.array(taus))
+        best = taus[int(np.argmax(-0.5 + 0.6 * np.sqrt(q) - alpha * 0.5 * q))]
+        assert chosen[alpha] == best
+        assert "oracle-pilot00" in set(table["arm"])  # the evidence for c stays in the grid
+    assert chosen[0.0] == 0.0 and chosen[1.0] > chosen[0.0]  # a dearer expert: ask less
+    assert calls[:2] == ["pilot", "grid"]
+    with pytest.raises(ThresholdError, match="oracle-alone"):
+        run_thresholds(tuned, [], {"epinet": taus}, "cost", (0.2, 0.4), 0.3, run)

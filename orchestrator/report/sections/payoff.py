@@ -3,6 +3,9 @@ and `payoff.parquet`; nothing without such arms."""
 
 from __future__ import annotations
 
+import pandas as pd
+
+from core.arms import AGENT_ALONE
 from orchestrator import report_payoff as rp
 from orchestrator import report_replicates as rr
 from orchestrator.report.common import REPLICATE_LABELS, table
@@ -20,7 +23,10 @@ def render(data: StudyData, out: ReportWriter) -> list[str]:
     pooled = rr.pooled_statistics(
         per_ep, arms, names, rp.payoff_pairs(names), n, seed, rp.PAYOFF_METRICS
     )
-    out.table("payoff.parquet", pooled.rows)
+    names_alone = [*names, AGENT_ALONE]
+    c, net = rp.net_return_pooled(per_ep, arms, names_alone, n, seed)
+    rows = pooled.rows if net is None else pd.concat([pooled.rows, net.rows], ignore_index=True)
+    out.table("payoff.parquet", rows)
     labels = REPLICATE_LABELS
     band = cfg.thresholds.query_band
     # The figures section lists it (ReportWriter.figures), after its own.
@@ -40,8 +46,9 @@ def render(data: StudyData, out: ReportWriter) -> list[str]:
         "*: the score reads the agent's intended action, so it can learn the oracle's "
         "tie-breaking: read the tie-aware column for it. Numbers in `payoff.parquet`.",
         "",
-        rp.payoff_table(pooled, per_ep, arms, names, labels, table),
+        rp.payoff_table(pooled, per_ep, arms, names, labels, table, net),
         "",
+        *rp.net_return_lines(c, net),
         f"Against the goals ({rp.band_text(band)} switches per episode, tie-aware accuracy "
         ">= 90%, terminal-state avoidance above the paper's 4.12%, success +5 points over the "
         "agent alone):",
