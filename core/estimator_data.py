@@ -4,6 +4,10 @@ The epinets: the frozen agent plays alone (tau = +inf, no estimator) on its own 
 exactly as in a test episode; a `FeatureRecorder` keeps the GRU features and action entropies
 of the first `n_steps` steps (in lock-step order), then ends the run.
 
+`help_value` learns what help is worth: the agent plays alone on its own seeds and each of its
+steps is replayed with the expert in control (`core.hindsight`); a step is labelled a rescue
+(help turns the failure into a success) or a harm (the reverse), by its own replay.
+
 The risk estimator learns the agent's mistakes inside the loop: the agent plays with a random
 query at a small per-step rate (the expert takes over per the study's hand-over rule and the
 GRU resets after it, as in a test episode), so the states that follow a hand-over are in the
@@ -13,6 +17,7 @@ data; each recorded step is labelled from the loop's own shadow columns (`risk_l
 from __future__ import annotations
 
 import dataclasses
+import math
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -20,12 +25,16 @@ from pathlib import Path
 import numpy as np
 
 from agents.policy import Policy
+from core import help_data
 from core.atomic import atomic_write
-from core.rollout import LoopConfig, LoopResult, StepBatch, run_episodes
+from core.hindsight import DEFAULT_CHUNK, fold_replays, help_replays
+from core.results import shard_name
+from core.rollout import LoopConfig, LoopResult, StepBatch, add_stats, run_episodes
 from envs.hazard_grid import HAZARDS
 from envs.spec import EnvSpec
 from estimators.base import EstimatorError
 from estimators.epinet import EpinetStageConfig, FitResult, encode_params, fit
+from estimators.help_value import HELP_TARGETS, HelpStageConfig
 from estimators.risk import (
     TARGETS,
     RiskData,
@@ -245,6 +254,106 @@ def fit_risk_stage(
         positive_share=positives,
         hazard_k=stage.hazard_k,
         episode_seeds=[int(data.episode_seed.min()), int(data.episode_seed.max())],
+        env=env_spec.to_dict(),
+        collect_wall_s=collect_s,
+        fit_wall_s=fitted.wall_s,
+        holdout=fitted.holdout,
+    )
+    atomic_write(out_path, encode_risk_params(params))
+    return dataclasses.replace(fitted, params=params)
+
+
+HELP_GUESS_LENGTH = 16  # steps per episode, before the first chunk tells
+
+
+@dataclass
+class _StepInputs:
+    """A `Recorder` keeping every active row's estimator inputs, keyed by (seed, t)."""
+
+    parts: list[tuple[np.ndarray, ...]] = field(default_factory=list)
+
+    def on_step(self, batch: StepBatch) -> bool:
+        """Keep this lock step's active rows; never stop the run."""
+        rows = np.flatnonzero(batch.active)
+        ctx, out = batch.context, batch.out
+        self.parts.append((ctx.episode_seed[rows], ctx.t[rows], out.features[rows],
+                           out.logits[rows], ctx.intended[rows]))  # fmt: skip
+        return False
+
+    def columns(self) -> tuple[np.ndarray, ...]:
+        """(seed, t, features, logits, intended), sorted by (seed, t)."""
+        cols = [np.concatenate(c) for c in zip(*self.parts, strict=True)]
+        order = np.lexsort((cols[1], cols[0]))
+        return tuple(c[order] for c in cols)
+
+
+def collect_help_data(
+    policy: Policy, stage: HelpStageConfig, first_seed: int, loop: LoopConfig, env_spec: EnvSpec
+) -> tuple[RiskData, dict[str, np.ndarray], dict[str, int]]:
+    """At least `stage.data_steps` states (whole episodes) of `policy` alone from episode seed
+    `first_seed` on, each labelled by its hindsight replay (rescue, harm); the help table the
+    labels come from, and what was run."""
+    seed, have, stats = first_seed, 0, {}
+    inputs, tables = [], []
+    while have < stage.data_steps:
+        # Episodes enough for the states still wanted, at the mean length so far (a guess of
+        # HELP_GUESS_LENGTH steps before any): the overshoot is about one episode.
+        length = have / (seed - first_seed) if seed > first_seed else HELP_GUESS_LENGTH
+        n = max(1, min(DEFAULT_CHUNK, math.ceil((stage.data_steps - have) / length)))
+        recorder = _StepInputs()
+        first = seed - first_seed  # episode ids count from the first seed
+        part, cost = help_replays(policy, list(range(seed, seed + n)), loop, env_spec,
+                                  episode_ids=list(range(first, first + n)),
+                                  recorders=[recorder])  # fmt: skip
+        add_stats(stats, cost)
+        table = fold_replays(part)
+        order = np.lexsort((table["t"], table["seed"]))
+        tables.append({k: v[order] for k, v in table.items()})
+        inputs.append(recorder.columns())
+        have += len(table["t"])
+        seed += n
+    table = {k: np.concatenate([t[k] for t in tables]) for k in tables[0]}
+    seeds, t, features, logits, intended = (np.concatenate(c) for c in zip(*inputs, strict=True))
+    if not (np.array_equal(seeds, table["seed"]) and np.array_equal(t, table["t"])):
+        raise EstimatorError("the recorded steps do not line up with the hindsight rows")
+    alone, helped = table["alone_success"], table["help_success"]
+    labels = np.stack([helped & ~alone, ~helped & alone], axis=1)  # HELP_TARGETS' order
+    data = RiskData(features, logits, intended, labels, seeds, targets=HELP_TARGETS)
+    return data, table, stats
+
+
+def fit_help_stage(
+    policy: Policy,
+    out_path: str | Path,
+    stage: HelpStageConfig,
+    first_seed: int,
+    loop: LoopConfig,
+    env_spec: EnvSpec,
+    rows_root: str | Path | None = None,
+    agent: str = "agent",
+) -> RiskFitResult:
+    """Collect hindsight-labelled states from episode seed `first_seed` on, fit, and publish
+    (and, with `rows_root`, the help rows the labels come from: `core.help_data`, split
+    `fit`)."""
+    hidden = policy.config.gru_hidden
+    if stage.network.feature_dim != hidden:
+        raise EstimatorError(
+            f"help feature_dim {stage.network.feature_dim} != the policy's GRU size {hidden}"
+        )
+    t0 = time.perf_counter()
+    data, table, stats = collect_help_data(policy, stage, first_seed, loop, env_spec)
+    collect_s = time.perf_counter() - t0
+    if rows_root is not None:
+        name = shard_name(int(table["seed"].min()), int(table["seed"].max()))
+        help_data.write_shard(rows_root, agent, "fit", name, table)
+    fitted = fit_risk(data, stage.network, stage.fit_config())
+    positives = {t: float(data.labels[:, k].mean()) for k, t in enumerate(HELP_TARGETS)}
+    params = fitted.params.with_meta(
+        data_steps=len(data),
+        episodes=int(np.unique(data.episode_seed).size),
+        positive_share=positives,
+        episode_seeds=[int(data.episode_seed.min()), int(data.episode_seed.max())],
+        replay_env_steps=int(stats.get("env_steps", 0)),
         env=env_spec.to_dict(),
         collect_wall_s=collect_s,
         fit_wall_s=fitted.wall_s,

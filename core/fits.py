@@ -10,10 +10,11 @@ from __future__ import annotations
 import time
 from typing import Any
 
-from core.estimator_data import fit_epinet, fit_risk_stage
+from core.estimator_data import fit_epinet, fit_help_stage, fit_risk_stage
 from core.rollout import LoopConfig
 from estimators import FitJob, FitSpec, method_spec, plugin_fits
 from estimators.epinet import EpinetRefStageConfig, EpinetStageConfig
+from estimators.help_value import HelpStageConfig
 from estimators.risk import RiskStageConfig
 
 
@@ -50,6 +51,27 @@ def _run_risk(job: FitJob) -> dict[str, Any]:
     }
 
 
+def _run_help(job: FitJob) -> dict[str, Any]:
+    """`help_value`'s network on hindsight labels: the agent alone on its own seeds, each step
+    replayed under the evaluation's hand-over rule, with the fit's own sampling; the replays'
+    rows are kept beside the file (`<fit folder>/help/`)."""
+    t0, cfg = time.perf_counter(), job.config
+    loop = job.loop.model_copy(update={"sample_seed": cfg.seed})
+    rows = job.out_path.parent / "help"
+    result = fit_help_stage(job.policy, job.out_path, cfg, job.first_seed, loop, job.env_spec,
+                            rows_root=rows, agent=job.agent)  # fmt: skip
+    meta = result.params.meta
+    share = ", ".join(f"{k} {v:.3f}" for k, v in meta["positive_share"].items())
+    held = ", ".join(f"{k} {v:.3f}" for k, v in sorted(result.holdout.items()) if "auroc" in k)
+    return {
+        "holdout": dict(result.holdout),
+        "wall_s": time.perf_counter() - t0,
+        "message": f"{meta['data_steps']} states ({meta['episodes']} episodes, "
+        f"{meta['replay_env_steps']} replay steps; {share}), held-out {held} "
+        f"({time.perf_counter() - t0:.0f} s)",
+    }
+
+
 BUILTIN_FITS: dict[str, FitSpec] = {
     spec.name: spec
     for spec in (
@@ -80,6 +102,16 @@ BUILTIN_FITS: dict[str, FitSpec] = {
             suffix=".risk.npz",
             reads=("evaluation",),
             summary="the learned risk estimator (`risk*`)",
+        ),
+        FitSpec(
+            "help",
+            HelpStageConfig,
+            _run_help,
+            seeds="help_data",
+            first_seed=250_000,
+            suffix=".help.npz",
+            reads=("evaluation",),
+            summary="the hindsight labels and network of `help_value`",
         ),
     )
 }

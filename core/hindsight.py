@@ -24,7 +24,16 @@ from typing import Any
 import numpy as np
 
 from agents.policy import Policy
-from core.rollout import LoopConfig, LoopResult, Resume, _run, _Slot, _Watch, add_stats
+from core.rollout import (
+    LoopConfig,
+    LoopResult,
+    Recorder,
+    Resume,
+    _run,
+    _Slot,
+    _Watch,
+    add_stats,
+)
 from envs.spec import EnvSpec
 from estimators.base import BaseEstimator, StepContext
 
@@ -133,13 +142,14 @@ def help_replays(
     env_spec: EnvSpec | None = None,
     *,
     episode_ids: Sequence[int] | None = None,
+    recorders: Sequence[Recorder] = (),
 ) -> tuple[HelpReplays, dict[str, int]]:
-    """The agent alone on `seeds`, and every one of its steps replayed with a query there;
-    and what was run (`LoopResult.stats`, summed)."""
+    """The agent alone on `seeds` (its lock steps shown to `recorders`), and every one of its
+    steps replayed with a query there; and what was run (`LoopResult.stats`, summed)."""
     check_loop(loop)
     watcher = _EveryStep(policy)
     alone = _run(
-        policy, None, seeds, float("inf"), loop, env_spec, episode_ids, (), None, (),
+        policy, None, seeds, float("inf"), loop, env_spec, episode_ids, recorders, None, (),
         watch=watcher,
     )  # fmt: skip
     stats = dict(alone.stats)

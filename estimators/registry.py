@@ -32,6 +32,7 @@ from estimators.base import (
 )
 from estimators.ensemble import EnsembleConfig, EnsembleEstimator
 from estimators.epinet import EpinetConfig, EpinetEstimator, EpinetMeanConfig, EpinetRefConfig
+from estimators.help_value import HelpValueConfig, HelpValueEstimator
 from estimators.risk import RiskConfig, RiskEpinetEstimator, RiskEstimator, RiskHazardConfig
 from estimators.simple import EntropyConfig, EntropyEstimator, RandomConfig, RandomEstimator
 
@@ -271,5 +272,16 @@ register(
         fit="risk",
         reads_intended=True,
         summary="the classifier's probability that the episode ends in a hazard within k steps",
+    )
+)
+register(
+    MethodSpec(
+        "help_value",
+        HelpValueConfig,
+        HelpValueEstimator.from_stage_outputs,
+        label="Learned value of help",
+        fit="help",
+        reads_intended=True,
+        summary="P(help rescues a lost episode) - P(help loses a won one), from hindsight replays",
     )
 )

@@ -30,7 +30,7 @@ from core.arms import (
     UNREG_ALONE,
     UNREG_EPINET,
 )
-from core.fits import fit_specs
+from core.fits import fit_specs, fits_of
 from core.rollout import Handover, LoopConfig
 from envs.spec import EnvSpec
 from estimators import EstimatorError, known_methods, make_config, method_spec
@@ -652,10 +652,14 @@ class _StudyConfigBase(_Strict):
                 )
 
     def seed_spans(self) -> dict[str, tuple[int, int]]:
-        """The episode seeds each stage uses, as half-open ranges [first, end)."""
+        """The episode seeds each stage uses, as half-open ranges [first, end) (of the fits,
+        those the methods read)."""
         s, n = self.seeds, self.evaluation.episodes
         spans: dict[str, tuple[int, int]] = {}
+        used = set(fits_of(self.methods))
         for fit in fit_specs().values():  # fits sharing a field: the longest data counts
+            if fit.name not in used:
+                continue
             first = getattr(s, fit.seeds)
             end = first + self.fit_config(fit.name).data_steps
             spans[fit.seeds] = (first, max(end, spans.get(fit.seeds, (0, 0))[1]))

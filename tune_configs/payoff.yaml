@@ -6,14 +6,18 @@
 #   - risk / risk_hazard / risk_epinet: a classifier of the agent's mistakes on in-loop data
 #     (intended action not optimal; the episode ends in lava or on the ball within 5 steps;
 #     the first with an epinet on top);
+#   - help_value: the expected gain of asking now, learned from hindsight replays of the agent's
+#     own episodes (each step replayed with the expert in control: rescue or harm);
 #   - hand-over `h3` (the expert acts 3 steps) and `safe` (until the score is down to half of
-#     tau, or the agent agreed with the expert twice in a row, at most 8 steps), for entropy and
-#     the two risk scores.
+#     tau, or the agent agreed with the expert twice in a row, at most 8 steps), for entropy,
+#     the two risk scores and help_value;
+#   - the ceiling of asking: every step of each acting agent's 1000 test episodes replayed with
+#     help (`hindsight`), and the cost-aware net return in the payoff table.
 # The train section is local.yaml's, so a local study's trained agents can be reused: copy its
 # train/ folder into this study's folder before the first run (README).
 study: payoff
 storage: results
-methods: [random, ensemble, epinet, entropy, epinet_ref, epinet_mean, risk, risk_hazard, risk_epinet]
+methods: [random, ensemble, epinet, entropy, epinet_ref, epinet_mean, risk, risk_hazard, risk_epinet, help_value]
 seeds: {epinet_data: 100000, risk_data: 200000, validation: 500000, test: 1000000, test_role: development}
 train:
   members: 2
@@ -32,6 +36,7 @@ train:
 epinet: {data_steps: 20000, epochs: 50}
 epinet_ref: {data_steps: 20000, epochs: 50}
 risk: {data_steps: 30000, epochs: 30, epinet_epochs: 20, hazard_k: 5, query_prob: 0.03}
+help: {data_steps: 20000, epochs: 30}
 thresholds:
   episodes: 200
   rule: lcb
@@ -45,11 +50,13 @@ thresholds:
     risk: auto
     risk_hazard: auto
     risk_epinet: auto
+    help_value: auto
 replicates: {count: 3, mode: rotation}
 evaluation:
   episodes: 1000
   handovers:
     h3: {rule: steps, steps: 3}
     safe: {rule: until_safe, release_fraction: 0.5, agree_steps: 2, max_steps: 8}
-  handover_methods: [entropy, risk, risk_hazard]
+  handover_methods: [entropy, risk, risk_hazard, help_value]
+hindsight: {episodes: 1000}
 report: {bootstrap: 2000}

@@ -3,7 +3,7 @@
 study: smoke
 storage: results
 # epinet_mean is epinet_ref's artefact scored by its mean: tests/estimators cover it.
-methods: [random, ensemble, epinet, entropy, epinet_ref, risk, risk_epinet]
+methods: [random, ensemble, epinet, entropy, epinet_ref, risk, risk_epinet, help_value]
 seeds: {epinet_data: 100000, risk_data: 200000, validation: 500000, test: 1000000, test_role: development}
 train:
   members: 2
@@ -14,6 +14,7 @@ train:
 epinet: {data_steps: 1000, epochs: 5}
 epinet_ref: {data_steps: 1000, epochs: 5}
 risk: {data_steps: 1000, epochs: 3, epinet_epochs: 2, batch_size: 128}
+help: {data_steps: 300, epochs: 3, batch_size: 64}
 thresholds:
   episodes: 10
   rule: budget          # always selects a tau, whatever the (untrained) score scale
@@ -25,6 +26,7 @@ thresholds:
     epinet_ref: auto
     risk: auto
     risk_epinet: auto
+    help_value: auto
 # Two replicates by rotation (replicate 1 acts with member_0, its ensemble is base + member_1),
 # and the ensemble with the acting agent among its members as its own arm.
 replicates: {count: 2, ensemble_with_actor: true}

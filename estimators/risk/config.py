@@ -6,7 +6,7 @@ from pydantic import Field, field_validator, model_validator
 
 from estimators.base import EstimatorConfig
 from estimators.host_init import check_layer_sizes
-from estimators.risk.data import Target
+from estimators.risk.data import TARGETS, Target
 
 Sizes = tuple[int, ...]
 
@@ -17,7 +17,8 @@ class RiskNetworkConfig(EstimatorConfig):
     logit(x, z) = head(u) + train_epinet(e, z) + prior_scale * stop_gradient(prior_epinet(e, z)),
     with x = [features, log_softmax(logits), one_hot(intended)], u = torso(x) a ReLU MLP, and
     e = stop_gradient([x, u]); each epinet is an MLP on concat(e, z) whose `index_dim` outputs
-    per target are dotted with z. One logit per target (`TARGETS`).
+    per target are dotted with z. One logit per target (`targets`: the risk fit's `TARGETS`,
+    or another fit's, e.g. `help_value`'s).
     """
 
     feature_dim: int = Field(512, ge=1, description="the agent's GRU output size")
@@ -26,6 +27,16 @@ class RiskNetworkConfig(EstimatorConfig):
     epinet_hiddens: Sizes = Field((32,), description="each epinet's hidden layers")
     index_dim: int = Field(8, ge=1, description="z ~ N(0, I_index_dim)")
     prior_scale: float = Field(1.0, ge=0, allow_inf_nan=False)
+    targets: tuple[str, ...] = Field(
+        TARGETS, min_length=1, description="what the outputs predict, one logit each"
+    )
+
+    @field_validator("targets")
+    @classmethod
+    def _distinct_targets(cls, targets: tuple[str, ...]) -> tuple[str, ...]:
+        if len(set(targets)) != len(targets):
+            raise ValueError(f"targets repeat a name: {targets}")
+        return targets
 
     @field_validator("hiddens", "epinet_hiddens")
     @classmethod

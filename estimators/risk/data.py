@@ -22,8 +22,9 @@ class RiskData:
     features: np.ndarray  # float32 [N, F]: the agent's GRU output
     logits: np.ndarray  # float32 [N, A]: its action logits
     intended: np.ndarray  # int64 [N]: the action it sampled and is about to take
-    labels: np.ndarray  # bool [N, len(TARGETS)], columns in TARGETS order
+    labels: np.ndarray  # bool [N, len(targets)], columns in `targets` order
     episode_seed: np.ndarray  # int64 [N]: the episode each step belongs to
+    targets: tuple[str, ...] = TARGETS  # the label columns (the network's `targets`)
 
     def __post_init__(self) -> None:
         n = _check_array("features", self.features, np.float32, 2).shape[0]
@@ -35,9 +36,9 @@ class RiskData:
             if getattr(self, name).shape[0] != n:
                 got = getattr(self, name).shape
                 raise EstimatorError(f"{name} must have {n} rows (as features), got {got}")
-        if self.labels.shape[1] != len(TARGETS):
+        if self.labels.shape[1] != len(self.targets):
             raise EstimatorError(
-                f"labels must have shape ({n}, {len(TARGETS)}) (columns {TARGETS}), "
+                f"labels must have shape ({n}, {len(self.targets)}) (columns {self.targets}), "
                 f"got {self.labels.shape}"
             )
         if not (np.isfinite(self.features).all() and np.isfinite(self.logits).all()):
@@ -62,6 +63,7 @@ class RiskData:
             self.intended[rows],
             self.labels[rows],
             self.episode_seed[rows],
+            self.targets,
         )
 
     def split_by_episode(self, holdout: float, seed: int = 0) -> tuple[RiskData, RiskData]:

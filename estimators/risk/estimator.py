@@ -5,7 +5,7 @@ from __future__ import annotations
 
 import functools
 from collections.abc import Callable
-from typing import Self
+from typing import Any, Self
 
 import jax
 import jax.numpy as jnp
@@ -15,7 +15,6 @@ from agents import StepOut
 from estimators.base import ArtifactError, BaseEstimator, EstimatorError, StageOutputs, StepContext
 from estimators.index_bank import IndexBank
 from estimators.risk.config import RiskConfig, RiskHazardConfig, RiskNetworkConfig
-from estimators.risk.data import TARGETS
 from estimators.risk.network import RiskParams, classify, make_risk_network, predict
 from estimators.risk.params_io import load_risk_params
 
@@ -35,23 +34,34 @@ def _compiled(config: RiskNetworkConfig) -> tuple[Callable, Callable]:
 class _RiskBase(BaseEstimator):
     """Shared by both methods: the parameters, input checks and the artefact to load."""
 
-    def __init__(self, params: RiskParams, config: RiskConfig | None = None):
+    def __init__(self, params: RiskParams, config: Any = None):
         super().__init__()
         self.params = params
-        self.config = config or RiskConfig()
+        self.config = config or self.default_config()
         self.feature_dim = params.config.feature_dim
-        self.target_index = TARGETS.index(self.config.target)
+        target = getattr(self.config, "target", None)  # help_value scores every target
+        if target is not None and target not in params.config.targets:
+            raise ArtifactError(
+                f"{self.name}: the parameter file predicts {params.config.targets}, not {target!r}"
+            )
+        self.target_index = -1 if target is None else params.config.targets.index(target)
         self._parts = jax.tree.map(jnp.asarray, (params.classifier, params.epinet, params.prior))
         self._probabilities, self._predict = _compiled(params.config)
 
+    fit = "risk"  # the fit whose parameter file it loads
+
+    @staticmethod
+    def default_config() -> Any:
+        """The method's config when none is given."""
+        return RiskConfig()
+
     @classmethod
-    def from_stage_outputs(
-        cls, config: RiskConfig | None = None, outputs: StageOutputs | None = None
-    ) -> Self:
-        """Load the risk stage's parameter file (`outputs.risk_params`)."""
-        if outputs is None or outputs.risk_params is None:
-            raise ArtifactError(f"method {cls.name!r} needs StageOutputs.risk_params (a .npz file)")
-        return cls(load_risk_params(outputs.risk_params), config)
+    def from_stage_outputs(cls, config: Any = None, outputs: StageOutputs | None = None) -> Self:
+        """Load the fit's parameter file (`outputs.param_file(cls.fit)`)."""
+        path = None if outputs is None else outputs.param_file(cls.fit)
+        if path is None:
+            raise ArtifactError(f"method {cls.name!r} needs the {cls.fit!r} fit's .npz file")
+        return cls(load_risk_params(path), config)
 
     def _check_inputs(
         self, features: np.ndarray, logits: np.ndarray, intended: np.ndarray
@@ -98,7 +108,8 @@ class RiskEstimator(_RiskBase):
     def probabilities(
         self, features: np.ndarray, logits: np.ndarray, intended: np.ndarray
     ) -> np.ndarray:
-        """float64 [B, T]: the classifier's probability of each target (columns: `TARGETS`)."""
+        """float64 [B, T]: the classifier's probability of each target (columns: the
+        network's `targets`)."""
         inputs = self._check_inputs(features, logits, intended)
         return np.asarray(self._probabilities(self._parts[0], *inputs), dtype=np.float64)
 

@@ -11,7 +11,6 @@ import numpy as np
 import optax
 
 from estimators.epinet.loss import check_shape
-from estimators.risk.data import TARGETS
 from estimators.risk.network import RiskNetwork, classify, epinet_input_dim, epinet_logits
 
 MAX_POS_WEIGHT = 50.0  # caps the weight of a very rare target's positives
@@ -64,7 +63,7 @@ def classifier_loss(net: RiskNetwork) -> ClassifierLoss:
         check_shape("features", features, (batch, cfg.feature_dim))
         check_shape("logits", logits, (batch, cfg.n_actions))
         check_shape("intended", intended, (batch,))
-        check_shape("labels", labels, (batch, len(TARGETS)))
+        check_shape("labels", labels, (batch, len(cfg.targets)))
         out = classify(net, classifier, features, logits, intended).logits
         return bce_loss(out, labels, pos_weight)
 
@@ -88,13 +87,13 @@ def epinet_loss(net: RiskNetwork) -> EpinetLoss:
         """The scalar loss; only `epinet` receives gradients (the classifier's part is an
         input, the prior is stopped)."""
         batch = e.shape[0]
-        check_shape("base logits", base_logits, (batch, len(TARGETS)))
+        check_shape("base logits", base_logits, (batch, len(cfg.targets)))
         check_shape("epinet input e", e, (batch, epinet_input_dim(cfg)))
-        check_shape("labels", labels, (batch, len(TARGETS)))
+        check_shape("labels", labels, (batch, len(cfg.targets)))
         shared = z.ndim == 3 and z.shape[1] == 1
         check_shape("indices z", z, (None, 1 if shared else batch, cfg.index_dim))
         out = epinet_logits(net, epinet, prior, base_logits, e, z)
-        check_shape("epinet logits", out, (z.shape[0], batch, len(TARGETS)))
+        check_shape("epinet logits", out, (z.shape[0], batch, len(cfg.targets)))
         return bce_loss(out, labels, pos_weight)
 
     return loss_fn

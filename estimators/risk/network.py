@@ -23,7 +23,6 @@ import numpy as np
 
 from estimators.host_init import host_init
 from estimators.risk.config import RiskNetworkConfig
-from estimators.risk.data import TARGETS
 
 CLASSIFIER_MODULES = ("classifier_torso", "classifier_head")
 TRAIN_MODULE = "train_epinet"
@@ -135,7 +134,7 @@ def epinet_input_dim(config: RiskNetworkConfig) -> int:
 def make_risk_network(config: RiskNetworkConfig | None = None) -> RiskNetwork:
     """The classifier and epinet transforms for `config`."""
     config = config or RiskNetworkConfig()
-    n_targets = len(TARGETS)
+    n_targets = len(config.targets)
 
     def classify(features: jax.Array, logits: jax.Array, intended: jax.Array) -> ClassifierOutput:
         """features [B, F], logits [B, A], intended [B] -> logits [B, T], e [B, E]."""

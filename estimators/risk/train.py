@@ -26,7 +26,7 @@ import optax
 from estimators.base import EstimatorError
 from estimators.ranking import ranking_metrics
 from estimators.risk.config import RiskNetworkConfig, RiskTrainConfig
-from estimators.risk.data import TARGETS, RiskData
+from estimators.risk.data import RiskData
 from estimators.risk.loss import classifier_loss, epinet_loss, positive_weights
 from estimators.risk.network import (
     RiskParams,
@@ -152,7 +152,7 @@ def holdout_metrics(params: RiskParams, data: RiskData, seed: int = 0) -> dict[s
     of the epinet variant's mean probability over 32 seeded indices."""
     keys = [
         f"{metric}_{target}{suffix}"
-        for target in TARGETS
+        for target in params.config.targets
         for suffix in ("", "_epinet")
         for metric in ("auroc", "auprc")
     ]
@@ -165,7 +165,7 @@ def holdout_metrics(params: RiskParams, data: RiskData, seed: int = 0) -> dict[s
     inputs = (data.features, data.logits, data.intended.astype(np.int32))
     probs = [np.asarray(p, np.float64) for p in _probabilities(cfg, parts, *inputs, z)]
     out: dict[str, float] = {}
-    for t, target in enumerate(TARGETS):
+    for t, target in enumerate(cfg.targets):
         for suffix, p in zip(("", "_epinet"), probs, strict=True):
             scores, labels = p[:, t], data.labels[:, t]
             # The ranking rejects NaN scores: a diverged fit's probabilities get no figures.
@@ -181,6 +181,10 @@ def _check_fits(data: RiskData, config: RiskNetworkConfig) -> None:
         raise EstimatorError(
             f"features must have shape (N, {config.feature_dim}) (the network's feature_dim), "
             f"got {data.features.shape}"
+        )
+    if data.targets != config.targets:
+        raise EstimatorError(
+            f"the data's targets {data.targets} are not the network's {config.targets}"
         )
     if data.logits.shape[1] != config.n_actions:
         raise EstimatorError(
@@ -265,7 +269,7 @@ def fit_risk(
     holdout = holdout_metrics(params, held, tc.seed)
     params = params.with_meta(
         train_config=tc.to_dict(),
-        targets=list(TARGETS),
+        targets=list(network.targets),
         n_examples=len(data),
         n_train=n,
         n_holdout=len(held),

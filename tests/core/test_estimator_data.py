@@ -9,7 +9,7 @@ import pytest
 
 from agents import Policy
 from core.estimator_data import collect_features, collect_risk_data, fit_epinet, fit_risk_stage
-from core.rollout import LoopConfig
+from core.rollout import LoopConfig, run_episodes
 from envs.spec import EnvSpec
 from estimators import EstimatorError, StageOutputs, StepContext, build_estimator
 from estimators.epinet import EpinetNetworkConfig, EpinetStageConfig, load_params
@@ -159,3 +159,51 @@ def test_the_risk_stage_fits_and_publishes_a_loadable_estimator(policy, tmp_path
     with pytest.raises(EstimatorError, match="GRU size"):
         wrong = RISK_STAGE.replace(network={"feature_dim": FEATURES + 1, "hiddens": [8]})
         fit_risk_stage(policy, path, wrong, 70_000, RISK_LOOP, EnvSpec())
+
+
+HELP_STAGE = {
+    "data_steps": 300,
+    "epochs": 2,
+    "batch_size": 64,
+    "network": {"feature_dim": FEATURES, "hiddens": [16]},
+}
+
+
+def test_help_data_are_the_agents_states_labelled_by_their_own_replays(policy, tmp_path):
+    from core import help_data
+    from core.estimator_data import fit_help_stage
+    from estimators.help_value import HELP_TARGETS, HelpStageConfig
+
+    stage = HelpStageConfig.from_dict(HELP_STAGE)
+    loop = LoopConfig(batch_size=16, sample_seed=stage.seed, handover_steps=2)
+    out = tmp_path / "agent.help.npz"
+    result = fit_help_stage(policy, out, stage, 60_000, loop, EnvSpec(), tmp_path / "rows", "a")
+    assert out.exists() and set(result.holdout) >= {"auroc_rescue", "auroc_harm"}
+    table = help_data.read_help(tmp_path / "rows")
+    assert table is not None and set(table["split"]) == {"fit"} and set(table["agent"]) == {"a"}
+    meta = result.params.meta
+    assert meta["data_steps"] == len(table) >= 300
+    # Whole episodes from the first seed on, every step of each replayed once.
+    seeds = np.unique(table["seed"])
+    np.testing.assert_array_equal(seeds, np.arange(60_000, 60_000 + len(seeds)))
+    alone = run_episodes(policy, None, seeds.tolist(), float("inf"), loop, EnvSpec())
+    np.testing.assert_array_equal(table.groupby("seed")["t"].count(), alone.episodes["length"])
+    np.testing.assert_array_equal(
+        table.groupby("seed")["alone_success"].first(), alone.episodes["success"]
+    )
+    # The labels, from the rows: rescues and harms, never both.
+    rescue = table["help_success"] & ~table["alone_success"]
+    harm = ~table["help_success"] & table["alone_success"]
+    assert meta["positive_share"] == pytest.approx(
+        dict(zip(HELP_TARGETS, (rescue.mean(), harm.mean()), strict=True))
+    )
+    assert meta["replay_env_steps"] > len(table)  # the replays ran beyond the agent alone
+    # The score is P(rescue) - P(harm) of the fitted network.
+    est = build_estimator("help_value", None, StageOutputs(params={"help": out}))
+    env = EnvSpec().make()
+    obs = np.stack([env.reset(seed=s)[0] for s in (1, 2)])
+    est.reset(2)
+    ctx = StepContext.first_steps(np.array([1, 2]), np.array([0, 1]))
+    step = policy.step(obs, policy.initial_state(2))
+    p = est.probabilities(step.features, step.logits, ctx.intended)
+    np.testing.assert_allclose(est.score(obs, step, ctx), p[:, 0] - p[:, 1])

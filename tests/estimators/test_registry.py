@@ -22,6 +22,7 @@ from estimators import (
     make_config,
 )
 from estimators.epinet import EpinetNetworkConfig, encode_params, initial_params
+from estimators.help_value import HELP_TARGETS
 from estimators.risk import RiskNetworkConfig, encode_risk_params
 from estimators.risk import initial_params as initial_risk_params
 from tests.estimators.helpers import TINY_NETWORK, context, env_observations, fake_step_out
@@ -33,6 +34,7 @@ ALL = (
     "epinet",
     "epinet_mean",
     "epinet_ref",
+    "help_value",
     "random",
     "risk",
     "risk_epinet",
@@ -51,8 +53,12 @@ def outputs(member_checkpoints, tmp_path_factory) -> StageOutputs:
     atomic_write(path, encode_params(params))
     risk = initial_risk_params(RiskNetworkConfig(feature_dim=TINY_NETWORK.gru_hidden))
     atomic_write(risk_path, encode_risk_params(risk))
+    help_path = root / "help.npz"
+    network = RiskNetworkConfig(feature_dim=TINY_NETWORK.gru_hidden, targets=HELP_TARGETS)
+    atomic_write(help_path, encode_risk_params(initial_risk_params(network)))
     return StageOutputs(
         member_checkpoints=member_checkpoints,
+        params={"help": help_path},
         epinet_params=path,
         epinet_ref_params=path,
         risk_params=risk_path,
@@ -87,7 +93,9 @@ def test_every_method_builds_by_name_and_scores_a_real_rollout(name, outputs, ba
         out = policy.step(obs[t], state)
         scores = est.score(obs[t], out, context(3, t))
         assert scores.shape == (3,) and scores.dtype == np.float64
-        assert np.isfinite(scores).all() and (scores >= 0).all()
+        assert np.isfinite(scores).all()
+        # help_value: an expected change in success, P(rescue) - P(harm), may be negative
+        assert (scores >= (-1 if name == "help_value" else 0)).all()
         state = out.state
 
 
@@ -115,6 +123,14 @@ def test_missing_artefacts_name_the_field():
     for name in RISK:
         with pytest.raises(ArtifactError, match="risk_params"):
             build_estimator(name, outputs=StageOutputs(epinet_params="e.npz"))
+
+
+def test_help_value_refuses_a_risk_file_and_risk_a_help_file(outputs):
+    risk_file, help_file = outputs.risk_params, outputs.param_file("help")
+    with pytest.raises(ArtifactError, match="help fit's file"):
+        build_estimator("help_value", outputs=StageOutputs(params={"help": risk_file}))
+    with pytest.raises(ArtifactError, match="not 'not_optimal'"):
+        build_estimator("risk", outputs=StageOutputs(risk_params=help_file))
 
 
 @pytest.mark.parametrize("name", ALL)
