@@ -55,6 +55,45 @@ def payoff_pairs(names: list[str]) -> list[tuple[str, str, str]]:
     return [(n, AGENT_ALONE, metrics.SUCCESS_RATE) for n in names]
 
 
+HELP_VALUE = "help_value"
+HELP_RIVALS = ("risk_hazard", "entropy")  # what help_value is compared with, paired
+
+
+def help_value_pairs(names: list[str]) -> list[tuple[str, str, str]]:
+    """help_value's success minus each rival's, under the same hand-over rule (both present)."""
+    pairs = []
+    for n in names:
+        base, sep, rule = n.partition(HANDOVER_SEP)
+        if base != HELP_VALUE:
+            continue
+        for rival in HELP_RIVALS:
+            other = f"{rival}{sep}{rule}"
+            if other in names:
+                pairs.append((n, other, metrics.SUCCESS_RATE))
+    return pairs
+
+
+def help_value_lines(pooled: Pooled, pairs: list[tuple[str, str, str]], table: Table) -> list[str]:
+    """The paired comparison of help_value with the rivals (nothing without a pair)."""
+    rows = []
+    for a, b, metric in pairs:
+        hit = pooled.get(f"{a}-{b}:{metric}")
+        if hit is None:
+            continue
+        cell = _cell(pooled, f"{a}-{b}:{metric}", metric, signed=True)
+        rows.append([a, b, cell, p_text(hit.p_value), str(int(hit.n_replicates))])
+    if not rows:
+        return []
+    header = ["Arm", "Against", "Success difference (points)", "p", "Replicates"]
+    return [
+        "`help_value` against the risk score and entropy, paired on the same test episodes "
+        "[95% CI, as for the claims]:",
+        "",
+        table(header, rows),
+        "",
+    ]
+
+
 def won_lost(
     per_ep: pd.DataFrame, arms: Mapping[int, Mapping[str, str]], a: str, b: str
 ) -> tuple[int, int] | None:

@@ -52,3 +52,15 @@ def test_the_figure_shades_the_study_s_query_band(tmp_path):
     assert labels[1].endswith("shaded: the study's 0.5-1 band")
     spans = [fig.axes[0].patches[0].get_x() for fig in figures]
     assert spans == [0.2, 0.5]
+
+
+def test_help_value_is_paired_with_its_rivals_under_the_same_hand_over_rule():
+    from orchestrator.report_payoff import help_value_pairs
+
+    names = ["entropy", "risk_hazard", "help_value", "entropy+safe", "help_value+safe", "risk"]
+    assert help_value_pairs(names) == [
+        ("help_value", "risk_hazard", "success_rate"),
+        ("help_value", "entropy", "success_rate"),
+        ("help_value+safe", "entropy+safe", "success_rate"),  # no risk_hazard+safe arm
+    ]
+    assert help_value_pairs(["entropy", "risk"]) == []

@@ -20,8 +20,9 @@ def render(data: StudyData, out: ReportWriter) -> list[str]:
     if not names:
         return []
     n, seed = cfg.report.bootstrap, cfg.report.seed
+    rivals = rp.help_value_pairs(names)
     pooled = rr.pooled_statistics(
-        per_ep, arms, names, rp.payoff_pairs(names), n, seed, rp.PAYOFF_METRICS
+        per_ep, arms, names, rp.payoff_pairs(names) + rivals, n, seed, rp.PAYOFF_METRICS
     )
     names_alone = [*names, AGENT_ALONE]
     c, net = rp.net_return_pooled(per_ep, arms, names_alone, n, seed)
@@ -49,6 +50,7 @@ def render(data: StudyData, out: ReportWriter) -> list[str]:
         rp.payoff_table(pooled, per_ep, arms, names, labels, table, net),
         "",
         *rp.net_return_lines(c, net),
+        *rp.help_value_lines(pooled, rivals, table),
         f"Against the goals ({rp.band_text(band)} switches per episode, tie-aware accuracy "
         ">= 90%, terminal-state avoidance above the paper's 4.12%, success +5 points over the "
         "agent alone):",
