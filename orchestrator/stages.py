@@ -101,9 +101,9 @@ def _evaluate_view(cfg: Identity) -> Any:
 
 def _hindsight_view(cfg: Identity) -> Any:
     evaluation = cfg.get("evaluation")
-    if isinstance(evaluation, Mapping):  # the loop the agent-alone arm ran (any batch size)
-        evaluation = {k: evaluation.get(k) for k in sorted(LoopConfig.model_fields)
-                      if k != "batch_size"}  # fmt: skip
+    if isinstance(evaluation, Mapping):  # the agent-alone arm's loop (any batch size), shards
+        keys = [k for k in sorted(LoopConfig.model_fields) if k != "batch_size"]
+        evaluation = {k: evaluation.get(k) for k in [*keys, "shard_episodes"]}
     seed = (cfg.get("seeds") or {}).get("test")
     hindsight = cfg.get("hindsight")
     return {"hindsight": hindsight, "seed": seed, "agents": _acting(cfg), "loop": evaluation}

@@ -63,6 +63,10 @@ def test_a_change_reaches_every_stage_that_reads_it():
     # No stage of this study reads the risk fit's seeds.
     changed = paper_methods(seeds={**seeds, "risk_data": seeds["risk_data"] + 1})
     assert first_affected_stage(base, identity(changed)) is None
+    # The hindsight stage reads its section and how the test episodes are cut into shards.
+    more = paper_methods(hindsight={"episodes": 5})
+    assert first_affected_stage(base, identity(more)) == "hindsight"
+    assert first_affected_stage(base, identity(paper_methods(report={"seed": 3}))) == "report"
 
 
 def populate(root: Path) -> StudyPaths:
@@ -108,14 +112,16 @@ def test_the_epinet_stage_honours_the_env_kwargs(artifacts, tmp_path):
         epinet={"data_steps": 256, "epochs": 1},
         epinet_ref={"data_steps": 256, "epochs": 1},
         risk={"data_steps": 300, "epochs": 1, "epinet_epochs": 1, "batch_size": 64},
+        help={"data_steps": 256, "epochs": 1, "batch_size": 64},
         replicates={"count": 1},  # the fixture's agents: base and base_unregularized
     )
     study = Study(cfg, tmp_path, progress=lambda _: None)
     study.paths.checkpoints.parent.mkdir(parents=True)
     study.paths.checkpoints.write_text(json.dumps(dict(artifacts.agents)))  # absolute: allowed
     info = study.run_fit()
-    # the smoke methods also read the reference epinet and the risk estimator: fitted too
-    fits = {f"{a}{s}" for a in ("base", "base_unregularized") for s in ("", ".epinet_ref", ".risk")}
+    # the smoke methods also read the reference epinet, the risk and help fits: fitted too
+    suffixes = ("", ".epinet_ref", ".risk", ".help")
+    fits = {f"{a}{s}" for a in ("base", "base_unregularized") for s in suffixes}
     assert set(info) == fits
     for agent in ("base", "base_unregularized"):
         meta = load_params(study.paths.fit_params("epinet", agent)).meta
@@ -125,6 +131,8 @@ def test_the_epinet_stage_honours_the_env_kwargs(artifacts, tmp_path):
         }
         risk = load_risk_params(study.paths.fit_params("risk", agent)).meta
         assert risk["env"] == {"n_balls": 0} and risk["data_steps"] >= 300
+        helped = load_risk_params(study.paths.fit_params("help", agent)).meta
+        assert helped["env"] == {"n_balls": 0} and helped["data_steps"] >= 256
     # Run again: every file's recorded identity matches, nothing is refitted.
     assert all(v == {"kept": True} for v in study.run_fit().values())
     # A changed risk section re-fits the risk files only.
