@@ -246,18 +246,33 @@ def fit_risk_stage(
     data, result = collect_risk_data(policy, stage, first_seed, loop, env_spec)
     collect_s = time.perf_counter() - t0
     fitted = fit_risk(data, stage.network, stage.fit_config())
-    positives = {t: float(data.labels[:, k].mean()) for k, t in enumerate(TARGETS)}
-    params = fitted.params.with_meta(
-        data_steps=len(data),
+    return _publish(
+        out_path, fitted, data, env_spec, collect_s,
         episodes=int(result.n_episodes),
         queries_per_episode=float(result.steps["queried"].sum() / max(result.n_episodes, 1)),
-        positive_share=positives,
         hazard_k=stage.hazard_k,
+    )  # fmt: skip
+
+
+def _publish(
+    out_path: str | Path,
+    fitted: RiskFitResult,
+    data: RiskData,
+    env_spec: EnvSpec,
+    collect_s: float,
+    **meta: object,
+) -> RiskFitResult:
+    """Write a fitted risk network (risk or help targets) with its data's metadata."""
+    positives = {t: float(data.labels[:, k].mean()) for k, t in enumerate(data.targets)}
+    params = fitted.params.with_meta(
+        data_steps=len(data),
+        positive_share=positives,
         episode_seeds=[int(data.episode_seed.min()), int(data.episode_seed.max())],
         env=env_spec.to_dict(),
         collect_wall_s=collect_s,
         fit_wall_s=fitted.wall_s,
         holdout=fitted.holdout,
+        **meta,
     )
     atomic_write(out_path, encode_risk_params(params))
     return dataclasses.replace(fitted, params=params)
@@ -347,17 +362,8 @@ def fit_help_stage(
         name = shard_name(int(table["seed"].min()), int(table["seed"].max()))
         help_data.write_shard(rows_root, agent, "fit", name, table)
     fitted = fit_risk(data, stage.network, stage.fit_config())
-    positives = {t: float(data.labels[:, k].mean()) for k, t in enumerate(HELP_TARGETS)}
-    params = fitted.params.with_meta(
-        data_steps=len(data),
+    return _publish(
+        out_path, fitted, data, env_spec, collect_s,
         episodes=int(np.unique(data.episode_seed).size),
-        positive_share=positives,
-        episode_seeds=[int(data.episode_seed.min()), int(data.episode_seed.max())],
         replay_env_steps=int(stats.get("env_steps", 0)),
-        env=env_spec.to_dict(),
-        collect_wall_s=collect_s,
-        fit_wall_s=fitted.wall_s,
-        holdout=fitted.holdout,
-    )
-    atomic_write(out_path, encode_risk_params(params))
-    return dataclasses.replace(fitted, params=params)
+    )  # fmt: skip

@@ -36,8 +36,34 @@ class EvaluationError(RuntimeError):
     """An evaluation shard failed for good (after its retries)."""
 
 
+class SeedRange:
+    """A contiguous range of a split's episodes (`first_episode`, `n_episodes`, and the split's
+    `seed_start`, fields of the dataclass that mixes it in): its seeds, ids and file name."""
+
+    first_episode: int
+    n_episodes: int
+    seed_start: int  # seed of episode 0 of the split
+
+    @property
+    def seeds(self) -> list[int]:
+        """The episode seeds of this range."""
+        start = self.seed_start + self.first_episode
+        return list(range(start, start + self.n_episodes))
+
+    @property
+    def episode_ids(self) -> list[int]:
+        """The episode ids of this range (0-based within the split)."""
+        return list(range(self.first_episode, self.first_episode + self.n_episodes))
+
+    @property
+    def name(self) -> str:
+        """Deterministic file name: the seed range (the folder names the rest)."""
+        seeds = self.seeds
+        return results.shard_name(seeds[0], seeds[-1])
+
+
 @dataclass(frozen=True)
-class Shard:
+class Shard(SeedRange):
     """A contiguous range of episodes of one arm on one split."""
 
     arm: Arm
@@ -45,23 +71,6 @@ class Shard:
     first_episode: int
     n_episodes: int
     seed_start: int  # seed of episode 0 of this split
-
-    @property
-    def seeds(self) -> list[int]:
-        """The episode seeds of this shard."""
-        start = self.seed_start + self.first_episode
-        return list(range(start, start + self.n_episodes))
-
-    @property
-    def episode_ids(self) -> list[int]:
-        """The episode ids of this shard (0-based within the split)."""
-        return list(range(self.first_episode, self.first_episode + self.n_episodes))
-
-    @property
-    def name(self) -> str:
-        """Deterministic file name: the seed range (the arm id names the folder)."""
-        seeds = self.seeds
-        return results.shard_name(seeds[0], seeds[-1])
 
 
 def make_shards(

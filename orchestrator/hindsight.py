@@ -14,9 +14,10 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
-from core import help_data, results
+from core import help_data
 from core.rollout import LoopConfig, add_stats
 from envs.spec import EnvSpec
+from orchestrator.evaluation import SeedRange
 
 SPLIT = "test"
 
@@ -26,30 +27,13 @@ class HindsightError(RuntimeError):
 
 
 @dataclass(frozen=True)
-class HelpShard:
+class HelpShard(SeedRange):
     """A contiguous range of one agent's episodes (ids from 0 within the split)."""
 
     agent: str
     first_episode: int
     n_episodes: int
     seed_start: int  # seed of episode 0 of the split
-
-    @property
-    def seeds(self) -> list[int]:
-        """The episode seeds."""
-        start = self.seed_start + self.first_episode
-        return list(range(start, start + self.n_episodes))
-
-    @property
-    def episode_ids(self) -> list[int]:
-        """The episode ids."""
-        return list(range(self.first_episode, self.first_episode + self.n_episodes))
-
-    @property
-    def name(self) -> str:
-        """The file name: the seed range."""
-        seeds = self.seeds
-        return results.shard_name(seeds[0], seeds[-1])
 
 
 def help_shards(
