@@ -12,7 +12,14 @@ import jax.numpy as jnp
 import numpy as np
 
 from agents import StepOut
-from estimators.base import ArtifactError, BaseEstimator, EstimatorError, StageOutputs, StepContext
+from estimators.base import (
+    LEGACY_PARAMS,
+    ArtifactError,
+    BaseEstimator,
+    EstimatorError,
+    StageOutputs,
+    StepContext,
+)
 from estimators.index_bank import IndexBank
 from estimators.risk.config import RiskConfig, RiskHazardConfig, RiskNetworkConfig
 from estimators.risk.network import RiskParams, classify, make_risk_network, predict
@@ -60,7 +67,10 @@ class _RiskBase(BaseEstimator):
         """Load the fit's parameter file (`outputs.param_file(cls.fit)`)."""
         path = None if outputs is None else outputs.param_file(cls.fit)
         if path is None:
-            raise ArtifactError(f"method {cls.name!r} needs the {cls.fit!r} fit's .npz file")
+            legacy = {v: k for k, v in LEGACY_PARAMS.items()}.get(cls.fit, f"params[{cls.fit!r}]")
+            raise ArtifactError(
+                f"method {cls.name!r} needs StageOutputs.{legacy} (the {cls.fit!r} fit's .npz file)"
+            )
         return cls(load_risk_params(path), config)
 
     def _check_inputs(
