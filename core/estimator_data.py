@@ -130,6 +130,13 @@ class FeatureRecorder:
         return FeatureData(*columns)
 
 
+def _check_feature_dim(policy: Policy, feature_dim: int, fit: str) -> None:
+    """A fit's network reads the policy's GRU output: their sizes must agree."""
+    hidden = policy.config.gru_hidden
+    if feature_dim != hidden:
+        raise EstimatorError(f"{fit} feature_dim {feature_dim} != the policy's GRU size {hidden}")
+
+
 def collect_features(
     policy: Policy, n_steps: int, seeds: range, loop: LoopConfig, env_spec: EnvSpec
 ) -> FeatureData:
@@ -151,11 +158,7 @@ def fit_epinet(
     env_spec: EnvSpec,
 ) -> FitResult:
     """Collect `stage.data_steps` steps from episode seed `first_seed` on, fit, and publish."""
-    hidden = policy.config.gru_hidden
-    if stage.network.feature_dim != hidden:
-        raise EstimatorError(
-            f"epinet feature_dim {stage.network.feature_dim} != the policy's GRU size {hidden}"
-        )
+    _check_feature_dim(policy, stage.network.feature_dim, "epinet")
     seeds = range(first_seed, first_seed + stage.data_steps)
     t0 = time.perf_counter()
     data = collect_features(policy, stage.data_steps, seeds, loop, env_spec)
@@ -237,11 +240,7 @@ def fit_risk_stage(
     env_spec: EnvSpec,
 ) -> RiskFitResult:
     """Collect labelled in-loop steps from episode seed `first_seed` on, fit, and publish."""
-    hidden = policy.config.gru_hidden
-    if stage.network.feature_dim != hidden:
-        raise EstimatorError(
-            f"risk feature_dim {stage.network.feature_dim} != the policy's GRU size {hidden}"
-        )
+    _check_feature_dim(policy, stage.network.feature_dim, "risk")
     t0 = time.perf_counter()
     data, result = collect_risk_data(policy, stage, first_seed, loop, env_spec)
     collect_s = time.perf_counter() - t0
@@ -350,11 +349,7 @@ def fit_help_stage(
     """Collect hindsight-labelled states from episode seed `first_seed` on, fit, and publish
     (and, with `rows_root`, the help rows the labels come from: `core.help_data`, split
     `fit`)."""
-    hidden = policy.config.gru_hidden
-    if stage.network.feature_dim != hidden:
-        raise EstimatorError(
-            f"help feature_dim {stage.network.feature_dim} != the policy's GRU size {hidden}"
-        )
+    _check_feature_dim(policy, stage.network.feature_dim, "help")
     t0 = time.perf_counter()
     data, table, stats = collect_help_data(policy, stage, first_seed, loop, env_spec)
     collect_s = time.perf_counter() - t0

@@ -34,6 +34,11 @@ def _run_epinet(job: FitJob) -> dict[str, Any]:
     }
 
 
+def _aurocs(holdout: dict[str, float]) -> str:
+    """A fit's held-out AUROCs, for its progress line."""
+    return ", ".join(f"{k} {v:.3f}" for k, v in sorted(holdout.items()) if "auroc" in k)
+
+
 def _run_risk(job: FitJob) -> dict[str, Any]:
     """The risk estimator on labelled data from the evaluation's own loop (expert, hand-over,
     GRU reset), with the fit's own sampling."""
@@ -41,7 +46,7 @@ def _run_risk(job: FitJob) -> dict[str, Any]:
     loop = job.loop.model_copy(update={"sample_seed": cfg.seed})
     result = fit_risk_stage(job.policy, job.out_path, cfg, job.first_seed, loop, job.env_spec)
     meta = result.params.meta
-    held = ", ".join(f"{k} {v:.3f}" for k, v in sorted(result.holdout.items()) if "auroc" in k)
+    held = _aurocs(result.holdout)
     return {
         "holdout": dict(result.holdout),
         "wall_s": time.perf_counter() - t0,
@@ -62,7 +67,7 @@ def _run_help(job: FitJob) -> dict[str, Any]:
                             rows_root=rows, agent=job.agent)  # fmt: skip
     meta = result.params.meta
     share = ", ".join(f"{k} {v:.3f}" for k, v in meta["positive_share"].items())
-    held = ", ".join(f"{k} {v:.3f}" for k, v in sorted(result.holdout.items()) if "auroc" in k)
+    held = _aurocs(result.holdout)
     return {
         "holdout": dict(result.holdout),
         "wall_s": time.perf_counter() - t0,

@@ -18,7 +18,7 @@ from pydantic import Field, field_validator, model_validator
 
 from agents import StepOut
 from estimators.base import ArtifactError, EstimatorConfig, StepContext
-from estimators.risk.config import RiskNetworkConfig, RiskTrainConfig
+from estimators.risk.config import RiskFitStage, RiskNetworkConfig
 from estimators.risk.estimator import _RiskBase
 
 HELP_TARGETS: tuple[str, ...] = ("rescue", "harm")
@@ -28,7 +28,7 @@ def _help_network() -> RiskNetworkConfig:
     return RiskNetworkConfig(targets=HELP_TARGETS)
 
 
-class HelpStageConfig(RiskTrainConfig):
+class HelpStageConfig(RiskFitStage):
     """The help fit of a study: the frozen agent's states, each replayed with help, and the
     network that learns from them."""
 
@@ -49,19 +49,11 @@ class HelpStageConfig(RiskTrainConfig):
         return value
 
     @model_validator(mode="after")
-    def _fits(self) -> HelpStageConfig:
+    def _help_targets(self) -> HelpStageConfig:
         if self.network.targets != HELP_TARGETS:
             targets = self.network.targets
             raise ValueError(f"the help network predicts {HELP_TARGETS}, not {targets}")
-        if self.batch_size > self.data_steps:
-            raise ValueError(f"batch_size {self.batch_size} exceeds data_steps {self.data_steps}")
         return self
-
-    def fit_config(self) -> RiskTrainConfig:
-        """The fit's settings alone."""
-        return RiskTrainConfig.from_dict(
-            {k: getattr(self, k) for k in RiskTrainConfig.model_fields}
-        )
 
 
 class HelpValueConfig(EstimatorConfig):

@@ -63,10 +63,28 @@ class RiskTrainConfig(EstimatorConfig):
     seed: int = Field(0, ge=0, lt=2**31, description="seed of the split, init and batches")
 
 
-class RiskStageConfig(RiskTrainConfig):
-    """The risk stage of a study: the frozen agent's labelled rollout data, network and fit."""
+class RiskFitStage(RiskTrainConfig):
+    """A study's fit of the risk network (`risk`, or `help_value`'s `help`): its data's size,
+    and the fit's settings alone (`fit_config`)."""
 
     data_steps: int = Field(20_000, ge=256, description="env steps of labelled rollout data")
+
+    @model_validator(mode="after")
+    def _batch_fits(self) -> RiskFitStage:
+        if self.batch_size > self.data_steps:
+            raise ValueError(f"batch_size {self.batch_size} exceeds data_steps {self.data_steps}")
+        return self
+
+    def fit_config(self) -> RiskTrainConfig:
+        """The fit's settings alone."""
+        return RiskTrainConfig.from_dict(
+            {k: getattr(self, k) for k in RiskTrainConfig.model_fields}
+        )
+
+
+class RiskStageConfig(RiskFitStage):
+    """The risk stage of a study: the frozen agent's labelled rollout data, network and fit."""
+
     query_prob: float = Field(
         0.03,
         ge=0,
@@ -77,23 +95,11 @@ class RiskStageConfig(RiskTrainConfig):
     hazard_k: int = Field(5, ge=1, le=1000, description="horizon of the `hazard` target")
     network: RiskNetworkConfig = Field(default_factory=RiskNetworkConfig, description="layer sizes")
 
-    @model_validator(mode="after")
-    def _batch_fits(self) -> RiskStageConfig:
-        if self.batch_size > self.data_steps:
-            raise ValueError(f"batch_size {self.batch_size} exceeds data_steps {self.data_steps}")
-        return self
-
     @field_validator("network", mode="before")
     @classmethod
     def _network_from_mapping(cls, value: object) -> object:
         """A YAML mapping goes through the network config's own checks."""
         return RiskNetworkConfig.from_dict(value) if isinstance(value, dict) else value
-
-    def fit_config(self) -> RiskTrainConfig:
-        """The fit's settings alone."""
-        return RiskTrainConfig.from_dict(
-            {k: getattr(self, k) for k in RiskTrainConfig.model_fields}
-        )
 
 
 class RiskConfig(EstimatorConfig):

@@ -176,8 +176,8 @@ def render(data: StudyData, out: ReportWriter) -> list[str]:
     """The ceiling table and figure, and `ceiling.parquet`; nothing without hindsight rows."""
     if data.help is None:
         return []
-    names = [n for n in rp.payoff_names(data.arms, data.cfg.methods)]
-    names += [n for n in ("random",) if n in data.cfg.methods]
+    names = rp.payoff_names(data.arms, data.cfg.methods)
+    names += ["random"] if "random" in data.cfg.methods else []
     reps = replicate_ceilings(data, names)
     if not reps:
         return []
