@@ -14,8 +14,9 @@ Selection rules:
 - `paper`: among the arms whose queries per episode fall in the band (paper: [0.2, 0.4]), the
   one with the best querying accuracy. Score scales move with the agents, so a grid that steps
   over the band (one tau above it, the next below) is refined once: taus interpolated (in log
-  query rate) at a quarter, half and three quarters of the band run as `refine` arms. A grid
-  that lies wholly on one side of the band is an error that suggests a wider grid.
+  query rate) at a quarter, half and three quarters of the band run as `refine` arms. An auto
+  grid (below) that lies wholly on one side of the band is extended once, in the same phase
+  (`extend_taus`); an explicit grid that does is an error that suggests a wider grid.
 - `lcb`: the paper's band, ranked by the lower end of the 95% Wilson interval of querying
   accuracy (from the arm's query count) rather than by the point estimate: with ~50 queries a
   tau the point estimate favours is often luck, and its accuracy does not carry over to test.
@@ -30,7 +31,11 @@ Selection rules:
 - `auto` grids (`thresholds.grids.<method>: auto`): a `pilot` arm (the agent alone, tau = +inf)
   records the method's scores on the same validation episodes, and the grid is the taus whose
   expected queries per episode, read off those scores, span the band from half its low end to
-  twice its high end. Handovers change the trajectories, so the grid rows measure real rates.
+  twice its high end. Handovers change the trajectories, so the grid rows measure real rates,
+  and they can differ from the pilot's by a factor: a score that stays high after the expert
+  acts re-queries; one the expert's steps take the agent away from queries less. When the whole
+  grid misses the band, the factor measured at the grid's end nearest the band rescales the
+  pilot's rates to give `refine` taus across the band.
 - `random` is not tuned: its tau is calibrated so that its expected queries per episode match
   the chosen tau of the method it is paired with (paper 4.3), then checked by a validation run.
 """
@@ -328,6 +333,49 @@ def auto_grid(scores: np.ndarray, n_episodes: int, band: tuple[float, float]) ->
     return sorted(taus)
 
 
+def expected_rate(scores: np.ndarray, n_episodes: int, tau: float) -> float:
+    """Queries per episode that `scores` (agent alone) give at `tau`: steps scoring above it."""
+    return float(np.count_nonzero(scores > tau)) / n_episodes
+
+
+def tau_for_rate(scores: np.ndarray, n_episodes: int, rate: float) -> float:
+    """The tau at which `scores` would give `rate` queries per episode (all steps at most)."""
+    above = min(rate * n_episodes / scores.size, 1.0)
+    return float(np.quantile(scores, 1.0 - above))
+
+
+def extend_taus(
+    table: pd.DataFrame, scores: np.ndarray, n_episodes: int, band: tuple[float, float]
+) -> list[float]:
+    """Taus across the band for an auto grid that lies wholly on one side of it; else none.
+
+    At the grid's tau nearest the band, measured/expected queries per episode is the factor by
+    which hand-overs change the pilot's rate; the band's rates over that factor, read off the
+    pilot's scores, give the new taus (a measured rate of 0 counts as half a query in all).
+    """
+    lo, hi = band
+    scores = np.asarray(scores, dtype=float)
+    scores = scores[np.isfinite(scores)]
+    t = table.sort_values("tau")
+    q = t["queries_per_episode"].to_numpy(float)
+    if scores.size == 0 or n_episodes < 1 or not len(q) or ((q >= lo) & (q <= hi)).any():
+        return []
+    if (q < lo).all():
+        edge = 0  # the lowest tau queries most, and still too little
+    elif (q > hi).all():
+        edge = len(q) - 1  # the highest tau queries least, and still too much
+    else:
+        return []  # the grid steps over the band: `refine_taus` interpolates inside it
+    tau = float(t["tau"].iloc[edge])
+    expected = expected_rate(scores, n_episodes, tau)
+    if expected <= 0:
+        return []
+    factor = max(q[edge], 0.5 / n_episodes) / expected
+    rates = [(lo + f * (hi - lo)) / factor for f in (0.1, 0.3, 0.5, 0.7, 0.9)]
+    taus = {float(f"{tau_for_rate(scores, n_episodes, r):.4g}") for r in rates}
+    return sorted(taus - set(t["tau"].astype(float)))
+
+
 def refine_taus(table: pd.DataFrame, band: tuple[float, float]) -> list[float]:
     """Taus inside the band, interpolated, when the grid steps over it; else none."""
     lo, hi = band
@@ -391,11 +439,13 @@ def run_thresholds(
         raise ThresholdError("the cost rule needs the oracle-alone arm (its return per step)")
     experts = points(expert.id, "pilot", expert, [-math.inf]) if rule == "cost" and expert else []
     pilots = pd.DataFrame(columns=list(GRID_COLUMNS))
+    piloted: dict[str, tuple[np.ndarray, int]] = {}
     if auto or experts:
         if auto and scores is None:
             raise ThresholdError(f"auto tau grids for {[p.name for p in auto]} need pilot scores")
         pilots = run([*auto, *experts], "pilot")
-        lookup.update({p.name: auto_grid(*scores(p.arm.id), band) for p in auto if scores})
+        piloted = {p.name: scores(p.arm.id) for p in auto if scores}
+        lookup.update({name: auto_grid(*pilot, band) for name, pilot in piloted.items()})
     c = 0.0
     if experts:
         c = expert_reward_per_step(pilots[pilots.arm == experts[0].arm.id].iloc[0])
@@ -411,7 +461,10 @@ def run_thresholds(
     if rule in BAND_RULES and grid_points:
         extra = []
         for t in tuned:
-            taus = refine_taus(grid[grid.name == t.id], band)
+            table = grid[grid.name == t.id]
+            taus = refine_taus(table, band)
+            if not taus and t.id in piloted:
+                taus = extend_taus(table, *piloted[t.id], band)
             extra += points(t.id, "refine", t, taus)
         if extra:
             grid = pd.concat([grid, run(extra, "refine")], ignore_index=True)

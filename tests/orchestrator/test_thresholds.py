@@ -13,6 +13,8 @@ from orchestrator.thresholds import (
     ThresholdError,
     auto_grid,
     calibrate_random,
+    expected_rate,
+    extend_taus,
     interpolate_budget,
     refine_taus,
     run_thresholds,
@@ -207,6 +209,62 @@ def test_an_auto_grid_comes_from_the_pilot_and_lands_in_the_band():
             0.3,
             run,
         )
+
+
+@pytest.mark.parametrize("factor", [0.2, 4.0])
+def test_an_auto_grid_that_misses_the_band_is_extended_across_it(factor):
+    """Hand-overs scale the pilot's query rate by `factor`: a whole grid below (0.2) or above
+    (4.0) the band; the refine phase rescales by the factor at the grid's edge and lands in it."""
+    rng = np.random.default_rng(1)
+    scores = rng.gamma(0.5, 2.0, 20_000)  # 200 episodes x 100 steps
+
+    def measured(p):
+        return factor * expected_rate(scores, 200, p.arm.tau)
+
+    phases = []
+
+    def run(points, phase):
+        phases.append(phase)
+        return rows_of(points, measured, length=100.0)
+
+    table, selected = run_thresholds(
+        [Arm("help_value", "help_value")],
+        [],
+        {"help_value": "auto"},
+        "paper",
+        (0.2, 0.4),
+        0.3,
+        run,
+        lambda arm_id: (scores, 200),
+    )
+    assert phases == ["pilot", "grid", "refine"]
+    grid_rows = table[table.phase == "grid"]
+    assert not grid_rows["queries_per_episode"].between(0.2, 0.4).any()  # the grid missed
+    refine = table[table.phase == "refine"]
+    assert len(refine) == 5 and refine["queries_per_episode"].between(0.2, 0.4).all()
+    assert selected["help_value"]["arm"] in set(refine["arm"])
+    # an explicit grid is not extended: the same miss is an error that names the grid
+    with pytest.raises(ThresholdError, match=r"widen thresholds\.grids\.help_value"):
+        run_thresholds(
+            [Arm("help_value", "help_value")],
+            [],
+            {"help_value": list(grid_rows["tau"])},
+            "paper",
+            (0.2, 0.4),
+            0.3,
+            run,
+        )
+
+
+def test_extend_taus_leaves_grids_that_reach_or_step_over_the_band_alone():
+    scores = np.linspace(0.0, 1.0, 10_001)
+    assert extend_taus(ENSEMBLE, scores, 100, (0.2, 0.4)) == []  # has taus in the band
+    over = grid("ensemble", [(1.0, 0.9, 0.7), (4.0, 0.1, 0.99)])
+    assert extend_taus(over, scores, 100, (0.2, 0.4)) == []  # refine_taus interpolates
+    never = grid("ensemble", [(0.5, 0.0, 0.0), (0.9, 0.0, 0.0)])  # no queries at all
+    taus = extend_taus(never, scores, 100, (0.2, 0.4))
+    assert taus and max(taus) < 0.5  # lower taus, down to querying every step
+    assert extend_taus(never, np.array([np.nan]), 100, (0.2, 0.4)) == []
 
 
 def test_random_needs_a_tuned_partner():
