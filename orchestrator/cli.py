@@ -202,7 +202,12 @@ def _methods(args: argparse.Namespace) -> int:
 def _status(args: argparse.Namespace) -> int:
     from orchestrator.lock import describe, holder_alive, read_holder
     from orchestrator.paths import DONE_FILE, STAGES, StudyError, StudyPaths
-    from orchestrator.report import check_shards, read_marker, read_study_config
+    from orchestrator.report import (
+        check_help_shards,
+        check_shards,
+        read_marker,
+        read_study_config,
+    )
 
     root = Path(args.study_dir).expanduser().resolve()
     cfg = read_study_config(root)
@@ -220,6 +225,7 @@ def _status(args: argparse.Namespace) -> int:
     checks = {
         "thresholds": ("validation", check_shards(paths.validation_data)),
         "evaluate": ("evaluation", check_shards(paths.test_data)),
+        "hindsight": ("hindsight (help)", check_help_shards(paths.help_data)),
     }
     corrupt = 0
     for stage in STAGES:

@@ -96,12 +96,17 @@ def _visible(folder: Path) -> list[Path]:
     return sorted(p for p in folder.iterdir() if not p.name.startswith("."))
 
 
-def _partition_entries(base: Path, bad: list[str]) -> list[Path]:
-    """The candidate shard files under `<base>/arm=*/split=*/`; stray entries go to `bad`."""
+def _partition_entries(
+    base: Path, bad: list[str], outer: str = "arm", skip: tuple[str, ...] = ()
+) -> list[Path]:
+    """The candidate shard files under `<base>/<outer>=*/split=*/`; stray entries go to `bad`
+    (but not the files named in `skip`)."""
     files: list[Path] = []
     for a_dir in _visible(base):
-        if not (a_dir.is_dir() and a_dir.name.startswith("arm=")):
-            bad.append(f"{a_dir}: not an 'arm=...' partition folder")
+        if a_dir.name in skip and a_dir.is_file():
+            continue
+        if not (a_dir.is_dir() and a_dir.name.startswith(f"{outer}=")):
+            bad.append(f"{a_dir}: not an '{outer}=...' partition folder")
             continue
         for s_dir in _visible(a_dir):
             split = s_dir.name.removeprefix("split=")
@@ -144,6 +149,30 @@ def check_shards(data: Path) -> ShardCheck:
                 # read_shard's messages name the file; a bare OSError may not.
                 bad.append(str(err) if str(f) in str(err) else f"{f}: {err}")
         check.bad += bad
+    return check
+
+
+def check_help_shards(root: Path) -> ShardCheck:
+    """Validate every shard of the hindsight stage's `help` dataset (`core.help_data`)."""
+    check = ShardCheck()
+    if not root.exists():
+        return check
+    bad: list[str] = []
+    try:
+        # The dataset is the stage's folder: its marker lies beside the partitions.
+        files = _partition_entries(root, bad, outer="agent", skip=(DONE_FILE,))
+    except OSError as err:
+        files, bad = [], [*bad, f"{root}: cannot be listed: {err.strerror or err}"]
+    check.found["help"] = len(bad) + len(files)
+    for f in files:
+        if not (f.is_file() and f.suffix == ".parquet"):
+            bad.append(f"{f}: not a .parquet shard file")
+            continue
+        try:
+            help_data.read_shard(f)
+        except (results.ResultsError, pa.ArrowException, OSError) as err:
+            bad.append(str(err) if str(f) in str(err) else f"{f}: {err}")
+    check.bad += bad
     return check
 
 

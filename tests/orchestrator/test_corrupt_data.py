@@ -11,13 +11,15 @@ import shutil
 from collections.abc import Callable
 from pathlib import Path
 
+import numpy as np
 import pandas as pd
 import pyarrow as pa
 import pyarrow.parquet as pq
 import pytest
 
-from core import results
+from core import help_data, results
 from core.atomic import atomic_write
+from core.hindsight import HELP_DTYPES
 from orchestrator.cli import load_config, main
 from orchestrator.paths import DONE_FILE, STAGES, StudyPaths
 from orchestrator.study import prepare_folder
@@ -281,6 +283,23 @@ def test_status_counts_good_and_bad_shards_and_does_not_call_a_bad_marker_done(s
     assert "validation shards written: 4 steps + 4 episodes: 7 valid, 1 corrupt" in out
     for path in (val, zero, moved):
         assert f"    corrupt: {path}" in out
+
+
+def test_status_validates_the_hindsight_help_shards(study, capsys):
+    root = StudyPaths(study).help_data
+    row = {k: np.zeros(1, dtype=v) for k, v in HELP_DTYPES.items()}
+    row["help_termination"] = np.array(["goal"], dtype=object)
+    good = help_data.write_shard(root, "base", "test", results.shard_name(0, 1), row)
+    bad = help_data.write_shard(root, "base", "test", results.shard_name(2, 3), row)
+    bad.write_bytes(b"not parquet")
+    stray = root / "base"
+    stray.mkdir()
+    capsys.readouterr()
+    assert main(["status", str(study)]) == 2
+    out = capsys.readouterr().out
+    assert "hindsight (help) shards written: 3 help: 1 valid, 2 corrupt" in out
+    assert f"    corrupt: {bad}" in out and f"    corrupt: {stray}" in out
+    assert str(good) not in out
 
 
 def test_a_failure_while_writing_leaves_no_partial_report(study, capsys, monkeypatch):
