@@ -146,7 +146,7 @@ def ceiling_figure(reps: list[ReplicateCeiling], save) -> None:
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    fig, axes = plt.subplots(1, 2, figsize=(11, 4.2), sharey=True)
+    fig, axes = plt.subplots(1, 2, figsize=(13, 4.6), sharey=True)
     frame = pd.concat([r.rows for r in reps], ignore_index=True)
     x_max = max(1.0, float(frame["expert_steps"].max()) if len(frame) else 1.0)
     budgets = {"switches": np.linspace(0, 1, 201), "expert_steps": np.linspace(0, 1.5 * x_max, 201)}
@@ -154,21 +154,25 @@ def ceiling_figure(reps: list[ReplicateCeiling], save) -> None:
               "expert_steps": ceiling.ceiling_by_expert_steps}  # fmt: skip
     for rep in reps:
         for ax, key in zip(axes, budgets, strict=True):
-            label = "ceiling (one switch per episode)" if rep is reps[0] else None
+            label = "ceiling (one switch per episode)" if rep is reps[0] and ax is axes[0] else None
             ax.plot(budgets[key], curves[key](rep.rescues, budgets[key]), color="0.3", lw=1,
                     label=label)  # fmt: skip
-    names = list(dict.fromkeys(frame["name"]))
-    colours = {n: plt.get_cmap("tab20")(k % 20) for k, n in enumerate(names)}
+    # A colour per method and a marker per hand-over rule: 17 arms stay readable.
+    bases = list(dict.fromkeys(str(n).partition(HANDOVER_SEP)[0] for n in frame["name"]))
+    colours = {b: plt.get_cmap("tab10")(k % 10) for k, b in enumerate(bases)}
+    rules = list(dict.fromkeys(str(n).partition(HANDOVER_SEP)[2] for n in frame["name"]))
+    markers = {r: "os^DvP"[k % 6] for k, r in enumerate(rules)}
     for name, g in frame.groupby("name", sort=False):
         base, _, rule = str(name).partition(HANDOVER_SEP)
         label = REPLICATE_LABELS.get(base, base) + (f" + {rule}" if rule else "")
         for ax, key in zip(axes, budgets, strict=True):
-            ax.scatter(g[key], g["success"], s=14, color=colours[name], label=label)
+            ax.scatter(g[key], g["success"], s=18, color=colours[base], marker=markers[rule],
+                       label=label if ax is axes[0] else None)  # fmt: skip
     axes[0].set_xlabel("switches (queries) per episode")
     axes[1].set_xlabel("expert steps per episode")
     axes[0].set_ylabel("success rate (test; a point per replicate)")
-    axes[1].legend(fontsize=6, ncol=2)
-    fig.tight_layout()
+    fig.tight_layout(rect=(0, 0, 0.76, 1))
+    fig.legend(loc="center left", bbox_to_anchor=(0.765, 0.5), fontsize=7, frameon=False)
     save(fig)
 
 
