@@ -279,10 +279,11 @@ def payoff_figure(
     ]
     if rows.empty:
         return None
-    fig, axes = plt.subplots(1, 2, figsize=(11, 4.2), sharey=True)
+    fig, axes = plt.subplots(1, 2, figsize=(13, 4.6), sharey=True)
     bases = sorted({str(n).partition(HANDOVER_SEP)[0] for n in rows["name"]})
     rules = sorted({str(n).partition(HANDOVER_SEP)[2] for n in rows["name"]})
-    colours = {b: plt.get_cmap("tab10")(k % 10) for k, b in enumerate(bases)}
+    cmap = plt.get_cmap("tab10" if len(bases) <= 10 else "tab20")  # no colour used twice
+    colours = {b: cmap(k % cmap.N) for k, b in enumerate(bases)}
     dashes = {r: ("-", "--", ":", "-.")[k % 4] for k, r in enumerate(rules)}  # "" sorts first
     for name, g in rows.groupby("name"):
         base, _, rule = str(name).partition(HANDOVER_SEP)
@@ -291,7 +292,7 @@ def payoff_figure(
             g2 = g.sort_values(x)
             ax.plot(
                 g2[x], g2["success_rate"], marker="o", ms=3, ls=dashes[rule],
-                color=colours[base], label=label,
+                color=colours[base], label=label if ax is axes[0] else None,
             )  # fmt: skip
     whose = "the paper's" if tuple(band) == PAPER_BAND else "the study's"
     axes[0].set_xlabel(f"switches (queries) per episode; shaded: {whose} {band_text(band)} band")
@@ -300,7 +301,7 @@ def payoff_figure(
     for ax in axes:
         ax.set_xscale("symlog", linthresh=0.1)
     axes[0].axvspan(*band, color="0.92", zorder=0)
-    axes[1].legend(fontsize=6, ncol=2)
-    fig.tight_layout()
+    fig.tight_layout(rect=(0, 0, 0.76, 1))
+    fig.legend(loc="center left", bbox_to_anchor=(0.765, 0.5), fontsize=7, frameon=False)
     save(fig, out / "payoff.png")
     return "payoff.png"
