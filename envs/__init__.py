@@ -13,6 +13,7 @@ from envs.hazard_grid import (
     HazardState,
     ball_successors,
 )
+from envs.protocol import HilqEnv, ProtocolError, check_env_protocol
 
 ENV_ID = "HILQ/HazardGrid-7x7-v0"
 
@@ -37,5 +38,8 @@ __all__ = [
     "TERMINATIONS",
     "HazardGridEnv",
     "HazardState",
+    "HilqEnv",
+    "ProtocolError",
     "ball_successors",
+    "check_env_protocol",
 ]

@@ -278,6 +278,10 @@ class HazardGridEnv(MiniGridEnv):
     """
 
     _view_index_cache: ClassVar[dict[tuple[int, int, int], tuple[np.ndarray, np.ndarray]]] = {}
+    # What HILQ reads beyond gymnasium's API (`envs.protocol.HilqEnv`).
+    action_names: ClassVar[tuple[str, ...]] = ACTION_NAMES
+    terminations: ClassVar[tuple[str, ...]] = TERMINATIONS
+    hazards: ClassVar[frozenset[str]] = HAZARDS
 
     def __init__(
         self,

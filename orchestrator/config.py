@@ -23,6 +23,7 @@ from pydantic import (
     model_validator,
 )
 
+from agents.network import NetworkConfig
 from core.arms import (
     AGENT_ALONE,
     ENSEMBLE_WITH_ACTOR,
@@ -251,12 +252,22 @@ class TrainConfig(_Strict):
             raise ValueError("set random_start_dir_prob as train.random_start_dir_prob")
         _check_plain_values(value)  # before EnvSpec copies (expands) every nested list
         try:
-            EnvSpec.of(value).make()
+            env = EnvSpec.of(value).make()
         # MiniGrid asserts some types; an absurd size fails to allocate (Overflow/MemoryError).
         except (TypeError, ValueError, AssertionError, OverflowError, MemoryError) as err:
             raise ValueError(
                 f"HazardGridEnv rejects {short_repr(value)}: {short_text(str(err))}"
             ) from err
+        # The network's input and output sizes are fixed (issue 24 reads them off the env):
+        # refuse here what would fail in the first training trial.
+        net = NetworkConfig()
+        shape, n_actions = tuple(env.observation_space.shape), int(env.action_space.n)
+        if shape != net.obs_shape or n_actions != net.n_actions:
+            raise ValueError(
+                f"HazardGridEnv with {short_repr(value)} gives {shape} observations and "
+                f"{n_actions} actions; the agent's network reads {net.obs_shape} and "
+                f"{net.n_actions} (agent_view_size must stay {net.obs_shape[0]})"
+            )
         return value
 
 

@@ -1,0 +1,89 @@
+"""The environment protocol (`envs.protocol`): every registered env offers it, and the check
+catches an env that breaks each part of it."""
+
+from __future__ import annotations
+
+import copy
+
+import gymnasium as gym
+import numpy as np
+import pytest
+
+from envs import REGISTERED, HazardGridEnv
+from envs.protocol import HilqEnv, ProtocolError, check_env_protocol
+
+
+@pytest.mark.parametrize("env_id", sorted(REGISTERED))
+def test_every_registered_env_offers_the_protocol(env_id):
+    env = gym.make(env_id).unwrapped
+    assert isinstance(env, HilqEnv)
+    for seed in range(5):
+        check_env_protocol(env, seed=seed)
+
+
+class _Lacking:
+    """An object with some of the protocol only."""
+
+    action_names = ("a",)
+
+    def reset(self, *, seed=None, options=None):
+        return np.zeros((1, 1, 1), np.uint8), {}
+
+
+def test_a_missing_member_is_named():
+    with pytest.raises(ProtocolError, match="would_terminate"):
+        check_env_protocol(_Lacking())
+
+
+class _NoRawReward(HazardGridEnv):
+    def step(self, action):
+        obs, reward, terminated, truncated, info = super().step(action)
+        return obs, reward, terminated, truncated, {"termination": info["termination"]}
+
+
+class _Blind(HazardGridEnv):
+    def would_terminate(self, action):
+        return False
+
+
+class _BadRestore(HazardGridEnv):
+    def restore(self, snap):
+        obs, _ = self.reset(seed=10_000)  # a fresh episode, not the snapshot's
+        return obs
+
+
+class _ExtraAction(HazardGridEnv):
+    action_names = ("left", "right")
+
+
+class _StrayTermination(HazardGridEnv):
+    hazards = frozenset({"lava", "ball", "cliff"})
+
+
+@pytest.mark.parametrize(
+    ("cls", "message"),
+    [
+        (_NoRawReward, "raw_reward"),
+        (_Blind, "would_terminate said False"),
+        (_BadRestore, "restore"),
+        (_ExtraAction, "2 action names for 3 actions"),
+        (_StrayTermination, "hazards"),
+    ],
+)
+def test_each_broken_part_is_caught(cls, message):
+    # Seeds where the cycling actions die in a hazard and the ball bounces after the
+    # snapshot are searched for, so each breakage shows.
+    failures = []
+    for seed in range(40):
+        try:
+            check_env_protocol(cls(), seed=seed)
+        except ProtocolError as err:
+            failures.append(str(err))
+    assert failures and all(message in f for f in failures), failures[:3]
+
+
+def test_the_check_leaves_a_copy_of_the_env_usable():
+    env = HazardGridEnv()
+    check_env_protocol(copy.deepcopy(env))
+    obs, _ = env.reset(seed=3)
+    assert obs.shape == env.observation_space.shape
