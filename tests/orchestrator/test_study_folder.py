@@ -108,12 +108,13 @@ def test_the_epinet_stage_honours_the_env_kwargs(artifacts, tmp_path):
     from orchestrator.study import Study
 
     cfg = smoke(
-        train={"env_kwargs": {"n_balls": 0}},
+        # One agent is enough to see the kwargs reach every fit (half the fitting).
+        train={"env_kwargs": {"n_balls": 0}, "unregularized": 0},
         epinet={"data_steps": 256, "epochs": 1},
         epinet_ref={"data_steps": 256, "epochs": 1},
         risk={"data_steps": 300, "epochs": 1, "epinet_epochs": 1, "batch_size": 64},
         help={"data_steps": 256, "epochs": 1, "batch_size": 64},
-        replicates={"count": 1},  # the fixture's agents: base and base_unregularized
+        replicates={"count": 1},  # the fixture's base agent
     )
     study = Study(cfg, tmp_path, progress=lambda _: None)
     study.paths.checkpoints.parent.mkdir(parents=True)
@@ -121,9 +122,8 @@ def test_the_epinet_stage_honours_the_env_kwargs(artifacts, tmp_path):
     info = study.run_fit()
     # the smoke methods also read the reference epinet, the risk and help fits: fitted too
     suffixes = ("", ".epinet_ref", ".risk", ".help")
-    fits = {f"{a}{s}" for a in ("base", "base_unregularized") for s in suffixes}
-    assert set(info) == fits
-    for agent in ("base", "base_unregularized"):
+    assert set(info) == {f"base{s}" for s in suffixes}
+    for agent in ("base",):
         meta = load_params(study.paths.fit_params("epinet", agent)).meta
         assert meta["env"] == {"n_balls": 0} and meta["data_steps"] == 256
         assert load_params(study.paths.fit_params("epinet_ref", agent)).meta["env"] == {
@@ -139,10 +139,7 @@ def test_the_epinet_stage_honours_the_env_kwargs(artifacts, tmp_path):
     risk = cfg.risk.model_copy(update={"epochs": 2})
     changed = Study(cfg.model_copy(update={"risk": risk}), tmp_path, progress=lambda _: None)
     again = changed.run_fit()
-    assert {k for k, v in again.items() if v != {"kept": True}} == {
-        "base.risk",
-        "base_unregularized.risk",
-    }
+    assert {k for k, v in again.items() if v != {"kept": True}} == {"base.risk"}
 
 
 SMOKE = str(ROOT / "tune_configs" / "smoke.yaml")
