@@ -319,9 +319,9 @@ class Study:
         return {"fit": fit, "agent": agent, "checkpoint": checkpoint, **view}
 
     def run_fit(self) -> dict[str, Any]:
-        """Stage 2: per acting agent, each fit its methods read, on its own seeds, through the
-        rollout loop; a file whose recorded identity still matches is kept (a rerun after adding
-        a fitted method fits only that one)."""
+        """Stage 2: per acting agent, each fit its methods read (per unregularised agent, its
+        epinet only), on its own seeds, through the rollout loop; a file whose recorded identity
+        still matches is kept (a rerun after adding a fitted method fits only that one)."""
         fits = self.fits()
         if not fits:
             return {"skipped": "no method needs a fitted estimator"}
@@ -329,9 +329,13 @@ class Study:
 
         ckpts, out, specs = self.checkpoints(), {}, fit_specs()
         loop = self.cfg.evaluation.loop()
+        # An unregularised agent acts only in Table 2's epinet arm: no other fit is read of it.
+        unregularized = {r.unregularized for r in self.replicates() if r.unregularized}
         for agent in self.agents:
             policy = None
             for fit in fits:
+                if agent in unregularized and fit != "epinet":
+                    continue
                 path, spec = self.paths.fit_params(fit, agent), specs[fit]
                 key = agent if fit == "epinet" else f"{agent}.{fit}"
                 wanted = json.dumps(self.fit_identity(fit, agent), sort_keys=True)

@@ -108,13 +108,12 @@ def test_the_epinet_stage_honours_the_env_kwargs(artifacts, tmp_path):
     from orchestrator.study import Study
 
     cfg = smoke(
-        # One agent is enough to see the kwargs reach every fit (half the fitting).
-        train={"env_kwargs": {"n_balls": 0}, "unregularized": 0},
+        train={"env_kwargs": {"n_balls": 0}},
         epinet={"data_steps": 256, "epochs": 1},
         epinet_ref={"data_steps": 256, "epochs": 1},
         risk={"data_steps": 300, "epochs": 1, "epinet_epochs": 1, "batch_size": 64},
         help={"data_steps": 256, "epochs": 1, "batch_size": 64},
-        replicates={"count": 1},  # the fixture's base agent
+        replicates={"count": 1},  # the fixture's agents: base and base_unregularized
     )
     study = Study(cfg, tmp_path, progress=lambda _: None)
     study.paths.checkpoints.parent.mkdir(parents=True)
@@ -122,7 +121,13 @@ def test_the_epinet_stage_honours_the_env_kwargs(artifacts, tmp_path):
     info = study.run_fit()
     # the smoke methods also read the reference epinet, the risk and help fits: fitted too
     suffixes = ("", ".epinet_ref", ".risk", ".help")
-    assert set(info) == {f"base{s}" for s in suffixes}
+    # The unregularised agent acts only in Table 2's epinet arm: its epinet alone is fitted.
+    assert set(info) == {f"base{s}" for s in suffixes} | {"base_unregularized"}
+    assert not list(study.paths.fit_params("risk", "base_unregularized").parent.glob(
+        "base_unregularized.*.npz"
+    ))  # fmt: skip
+    meta = load_params(study.paths.fit_params("epinet", "base_unregularized")).meta
+    assert meta["env"] == {"n_balls": 0} and meta["data_steps"] == 256
     for agent in ("base",):
         meta = load_params(study.paths.fit_params("epinet", agent)).meta
         assert meta["env"] == {"n_balls": 0} and meta["data_steps"] == 256
