@@ -13,7 +13,8 @@ switches and against expert steps per episode, a point per validation tau.
 
 from __future__ import annotations
 
-from collections.abc import Callable, Mapping
+from collections.abc import Callable, Iterable, Mapping
+from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
@@ -21,7 +22,7 @@ import numpy as np
 import pandas as pd
 
 from core import cost, metrics, replicated
-from core.arms import AGENT_ALONE, HANDOVER_SEP, ORACLE_ALONE
+from core.arms import AGENT_ALONE, HANDOVER_SEP, ORACLE_ALONE, split_replicate
 from estimators import methods
 from orchestrator.config import ThresholdStage
 from orchestrator.report_replicates import Pooled, Table, names_in, p_text, where_present
@@ -256,6 +257,47 @@ def goal_lines(pooled: Pooled, names: list[str], band: tuple[float, float]) -> l
     return out
 
 
+@dataclass(frozen=True)
+class ArmStyle:
+    """How a figure draws one name `<method>[+<rule>]`: a colour per method (none used twice),
+    a line style and a marker per hand-over rule, and its legend label."""
+
+    label: str
+    color: Any
+    ls: str
+    marker: str
+
+
+def arm_styles(names: Iterable[str], labels: Mapping[str, str]) -> dict[str, ArmStyle]:
+    """The style of each of `names` (call after `matplotlib.use`)."""
+    import matplotlib.pyplot as plt
+
+    names = sorted({str(n) for n in names})
+    bases = sorted({n.partition(HANDOVER_SEP)[0] for n in names})
+    rules = sorted({n.partition(HANDOVER_SEP)[2] for n in names})  # "" (the default) first
+    cmap = plt.get_cmap("tab10" if len(bases) <= 10 else "tab20")
+    colours = {b: cmap(k % cmap.N) for k, b in enumerate(bases)}
+    styles = {}
+    for n in names:
+        base, _, rule = n.partition(HANDOVER_SEP)
+        k = rules.index(rule)
+        label = labels.get(base, base) + (f" + {rule}" if rule else "")
+        styles[n] = ArmStyle(label, colours[base], ("-", "--", ":", "-.")[k % 4], "os^DvP"[k % 6])
+    return styles
+
+
+def legend_beside(fig: Any, right: float = 0.76) -> None:
+    """Lay `fig`'s panels out left of `right` (a share of its width), the legend beside them:
+    a study's ~20 names would cover the points."""
+    fig.tight_layout(rect=(0, 0, right, 1))
+    fig.legend(loc="center left", bbox_to_anchor=(right + 0.005, 0.5), fontsize=7, frameon=False)
+
+
+def first_replicate(rows: pd.DataFrame) -> pd.DataFrame:
+    """The rows of `rows` whose `name` is replicate 0's (no `.r<k>` suffix)."""
+    return rows[[split_replicate(str(n))[1] == 0 for n in rows["name"]]]
+
+
 def payoff_figure(
     out: Path,
     grid: pd.DataFrame | None,
@@ -274,25 +316,18 @@ def payoff_figure(
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    rows = grid[
-        grid["phase"].isin(["grid", "refine", "check"]) & ~grid["name"].str.contains(r"\.r")
-    ]
+    rows = first_replicate(grid[grid["phase"].isin(["grid", "refine", "check"])])
     if rows.empty:
         return None
     fig, axes = plt.subplots(1, 2, figsize=(13, 4.6), sharey=True)
-    bases = sorted({str(n).partition(HANDOVER_SEP)[0] for n in rows["name"]})
-    rules = sorted({str(n).partition(HANDOVER_SEP)[2] for n in rows["name"]})
-    cmap = plt.get_cmap("tab10" if len(bases) <= 10 else "tab20")  # no colour used twice
-    colours = {b: cmap(k % cmap.N) for k, b in enumerate(bases)}
-    dashes = {r: ("-", "--", ":", "-.")[k % 4] for k, r in enumerate(rules)}  # "" sorts first
+    styles = arm_styles(rows["name"], labels)
     for name, g in rows.groupby("name"):
-        base, _, rule = str(name).partition(HANDOVER_SEP)
-        label = labels.get(base, base) + (f" + {rule}" if rule else "")
+        st = styles[str(name)]
         for ax, x in zip(axes, ("queries_per_episode", "expert_steps_per_episode"), strict=True):
             g2 = g.sort_values(x)
             ax.plot(
-                g2[x], g2["success_rate"], marker="o", ms=3, ls=dashes[rule],
-                color=colours[base], label=label if ax is axes[0] else None,
+                g2[x], g2["success_rate"], marker="o", ms=3, ls=st.ls, color=st.color,
+                label=st.label if ax is axes[0] else None,
             )  # fmt: skip
     whose = "the paper's" if tuple(band) == PAPER_BAND else "the study's"
     axes[0].set_xlabel(f"switches (queries) per episode; shaded: {whose} {band_text(band)} band")
@@ -301,7 +336,6 @@ def payoff_figure(
     for ax in axes:
         ax.set_xscale("symlog", linthresh=0.1)
     axes[0].axvspan(*band, color="0.92", zorder=0)
-    fig.tight_layout(rect=(0, 0, 0.76, 1))
-    fig.legend(loc="center left", bbox_to_anchor=(0.765, 0.5), fontsize=7, frameon=False)
+    legend_beside(fig)
     save(fig, out / "payoff.png")
     return "payoff.png"

@@ -139,17 +139,23 @@ def check_shards(data: Path) -> ShardCheck:
         except OSError as err:
             files, bad = [], [*bad, f"{base}: cannot be listed: {err.strerror or err}"]
         check.found[kind] = len(bad) + len(files)
-        for f in files:
-            if not (f.is_file() and f.suffix == ".parquet"):
-                bad.append(f"{f}: not a .parquet shard file")
-                continue
-            try:
-                results.read_shard(f, kind)
-            except (results.ResultsError, pa.ArrowException, OSError) as err:
-                # read_shard's messages name the file; a bare OSError may not.
-                bad.append(str(err) if str(f) in str(err) else f"{f}: {err}")
-        check.bad += bad
+        check.bad += bad + _bad_files(files, lambda f, kind=kind: results.read_shard(f, kind))
     return check
+
+
+def _bad_files(files: list[Path], read: Any) -> list[str]:
+    """A message for each of `files` that is not a `.parquet` file `read` accepts."""
+    bad = []
+    for f in files:
+        if not (f.is_file() and f.suffix == ".parquet"):
+            bad.append(f"{f}: not a .parquet shard file")
+            continue
+        try:
+            read(f)
+        except (results.ResultsError, pa.ArrowException, OSError) as err:
+            # the readers' messages name the file; a bare OSError may not.
+            bad.append(str(err) if str(f) in str(err) else f"{f}: {err}")
+    return bad
 
 
 def check_help_shards(root: Path) -> ShardCheck:
@@ -164,15 +170,7 @@ def check_help_shards(root: Path) -> ShardCheck:
     except OSError as err:
         files, bad = [], [*bad, f"{root}: cannot be listed: {err.strerror or err}"]
     check.found["help"] = len(bad) + len(files)
-    for f in files:
-        if not (f.is_file() and f.suffix == ".parquet"):
-            bad.append(f"{f}: not a .parquet shard file")
-            continue
-        try:
-            help_data.read_shard(f)
-        except (results.ResultsError, pa.ArrowException, OSError) as err:
-            bad.append(str(err) if str(f) in str(err) else f"{f}: {err}")
-    check.bad += bad
+    check.bad += bad + _bad_files(files, help_data.read_shard)
     return check
 
 

@@ -157,22 +157,16 @@ def ceiling_figure(reps: list[ReplicateCeiling], save) -> None:
             label = "ceiling (one switch per episode)" if rep is reps[0] and ax is axes[0] else None
             ax.plot(budgets[key], curves[key](rep.rescues, budgets[key]), color="0.3", lw=1,
                     label=label)  # fmt: skip
-    # A colour per method and a marker per hand-over rule: 17 arms stay readable.
-    bases = list(dict.fromkeys(str(n).partition(HANDOVER_SEP)[0] for n in frame["name"]))
-    colours = {b: plt.get_cmap("tab10")(k % 10) for k, b in enumerate(bases)}
-    rules = list(dict.fromkeys(str(n).partition(HANDOVER_SEP)[2] for n in frame["name"]))
-    markers = {r: "os^DvP"[k % 6] for k, r in enumerate(rules)}
+    styles = rp.arm_styles(frame["name"], REPLICATE_LABELS)
     for name, g in frame.groupby("name", sort=False):
-        base, _, rule = str(name).partition(HANDOVER_SEP)
-        label = REPLICATE_LABELS.get(base, base) + (f" + {rule}" if rule else "")
+        st = styles[str(name)]
         for ax, key in zip(axes, budgets, strict=True):
-            ax.scatter(g[key], g["success"], s=18, color=colours[base], marker=markers[rule],
-                       label=label if ax is axes[0] else None)  # fmt: skip
+            ax.scatter(g[key], g["success"], s=18, color=st.color, marker=st.marker,
+                       label=st.label if ax is axes[0] else None)  # fmt: skip
     axes[0].set_xlabel("switches (queries) per episode")
     axes[1].set_xlabel("expert steps per episode")
     axes[0].set_ylabel("success rate (test; a point per replicate)")
-    fig.tight_layout(rect=(0, 0, 0.76, 1))
-    fig.legend(loc="center left", bbox_to_anchor=(0.765, 0.5), fontsize=7, frameon=False)
+    rp.legend_beside(fig)
     save(fig)
 
 

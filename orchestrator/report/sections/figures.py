@@ -5,10 +5,10 @@ from __future__ import annotations
 import numpy as np
 import pandas as pd
 
-from core.arms import HANDOVER_SEP, split_replicate
 from orchestrator.report.common import METHOD_LABELS
 from orchestrator.report.data import StudyData
 from orchestrator.report.writer import ReportWriter
+from orchestrator.report_payoff import arm_styles, first_replicate, legend_beside
 
 
 def write_figures(
@@ -38,29 +38,19 @@ def write_figures(
         made.append(out.figure("uncertainty_histograms.png", fig))
 
     if grid is not None:
-        # Replicate 0's names only, a colour per method and a line style per hand-over rule,
-        # the legend beside the panels: a payoff study has ~50 names over its replicates.
-        rows = grid[grid["phase"].isin(["grid", "refine"])]
-        rows = rows[[split_replicate(str(n))[1] == 0 for n in rows["name"]]]
-        bases = sorted({str(n).partition(HANDOVER_SEP)[0] for n in rows["name"]})
-        rules = sorted({str(n).partition(HANDOVER_SEP)[2] for n in rows["name"]})
-        cmap = plt.get_cmap("tab10" if len(bases) <= 10 else "tab20")
-        colours = {b: cmap(k % cmap.N) for k, b in enumerate(bases)}
-        dashes = {r: ("-", "--", ":", "-.")[k % 4] for k, r in enumerate(rules)}
+        rows = first_replicate(grid[grid["phase"].isin(["grid", "refine"])])
+        styles = arm_styles(rows["name"], METHOD_LABELS)
         fig, axes = plt.subplots(1, 2, figsize=(12, 3.8))
         for m, g in rows.groupby("name"):
-            g = g.sort_values("queries_per_episode")
-            base, _, rule = str(m).partition(HANDOVER_SEP)
-            label = METHOD_LABELS.get(base, base) + (f" + {rule}" if rule else "")
-            style = {"marker": "o", "ms": 3, "ls": dashes[rule], "color": colours[base]}
-            axes[0].plot(g["queries_per_episode"], g["success_rate"], label=label, **style)
+            g, st = g.sort_values("queries_per_episode"), styles[str(m)]
+            style = {"marker": "o", "ms": 3, "ls": st.ls, "color": st.color}
+            axes[0].plot(g["queries_per_episode"], g["success_rate"], label=st.label, **style)
             axes[1].plot(g["queries_per_episode"], g["terminal_avoidance"], **style)
         for ax, name in zip(axes, ("success rate", "terminal-state avoidance"), strict=True):
             ax.set_xlabel("queries per episode (validation, replicate 0)")
             ax.set_ylabel(name)
             ax.set_xscale("symlog", linthresh=0.1)
-        fig.tight_layout(rect=(0, 0, 0.78, 1))
-        fig.legend(loc="center left", bbox_to_anchor=(0.785, 0.5), fontsize=7, frameon=False)
+        legend_beside(fig, right=0.78)
         made.append(out.figure("tau_sweep.png", fig))
 
     if curves is not None:
