@@ -3,8 +3,6 @@ catches an env that breaks each part of it."""
 
 from __future__ import annotations
 
-import copy
-
 import gymnasium as gym
 import numpy as np
 import pytest
@@ -82,8 +80,20 @@ def test_each_broken_part_is_caught(cls, message):
     assert failures and all(message in f for f in failures), failures[:3]
 
 
-def test_the_check_leaves_a_copy_of_the_env_usable():
-    env = HazardGridEnv()
-    check_env_protocol(copy.deepcopy(env))
-    obs, _ = env.reset(seed=3)
-    assert obs.shape == env.observation_space.shape
+def test_the_check_leaves_the_env_as_a_fresh_one_for_the_next_episode():
+    env, fresh = HazardGridEnv(), HazardGridEnv()
+    check_env_protocol(env, seed=1)
+    runs = []
+    for e in (env, fresh):
+        obs, _ = e.reset(seed=3)
+        trace = [obs.copy()]
+        for t in range(12):
+            obs, reward, terminated, truncated, _ = e.step(t % 3)
+            trace.append((obs.copy(), reward))
+            if terminated or truncated:
+                break
+        runs.append(trace)
+    assert len(runs[0]) == len(runs[1])
+    steps = zip(runs[0][1:], runs[1][1:], strict=True)
+    assert all(np.array_equal(a[0], b[0]) and a[1] == b[1] for a, b in steps)
+    assert np.array_equal(runs[0][0], runs[1][0])
