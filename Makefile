@@ -4,7 +4,7 @@ VENV := .venv
 PY := $(VENV)/bin/python
 STAMP := $(VENV)/.installed-stamp
 
-.PHONY: study demo test test-slow lint bench lock browser
+.PHONY: study demo test test-slow test-studies lint bench lock browser
 
 $(STAMP): pyproject.toml requirements.lock
 	test -x $(PY) || $(PYTHON) -m venv $(VENV)
@@ -36,6 +36,11 @@ test: lint browser
 
 test-slow: $(STAMP)
 	$(PY) -m pytest -m slow
+
+# The end-to-end studies beyond the session's smoke study (signals, a 3-node cluster, plugins,
+# the MiniGrid envs): CI runs them after `make test`, which stays a few minutes.
+test-studies: $(STAMP)
+	$(PY) -m pytest -m study
 
 bench: $(STAMP)
 	$(PY) benchmarks/bench_env.py

@@ -19,6 +19,7 @@ from __future__ import annotations
 import dataclasses
 import math
 import time
+from collections.abc import Iterable
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -167,7 +168,7 @@ def fit_epinet(
     params = result.params.with_meta(
         data_steps=stage.data_steps,
         episode_seeds=[int(data.episode_seed.min()), int(data.episode_seed.max())],
-        env=env_spec.to_dict(),
+        env=env_spec.describe(),
         collect_wall_s=collect_s,
         fit_wall_s=result.wall_s,
     )
@@ -176,7 +177,10 @@ def fit_epinet(
 
 
 def risk_labels(
-    steps: dict[str, np.ndarray], episodes: dict[str, np.ndarray], hazard_k: int
+    steps: dict[str, np.ndarray],
+    episodes: dict[str, np.ndarray],
+    hazard_k: int,
+    hazards: Iterable[str] = HAZARDS,
 ) -> np.ndarray:
     """bool [N, len(TARGETS)] for the loop's step rows: the intended action was not optimal;
     it would have terminated the episode; the episode ended in a hazard within `hazard_k`
@@ -185,7 +189,7 @@ def risk_labels(
     where = np.array([ends[e] for e in steps["episode_id"].tolist()], dtype=np.int64)
     length = episodes["length"][where].astype(np.int64)
     # The terminations the `hazard` target counts (np.isin takes a sequence, not a set).
-    hazard_end = np.isin(episodes["termination"].astype(str), sorted(HAZARDS))[where]
+    hazard_end = np.isin(episodes["termination"].astype(str), sorted(hazards))[where]
     columns = {
         "not_optimal": ~steps["agent_action_optimal"].astype(bool),
         "terminate": steps["agent_would_terminate"].astype(bool),
@@ -220,7 +224,8 @@ def collect_risk_data(
     inverse[order] = np.arange(len(order))
     # the loop's rows in the data's order (what the caller lines up with the data)
     result = result.take(inverse, np.arange(result.n_episodes))
-    labels = risk_labels(result.steps, result.episodes, stage.hazard_k)
+    hazards = env_spec.entry.constructor().hazards  # the env's terminal failures
+    labels = risk_labels(result.steps, result.episodes, stage.hazard_k, hazards)
     data = RiskData(
         features=rec.features[rows],
         logits=rec.logits[rows],
@@ -267,7 +272,7 @@ def _publish(
         data_steps=len(data),
         positive_share=positives,
         episode_seeds=[int(data.episode_seed.min()), int(data.episode_seed.max())],
-        env=env_spec.to_dict(),
+        env=env_spec.describe(),
         collect_wall_s=collect_s,
         fit_wall_s=fitted.wall_s,
         holdout=fitted.holdout,

@@ -27,7 +27,7 @@ import pyarrow.compute as pc
 import pyarrow.parquet as pq
 
 from core.atomic import atomic_write
-from envs.hazard_grid import TERMINATIONS
+from envs.registry import all_terminations
 
 Kind = Literal["steps", "episodes"]
 TableLike = pa.Table | pd.DataFrame | Mapping[str, Any]
@@ -263,9 +263,10 @@ def _check_domains(kind: str, table: pa.Table, where: str) -> None:
         if (_np(table, "t") < 0).any():
             raise ResultsError(f"{where}: column 't' has negative values")
     else:
-        bad = sorted(set(np.unique(_np(table, "termination"))) - set(TERMINATIONS))
+        known = all_terminations()  # of every registered env (built-ins and plugins)
+        bad = sorted(set(np.unique(_np(table, "termination"))) - set(known))
         if bad:
-            raise ResultsError(f"{where}: termination {bad} not in {TERMINATIONS}")
+            raise ResultsError(f"{where}: termination {bad} not in {known}")
         length, n_queries = _np(table, "length"), _np(table, "n_queries")
         if (length < 1).any() or (n_queries < 0).any() or (n_queries > length).any():
             raise ResultsError(f"{where}: need 1 <= length and 0 <= n_queries <= length")

@@ -1,6 +1,6 @@
 """The one rollout loop: the human-in-the-loop episode loop (paper 3.3), vectorised over envs.
 
-Every place that steps HazardGrid envs with a trained policy outside RLlib runs through
+Every place that steps a study's envs with a trained policy outside RLlib runs through
 `run_episodes`: test and validation episodes, the thresholds' pilot, the estimators' training
 data (through a `Recorder`) and the learning benchmark.
 
@@ -35,7 +35,7 @@ import numpy as np
 from pydantic import BaseModel, ConfigDict, Field
 
 from agents.policy import Policy, StepOut, sample_actions
-from envs.oracle import DEFAULT_HORIZON, query
+from envs.oracle import DEFAULT_HORIZON
 from envs.spec import EnvSpec
 
 if TYPE_CHECKING:  # a runtime import would load JAX for every loop user
@@ -184,8 +184,8 @@ class StepBatch:
 class ExpertRequest:
     """What an expert is shown when it must act (never the oracle's answer)."""
 
-    env: Any  # the live HazardGridEnv, to render from (an expert must not step it)
-    obs: np.ndarray  # uint8 [5, 5, 3]: the agent's view
+    env: Any  # the live env, to render from (an expert must not step it)
+    obs: np.ndarray  # uint8 [view, view, 3]: the agent's view
     episode_id: int
     seed: int
     t: int
@@ -269,6 +269,7 @@ class _Slot:
 
     def __init__(self, env_spec: EnvSpec):
         self.env = env_spec.make()
+        self.query = env_spec.oracle()  # the env's expert (`envs.registry.EnvEntry.oracle`)
         self.active = False
         self.obs = np.zeros(self.env.observation_space.shape, dtype=np.uint8)
         self.episode_id, self.seed, self.t = -1, -1, 0
@@ -439,7 +440,7 @@ def _run(
                 continue
             stats["oracle_queries"] += 1
             stats["env_steps"] += 1
-            answer = query(slot.env, loop.oracle, horizon=loop.oracle_horizon)
+            answer = slot.query(slot.env, loop.oracle, horizon=loop.oracle_horizon)
             agent_action = int(intended[b])
             would_die = slot.env.would_terminate(agent_action)
             rule = slot.rule

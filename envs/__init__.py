@@ -1,6 +1,4 @@
-"""HazardGrid environment, its registration and its oracles (needs only gymnasium, minigrid)."""
-
-from gymnasium.envs.registration import register, registry
+"""The environments, their registry by id and their oracles (needs only gymnasium, minigrid)."""
 
 from envs.hazard_grid import (
     ACTION_NAMES,
@@ -13,22 +11,25 @@ from envs.hazard_grid import (
     HazardState,
     ball_successors,
 )
-from envs.protocol import HilqEnv, ProtocolError, check_env_protocol
+from envs.protocol import HilqEnv, OracleAnswer, ProtocolError, check_env_protocol
+from envs.registry import (
+    BUILTIN,
+    DEFAULT_ENV_ID,
+    EnvEntry,
+    env_entry,
+    environments,
+    known_envs,
+    register_builtins,
+)
 
-ENV_ID = "HILQ/HazardGrid-7x7-v0"
-
-REGISTERED: dict[str, dict] = {
-    ENV_ID: {},
-    "HILQ/HazardGrid-7x7-RandomDir-v0": {"random_start_dir_prob": 0.1},
-    "HILQ/HazardGrid-7x7-NoBall-v0": {"n_balls": 0},
-}
-
-for _env_id, _kwargs in REGISTERED.items():
-    if _env_id not in registry:
-        register(id=_env_id, entry_point="envs.hazard_grid:HazardGridEnv", kwargs=_kwargs)
+ENV_ID = DEFAULT_ENV_ID
+register_builtins()  # with gymnasium too; plugins load on the first lookup (`environments()`)
+# The built-in env ids -> their kwargs.
+REGISTERED: dict[str, dict] = {e.id: dict(e.kwargs) for e in BUILTIN}
 
 __all__ = [
     "ACTION_NAMES",
+    "DEFAULT_ENV_ID",
     "DIR_TO_VEC",
     "ENV_ID",
     "FORWARD",
@@ -36,10 +37,15 @@ __all__ = [
     "REGISTERED",
     "RIGHT",
     "TERMINATIONS",
+    "EnvEntry",
     "HazardGridEnv",
     "HazardState",
     "HilqEnv",
+    "OracleAnswer",
     "ProtocolError",
     "ball_successors",
     "check_env_protocol",
+    "env_entry",
+    "environments",
+    "known_envs",
 ]

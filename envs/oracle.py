@@ -44,6 +44,7 @@ from envs.hazard_grid import (
     interior_cells,
     transition,
 )
+from envs.protocol import OracleAnswer
 
 OracleKind = Literal["astar", "optimal"]
 DEFAULT_HORIZON = 6
@@ -51,17 +52,6 @@ TIE_TOL = 1e-9
 ACTIONS = (LEFT, RIGHT, FORWARD)  # == (0, 1, 2): an action is its own index
 Pose = tuple[int, int, int]  # (x, y, direction)
 Steps = dict[Pose, tuple[tuple[Pose, str | None], ...]]  # pose -> per action (next pose, cause)
-
-
-@dataclass(frozen=True, slots=True)
-class OracleAnswer:
-    """The expert's choice for one state."""
-
-    action: int
-    optimal_actions: frozenset[int]
-    safe: bool  # astar: a path free of every possible ball cell exists; optimal: value > 0
-    value: float  # astar: planned steps to the goal (inf when unsafe); optimal: P(reach the goal)
-    kind: str
 
 
 def _state_of(env: Any) -> HazardState:

@@ -20,6 +20,7 @@ against it, beyond the static shape of the `HilqEnv` Protocol:
 
 from __future__ import annotations
 
+from dataclasses import dataclass
 from typing import Any, Protocol, runtime_checkable
 
 import numpy as np
@@ -27,6 +28,25 @@ from gymnasium import spaces
 
 SUCCESS = "goal"  # the termination that counts as success
 TIMEOUT = "timeout"  # the termination of a truncated episode
+
+
+@dataclass(frozen=True, slots=True)
+class OracleAnswer:
+    """The expert's choice for one state."""
+
+    action: int
+    optimal_actions: frozenset[int]
+    safe: bool  # astar: a path free of every possible ball cell exists; optimal: value > 0
+    value: float  # astar: planned steps to the goal (inf when unsafe); optimal: P(reach the goal)
+    kind: str
+
+
+class Oracle(Protocol):
+    """An expert with full observability: its answer for the current state of a live env."""
+
+    def __call__(self, env: Any, kind: str = "astar", *, horizon: int = ...) -> OracleAnswer:
+        """The expert's action (and the set of optimal first actions) for `env` now."""
+        ...
 
 
 class ProtocolError(TypeError):

@@ -1,4 +1,4 @@
-"""The one description every HazardGrid env is built from: the env's constructor kwargs."""
+"""The one description every env of a study is built from: its registered id and kwargs."""
 
 from __future__ import annotations
 
@@ -6,28 +6,51 @@ from collections.abc import Mapping
 from dataclasses import dataclass
 from typing import Any
 
-from envs.hazard_grid import HazardGridEnv
+from envs.protocol import HilqEnv, Oracle
+from envs.registry import DEFAULT_ENV_ID, EnvEntry, env_entry
 
 
 @dataclass(frozen=True)
 class EnvSpec:
-    """HazardGridEnv kwargs, hashable and JSON-able: training, evaluation and data share it."""
+    """An env id and its kwargs, hashable and JSON-able: training, evaluation and data share it.
+
+    `kwargs` are applied over the id's registered kwargs. A spec without an id is the paper's
+    HazardGrid (every study written before environments were registered by id).
+    """
 
     kwargs: tuple[tuple[str, Any], ...] = ()
+    env_id: str = DEFAULT_ENV_ID
 
     @classmethod
-    def of(cls, kwargs: Mapping[str, Any] | None = None, **overrides: Any) -> EnvSpec:
+    def of(
+        cls, kwargs: Mapping[str, Any] | None = None, *, env_id: str = DEFAULT_ENV_ID,
+        **overrides: Any,
+    ) -> EnvSpec:  # fmt: skip
         """A spec from a kwargs mapping (e.g. a study's `train.env_kwargs`) plus overrides."""
         merged = {**dict(kwargs or {}), **overrides}
-        return cls(tuple(sorted((k, _frozen(v)) for k, v in merged.items())))
+        return cls(tuple(sorted((k, _frozen(v)) for k, v in merged.items())), env_id)
+
+    @property
+    def entry(self) -> EnvEntry:
+        """The registry's declaration of this env (`UnknownEnvError` for an unknown id)."""
+        return env_entry(self.env_id)
 
     def to_dict(self) -> dict[str, Any]:
-        """The kwargs as a plain dict."""
+        """The kwargs as a plain dict (the id's registered kwargs not included)."""
         return dict(self.kwargs)
 
-    def make(self) -> HazardGridEnv:
+    def make(self) -> HilqEnv:
         """A new env (unwrapped: the loop and the oracles read its full state)."""
-        return HazardGridEnv(**self.to_dict())
+        return self.entry.make(**self.to_dict())
+
+    def oracle(self) -> Oracle:
+        """The env's expert: `query(env, kind, *, horizon) -> OracleAnswer`."""
+        return self.entry.expert()
+
+    def describe(self) -> dict[str, Any]:
+        """What fit files record of the env: its kwargs, and its id unless it is the default."""
+        data = self.to_dict()
+        return data if self.env_id == DEFAULT_ENV_ID else {"env_id": self.env_id, **data}
 
 
 def _frozen(value: Any) -> Any:

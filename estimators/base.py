@@ -213,7 +213,7 @@ class Estimator(Protocol):
         ...
 
     def score(self, obs: np.ndarray, step_out: StepOut, context: StepContext) -> np.ndarray:
-        """float64 [B] scores for uint8 obs [B, 5, 5, 3], the base policy's `StepOut` and the
+        """float64 [B] scores for uint8 obs [B, view, view, 3], the base policy's `StepOut` and the
         step's context."""
         ...
 
@@ -304,15 +304,23 @@ def check_step_inputs(
     obs: Any,
     step_out: Any,
     batch_size: int,
-    obs_shape: tuple[int, ...] = DEFAULT_OBS_SHAPE,
+    obs_shape: tuple[int, ...] | None = None,
     feature_dim: int | None = None,
 ) -> None:
-    """Raise a clear `EstimatorError` unless obs and step_out fit a batch of `batch_size`."""
+    """Raise a clear `EstimatorError` unless obs and step_out fit a batch of `batch_size`
+    (`obs_shape` None: any (view, view, channels) view with MiniGrid's three channels)."""
     if not isinstance(obs, np.ndarray):
         raise EstimatorError(f"obs must be a numpy array, got {type(obs).__name__}")
     if obs.dtype != np.uint8:
         raise EstimatorError(f"obs must be uint8 (the env's encoding), got {obs.dtype}")
-    if obs.shape != (batch_size, *obs_shape):
+    if obs_shape is None:
+        channels = len(NetworkConfig().obs_scale)
+        if obs.ndim != 4 or obs.shape[0] != batch_size or obs.shape[-1] != channels:
+            raise EstimatorError(
+                f"obs must have shape ({batch_size}, view, view, {channels}) (batch from "
+                f"reset), got {obs.shape}"
+            )
+    elif obs.shape != (batch_size, *obs_shape):
         raise EstimatorError(
             f"obs must have shape {(batch_size, *obs_shape)} (batch from reset), got {obs.shape}"
         )
@@ -337,7 +345,7 @@ class BaseEstimator(abc.ABC):
     """Shared bookkeeping: the batch size fixed by `reset`, and input checks before scoring."""
 
     name: str = ""
-    obs_shape: tuple[int, ...] = DEFAULT_OBS_SHAPE
+    obs_shape: tuple[int, ...] | None = None  # None: any view (`check_step_inputs`)
     feature_dim: int | None = None
 
     def __init__(self) -> None:
@@ -360,7 +368,7 @@ class BaseEstimator(abc.ABC):
         self._reset_envs(check_mask(mask, self._require_batch()))
 
     def score(self, obs: np.ndarray, step_out: StepOut, context: StepContext) -> np.ndarray:
-        """float64 [B] scores for uint8 obs [B, 5, 5, 3], the base policy's `StepOut` and the
+        """float64 [B] scores for uint8 obs [B, view, view, 3], the base policy's `StepOut` and the
         step's context."""
         batch = self._require_batch()
         check_step_inputs(obs, step_out, batch, self.obs_shape, self.feature_dim)

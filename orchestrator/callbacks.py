@@ -1,25 +1,45 @@
-"""RLlib callbacks: HazardGrid outcomes per episode; a lone trial's use of idle CPUs."""
+"""RLlib callbacks: episode outcomes per termination; a lone trial's use of idle CPUs."""
 
 from __future__ import annotations
 
+from collections.abc import Iterable, Mapping
+from functools import lru_cache
 from typing import Any
 
 from ray.rllib.callbacks.callbacks import RLlibCallback
 
-from envs.hazard_grid import TERMINATIONS
+from envs.registry import DEFAULT_ENV_ID, env_entry
 
-# The metric of each termination: hilq_success (a goal), hilq_lava, hilq_ball, hilq_timeout.
-METRIC_NAMES = {t: "hilq_success" if t == "goal" else f"hilq_{t}" for t in TERMINATIONS}
+ENV_ID_KEY = "hilq_env"  # in env_config: the env's registered id
+
+
+def metric_names(terminations: Iterable[str]) -> dict[str, str]:
+    """The metric of each termination: hilq_success (a goal), hilq_lava, hilq_timeout, ..."""
+    return {t: "hilq_success" if t == "goal" else f"hilq_{t}" for t in terminations}
+
+
+@lru_cache(maxsize=64)
+def env_metric_names(env_id: str) -> dict[str, str]:
+    """`metric_names` of a registered env's terminations."""
+    return metric_names(env_entry(env_id).constructor().terminations)
+
+
+def env_id_of(env_config: Mapping[str, Any] | None) -> str:
+    """The env id a trial's `env_config` names (the paper's HazardGrid when it names none)."""
+    return str((env_config or {}).get(ENV_ID_KEY, DEFAULT_ENV_ID))
 
 
 class HazardMetricsCallback(RLlibCallback):
     """Logs the share of episodes ending in each way, smoothed like RLlib's episode returns."""
 
-    def on_episode_end(self, *, episode: Any, metrics_logger: Any = None, **kwargs: Any) -> None:
+    def on_episode_end(
+        self, *, episode: Any, metrics_logger: Any = None, env_runner: Any = None, **kwargs: Any
+    ) -> None:
         if metrics_logger is None:
             return
+        config = getattr(getattr(env_runner, "config", None), "env_config", None)
         cause = episode.get_infos(-1).get("termination")
-        for outcome, metric in METRIC_NAMES.items():
+        for outcome, metric in env_metric_names(env_id_of(config)).items():
             metrics_logger.log_value(metric, float(cause == outcome), window=100)
 
 

@@ -1,4 +1,4 @@
-"""The `hilq` command line: run, validate, report, status, demo, console.
+"""The `hilq` command line: run, validate, report, status, methods, envs, demo, console.
 
 Exit codes: 0 success, 1 a stage failed (a trial, a shard, a selection rule), 2 bad input
 (a config that does not validate, a folder that is not a study, a changed config).
@@ -262,12 +262,35 @@ def _status(args: argparse.Namespace) -> int:
     return 0
 
 
+def _envs(args: argparse.Namespace) -> int:
+    """`hilq envs`: every registered environment, its kwargs and where it is from."""
+    from envs.registry import ORIGINS, environments
+
+    del args
+    rows = [
+        (env_id, json.dumps(dict(e.kwargs), sort_keys=True), ORIGINS.get(env_id, "hilq"), e.summary)
+        for env_id, e in sorted(environments().items())
+    ]
+    rows.insert(0, ("env", "kwargs", "from", "what it is"))
+    width = [max(len(r[k]) for r in rows) for k in range(3)]
+    for row in rows:
+        print("  ".join(c.ljust(w) for c, w in zip(row[:3], width, strict=True)) + f"  {row[3]}")
+    return 0
+
+
 def _demo(args: argparse.Namespace) -> int:
     """Run the oracle alone on seeded episodes and compare with the exact ceiling."""
-    from envs import TERMINATIONS, HazardGridEnv
-    from envs.oracle import exact_success_rate, query
+    from envs.registry import UnknownEnvError, env_entry
 
-    env = HazardGridEnv()
+    try:
+        entry = env_entry(args.env)
+    except UnknownEnvError as err:
+        print(f"hilq: {err}", file=sys.stderr)
+        return EXIT_USAGE
+    env, query = entry.make(), entry.expert()
+    if args.oracle == "optimal" and not entry.feasible():
+        print(f"hilq: {args.env} is too large for the optimal oracle: use astar", file=sys.stderr)
+        return EXIT_USAGE
     causes: collections.Counter[str] = collections.Counter()
     steps = 0
     start = time.perf_counter()
@@ -286,10 +309,12 @@ def _demo(args: argparse.Namespace) -> int:
             print(f"episode seed={seed}: {info['termination']} after {env.step_count} steps\n")
     wall = time.perf_counter() - start
     n = args.episodes
-    print(f"oracle={args.oracle}: {n} episodes, {steps} steps in {wall:.1f} s")
-    for cause in TERMINATIONS:
+    print(f"{args.env}, oracle={args.oracle}: {n} episodes, {steps} steps in {wall:.1f} s")
+    for cause in env.terminations:
         print(f"  {cause:8s} {causes[cause]:5d}  ({100 * causes[cause] / n:.1f}%)")
-    print(f"exact success ceiling (value iteration): {100 * exact_success_rate():.2f}%")
+    ceiling = entry.exact_success_rate()
+    if ceiling is not None:
+        print(f"exact success ceiling (value iteration): {100 * ceiling:.2f}%")
     return 0
 
 
@@ -394,7 +419,13 @@ def build_parser() -> argparse.ArgumentParser:
     status.add_argument("study_dir")
     status.set_defaults(func=_status)
 
-    demo = sub.add_parser("demo", help="run the expert oracle alone on seeded HazardGrid episodes")
+    from envs.registry import DEFAULT_ENV_ID
+
+    listing = sub.add_parser("envs", help="the registered environments (built-in and plugins)")
+    listing.set_defaults(func=_envs)
+
+    demo = sub.add_parser("demo", help="run the expert oracle alone on seeded episodes of an env")
+    demo.add_argument("--env", default=DEFAULT_ENV_ID, help="a registered env id (`hilq envs`)")
     demo.add_argument("--episodes", type=_int_at_least(1), default=200, help="number of episodes")
     demo.add_argument("--seed", type=_int_at_least(0), default=0, help="first episode seed")
     demo.add_argument("--oracle", choices=("astar", "optimal"), default="astar")
@@ -472,6 +503,7 @@ def _failed(err: BaseException) -> int:
 
 def main(argv: Sequence[str] | None = None) -> int:
     """Entry point of the `hilq` console script."""
+    from envs.registry import EnvPluginError
     from estimators.base import PluginError
     from orchestrator.paths import StudyError
 
@@ -483,7 +515,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     except ConfigError as err:
         print(f"hilq: invalid config:\n{err}", file=sys.stderr)
         return EXIT_USAGE
-    except (StudyError, PluginError) as err:
+    except (StudyError, PluginError, EnvPluginError) as err:
         print(f"hilq: {err}", file=sys.stderr)
         return EXIT_USAGE
     except BrokenPipeError as err:

@@ -18,6 +18,7 @@ from pydantic import (
     BaseModel,
     ConfigDict,
     Field,
+    ValidationInfo,
     create_model,
     field_validator,
     model_validator,
@@ -33,6 +34,8 @@ from core.arms import (
 )
 from core.fits import fit_specs, fits_of
 from core.rollout import Handover, LoopConfig
+from envs.protocol import ProtocolError, check_env_protocol
+from envs.registry import DEFAULT_ENV_ID, env_entry
 from envs.spec import EnvSpec
 from estimators import EstimatorError, known_methods, make_config, method_spec
 
@@ -226,8 +229,15 @@ class TrainConfig(_Strict):
         pattern="^(float32|bfloat16|auto)$",
         description="matmul precision of CNN and GRU (auto: bf16 only on CPUs with bf16 units)",
     )
+    env: str = Field(
+        DEFAULT_ENV_ID,
+        max_length=200,
+        validate_default=True,  # the lookup loads the env plugins: a broken one fails here
+        description="the environment's registered id (`hilq envs` lists them; plugins add more)",
+    )
     env_kwargs: dict[str, Any] = Field(
-        default_factory=dict, description="extra HazardGridEnv kwargs (e.g. n_balls: 0)"
+        default_factory=dict,
+        description="constructor kwargs over the env id's own (e.g. n_balls: 0)",
     )
     ppo: PPOSettings = Field(default_factory=PPOSettings, description="PPO hyperparameters")
 
@@ -245,28 +255,39 @@ class TrainConfig(_Strict):
             data["unregularized"] = int(flag)
         return data
 
+    @field_validator("env")
+    @classmethod
+    def _env_known(cls, value: str) -> str:
+        env_entry(value)  # UnknownEnvError (a ValueError) lists the known ids
+        return value
+
     @field_validator("env_kwargs")
     @classmethod
-    def _env_kwargs_build(cls, value: dict[str, Any]) -> dict[str, Any]:
+    def _env_kwargs_build(cls, value: dict[str, Any], info: ValidationInfo) -> dict[str, Any]:
         if "random_start_dir_prob" in value:
             raise ValueError("set random_start_dir_prob as train.random_start_dir_prob")
         _check_plain_values(value)  # before EnvSpec copies (expands) every nested list
+        env_id = info.data.get("env")
+        if env_id is None:  # the id failed its own check
+            return value
         try:
-            env = EnvSpec.of(value).make()
+            env = EnvSpec.of(value, env_id=env_id).make()
         # MiniGrid asserts some types; an absurd size fails to allocate (Overflow/MemoryError).
         except (TypeError, ValueError, AssertionError, OverflowError, MemoryError) as err:
             raise ValueError(
-                f"HazardGridEnv rejects {short_repr(value)}: {short_text(str(err))}"
+                f"{env_id} rejects {short_repr(value)}: {short_text(str(err))}"
             ) from err
-        # The network's input and output sizes are fixed (issue 24 reads them off the env):
-        # refuse here what would fail in the first training trial.
-        net = NetworkConfig()
-        shape, n_actions = tuple(env.observation_space.shape), int(env.action_space.n)
-        if shape != net.obs_shape or n_actions != net.n_actions:
+        try:
+            check_env_protocol(env)
+        except ProtocolError as err:
+            raise ValueError(f"{env_id} with {short_repr(value)}: {err}") from err
+        # The network reads its input and output sizes off the env's spaces; its input
+        # scaling is MiniGrid's three (object, colour, state) channels.
+        channels = env.observation_space.shape[-1]
+        if channels != len(NetworkConfig().obs_scale):
             raise ValueError(
-                f"HazardGridEnv with {short_repr(value)} gives {shape} observations and "
-                f"{n_actions} actions; the agent's network reads {net.obs_shape} and "
-                f"{net.n_actions} (agent_view_size must stay {net.obs_shape[0]})"
+                f"{env_id} gives {channels}-channel observations; the agent's network scales "
+                f"MiniGrid's {len(NetworkConfig().obs_scale)} (object, colour, state) channels"
             )
         return value
 
@@ -653,14 +674,14 @@ class _StudyConfigBase(_Strict):
                 f"{self.evaluation.episodes} episodes are {cells:_} bootstrap counts per arm, "
                 f"at most {MAX_BOOTSTRAP_CELLS:_} (held in memory): lower report.bootstrap"
             )
-        if self.evaluation.oracle == "optimal":
-            from envs.oracle import exact_feasible
-
-            if not exact_feasible(**self.train.env_kwargs):
-                raise ValueError(
-                    "evaluation.oracle=optimal solves the env exactly, and this env's tables "
-                    "exceed envs.oracle.MAX_EXACT_CELLS: use astar or a smaller size/max_steps"
-                )
+        if self.evaluation.oracle == "optimal" and not self.env_spec.entry.feasible(
+            **self.train.env_kwargs
+        ):
+            raise ValueError(
+                f"evaluation.oracle=optimal solves the env exactly, and {self.train.env}'s "
+                "tables exceed its solver's bound (HazardGrid's: envs.oracle.MAX_EXACT_CELLS): "
+                "use astar or a smaller size/max_steps"
+            )
 
     def seed_spans(self) -> dict[str, tuple[int, int]]:
         """The episode seeds each stage uses, as half-open ranges [first, end) (of the fits,
@@ -683,7 +704,7 @@ class _StudyConfigBase(_Strict):
     @property
     def env_spec(self) -> EnvSpec:
         """The env every stage builds (training adds its regularisation to it)."""
-        return EnvSpec.of(self.train.env_kwargs)
+        return EnvSpec.of(self.train.env_kwargs, env_id=self.train.env)
 
 
 def _fit_sections() -> dict[str, Any]:

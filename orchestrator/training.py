@@ -25,8 +25,15 @@ from agents.network import NetworkConfig, resolve_compute_dtype
 from agents.rl_module import ModuleConfig, PPOGRUModule
 from core.arms import replicate_arm, unregularized_agent
 from core.atomic import atomic_write
+from envs.registry import DEFAULT_ENV_ID
 from envs.spec import EnvSpec
-from orchestrator.callbacks import METRIC_NAMES, HazardMetricsCallback, IdleCoreThreads
+from orchestrator.callbacks import (
+    ENV_ID_KEY,
+    HazardMetricsCallback,
+    IdleCoreThreads,
+    env_id_of,
+    env_metric_names,
+)
 from orchestrator.config import TrainConfig
 from orchestrator.interrupts import Interrupted, tune_fit
 from orchestrator.paths import CHECKPOINTS_FILE, CURVES_FILE
@@ -70,23 +77,38 @@ def trial_specs(cfg: TrainConfig, replicates: int = 1) -> list[TrialSpec]:
 
 
 def make_env(env_config: Mapping[str, Any]):
-    """RLlib's env creator: the trial's env spec (its kwargs, the trial name stripped)."""
-    return EnvSpec.of({k: v for k, v in dict(env_config).items() if k != TRIAL_KEY}).make()
+    """RLlib's env creator: the trial's env spec (its id and kwargs, the trial name stripped)."""
+    kwargs = {k: v for k, v in dict(env_config).items() if k not in (TRIAL_KEY, ENV_ID_KEY)}
+    return EnvSpec.of(kwargs, env_id=env_id_of(env_config)).make()
 
 
 def env_config_for(cfg: TrainConfig, spec: TrialSpec) -> dict[str, Any]:
-    """The env kwargs of one trial (random start direction only when regularised)."""
+    """The env kwargs of one trial (random start direction only when regularised), its env id
+    (when not the paper's HazardGrid: the env_config of studies before ids stays the same)
+    and its name."""
     prob = cfg.random_start_dir_prob if spec.regularized else 0.0
+    extra = {} if cfg.env == DEFAULT_ENV_ID else {ENV_ID_KEY: cfg.env}
     return {
         **EnvSpec.of(cfg.env_kwargs, random_start_dir_prob=prob).to_dict(),
+        **extra,
         TRIAL_KEY: spec.name,
     }
+
+
+def network_config_for(cfg: TrainConfig) -> NetworkConfig:
+    """The network of the study's agents: its input and output sizes are the env's spaces."""
+    env = EnvSpec.of(cfg.env_kwargs, env_id=cfg.env).make()
+    return NetworkConfig(
+        obs_shape=tuple(int(n) for n in env.observation_space.shape),
+        n_actions=int(env.action_space.n),
+        compute_dtype=cfg.compute_dtype,
+    )
 
 
 def module_config_for(cfg: TrainConfig, spec: TrialSpec) -> ModuleConfig:
     """The module config of one trial (GRU resets only when regularised)."""
     return ModuleConfig(
-        network=NetworkConfig(compute_dtype=cfg.compute_dtype),
+        network=network_config_for(cfg),
         gru_reset_prob=cfg.gru_reset_prob if spec.regularized else 0.0,
         max_seq_len=cfg.max_seq_len,
         learner=cfg.learner,
@@ -341,7 +363,7 @@ def run_training(
         if result.checkpoint is None:
             raise TrainingError(f"trial {trial} finished without a checkpoint ({experiment})")
         checkpoints[trial] = Path(result.checkpoint.path)
-        curves.append(learning_curve(trial, result.metrics_dataframe))
+        curves.append(learning_curve(trial, result.metrics_dataframe, cfg.env))
     order = [s.name for s in specs]
     checkpoints = {k: checkpoints[k] for k in order}
     atomic_write(experiment / CHECKPOINTS_FILE, checkpoints_json(experiment, checkpoints))
@@ -350,13 +372,13 @@ def run_training(
     return checkpoints
 
 
+TERMINATION_RATES = "<termination rates>"  # where `learning_curve` puts them
 CURVE_COLUMNS = {
     "training_iteration": "iteration",
     STEPS_KEY: "env_steps",
     "env_runners/episode_return_mean": "return_mean",
     "env_runners/episode_len_mean": "episode_len_mean",
-    # hilq_success -> success_rate, hilq_lava -> lava_rate, ... (one per termination)
-    **{f"env_runners/{m}": f"{m.removeprefix('hilq_')}_rate" for m in METRIC_NAMES.values()},
+    TERMINATION_RATES: "",  # hilq_success -> success_rate, ... (one per env termination)
     "learners/default_policy/padded_share": "padded_share",
     "hilq_torch_threads": "torch_threads",
     "time_this_iter_s": "iteration_s",
@@ -364,11 +386,26 @@ CURVE_COLUMNS = {
 }
 
 
-def learning_curve(trial: str, frame: pd.DataFrame | None) -> pd.DataFrame:
+def curve_columns(env_id: str = DEFAULT_ENV_ID) -> dict[str, str]:
+    """`CURVE_COLUMNS` with the env's termination rates in their place (HazardGrid's:
+    success_rate, lava_rate, ball_rate, timeout_rate)."""
+    columns: dict[str, str] = {}
+    for src, dst in CURVE_COLUMNS.items():
+        if src != TERMINATION_RATES:
+            columns[src] = dst
+            continue
+        for metric in env_metric_names(env_id).values():
+            columns[f"env_runners/{metric}"] = f"{metric.removeprefix('hilq_')}_rate"
+    return columns
+
+
+def learning_curve(
+    trial: str, frame: pd.DataFrame | None, env_id: str = DEFAULT_ENV_ID
+) -> pd.DataFrame:
     """A trial's per-iteration metrics, with env steps/s, in a fixed set of columns."""
     frame = frame if frame is not None else pd.DataFrame()
     out = pd.DataFrame({"trial": trial}, index=range(len(frame)))
-    for src, dst in CURVE_COLUMNS.items():
+    for src, dst in curve_columns(env_id).items():
         out[dst] = frame[src].to_numpy(dtype=float) if src in frame else math.nan
     steps = np.diff(np.concatenate([[0.0], out["env_steps"].to_numpy()]))
     out["env_steps_per_s"] = steps / out["iteration_s"].to_numpy()

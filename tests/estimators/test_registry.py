@@ -148,8 +148,8 @@ def test_shape_and_dtype_errors_are_clear(name, outputs):
     cases = [
         (obs.astype(np.float32), step, "obs must be uint8"),
         (obs.tolist(), step, "obs must be a numpy array"),
-        (obs[:1], step, r"obs must have shape \(2, 5, 5, 3\)"),
-        (obs[..., :2], step, r"obs must have shape \(2, 5, 5, 3\)"),
+        (obs[:1], step, r"obs must have shape \(2, (5, 5|view, view), 3\)"),
+        (obs[..., :2], step, r"obs must have shape \(2, (5, 5|view, view), 3\)"),
         (obs, "logits", "step_out must be an agents.StepOut"),
         (obs, fake_step_out(np.zeros((3, 3))), r"step_out.logits must have shape \(2, ...\)"),
         (obs, replace(step, features=np.zeros((2, 32))), "features must be a float32"),

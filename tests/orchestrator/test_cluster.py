@@ -79,6 +79,7 @@ def lose_a_worker_node_mid_evaluation(cluster, tmp_path, *extra: str) -> None:
     results.check_episodes_match_steps(steps, results.read_dataset(paths.test_data, "episodes"))
 
 
+@pytest.mark.study  # a 3-node Ray cluster (~60 s)
 def test_a_study_on_three_nodes_survives_losing_a_worker_node(smoke_study, cluster, tmp_path):
     """The session's smoke study, its thresholds and evaluation rerun on the cluster (the
     paper's methods: `--rerun-from fit` keeps its trained agents and epinet files)."""

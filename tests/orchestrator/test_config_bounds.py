@@ -86,8 +86,8 @@ def env(**kwargs):
         # the environment's own sizes, and what the exact oracle can solve
         (env(size=1000), "train.env_kwargs", f"size must be in 5..{MAX_SIZE}"),
         (env(max_steps=10**6), "train.env_kwargs", f"max_steps must be in 1..{MAX_STEPS}"),
-        # a view the network cannot read is refused here, not in the first training trial
-        (env(agent_view_size=7), "train.env_kwargs", "(7, 7, 3) observations"),
+        # an env the registry does not know
+        (lambda d: d["train"].update(env="HILQ/Nowhere-v0"), "train.env", "known: HILQ/"),
         (
             lambda d: (env(size=15)(d), d["evaluation"].update(oracle="optimal")),
             "evaluation.oracle=optimal",

@@ -68,6 +68,7 @@ def test_a_broken_entry_point_is_a_clear_usage_error(tmp_path):
     assert "Traceback" not in out.stderr
 
 
+@pytest.mark.study  # a study with the plugin (~65 s)
 def test_a_plugin_method_runs_end_to_end_and_its_figures_come_from_its_rows(
     plugin_site, smoke_study, tmp_path
 ):

@@ -270,6 +270,7 @@ def shards(folder: Path) -> int:
     return len(list(folder.glob("steps/*/*/*.parquet")))
 
 
+@pytest.mark.study  # a study of its own, trained twice (~50 s)
 def test_a_signal_in_training_marks_it_not_done_and_the_rerun_trains_only_what_is_left(
     tmp_path,
 ):
@@ -306,6 +307,7 @@ def test_a_signal_in_training_marks_it_not_done_and_the_rerun_trains_only_what_i
     assert set(ckpts) == {"base", "member_0", "member_1"}
 
 
+@pytest.mark.study  # three runs of a copied study (~105 s)
 def test_signals_in_the_grid_and_in_evaluation_mark_nothing_done_and_the_rerun_finishes(
     smoke_study, tmp_path
 ):

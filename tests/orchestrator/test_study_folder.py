@@ -101,6 +101,7 @@ def test_changes_are_refused_unless_fresh_or_rerun_from_a_stage_early_enough(tmp
     assert not paths.done("train")
 
 
+@pytest.mark.study  # a study with other env kwargs (~30 s)
 def test_the_epinet_stage_honours_the_env_kwargs(artifacts, tmp_path):
     """A study without a ball fits its epinet on episodes without a ball."""
     from estimators.epinet import load_params

@@ -72,6 +72,23 @@ def test_param_space_gives_sweep_variants_their_own_ppo_settings():
     assert trials["a"]["lr"] == trials["b"]["lr"]
 
 
+def test_the_network_reads_its_sizes_off_the_env_and_the_env_id_reaches_the_trial():
+    """A 7-wide view makes a (7, 7, 3) network; an env other than HazardGrid travels in the
+    trial's env_config (HazardGrid's env_config stays what studies before env ids had)."""
+    wide = TrainConfig(members=0, unregularized=0, env_kwargs={"agent_view_size": 7})
+    base = trial_specs(wide)[0]
+    network = build_ppo_config(wide, base).to_dict()["_model_config"]  # NetworkConfig's fields
+    assert tuple(network["obs_shape"]) == (7, 7, 3) and network["n_actions"] == 3
+    env_config = build_ppo_config(wide, base).to_dict()["env_config"]
+    assert set(env_config) == {"agent_view_size", "random_start_dir_prob", TRIAL_KEY}
+    assert make_env(env_config).observation_space.shape == (7, 7, 3)
+    lava = TrainConfig(members=0, unregularized=0, env="HILQ/MiniGrid-LavaGapS5-v0")
+    env_config = build_ppo_config(lava, trial_specs(lava)[0]).to_dict()["env_config"]
+    env = make_env(env_config)
+    assert type(env).__name__ == "LavaGapEnv" and env.width == 5
+    assert env.random_start_dir_prob == lava.random_start_dir_prob
+
+
 def test_trial_specs_follow_the_config():
     names = [s.name for s in trial_specs(TrainConfig(members=3))]
     assert names == ["base", "member_0", "member_1", "member_2", "base_unregularized"]

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+from envs.registry import DEFAULT_ENV_ID
 from orchestrator import report_replicates as rr
 from orchestrator.report.data import StudyData
 from orchestrator.report.writer import ReportWriter
@@ -19,9 +20,14 @@ def render(data: StudyData, out: ReportWriter) -> list[str]:
     out.table(data.paths.metrics.name, rr.with_replicate_columns(summary))
     n_test = int(summary.loc[summary.metric == "success_rate", "n_episodes"].max())
     handover = cfg.evaluation.loop().handover_rule().label()
+    env = []  # the paper's HazardGrid goes unnamed (the reports of studies before env ids)
+    if cfg.train.env != DEFAULT_ENV_ID:
+        kwargs = ", ".join(f"{k}={v!r}" for k, v in sorted(cfg.train.env_kwargs.items()))
+        env = [f"Environment: `{cfg.train.env}`" + (f" ({kwargs})" if kwargs else "") + ".", ""]
     return [
         f"# HILQ study `{cfg.study}`",
         "",
+        *env,
         f"{n_test} test episodes per method (seeds [{cfg.seeds.test}, "
         f"{cfg.seeds.test + cfg.evaluation.episodes}): {TEST_ROLES[cfg.seeds.test_role]}), expert: "
         f"`{cfg.evaluation.oracle}`, handover: {handover}, GRU "

@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import math
+
 import pandas as pd
 
 from core import metrics
@@ -43,10 +45,10 @@ def reference_rows(summary: pd.DataFrame, ceiling: float) -> str:
 
 def render(data: StudyData, out: ReportWriter) -> list[str]:
     """Table 1 and the references, with the exact ceiling of the study's environment."""
-    from envs.oracle import exact_success_rate  # looked up at call time (tests replace it)
-
     cfg = data.cfg
-    ceiling = exact_success_rate(**cfg.train.env_kwargs)
+    # The env's solver, looked up at call time (tests replace it); None: the env has none.
+    ceiling = cfg.env_spec.entry.exact_success_rate(**cfg.train.env_kwargs)
+    ceiling = math.nan if ceiling is None else ceiling
     first = "; replicate 0, the base agent" if cfg.replicates.count > 1 else ""
     return [
         f"## Table 1: uncertainty-aware querying (test split{first})",

@@ -1,0 +1,517 @@
+"""MiniGrid's LavaGap, offering HILQ's environment protocol, and its exact oracle.
+
+The layouts are MiniGrid's own (`minigrid.envs.LavaGapEnv._gen_grid`, untouched): what this
+module adds is HILQ's reward convention, the `envs.protocol.HilqEnv` members (`would_terminate`,
+`snapshot` / `restore`, the action and termination names) and an oracle. The world is static
+(nothing moves but the agent), so both oracle kinds are exact: a breadth-first search over the
+agent's poses, cached per layout, answers every query by a table look-up.
+"""
+
+from __future__ import annotations
+
+import math
+import operator
+from collections import deque
+from dataclasses import dataclass
+from functools import lru_cache
+from typing import Any, ClassVar
+
+import numpy as np
+from gymnasium import spaces
+from minigrid.core.grid import Grid
+from minigrid.core.world_object import Goal, Lava
+from minigrid.envs import LavaGapEnv as StockLavaGapEnv
+
+from envs.protocol import OracleAnswer
+
+Cell = tuple[int, int]
+Pose = tuple[int, int, int]  # (x, y, direction)
+
+LEFT, RIGHT, FORWARD = 0, 1, 2
+ACTIONS = (LEFT, RIGHT, FORWARD)  # MiniGrid's first three actions: an action is its own index
+ACTION_NAMES = ("left", "right", "forward")
+# MiniGrid's direction convention: 0 east, 1 south, 2 west, 3 north (y grows downwards).
+DIR_TO_VEC: tuple[Cell, ...] = ((1, 0), (0, 1), (-1, 0), (0, -1))
+TERMINATIONS = ("goal", "lava", "timeout")
+HAZARDS = frozenset({"lava"})
+MIN_SIZE, MAX_SIZE = 5, 15  # stock asserts 5; the oracle's tables stay small up to 15
+START_POSE: Pose = (1, 1, 0)  # stock: the top-left interior cell, facing east
+ORACLE_KINDS = ("astar", "optimal")
+DEFAULT_HORIZON = 6  # accepted for the `Oracle` signature; unused (the world is static)
+TIE_TOL = 1e-9  # as `envs.oracle`: "optimal" actions are those this close to the best value
+TIE_ORDER = (FORWARD, LEFT, RIGHT)  # as `envs.oracle._pick`
+
+
+@dataclass(frozen=True, slots=True)
+class Layout:
+    """What never changes within an episode: the room, the goal and the lava (a cache key)."""
+
+    width: int
+    height: int
+    goal: Cell
+    lava: frozenset[Cell]
+
+
+@dataclass(frozen=True, slots=True)
+class LavaGapState:
+    """Everything that determines the future of an episode, apart from the RNG."""
+
+    width: int
+    height: int
+    goal: Cell
+    lava: frozenset[Cell]
+    agent_pos: Cell
+    agent_dir: int
+    step_count: int
+    max_steps: int
+
+    @property
+    def layout(self) -> Layout:
+        """The static part of the state."""
+        return Layout(self.width, self.height, self.goal, self.lava)
+
+    @property
+    def pose(self) -> Pose:
+        """The agent's (x, y, direction)."""
+        return (self.agent_pos[0], self.agent_pos[1], self.agent_dir)
+
+
+@dataclass(frozen=True, slots=True)
+class EnvSnapshot:
+    """An episode's full state at one step, RNG included: `restore` continues it exactly."""
+
+    state: LavaGapState
+    termination: str | None
+    rng: dict[str, Any]  # the env RNG's bit-generator state
+
+
+# ------------------------------------------------------------------------- the rules, pure
+# The env and the oracle both call these, so the dynamics are written down exactly once.
+def is_interior(width: int, height: int, cell: Cell) -> bool:
+    """Whether `cell` is inside the outer wall of a `width` x `height` room."""
+    return 0 < cell[0] < width - 1 and 0 < cell[1] < height - 1
+
+
+def step_rule(layout: Layout, pose: Pose, action: int) -> tuple[Pose, str | None]:
+    """The agent's next pose after `action`, and the cause ("goal", "lava" or None) it ends by.
+
+    A turn changes only the direction; `forward` into the outer wall does nothing, into lava or
+    the goal moves the agent there. The timeout is the env's (the step count is not an input).
+    """
+    x, y, d = pose
+    if action == LEFT:
+        return (x, y, (d - 1) % 4), None
+    if action == RIGHT:
+        return (x, y, (d + 1) % 4), None
+    dx, dy = DIR_TO_VEC[d]
+    cell = (x + dx, y + dy)
+    if not is_interior(layout.width, layout.height, cell):
+        return pose, None
+    if cell in layout.lava:
+        return (*cell, d), "lava"
+    if cell == layout.goal:
+        return (*cell, d), "goal"
+    return (*cell, d), None
+
+
+def lava_wall(width: int, height: int, gap: Cell) -> frozenset[Cell]:
+    """The lava of stock LavaGap's layout with the gap at `gap`: its column, less the gap."""
+    return frozenset((gap[0], y) for y in range(1, height - 1) if y != gap[1])
+
+
+def layouts(width: int, height: int) -> list[tuple[Cell, float]]:
+    """Every gap (column, row) stock `_gen_grid` can draw, with its probability.
+
+    It draws the column uniformly in [2, width - 3] and the row uniformly in [1, height - 2]
+    (`_rand_int(2, width - 2)`, `_rand_int(1, height - 1)`, upper bounds excluded).
+    """
+    gaps = [(x, y) for x in range(2, width - 2) for y in range(1, height - 1)]
+    return [(gap, 1.0 / len(gaps)) for gap in gaps]
+
+
+@lru_cache(maxsize=1024)  # a size-15 room has 143 layouts; each table is a few hundred poses
+def distance_table(layout: Layout) -> dict[Pose, float]:
+    """Fewest steps from each live pose (neither lava nor the goal) to the goal; inf if none.
+
+    Breadth-first search backwards from the goal over `step_rule`, never through lava; turns
+    cost one step like moves, and forward into a wall is a (useless) step that stays put.
+    """
+    poses = [
+        (x, y, d)
+        for x in range(1, layout.width - 1)
+        for y in range(1, layout.height - 1)
+        if (x, y) not in layout.lava and (x, y) != layout.goal
+        for d in range(4)
+    ]
+    preds: dict[Pose | str, list[Pose]] = {}  # node -> the poses that reach it in one action
+    for pose in poses:
+        for a in ACTIONS:
+            nxt, cause = step_rule(layout, pose, a)
+            if cause != "lava":
+                preds.setdefault("goal" if cause == "goal" else nxt, []).append(pose)
+    dist: dict[Pose, float] = dict.fromkeys(poses, math.inf)
+    queue: deque[tuple[Pose | str, int]] = deque([("goal", 0)])
+    while queue:
+        node, level = queue.popleft()
+        for pose in preds.get(node, ()):
+            if dist[pose] == math.inf:
+                dist[pose] = float(level + 1)
+                queue.append((pose, level + 1))
+    return dist
+
+
+def _action_costs(layout: Layout, pose: Pose) -> dict[int, float]:
+    """Per action, the fewest steps to the goal when starting with it (inf into lava)."""
+    dist = distance_table(layout)
+    costs = {}
+    for a in ACTIONS:
+        nxt, cause = step_rule(layout, pose, a)
+        costs[a] = 1.0 if cause == "goal" else math.inf if cause == "lava" else 1.0 + dist[nxt]
+    return costs
+
+
+# ------------------------------------------------------------------------- the environment
+class LavaGapEnv(StockLavaGapEnv):
+    """
+    ## Description
+
+    MiniGrid's LavaGap (`minigrid.envs.LavaGapEnv`, its layouts unchanged): a `size` x `size`
+    room with the outer wall, the agent in the top-left interior cell (1, 1) facing east and
+    the green goal in the bottom-right interior cell (size - 2, size - 2). A vertical wall of
+    lava fills one interior column, drawn uniformly in [2, size - 3], except for one gap cell,
+    its row drawn uniformly in [1, size - 2]: the agent has to find the gap and pass through it
+    without touching the lava. The layout is static within an episode.
+
+    ## Mission Space
+
+    "avoid the lava and get to the green goal square" (not part of the observation).
+
+    ## Action Space
+
+    `Discrete(3)` (MiniGrid's first three actions; pickup, drop, toggle and done do nothing
+    here and are left out):
+
+    | Num | Name    | Action       |
+    |-----|---------|--------------|
+    | 0   | left    | Turn left    |
+    | 1   | right   | Turn right   |
+    | 2   | forward | Move forward |
+
+    Anything else raises `ValueError` (a non-integer raises `TypeError`); actions are never
+    silently remapped.
+
+    ## Observation
+
+    The agent's `agent_view_size` x `agent_view_size` egocentric view as MiniGrid encodes it
+    (`gen_obs()["image"]`, default 5x5, the agent at the bottom-middle of its view looking up,
+    walls occluding as stock: `see_through_walls=False`), `Box(0, 255, (view, view, 3), uint8)`:
+    per cell (OBJECT_IDX, COLOR_IDX, STATE). There is no mission string, so RLlib can consume
+    it directly.
+
+    ## Dynamics
+
+    MiniGrid's: a turn changes only the direction; `forward` into a wall does nothing, into
+    lava or the goal moves the agent there (and ends the episode). These rules are the
+    module-level `step_rule`, which the oracle plans with too.
+
+    ## Rewards
+
+    HILQ's potential-shaped reward `r + Phi(s) - shaping_gamma * Phi(s')`, with `Phi` the
+    Manhattan distance from the agent to the goal (`shaping_gamma = 0.99`). The raw reward `r`
+    is +1 on reaching the goal, -1 on stepping into lava or timing out, 0 otherwise (not stock
+    MiniGrid's `1 - 0.9 * step_count / max_steps`); it is also returned as `info["raw_reward"]`
+    on every step.
+
+    ## Termination
+
+    - `"goal"`: the agent moves onto the goal (terminated, r = +1);
+    - `"lava"`: the agent moves forward into lava (terminated, r = -1);
+    - `"timeout"`: step `max_steps` (stock: 4 * size * size) ends without either of the above
+      (truncated, r = -1; reaching the goal on that step counts as the goal).
+
+    `info["termination"]` holds the cause on the last step, or `None` while the episode runs;
+    stepping after the end raises `RuntimeError`.
+
+    ## Reproducibility
+
+    With `random_start_dir_prob` p > 0 (HILQ's training regularisation, as HazardGrid's), the
+    start direction is uniform in a share p of episodes, drawn after the stock layout.
+
+    The layout is drawn with `self.np_random`, so `reset(seed=s)` followed by the same actions
+    replays an episode exactly. `would_terminate(action)` answers whether `action` would end
+    the episode in lava this step, without changing the environment. `snapshot()` returns the
+    episode's full state (the lava, the agent's pose, the step count, the termination and the
+    RNG state, all immutable values) and `restore(snapshot)` puts any env of the same kwargs in
+    it, so an episode can be continued from any step (`core.replay`).
+
+    ## Registered Configurations
+
+    - `HILQ/MiniGrid-LavaGapS5-v0`: `size=5` (a single possible lava column).
+    - `HILQ/MiniGrid-LavaGapS6-v0`: `size=6`.
+    - `HILQ/MiniGrid-LavaGapS7-v0`: `size=7`.
+    """
+
+    # What HILQ reads beyond gymnasium's API (`envs.protocol.HilqEnv`).
+    action_names: ClassVar[tuple[str, ...]] = ACTION_NAMES
+    terminations: ClassVar[tuple[str, ...]] = TERMINATIONS
+    hazards: ClassVar[frozenset[str]] = HAZARDS
+
+    def __init__(
+        self,
+        size: int,
+        agent_view_size: int = 5,
+        max_steps: int | None = None,
+        shaping_gamma: float = 0.99,
+        random_start_dir_prob: float = 0.0,
+        **kwargs: Any,
+    ):
+        size = operator.index(size)  # TypeError for floats and strings
+        if not 0.0 <= random_start_dir_prob <= 1.0:
+            raise ValueError(
+                f"random_start_dir_prob must be in [0, 1], got {random_start_dir_prob}"
+            )
+        self.random_start_dir_prob = float(random_start_dir_prob)
+        if not MIN_SIZE <= size <= MAX_SIZE:
+            raise ValueError(f"size must be in {MIN_SIZE}..{MAX_SIZE}, got {size}")
+        agent_view_size = operator.index(agent_view_size)
+        if agent_view_size < 3 or agent_view_size % 2 == 0:
+            raise ValueError(f"agent_view_size must be odd and at least 3, got {agent_view_size}")
+        if max_steps is not None:
+            max_steps = operator.index(max_steps)
+            if max_steps < 1:
+                raise ValueError(f"max_steps must be at least 1, got {max_steps}")
+        self.shaping_gamma = float(shaping_gamma)
+        super().__init__(
+            size=size,
+            obstacle_type=Lava,
+            max_steps=max_steps,
+            agent_view_size=agent_view_size,
+            **kwargs,
+        )
+        self.action_space = spaces.Discrete(3)
+        self.observation_space = spaces.Box(
+            low=0, high=255, shape=(agent_view_size, agent_view_size, 3), dtype=np.uint8
+        )
+        # |Phi(s) - gamma * Phi(s')| with Phi and Phi' within one of each other, in [0, max_phi]
+        max_phi = 2 * (size - 3)
+        shaping = max(
+            abs(p - self.shaping_gamma * q)
+            for p in range(max_phi + 1)
+            for q in (p - 1, p, p + 1)
+            if 0 <= q <= max_phi
+        )
+        self.reward_range = (-1.0 - shaping, 1.0 + shaping)
+        self.lava: frozenset[Cell] = frozenset()
+        self._grid_lava: frozenset[Cell] | None = None  # the lava `self.grid` was built with
+        self.termination: str | None = None
+
+    # ----------------------------------------------------------------- episode generation
+    def reset(
+        self, *, seed: int | None = None, options: dict[str, Any] | None = None
+    ) -> tuple[np.ndarray, dict[str, Any]]:
+        """Start an episode (stock layout generation); there are no reset options."""
+        if options:
+            raise ValueError(f"LavaGapEnv takes no reset options, got {sorted(options)}")
+        self.termination = None
+        obs, _ = super().reset(seed=seed)
+        return obs["image"], {"termination": None, "raw_reward": 0.0}
+
+    def _gen_grid(self, width: int, height: int) -> None:
+        """Stock layout generation, then the layout read back as immutable values."""
+        super()._gen_grid(width, height)
+        self.agent_pos = (int(self.agent_pos[0]), int(self.agent_pos[1]))
+        self.agent_dir = int(self.agent_dir)
+        # The paper's training regularisation (as HazardGrid's): a random start direction,
+        # drawn after the stock layout so that the layouts stay the stock ones.
+        if (
+            self.random_start_dir_prob > 0.0
+            and self.np_random.random() < self.random_start_dir_prob
+        ):
+            self.agent_dir = int(self.np_random.integers(4))
+        self.goal_pos = (int(self.goal_pos[0]), int(self.goal_pos[1]))
+        self.gap_pos = (int(self.gap_pos[0]), int(self.gap_pos[1]))
+        self.lava = lava_wall(width, height, self.gap_pos)
+        self._grid_lava = self.lava
+
+    # ----------------------------------------------------------------- state and dynamics
+    def layout(self) -> Layout:
+        """The episode's static part (the oracle's cache key)."""
+        return Layout(self.width, self.height, self.goal_pos, self.lava)
+
+    def state(self) -> LavaGapState:
+        """The full state apart from the RNG (what the oracle plans on)."""
+        return LavaGapState(
+            width=self.width,
+            height=self.height,
+            goal=self.goal_pos,
+            lava=self.lava,
+            agent_pos=(int(self.agent_pos[0]), int(self.agent_pos[1])),
+            agent_dir=int(self.agent_dir),
+            step_count=int(self.step_count),
+            max_steps=self.max_steps,
+        )
+
+    def snapshot(self) -> EnvSnapshot:
+        """The episode's full state now (random state included), for `restore`."""
+        return EnvSnapshot(self.state(), self.termination, self.np_random.bit_generator.state)
+
+    def restore(self, snap: EnvSnapshot) -> np.ndarray:
+        """Put the env in the state `snap` was taken in (any env of the same constructor
+        kwargs) and return its observation; stepping on replays the episode exactly."""
+        state, width, height = snap.state, self.width, self.height
+        goal = (width - 2, height - 2)
+        if (state.width, state.height, state.goal, state.max_steps) != (
+            width,
+            height,
+            goal,
+            self.max_steps,
+        ):
+            raise ValueError(
+                f"a snapshot of a {state.width}x{state.height} room with the goal at "
+                f"{state.goal} and {state.max_steps} steps does not fit this env"
+            )
+        for cell in (*state.lava, state.agent_pos):
+            if not is_interior(width, height, cell):
+                raise ValueError(f"cell {cell} of the snapshot is not interior")
+        self.goal_pos = goal
+        if self._grid_lava != state.lava:  # no action changes the grid: rebuild on a new layout
+            self.grid = Grid(width, height)
+            self.grid.wall_rect(0, 0, width, height)
+            self.put_obj(Goal(), *goal)
+            for cell in sorted(state.lava):
+                self.put_obj(Lava(), *cell)
+            self._grid_lava = state.lava
+        self.lava = state.lava
+        columns = {x for x, _ in state.lava}
+        rows = set(range(1, height - 1)) - {y for _, y in state.lava}
+        self.gap_pos = (columns.pop(), rows.pop()) if len(columns) == 1 and len(rows) == 1 else None
+        self.agent_pos, self.agent_dir = state.agent_pos, state.agent_dir
+        self.step_count, self.termination = state.step_count, snap.termination
+        self.carrying = None
+        self.mission = self._gen_mission_lava()
+        self.np_random.bit_generator.state = snap.rng
+        return self.gen_obs()["image"]
+
+    @staticmethod
+    def _check_action(action: Any) -> int:
+        """`action` as an int, or TypeError / ValueError: actions are never remapped."""
+        a = operator.index(action)  # TypeError for floats, strings, arrays
+        if a not in ACTIONS:
+            raise ValueError(
+                f"invalid action {action!r}: the actions are 0 (left), 1 (right), 2 (forward)"
+            )
+        return a
+
+    def _pose(self) -> Pose:
+        """The agent's (x, y, direction) as ints."""
+        return (int(self.agent_pos[0]), int(self.agent_pos[1]), int(self.agent_dir))
+
+    def step(self, action: Any) -> tuple[np.ndarray, float, bool, bool, dict[str, Any]]:
+        """Apply the agent's action; see the class docstring for the rules and rewards."""
+        if self.termination is not None:
+            raise RuntimeError("step() called after the episode ended; call reset()")
+        a = self._check_action(action)
+        self.step_count += 1
+        pose = self._pose()
+        (x, y, d), cause = step_rule(self.layout(), pose, a)
+        self.agent_pos, self.agent_dir = (x, y), d
+        truncated = False
+        if cause is None and self.step_count >= self.max_steps:
+            cause, truncated = "timeout", True
+        raw = 0.0 if cause is None else (1.0 if cause == "goal" else -1.0)
+        reward = raw + self._potential(pose[:2]) - self.shaping_gamma * self._potential((x, y))
+        terminated = cause is not None and not truncated
+        self.termination = cause
+        if self.render_mode == "human":
+            self.render()
+        info = {"termination": cause, "raw_reward": raw}
+        return self.gen_obs()["image"], float(reward), terminated, truncated, info
+
+    def would_terminate(self, action: Any) -> bool:
+        """Whether `action` would end the episode in lava this step (the env left untouched)."""
+        a = self._check_action(action)
+        return step_rule(self.layout(), self._pose(), a)[1] in HAZARDS
+
+    def _potential(self, pos: tuple[int, int]) -> float:
+        """The shaping potential Phi: Manhattan distance from `pos` to the goal."""
+        return float(abs(pos[0] - self.goal_pos[0]) + abs(pos[1] - self.goal_pos[1]))
+
+
+# ------------------------------------------------------------------------- the oracle
+def _state_of(env: Any) -> LavaGapState:
+    """The full state of `env` or of the LavaGapEnv it wraps."""
+    base = getattr(env, "unwrapped", env)
+    if not isinstance(base, LavaGapEnv):
+        raise TypeError(f"the LavaGap oracle plans on a LavaGapEnv, got {type(base).__name__}")
+    return base.state()
+
+
+def _pick(actions: frozenset[int]) -> int:
+    """A deterministic choice among tied actions: forward first, then left, then right."""
+    for a in TIE_ORDER:
+        if a in actions:
+            return a
+    raise ValueError("empty action set")
+
+
+def _check_kind(kind: str) -> None:
+    """ValueError naming the known kinds unless `kind` is one of them."""
+    if kind not in ORACLE_KINDS:
+        raise ValueError(
+            f"unknown oracle kind {kind!r}; known: {', '.join(map(repr, ORACLE_KINDS))}"
+        )
+
+
+def query(env: Any, kind: str = "astar", *, horizon: int = DEFAULT_HORIZON) -> OracleAnswer:
+    """The expert's answer for the current state of `env` (any wrapper of a LavaGapEnv).
+
+    Both kinds are exact (`distance_table`); `action` is always a first action of a shortest
+    path to the goal (ties: forward, left, right). `horizon` is accepted and unused.
+
+    - "astar": `optimal_actions` are all first actions of shortest paths, `safe` whether a path
+      exists, `value` its length in steps (inf if none);
+    - "optimal": `value` is the probability of reaching the goal within the steps left (1.0 or
+      0.0), `safe` whether it is positive, and `optimal_actions` (as `envs.oracle`) every action
+      within 1e-9 of the best value: every action that still reaches the goal in time, not only
+      the shortest ones (all three when none does).
+
+    With no path at all (only a restored hand-made layout can lack one), `action` and the
+    "astar" set are the actions that do not step into lava.
+    """
+    _check_kind(kind)
+    return query_state(_state_of(env), kind)
+
+
+def query_state(state: LavaGapState, kind: str = "astar") -> OracleAnswer:
+    """The expert's answer for a full-state snapshot (see `query`)."""
+    _check_kind(kind)
+    layout = state.layout
+    if state.agent_pos in layout.lava or state.agent_pos == layout.goal:
+        raise ValueError(f"the episode has ended (the agent is on {state.agent_pos})")
+    costs = _action_costs(layout, state.pose)
+    best = min(costs.values())
+    if best < math.inf:
+        shortest = frozenset(a for a, c in costs.items() if c == best)
+    else:
+        shortest = frozenset(a for a in ACTIONS if step_rule(layout, state.pose, a)[1] is None)
+    action = _pick(shortest)
+    if kind == "astar":
+        return OracleAnswer(action, shortest, best < math.inf, best, "astar")
+    steps_left = state.max_steps - state.step_count
+    values = {a: 1.0 if c <= steps_left else 0.0 for a, c in costs.items()}
+    value = max(values.values())
+    optimal_set = frozenset(a for a, v in values.items() if v >= value - TIE_TOL)
+    return OracleAnswer(action, optimal_set, value > 0.0, value, "optimal")
+
+
+def exact_success_rate(**env_kwargs: Any) -> float:
+    """The best success rate any policy reaches: the probability, over the layouts the env
+    draws, that the shortest path from the start fits in `max_steps` (1.0 for stock sizes)."""
+    env = LavaGapEnv(**env_kwargs)
+    width, height, goal = env.width, env.height, (env.width - 2, env.height - 2)
+    env.close()
+    reached = []
+    for gap, p in layouts(width, height):
+        layout = Layout(width, height, goal, lava_wall(width, height, gap))
+        reached.append(p if distance_table(layout)[START_POSE] <= env.max_steps else 0.0)
+    return math.fsum(reached)

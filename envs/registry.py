@@ -1,0 +1,220 @@
+"""Environments by id, so that a study config can name one: `train: {env: HILQ/..., ...}`.
+
+Each environment is declared once, as an `EnvEntry`: its id, its constructor and registered
+kwargs, its oracle (the expert the loop asks), and, where one is feasible, its exact success
+ceiling. The built-in ones are declared below; other installed packages add theirs through the
+`hilq.envs` entry point group (an entry point names an `EnvEntry` or a sequence of them),
+loaded on the first lookup in every process, Ray workers included. Every entry is also
+registered with gymnasium under its id, so `gymnasium.make(id)` builds it.
+
+Constructors and oracles may be given as `"module:attribute"` strings (as gymnasium's entry
+points are): they are imported on first use, so that the registry stays cheap to import.
+"""
+
+from __future__ import annotations
+
+import importlib
+import threading
+from collections.abc import Callable, Iterable, Mapping
+from dataclasses import dataclass, field
+from importlib import metadata
+from typing import Any
+
+from gymnasium.envs.registration import register as gym_register
+from gymnasium.envs.registration import registry as gym_registry
+
+from envs.protocol import HilqEnv, Oracle
+
+ENTRY_POINT_GROUP = "hilq.envs"
+DEFAULT_ENV_ID = "HILQ/HazardGrid-7x7-v0"
+
+
+class UnknownEnvError(ValueError):
+    """An env id that no built-in or plugin declares (the message lists the known ones)."""
+
+
+class EnvPluginError(RuntimeError):
+    """A `hilq.envs` entry point that fails to load or declares something other than entries."""
+
+
+@dataclass(frozen=True)
+class EnvEntry:
+    """An environment, declared once: what the registry, the loop and the report derive from it."""
+
+    id: str
+    env: str | Callable[..., HilqEnv]  # the constructor (or "module:attribute")
+    oracle: str | Oracle  # query(env, kind, *, horizon) -> OracleAnswer (or "module:attribute")
+    kwargs: Mapping[str, Any] = field(default_factory=dict)  # this id's constructor kwargs
+    # exact_success_rate(**kwargs) -> the best success rate any policy reaches (or None)
+    exact_success: str | Callable[..., float | None] | None = None
+    summary: str = ""
+    # exact_feasible(**kwargs) -> whether the "optimal" oracle can solve these kwargs
+    # (None: always)
+    exact_feasible: str | Callable[..., bool] | None = None
+
+    def constructor(self) -> Callable[..., HilqEnv]:
+        """The env's constructor."""
+        return _load(self.env)
+
+    def make(self, **overrides: Any) -> HilqEnv:
+        """A new env of this id, `overrides` applied over its registered kwargs."""
+        return self.constructor()(**{**dict(self.kwargs), **overrides})
+
+    def expert(self) -> Oracle:
+        """The oracle's query function."""
+        return _load(self.oracle)
+
+    def feasible(self, **overrides: Any) -> bool:
+        """Whether the "optimal" oracle solves the env of these kwargs (its tables fit)."""
+        if self.exact_feasible is None:
+            return True
+        return bool(_load(self.exact_feasible)(**{**dict(self.kwargs), **overrides}))
+
+    def exact_success_rate(self, **overrides: Any) -> float | None:
+        """The exact success ceiling for these kwargs, or None where no exact solver exists."""
+        if self.exact_success is None:
+            return None
+        return _load(self.exact_success)(**{**dict(self.kwargs), **overrides})
+
+
+_HAZARD_GRID = "envs.hazard_grid:HazardGridEnv"
+_HAZARD_ORACLE = "envs.oracle:query"
+_HAZARD_EXACT = "envs.oracle:exact_success_rate"
+_HAZARD_FEASIBLE = "envs.oracle:exact_feasible"
+_DYNAMIC = "envs.dynamic_obstacles"
+BUILTIN: tuple[EnvEntry, ...] = (
+    EnvEntry(
+        DEFAULT_ENV_ID, _HAZARD_GRID, _HAZARD_ORACLE, {}, _HAZARD_EXACT, "the paper's room",
+        _HAZARD_FEASIBLE,
+    ),
+    EnvEntry(
+        "HILQ/HazardGrid-7x7-RandomDir-v0", _HAZARD_GRID, _HAZARD_ORACLE,
+        {"random_start_dir_prob": 0.1}, _HAZARD_EXACT,
+        "random start direction in 10% of episodes (the paper's training regularisation)",
+        _HAZARD_FEASIBLE,
+    ),
+    EnvEntry(
+        "HILQ/HazardGrid-7x7-NoBall-v0", _HAZARD_GRID, _HAZARD_ORACLE, {"n_balls": 0},
+        _HAZARD_EXACT, "lava only, an easier variant for learning checks", _HAZARD_FEASIBLE,
+    ),
+    *(
+        EnvEntry(
+            f"HILQ/MiniGrid-LavaGapS{size}-v0", "envs.lavagap:LavaGapEnv", "envs.lavagap:query",
+            {"size": size}, "envs.lavagap:exact_success_rate",
+            f"stock MiniGrid LavaGapS{size}: a lava wall with one gap (static; exact oracle)",
+        )
+        for size in (5, 6, 7)
+    ),
+    *(
+        EnvEntry(
+            f"HILQ/MiniGrid-Dynamic-Obstacles-{name}-v0", f"{_DYNAMIC}:DynamicObstaclesEnv",
+            f"{_DYNAMIC}:query", kwargs, f"{_DYNAMIC}:exact_success_rate",
+            f"stock MiniGrid Dynamic-Obstacles-{name}: balls that move at random (A* forecast)",
+            f"{_DYNAMIC}:exact_feasible",
+        )
+        for name, kwargs in (
+            ("5x5", {"size": 5, "n_obstacles": 2}),
+            ("Random-5x5", {"size": 5, "n_obstacles": 2, "agent_start_pos": None}),
+            ("6x6", {"size": 6, "n_obstacles": 3}),
+            ("8x8", {"size": 8, "n_obstacles": 4}),
+        )
+    ),
+)  # fmt: skip
+
+REGISTRY: dict[str, EnvEntry] = {}
+ORIGINS: dict[str, str] = {}  # a plugin env's id -> "<distribution> (<entry point>)"
+_plugins_loaded = False
+_lock = threading.RLock()
+
+
+def _load(ref: Any) -> Any:
+    """`ref` itself, or the attribute a `"module:attribute"` string names."""
+    if not isinstance(ref, str):
+        return ref
+    module, _, attr = ref.partition(":")
+    return getattr(importlib.import_module(module), attr)
+
+
+def register(entry: EnvEntry) -> EnvEntry:
+    """Add an environment (and register it with gymnasium); an id already taken raises."""
+    with _lock:
+        if entry.id in REGISTRY:
+            raise ValueError(f"environment {entry.id!r} is already registered")
+        REGISTRY[entry.id] = entry
+        if entry.id not in gym_registry:
+            gym_register(id=entry.id, entry_point=entry.env, kwargs=dict(entry.kwargs))
+    return entry
+
+
+def register_builtins() -> None:
+    """Register the built-in environments (with gymnasium too); `import envs` calls it."""
+    with _lock:
+        for entry in BUILTIN:
+            if entry.id not in REGISTRY:
+                register(entry)
+
+
+def load_plugins() -> None:
+    """Register the built-ins and the entries of the `hilq.envs` entry points (once, on the
+    first lookup: a broken plugin fails the command that looks an env up, not an import)."""
+    global _plugins_loaded
+    with _lock:
+        if _plugins_loaded:
+            return
+        _plugins_loaded = True  # a failing plugin raises once, then is left out
+        register_builtins()
+        for point in sorted(metadata.entry_points(group=ENTRY_POINT_GROUP), key=lambda e: e.name):
+            where = f"the {ENTRY_POINT_GROUP} entry point {point.name!r} ({point.value})"
+            try:
+                declared = point.load()
+            except Exception as err:
+                raise EnvPluginError(f"{where} failed to load: {err}") from err
+            entries = [declared] if isinstance(declared, EnvEntry) else declared
+            if not isinstance(entries, Iterable) or not all(
+                isinstance(e, EnvEntry) for e in entries
+            ):
+                raise EnvPluginError(
+                    f"{where} must name an EnvEntry or a sequence of them, "
+                    f"got {type(declared).__name__}"
+                )
+            dist = point.dist.name if point.dist else "?"
+            for entry in entries:
+                if entry.id in REGISTRY:
+                    raise EnvPluginError(f"{where} declares {entry.id!r}, an id already taken")
+                register(entry)
+                ORIGINS[entry.id] = f"{dist} ({point.value})"
+
+
+def environments() -> dict[str, EnvEntry]:
+    """Every environment (built-in and from plugins) by id."""
+    load_plugins()
+    return REGISTRY
+
+
+def known_envs() -> tuple[str, ...]:
+    """The registered ids, sorted."""
+    return tuple(sorted(environments()))
+
+
+def env_entry(env_id: str) -> EnvEntry:
+    """The entry of `env_id`, or `UnknownEnvError` listing the known ids."""
+    try:
+        return environments()[env_id]
+    except (KeyError, TypeError):
+        known = ", ".join(known_envs())
+        raise UnknownEnvError(f"unknown environment {env_id!r}; known: {known}") from None
+
+
+def all_terminations() -> tuple[str, ...]:
+    """Every termination any registered env declares, sorted (what a results row may hold)."""
+    with _lock:
+        if _TERMINATIONS:
+            return _TERMINATIONS[0]
+        names = set()
+        for entry in environments().values():
+            names.update(entry.constructor().terminations)
+        _TERMINATIONS.append(tuple(sorted(names)))
+        return _TERMINATIONS[0]
+
+
+_TERMINATIONS: list[tuple[str, ...]] = []  # the cached `all_terminations` (one entry)

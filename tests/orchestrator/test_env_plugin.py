@@ -1,0 +1,130 @@
+"""An environment from another package: `examples/tiny_grid`, installed into a folder of its own
+and found through its `hilq.envs` entry point by the real CLI (driver and Ray workers)."""
+
+from __future__ import annotations
+
+import json
+import os
+import shutil
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+import yaml
+
+from core import results
+from tests.orchestrator.helpers import ROOT, hilq, paper_methods_smoke, smoke_variant
+
+EXAMPLE = ROOT / "examples" / "tiny_grid"
+ENV_ID = "TinyGrid/Lava-5x5-v0"
+TERMINATIONS = {"goal", "lava", "timeout"}  # TinyGrid's (HazardGrid's add "ball")
+MAX_STEPS = 20  # TinyGrid's default episode cap (HazardGrid's: 100)
+METHODS = ["random", "ensemble", "epinet", "entropy"]
+
+
+@pytest.fixture(scope="module")
+def plugin_site(tmp_path_factory):
+    """The example package built and installed (no dependencies: HILQ is here) into a folder
+    that only the plugin's runs put on their path, so the rest of the suite never sees it."""
+    tmp = tmp_path_factory.mktemp("env_plugin")
+    source, site = tmp / "source", tmp / "site"
+    shutil.copytree(EXAMPLE, source, ignore=shutil.ignore_patterns("build", "*.egg-info"))
+    subprocess.run(
+        [sys.executable, "-m", "pip", "install", "-q", "--no-deps", "--no-build-isolation",
+         "--target", str(site), str(source)],
+        check=True, capture_output=True, text=True, timeout=300,
+    )  # fmt: skip
+    return site
+
+
+def run_with_plugin(site: Path, *args: str, timeout: int = 900) -> subprocess.CompletedProcess:
+    """`hilq ARGS` with the plugin's folder on PYTHONPATH (Ray's workers inherit it)."""
+    env = {**os.environ, "PYTHONPATH": os.pathsep.join([str(site), str(ROOT)])}
+    return subprocess.run(
+        [sys.executable, "-m", "orchestrator", *args],
+        capture_output=True, text=True, timeout=timeout, cwd=ROOT, env=env,
+    )  # fmt: skip
+
+
+def naming_the_plugin_env(folder: Path) -> Path:
+    """smoke.yaml with `train.env` the plugin's id."""
+    return smoke_variant(folder, lambda data: data["train"].update(env=ENV_ID))
+
+
+def test_without_the_plugin_its_env_is_unknown():
+    from envs.registry import known_envs
+
+    assert ENV_ID not in known_envs()
+    assert known_envs()  # the built-ins load: the id is missing, not the registry
+
+
+def test_hilq_envs_lists_the_plugin_env_with_its_distribution(plugin_site):
+    listing = run_with_plugin(plugin_site, "envs")
+    assert listing.returncode == 0, listing.stderr
+    row = next(line for line in listing.stdout.splitlines() if line.startswith(ENV_ID))
+    assert "hilq-tiny-grid" in row and "hilq_tiny_grid:ENTRIES" in row
+    assert "one lava tile" in row
+
+
+def test_validate_of_a_config_naming_the_plugin_env_needs_the_plugin(plugin_site, tmp_path):
+    path = naming_the_plugin_env(tmp_path)
+    valid = run_with_plugin(plugin_site, "validate", str(path))
+    assert valid.returncode == 0, valid.stdout + valid.stderr
+    assert "valid" in valid.stdout
+
+    refused = hilq("validate", str(path))  # the plugin's folder not on the path
+    assert refused.returncode == 2, refused.stdout + refused.stderr
+    assert f"unknown environment {ENV_ID!r}; known: " in refused.stderr
+    assert "HILQ/HazardGrid-7x7-v0" in refused.stderr  # the known ids are listed
+    assert "Traceback" not in refused.stderr
+
+
+@pytest.mark.parametrize("command", [("envs",), ("validate", "tune_configs/smoke.yaml")])
+def test_a_broken_env_entry_point_is_a_clear_usage_error(tmp_path, command):
+    """An entry point that names no EnvEntry: a command that reads the envs refuses, naming it."""
+    info = tmp_path / "site" / "broken-0.1.dist-info"
+    info.mkdir(parents=True)
+    (info / "METADATA").write_text("Metadata-Version: 2.1\nName: broken\nVersion: 0.1\n")
+    (info / "entry_points.txt").write_text("[hilq.envs]\nbroken = json:dumps\n")
+    out = run_with_plugin(tmp_path / "site", *command)
+    assert out.returncode == 2, out.stdout[-2000:] + out.stderr[-2000:]
+    assert "entry point 'broken' (json:dumps) must name an EnvEntry" in out.stderr
+    assert "Traceback" not in out.stderr
+
+
+def tiny_study_config(folder: Path) -> dict:
+    """The paper's four methods on the plugin env, as small as the checks below allow: one
+    replicate, no unregularised agent, no hindsight or hand-over arms, few episodes."""
+    path = Path(paper_methods_smoke(folder, train={"env": ENV_ID, "unregularized": 0}))
+    cfg = yaml.safe_load(path.read_text())
+    cfg["study"] = "tiny"
+    cfg.pop("help", None)  # help_value's fit: not a method here
+    cfg["replicates"] = {"count": 1}
+    cfg["epinet"] = {"data_steps": 300, "epochs": 2}
+    cfg["thresholds"]["episodes"] = 5
+    cfg["evaluation"].update(episodes=6, shard_episodes=6, batch_size=6)
+    cfg["report"] = {"bootstrap": 20}
+    return cfg
+
+
+@pytest.mark.study  # a study on the plugin env (~1 min)
+@pytest.mark.timeout(900)  # a whole study in the test body (its own subprocess bound)
+def test_a_study_runs_end_to_end_on_the_plugin_env(plugin_site, tmp_path):
+    cfg = tiny_study_config(tmp_path)
+    path = tmp_path / "tiny.yaml"
+    path.write_text(yaml.safe_dump(cfg, sort_keys=False))
+    storage = tmp_path / "studies"
+    run = run_with_plugin(plugin_site, "run", str(path), "--storage", str(storage), timeout=1500)
+    assert run.returncode == 0, run.stdout[-3000:] + run.stderr[-3000:]
+
+    root = storage / cfg["study"]
+    assert json.loads((root / "config.json").read_text())["train"]["env"] == ENV_ID
+    episodes = results.read_dataset(root / "evaluate", "episodes", split="test").to_pandas()
+    assert set(episodes.termination) <= TERMINATIONS, set(episodes.termination)
+    assert episodes.length.max() <= MAX_STEPS  # TinyGrid's episodes, not HazardGrid's
+    per_arm = episodes.groupby("arm").size()
+    assert set(METHODS) <= set(per_arm.index), per_arm
+    assert (per_arm == cfg["evaluation"]["episodes"]).all(), per_arm
+    report = (root / "report" / "report.md").read_text()
+    assert f"Environment: `{ENV_ID}`" in report
