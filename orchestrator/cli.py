@@ -314,7 +314,7 @@ def _demo(args: argparse.Namespace) -> int:
         print(f"  {cause:8s} {causes[cause]:5d}  ({100 * causes[cause] / n:.1f}%)")
     ceiling = entry.exact_success_rate()
     if ceiling is not None:
-        print(f"exact success ceiling (value iteration): {100 * ceiling:.2f}%")
+        print(f"exact success ceiling (the env's exact solver): {100 * ceiling:.2f}%")
     return 0
 
 
