@@ -28,8 +28,6 @@ from pydantic import BaseModel, ConfigDict, ValidationError, field_validator
 from agents import Policy, StepOut
 from agents.network import NetworkConfig
 
-DEFAULT_OBS_SHAPE: tuple[int, int, int] = NetworkConfig().obs_shape
-
 
 class EstimatorError(ValueError):
     """An estimator was misconfigured, misused, or given inputs of the wrong shape or dtype."""

@@ -83,3 +83,31 @@ def copy_study(study: Path, storage: Path, stages=("train", "fit")) -> Path:
     for stage in stages:
         shutil.copytree(study / stage, root / stage, symlinks=True)
     return root
+
+
+def install_example(folder: Path, name: str) -> Path:
+    """`examples/<name>` built and installed (no dependencies: HILQ is here) into a folder of
+    its own under `folder`, which only the plugin's runs put on their path."""
+    import shutil
+
+    source, site = Path(folder) / "source", Path(folder) / "site"
+    shutil.copytree(
+        ROOT / "examples" / name, source, ignore=shutil.ignore_patterns("build", "*.egg-info")
+    )
+    subprocess.run(
+        [sys.executable, "-m", "pip", "install", "-q", "--no-deps", "--no-build-isolation",
+         "--target", str(site), str(source)],
+        check=True, capture_output=True, text=True, timeout=300,
+    )  # fmt: skip
+    return site
+
+
+def hilq_with(site: Path, *args: str, timeout: int = 900) -> subprocess.CompletedProcess:
+    """`hilq ARGS` with a plugin's folder on PYTHONPATH (Ray's workers inherit it)."""
+    import os
+
+    env = {**os.environ, "PYTHONPATH": os.pathsep.join([str(site), str(ROOT)])}
+    return subprocess.run(
+        [sys.executable, "-m", "orchestrator", *args],
+        capture_output=True, text=True, timeout=timeout, cwd=ROOT, env=env,
+    )  # fmt: skip

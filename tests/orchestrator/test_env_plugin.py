@@ -4,19 +4,20 @@ and found through its `hilq.envs` entry point by the real CLI (driver and Ray wo
 from __future__ import annotations
 
 import json
-import os
-import shutil
-import subprocess
-import sys
 from pathlib import Path
 
 import pytest
 import yaml
 
 from core import results
-from tests.orchestrator.helpers import ROOT, hilq, paper_methods_smoke, smoke_variant
+from tests.orchestrator.helpers import (
+    hilq,
+    hilq_with,
+    install_example,
+    paper_methods_smoke,
+    smoke_variant,
+)
 
-EXAMPLE = ROOT / "examples" / "tiny_grid"
 ENV_ID = "TinyGrid/Lava-5x5-v0"
 TERMINATIONS = {"goal", "lava", "timeout"}  # TinyGrid's (HazardGrid's add "ball")
 MAX_STEPS = 20  # TinyGrid's default episode cap (HazardGrid's: 100)
@@ -25,26 +26,12 @@ METHODS = ["random", "ensemble", "epinet", "entropy"]
 
 @pytest.fixture(scope="module")
 def plugin_site(tmp_path_factory):
-    """The example package built and installed (no dependencies: HILQ is here) into a folder
-    that only the plugin's runs put on their path, so the rest of the suite never sees it."""
-    tmp = tmp_path_factory.mktemp("env_plugin")
-    source, site = tmp / "source", tmp / "site"
-    shutil.copytree(EXAMPLE, source, ignore=shutil.ignore_patterns("build", "*.egg-info"))
-    subprocess.run(
-        [sys.executable, "-m", "pip", "install", "-q", "--no-deps", "--no-build-isolation",
-         "--target", str(site), str(source)],
-        check=True, capture_output=True, text=True, timeout=300,
-    )  # fmt: skip
-    return site
+    """The example installed into a folder that only the plugin's runs put on their path, so
+    the rest of the suite never sees it."""
+    return install_example(tmp_path_factory.mktemp("env_plugin"), "tiny_grid")
 
 
-def run_with_plugin(site: Path, *args: str, timeout: int = 900) -> subprocess.CompletedProcess:
-    """`hilq ARGS` with the plugin's folder on PYTHONPATH (Ray's workers inherit it)."""
-    env = {**os.environ, "PYTHONPATH": os.pathsep.join([str(site), str(ROOT)])}
-    return subprocess.run(
-        [sys.executable, "-m", "orchestrator", *args],
-        capture_output=True, text=True, timeout=timeout, cwd=ROOT, env=env,
-    )  # fmt: skip
+run_with_plugin = hilq_with
 
 
 def naming_the_plugin_env(folder: Path) -> Path:

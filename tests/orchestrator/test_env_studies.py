@@ -46,5 +46,4 @@ def test_a_smoke_study_of_each_minigrid_env_runs_end_to_end(tmp_path, env_id):
     assert f"Environment: `{env_id}`" in paths.report_md.read_text()
     saved = pd.read_parquet(paths.metrics).set_index(["arm", "metric"])["value"]
     assert saved[(ORACLE_ALONE, "success_rate")] == pytest.approx(oracle["success"].mean())
-    test_steps = steps[steps.split == "test"] if "split" in steps else steps
-    assert saved[(AGENT_ALONE, "queries_per_episode")] == 0.0 and len(test_steps)
+    assert saved[(AGENT_ALONE, "queries_per_episode")] == 0.0

@@ -3,10 +3,7 @@ found through its `hilq.methods` entry point by a real `hilq run` (driver and Ra
 
 from __future__ import annotations
 
-import os
 import shutil
-import subprocess
-import sys
 
 import numpy as np
 import pandas as pd
@@ -14,33 +11,17 @@ import pytest
 import yaml
 
 from core import results
-from tests.orchestrator.helpers import ROOT
-
-EXAMPLE = ROOT / "examples" / "knn_novelty"
+from tests.orchestrator.helpers import ROOT, hilq_with, install_example
 
 
 @pytest.fixture(scope="module")
 def plugin_site(tmp_path_factory):
-    """The example package built and installed (no dependencies: HILQ is here) into a folder
-    that only the plugin's runs put on their path, so the rest of the suite never sees it."""
-    tmp = tmp_path_factory.mktemp("plugin")
-    source, site = tmp / "source", tmp / "site"
-    shutil.copytree(EXAMPLE, source, ignore=shutil.ignore_patterns("build", "*.egg-info"))
-    subprocess.run(
-        [sys.executable, "-m", "pip", "install", "-q", "--no-deps", "--no-build-isolation",
-         "--target", str(site), str(source)],
-        check=True, capture_output=True, text=True, timeout=300,
-    )  # fmt: skip
-    return site
+    """The example installed into a folder that only the plugin's runs put on their path, so
+    the rest of the suite never sees it."""
+    return install_example(tmp_path_factory.mktemp("plugin"), "knn_novelty")
 
 
-def run_with_plugin(site, *args: str) -> subprocess.CompletedProcess:
-    """`hilq ARGS` with the plugin's folder on PYTHONPATH (Ray's workers inherit it)."""
-    env = {**os.environ, "PYTHONPATH": os.pathsep.join([str(site), str(ROOT)])}
-    return subprocess.run(
-        [sys.executable, "-m", "orchestrator", *args],
-        capture_output=True, text=True, timeout=900, cwd=ROOT, env=env,
-    )  # fmt: skip
+run_with_plugin = hilq_with
 
 
 def test_without_the_plugin_its_method_is_unknown(tmp_path):
