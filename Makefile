@@ -37,8 +37,9 @@ test: lint browser
 test-slow: $(STAMP)
 	$(PY) -m pytest -m slow
 
-# The end-to-end studies beyond the session's smoke study (signals, a 3-node cluster, plugins,
-# the MiniGrid envs): CI runs them after `make test`, which stays a few minutes.
+# The end-to-end studies: the session's smoke study and every test that reads it, and the
+# studies of their own (signals, a 3-node cluster, plugins, the MiniGrid envs, shifts). CI runs
+# them after `make test`, which stays a few minutes (its end-to-end check: a minimal study).
 test-studies: $(STAMP)
 	$(PY) -m pytest -m study
 

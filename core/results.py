@@ -37,6 +37,10 @@ PARTITION_KEY = b"hilq.partition"
 KINDS: tuple[str, ...] = ("steps", "episodes")
 # "console": episodes a person played as the expert (`hilq console`), from their own seed range.
 SPLITS: tuple[str, ...] = ("validation", "test", "console")
+# A test condition's episodes (`evaluation.conditions`): split `test@<condition>`, the test seeds
+# in that condition's env (a shift from training's), so that every row says where it was played.
+CONDITION_SEP = "@"
+CONDITION_NAME = re.compile(r"^[a-z0-9_]{1,24}$")
 EXPERTS: tuple[str, ...] = ("oracle", "human")  # who acts when the agent asks
 PARTITION_COLUMNS: tuple[str, ...] = ("arm", "split")
 # steps/2 added raw_reward (so success is recomputable from steps alone) and expert_acting;
@@ -240,6 +244,22 @@ def _np(table: pa.Table, name: str) -> np.ndarray:
     return table.column(name).to_numpy(zero_copy_only=False)
 
 
+def condition_split(condition: str | None) -> str:
+    """The test split of a condition (`test` for the training distribution itself)."""
+    if condition is None:
+        return "test"
+    if not CONDITION_NAME.match(condition):
+        raise ResultsError(f"condition {condition!r}: 1-24 lower-case letters, digits or _")
+    return f"test{CONDITION_SEP}{condition}"
+
+
+def is_split(split: str) -> bool:
+    """Whether `split` names a split: one of SPLITS, or a test condition's (`test@<name>`)."""
+    base, sep, condition = split.partition(CONDITION_SEP)
+    shifted = base == "test" and bool(sep) and bool(CONDITION_NAME.match(condition))
+    return split in SPLITS or shifted
+
+
 def _check_domains(kind: str, table: pa.Table, where: str) -> None:
     """Values that the schema cannot express: enums, path-safe names, signs, NaN."""
     for name in ("arm", "method", "agent"):
@@ -247,9 +267,9 @@ def _check_domains(kind: str, table: pa.Table, where: str) -> None:
         if bad:
             # The arm id names a folder: no "/", "=" or spaces.
             raise ResultsError(f"{where}: bad {name} name(s) {bad} (letters, digits, _ . + -)")
-    bad = sorted(set(np.unique(_np(table, "split"))) - set(SPLITS))
+    bad = sorted(s for s in set(np.unique(_np(table, "split"))) if not is_split(s))
     if bad:
-        raise ResultsError(f"{where}: split {bad} not in {SPLITS}")
+        raise ResultsError(f"{where}: split {bad} not in {SPLITS} (or test@<condition>)")
     if np.isnan(_np(table, "tau")).any():
         raise ResultsError(f"{where}: column 'tau' has NaN")
     bad = sorted(set(np.unique(_np(table, "expert"))) - set(EXPERTS))
@@ -475,8 +495,8 @@ def list_shards(
         a = _partition_value(a_dir, "arm")
         for s_dir in _visible(a_dir):
             s = _partition_value(s_dir, "split")
-            if s not in SPLITS:
-                raise ResultsError(f"{s_dir}: split {s!r} not in {SPLITS}")
+            if not is_split(s):
+                raise ResultsError(f"{s_dir}: split {s!r} not in {SPLITS} (or test@<condition>)")
             if (arms is not None and a not in arms) or (splits is not None and s not in splits):
                 continue
             for f in _visible(s_dir):

@@ -33,6 +33,7 @@ from core.arms import (
     UNREG_EPINET,
 )
 from core.fits import fit_specs, fits_of
+from core.results import CONDITION_NAME
 from core.rollout import Handover, LoopConfig
 from envs.protocol import ProtocolError, check_env_protocol
 from envs.registry import DEFAULT_ENV_ID, env_entry
@@ -67,6 +68,7 @@ DEVELOPMENT_TEST_RANGES: tuple[tuple[int, int], ...] = ((1_000_000, 1_005_000),)
 CONFIRMATORY_TEST_START = 3_000_000  # first used at the commit that added `seeds.test_role`
 
 HANDOVER_NAME = re.compile(r"^[a-z0-9_]{1,24}$")  # arm ids `<method>+<name>`
+MAX_CONDITIONS = 16  # each one is another full test evaluation of every arm
 REPLICATE_LIKE = re.compile(r"^r[0-9]+$")  # reads like the `.r<k>` of a replicate's arm ids
 MAX_ACTORS = 512  # evaluation actors: each loads every model (more than a cluster's CPUs queue)
 MAX_SHARD_EPISODES = 10_000  # one shard's rows are held in memory (about 20 steps each)
@@ -416,6 +418,50 @@ class ReplicateConfig(_Strict):
     )
 
 
+def _names_match(names: list[str], pattern: re.Pattern[str], what: str) -> None:
+    """Names that become parts of arm ids or split folders: 1-24 of [a-z0-9_]."""
+    bad = [n for n in names if not pattern.match(n)]
+    if bad:
+        raise ValueError(
+            f"{what} names {short_repr(bad)} must be 1-24 lower-case letters, digits or _"
+        )
+
+
+class ShiftCondition(_Strict):
+    """A test condition: the test episodes in another env than training's (a shift)."""
+
+    env: str | None = Field(
+        None,
+        max_length=200,
+        description="another registered env id (its own kwargs, then env_kwargs; default: "
+        "train.env, with train.env_kwargs under env_kwargs)",
+    )
+    env_kwargs: dict[str, Any] = Field(
+        default_factory=dict, description="constructor kwargs of the condition (e.g. n_balls: 2)"
+    )
+
+    @field_validator("env")
+    @classmethod
+    def _env_known(cls, value: str | None) -> str | None:
+        if value is not None:
+            env_entry(value)  # UnknownEnvError (a ValueError) lists the known ids
+        return value
+
+    @field_validator("env_kwargs")
+    @classmethod
+    def _plain(cls, value: dict[str, Any]) -> dict[str, Any]:
+        if "random_start_dir_prob" in value:
+            raise ValueError("random_start_dir_prob is training's regularisation, not a shift")
+        _check_plain_values(value)
+        return value
+
+    def spec(self, train: TrainConfig) -> EnvSpec:
+        """The condition's env: its own id and kwargs, or training's with these over them."""
+        if self.env is not None:
+            return EnvSpec.of(self.env_kwargs, env_id=self.env)
+        return EnvSpec.of({**train.env_kwargs, **self.env_kwargs}, env_id=train.env)
+
+
 class EvaluationStage(LoopConfig):
     """The evaluate stage: the rollout loop's settings (shared with thresholds) and sharding."""
 
@@ -440,15 +486,16 @@ class EvaluationStage(LoopConfig):
         description="play the agent alone once per seed and only each arm's suffix after its "
         "first query (the rows are identical; false: every arm's whole episodes)",
     )
+    conditions: dict[str, ShiftCondition] = Field(
+        default_factory=dict,
+        description="test conditions by name: every test arm also runs on the test seeds in "
+        "each condition's env (split `test@<name>`), with the taus chosen on training's",
+    )
 
     @field_validator("handovers")
     @classmethod
     def _handover_names(cls, rules: dict[str, Handover]) -> dict[str, Handover]:
-        bad = [n for n in rules if not HANDOVER_NAME.match(n)]
-        if bad:
-            raise ValueError(
-                f"hand-over names {short_repr(bad)} must be 1-24 lower-case letters, digits or _"
-            )
+        _names_match(list(rules), HANDOVER_NAME, "hand-over")
         clash = [n for n in rules if n in known_methods() or n in RESERVED_ARM_NAMES]
         if clash:
             raise ValueError(
@@ -461,6 +508,14 @@ class EvaluationStage(LoopConfig):
                 f"hand-over names {short_repr(like)} read like a replicate suffix (r<k>)"
             )
         return rules
+
+    @field_validator("conditions")
+    @classmethod
+    def _condition_names(cls, conditions: dict[str, ShiftCondition]) -> dict[str, ShiftCondition]:
+        _names_match(list(conditions), CONDITION_NAME, "condition")
+        if len(conditions) > MAX_CONDITIONS:
+            raise ValueError(f"{len(conditions)} conditions, at most {MAX_CONDITIONS}")
+        return conditions
 
     @field_validator("handover_methods")
     @classmethod
@@ -621,6 +676,8 @@ class _StudyConfigBase(_Strict):
                 "must be a `steps` rule (until_safe reads a method's score)"
             )
         self._sizes_bounded()
+        for name in self.evaluation.conditions:
+            self._check_condition(name)
         spans = self.seed_spans()
         t0, t1 = spans["test"]
         if self.seeds.test_role == "confirmatory":
@@ -682,6 +739,36 @@ class _StudyConfigBase(_Strict):
                 "tables exceed its solver's bound (HazardGrid's: envs.oracle.MAX_EXACT_CELLS): "
                 "use astar or a smaller size/max_steps"
             )
+
+    def _check_condition(self, name: str) -> None:
+        """A condition's env builds, keeps the protocol, and its observations and actions are
+        the ones the agents were trained on; it is not training's env itself (the same spec: a
+        condition that spells out training's defaults is not caught)."""
+        spec, train = self.condition_spec(name), self.env_spec
+        where = f"evaluation.conditions.{name} ({spec.env_id}, {short_repr(spec.to_dict())})"
+        if spec == train:
+            raise ValueError(f"{where} is the training env itself: a condition is a shift")
+        try:
+            env = spec.make()
+        except (TypeError, ValueError, AssertionError, OverflowError, MemoryError) as err:
+            raise ValueError(f"{where} does not build: {short_text(str(err))}") from err
+        try:
+            check_env_protocol(env)
+        except ProtocolError as err:
+            raise ValueError(f"{where}: {err}") from err
+        trained = train.make()
+        for what in ("observation_space", "action_space"):
+            if getattr(env, what) != getattr(trained, what):
+                raise ValueError(
+                    f"{where}: its {what} {getattr(env, what)} is not the agents' "
+                    f"{getattr(trained, what)} (same view size and actions as training)"
+                )
+        if self.evaluation.oracle == "optimal" and not spec.entry.feasible(**spec.to_dict()):
+            raise ValueError(f"{where}: too large for evaluation.oracle=optimal; use astar")
+
+    def condition_spec(self, name: str) -> EnvSpec:
+        """The env of test condition `name` (`evaluation.conditions`)."""
+        return self.evaluation.conditions[name].spec(self.train)
 
     def seed_spans(self) -> dict[str, tuple[int, int]]:
         """The episode seeds each stage uses, as half-open ranges [first, end) (of the fits,

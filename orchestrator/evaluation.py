@@ -163,10 +163,18 @@ class EvalWorker:
     """Runs shards; models are loaded on first use and kept (one worker per Ray actor)."""
 
     def __init__(
-        self, artifacts: Artifacts, loop: LoopConfig, env_spec: EnvSpec, study: str, root: str
+        self,
+        artifacts: Artifacts,
+        loop: LoopConfig,
+        env_spec: EnvSpec,
+        study: str,
+        root: str,
+        split_envs: Mapping[str, EnvSpec] | None = None,
     ):
         self.artifacts, self.loop, self.env_spec, self.study = artifacts, loop, env_spec, study
         self.root = Path(root)
+        # A test condition's split (`test@<name>`) plays in its own env; every other in env_spec.
+        self.split_envs = dict(split_envs or {})
         self._policies: dict[str, Policy] = {}
         self._estimators: dict[str, Any] = {}
 
@@ -192,6 +200,10 @@ class EvalWorker:
             self._estimators[key] = build_estimator(arm.method, arm.params, outputs)
         return self._estimators[key]
 
+    def env_of(self, split: str) -> EnvSpec:
+        """The env a split's episodes play in."""
+        return self.split_envs.get(split, self.env_spec)
+
     def run(self, shard: Shard) -> LoopResult:
         """Run a shard's episodes (no I/O)."""
         arm = shard.arm
@@ -201,7 +213,7 @@ class EvalWorker:
             shard.seeds,
             arm.tau,
             self.loop.with_handover(arm.handover),
-            self.env_spec,
+            self.env_of(shard.split),
             episode_ids=shard.episode_ids,
         )
 
@@ -223,7 +235,8 @@ class EvalWorker:
             for a in arms.values()
         ]
         agent = shards[0].arm.agent
-        played, stats = run_shared(self.policy(agent), plays, seeds, self.env_spec, episode_ids=ids)
+        env = self.env_of(shards[0].split)  # a group is one split (`shard_groups`)
+        played, stats = run_shared(self.policy(agent), plays, seeds, env, episode_ids=ids)
         by_arm = dict(zip(arms, played, strict=True))
         return [_episodes_of(by_arm[s.arm.id], s) for s in shards], stats
 
@@ -305,7 +318,7 @@ def shard_done(root: Path, shard: Shard) -> bool:
 
 def evaluate(
     shards: Sequence[Shard],
-    worker_args: tuple[Artifacts, LoopConfig, EnvSpec, str, str],
+    worker_args: tuple[Any, ...],
     num_actors: int = 2,
     progress: Callable[[str], None] = print,
     max_retries: int = 2,
@@ -316,16 +329,16 @@ def evaluate(
 
     With `share`, each task is a `shard_groups` group (one agent-alone pass for its arms).
 
-    `worker_args` are `EvalWorker`'s (artifacts, loop, env spec, study, root). A shard whose
-    task fails (its actor died, or its node was lost: "may or may not have been executed") is
-    submitted again, up to `max_retries` times, to a new actor; shard writes
-    are atomic renames of deterministic names, so a retry overwrites and never duplicates.
+    `worker_args` are `EvalWorker`'s (artifacts, loop, env spec, study, root[, split envs]).
+    A shard whose task fails (its actor died, or its node was lost: "may or may not have been
+    executed") is submitted again, up to `max_retries` times, to a new actor; shard writes are
+    atomic renames of deterministic names, so a retry overwrites and never duplicates.
     `on_shard` sees each finished shard's summary (arm, shard, pid, node, episodes, steps,
     successes, seconds).
     """
     import ray
 
-    root = Path(worker_args[-1])
+    root = Path(worker_args[4])
     pending_shards = [s for s in shards if not shard_done(root, s)]
     skipped = len(shards) - len(pending_shards)
     total = sum(s.n_episodes for s in pending_shards)

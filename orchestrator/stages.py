@@ -90,13 +90,16 @@ def _thresholds_view(cfg: Identity) -> Any:
     keys = ("methods", "estimators", "thresholds", "evaluation", "replicates")
     view = {k: cfg.get(k) for k in keys}
     evaluation = view["evaluation"]
-    if isinstance(evaluation, Mapping):  # shared prefixes change no row
-        view["evaluation"] = {k: v for k, v in evaluation.items() if k != "share_prefixes"}
+    if isinstance(evaluation, Mapping):  # shared prefixes change no row; conditions are tested
+        skip = ("share_prefixes", "conditions")  # with the taus chosen on training's env
+        view["evaluation"] = {k: v for k, v in evaluation.items() if k not in skip}
     return {**view, "seed": seeds.get("validation")}
 
 
 def _evaluate_view(cfg: Identity) -> Any:
-    return {"seed": (cfg.get("seeds") or {}).get("test")}
+    evaluation = cfg.get("evaluation")
+    conditions = evaluation.get("conditions") if isinstance(evaluation, Mapping) else None
+    return {"seed": (cfg.get("seeds") or {}).get("test"), "conditions": conditions or {}}
 
 
 def _hindsight_view(cfg: Identity) -> Any:

@@ -22,6 +22,7 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
+from core import results
 from core.arms import (
     AGENT_ALONE,
     BASE_AGENT,
@@ -430,13 +431,21 @@ class Study:
         """Stage 4: the test episodes of every arm on Ray actors."""
         from orchestrator.evaluation import evaluate, make_shards
 
-        ev = self.cfg.evaluation
-        shards = make_shards(
-            self.test_arms(), "test", ev.episodes, self.cfg.seeds.test, ev.shard_episodes
-        )
+        ev, cfg = self.cfg.evaluation, self.cfg
+        # Every arm on the test seeds in training's env, then in each condition's (a shift).
+        splits = {results.condition_split(None): cfg.env_spec} | {
+            results.condition_split(name): cfg.condition_spec(name) for name in ev.conditions
+        }
+        shards = [
+            shard
+            for split in splits
+            for shard in make_shards(
+                self.test_arms(), split, ev.episodes, cfg.seeds.test, ev.shard_episodes
+            )
+        ]
         return evaluate(
             shards,
-            self.worker_args(self.paths.test_data),
+            (*self.worker_args(self.paths.test_data), splits),
             num_actors=ev.num_actors,
             progress=self.progress,
             share=ev.share_prefixes,

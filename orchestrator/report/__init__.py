@@ -45,6 +45,7 @@ from orchestrator.report.data import (
 from orchestrator.report.sections import (
     ceiling,
     claims,
+    conditions,
     figures,
     header,
     human,
@@ -60,6 +61,7 @@ from orchestrator.report.writer import ReportWriter, staged
 # The report's sections, in the order report.md shows them.
 SECTIONS: tuple[ModuleType, ...] = (
     header,
+    conditions,  # nothing for a study without test conditions
     claims,
     payoff,
     ceiling,

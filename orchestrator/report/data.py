@@ -8,7 +8,7 @@ runs on a study's files live here too.
 from __future__ import annotations
 
 import json
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from pathlib import Path
 from typing import Any
 
@@ -16,6 +16,7 @@ import pandas as pd
 import pyarrow as pa
 
 from core import help_data, metrics, replicated, results
+from envs.spec import EnvSpec
 from orchestrator import report_replicates as rr
 from orchestrator.config import StudyConfig, error_lines, short_text
 from orchestrator.paths import DONE_FILE, StudyError, StudyPaths
@@ -112,8 +113,8 @@ def _partition_entries(
             split = s_dir.name.removeprefix("split=")
             if not (s_dir.is_dir() and s_dir.name.startswith("split=")):
                 bad.append(f"{s_dir}: not a 'split=...' partition folder")
-            elif split not in results.SPLITS:
-                bad.append(f"{s_dir}: split {split!r} not in {results.SPLITS}")
+            elif not results.is_split(split):
+                bad.append(f"{s_dir}: split {split!r} not in {results.SPLITS} (or test@<name>)")
             else:
                 files += _visible(s_dir)
     return files
@@ -174,9 +175,10 @@ def check_help_shards(root: Path) -> ShardCheck:
     return check
 
 
-def read_test_data(root: Path, cfg: StudyConfig) -> tuple[pa.Table, pa.Table]:
-    """The test `steps` and `episodes` of a finished evaluation, each shard validated, read once
-    (the tables and figures all use these rows); any problem names the file."""
+def read_test_data(root: Path, cfg: StudyConfig, split: str = "test") -> tuple[pa.Table, pa.Table]:
+    """The test `steps` and `episodes` of a finished evaluation (of one test condition's split),
+    each shard validated, read once (the tables and figures all use these rows); any problem
+    names the file."""
     paths = StudyPaths(root)
     marker = paths.stage("evaluate") / DONE_FILE
     if not marker.exists():
@@ -187,16 +189,16 @@ def read_test_data(root: Path, cfg: StudyConfig) -> tuple[pa.Table, pa.Table]:
     read_marker(marker)
     data = paths.test_data
     try:
-        steps = results.read_dataset(data, "steps", split="test")
-        episodes = results.read_dataset(data, "episodes", split="test")
+        steps = results.read_dataset(data, "steps", split=split)
+        episodes = results.read_dataset(data, "episodes", split=split)
     except results.ResultsError as err:
         raise StudyDataError(str(err)) from err
     if steps.num_rows == 0:
-        raise StudyDataError(f"{data}: no test episodes in the steps dataset")
+        raise StudyDataError(f"{data}: no {split} episodes in the steps dataset")
     for kind, table in (("steps", steps), ("episodes", episodes)):
         foreign = sorted(set(table.column("study").to_pylist()) - {cfg.study})
         if foreign:
-            raise StudyDataError(_foreign_study_shard(data, kind, cfg.study, foreign))
+            raise StudyDataError(_foreign_study_shard(data, kind, cfg.study, foreign, split))
     try:
         results.check_episodes_match_steps(steps, episodes)
     except results.ResultsError as err:
@@ -204,9 +206,11 @@ def read_test_data(root: Path, cfg: StudyConfig) -> tuple[pa.Table, pa.Table]:
     return steps, episodes
 
 
-def _foreign_study_shard(data: Path, kind: str, study: str, foreign: list[str]) -> str:
+def _foreign_study_shard(
+    data: Path, kind: str, study: str, foreign: list[str], split: str = "test"
+) -> str:
     """The message for rows of another study: names the first shard that holds them."""
-    for path in results.list_shards(data, kind, split="test"):
+    for path in results.list_shards(data, kind, split=split):
         studies = set(results.read_shard(path, kind).column("study").to_pylist())
         if studies - {study}:
             return f"{path}: rows of study {sorted(studies - {study})}, not of {study!r}"
@@ -274,17 +278,52 @@ class StudyData:
     validation: pd.DataFrame | None  # per-episode rows of the carried-over validation arms
     console: tuple[pd.DataFrame, pd.DataFrame] | None  # `hilq console` steps and episodes
     help: pd.DataFrame | None = None  # hindsight/: the help table (`core.help_data`), if run
+    condition: str | None = None  # the test condition these rows are of (None: training's env)
+    env_spec: EnvSpec | None = None  # the env the test rows played in (None: cfg.env_spec)
+    conditions: dict[str, StudyData] = field(default_factory=dict)  # each condition's own data
+
+    @property
+    def env(self) -> EnvSpec:
+        """The env the test rows played in."""
+        return self.cfg.env_spec if self.env_spec is None else self.env_spec
 
 
 def load(root: Path, cfg: StudyConfig) -> StudyData:
-    """Read and check every input of the report (any problem a StudyDataError naming the file)."""
+    """Read and check every input of the report (any problem a StudyDataError naming the file):
+    the test rows of training's env, and of each test condition (`evaluation.conditions`)."""
     from orchestrator.console import report_section as rs
 
+    conds = list(cfg.evaluation.conditions)
     paths = StudyPaths(root)
-    steps_table, episodes_table = read_test_data(root, cfg)
+    tables = {c: read_test_data(root, cfg, results.condition_split(c)) for c in [None, *conds]}
     grid = read_optional_table(paths.threshold_grid, GRID_COLUMNS)
     curves = read_optional_table(paths.learning_curves, CURVE_COLUMNS)
-    steps, episodes = steps_table.to_pandas(), episodes_table.to_pandas()
+    main, *others = [_load_split(root, cfg, tables[c], grid, curves, c) for c in tables]
+    try:
+        console = rs.read_console_data(root, cfg.study)
+        help_rows = help_data.read_help(paths.help_data)
+    except results.ResultsError as err:
+        raise StudyDataError(str(err)) from err
+    conditions = {d.condition: d for d in others if d.condition is not None}
+    return replace(
+        main,
+        console=None if console is None else (console[0].to_pandas(), console[1].to_pandas()),
+        help=help_rows,
+        conditions=conditions,
+    )
+
+
+def _load_split(
+    root: Path,
+    cfg: StudyConfig,
+    tables: tuple[pa.Table, pa.Table],
+    grid: pd.DataFrame | None,
+    curves: pd.DataFrame | None,
+    condition: str | None,
+) -> StudyData:
+    """One test condition's data from its rows (`read_test_data`; None: training's env)."""
+    paths = StudyPaths(root)
+    steps, episodes = tables[0].to_pandas(), tables[1].to_pandas()
     summary = compute_metrics(steps, episodes, cfg)
     present = set(summary["arm"])
     arms = rr.arm_map(sorted(present))
@@ -292,11 +331,6 @@ def load(root: Path, cfg: StudyConfig) -> StudyData:
     validation = None
     if carried:
         validation = read_validation_per_episode(root, chosen_validation_arms(carry_arms))
-    try:
-        console = rs.read_console_data(root, cfg.study)
-        help_rows = help_data.read_help(paths.help_data)
-    except results.ResultsError as err:
-        raise StudyDataError(str(err)) from err
     return StudyData(
         root=root,
         cfg=cfg,
@@ -311,6 +345,7 @@ def load(root: Path, cfg: StudyConfig) -> StudyData:
         arms=arms,
         per_ep=replicated.per_episode(steps, episodes),
         validation=validation,
-        console=None if console is None else (console[0].to_pandas(), console[1].to_pandas()),
-        help=help_rows,
+        console=None,
+        condition=condition,
+        env_spec=None if condition is None else cfg.condition_spec(condition),
     )

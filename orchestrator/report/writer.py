@@ -48,6 +48,11 @@ class ReportWriter:
         """A UTF-8 text file."""
         atomic_write(self.folder / name, text)
 
+    def sub(self, folder: str) -> ReportWriter:
+        """A writer into a subfolder of this report (e.g. a test condition's own report)."""
+        (self.folder / folder).mkdir(parents=True, exist_ok=True)
+        return ReportWriter(self.folder / folder)
+
 
 def _sibling(folder: Path, what: str) -> Path:
     """A hidden name beside `folder`, unique per process and call (as `atomic_write`'s)."""

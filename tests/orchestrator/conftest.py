@@ -11,6 +11,15 @@ from envs import HazardGridEnv
 from tests.orchestrator.helpers import hilq
 
 
+@pytest.hookimpl(tryfirst=True)  # before `-m` deselects by marker
+def pytest_collection_modifyitems(items: list[pytest.Item]) -> None:
+    """A test that reads the session's smoke study is a `study` test: the default suite stays a
+    few minutes, and CI (which runs both) builds the smoke study once, not once per run."""
+    for item in items:
+        if "smoke_run" in getattr(item, "fixturenames", ()):
+            item.add_marker(pytest.mark.study)
+
+
 @pytest.fixture(scope="session")
 def ray_local():
     """An embedded private Ray for the whole session (start-up costs ~5 s)."""

@@ -41,10 +41,11 @@ DEFINITIONS = {
 }
 
 
-def episode_sums(root: Path) -> pd.DataFrame:
-    """(arm, episode_id) -> the sums each metric needs, from the test rows."""
-    steps = results.read_dataset(root / "evaluate", "steps", split="test").to_pandas()
-    eps = results.read_dataset(root / "evaluate", "episodes", split="test").to_pandas()
+def episode_sums(root: Path, condition: str | None = None) -> pd.DataFrame:
+    """(arm, episode_id) -> the sums each metric needs, from the test rows (of a condition)."""
+    split = results.condition_split(condition)
+    steps = results.read_dataset(root / "evaluate", "steps", split=split).to_pandas()
+    eps = results.read_dataset(root / "evaluate", "episodes", split=split).to_pandas()
     steps = steps.assign(
         arm=steps["arm"].astype(str),
         wrong=steps["queried"] & (steps["agent_action"] != steps["oracle_action"]),
@@ -141,11 +142,13 @@ def decomposed_half_width(full: np.ndarray, draws: np.ndarray) -> tuple[float, f
     return float(half), float(two_level)
 
 
-def compare(root: Path, n_resamples: int = 1000) -> pd.DataFrame:
+def compare(root: Path, n_resamples: int = 1000, condition: str | None = None) -> pd.DataFrame:
     """Per pooled stat with R >= 2: the report's interval beside the independent
-    recomputation of the same method, and beside the plain two-level bootstrap."""
-    pooled = pd.read_parquet(root / "report" / "pooled.parquet")
-    sums = episode_sums(root)
+    recomputation of the same method, and beside the plain two-level bootstrap (of a test
+    condition: its own report's, from its own rows)."""
+    report = root / "report" if condition is None else root / "report" / "conditions" / condition
+    pooled = pd.read_parquet(report / "pooled.parquet")
+    sums = episode_sums(root, condition)
     rows = []
     for row in pooled.itertuples(index=False):
         if int(row.n_replicates) < 2 or not np.isfinite(row.ci_low):
@@ -163,6 +166,8 @@ def compare(root: Path, n_resamples: int = 1000) -> pd.DataFrame:
             {
                 "stat": row.stat,
                 "n_replicates": full.size,
+                "value": row.value,
+                "recomputed": float(np.mean(full)),  # the mean of the replicates' values
                 "report_low": row.ci_low,
                 "report_high": row.ci_high,
                 "same_method_ratio": width / (2 * half) if half > 0 else float(width == 0),

@@ -3,6 +3,8 @@ differences and threshold carry-over; `pooled.parquet` and `claims.parquet` hold
 
 from __future__ import annotations
 
+from dataclasses import dataclass
+
 import pandas as pd
 
 from core import metrics, replicated
@@ -19,15 +21,36 @@ def summary_agent(summary: pd.DataFrame, arms: dict[str, str]) -> str:
     return str(hit["agent"].iloc[0]) if len(hit) else "?"
 
 
-def render(data: StudyData, out: ReportWriter) -> list[str]:
-    """The claims section and the pooled tables after it (`rr` computes them)."""
-    cfg, summary, grid, arms, per_ep = data.cfg, data.summary, data.grid, data.arms, data.per_ep
+PAPER = {f"{m}:{k}": v for m, row in PAPER_TABLE1.items() for k, v in row.items()}
+
+
+@dataclass(frozen=True)
+class Claims:
+    """The pooled statistics of one test condition's rows and the claims read off them."""
+
+    names: list[str]  # the replicated names with test rows (methods, then ensemble_with_actor)
+    pairs: list[tuple[str, str]]  # the paired differences
+    pooled: rr.Pooled
+    claims: pd.DataFrame  # rr.claims: one row per claim of the paper
+
+
+def claims_of(data: StudyData) -> Claims:
+    """The claims of `data`'s test rows (`rr` computes them)."""
+    cfg, arms = data.cfg, data.arms
     names = rr.names_in(arms, cfg.methods)
     pairs = rr.difference_pairs([m for m in cfg.methods if m in names], names)
     n, seed = cfg.report.bootstrap, cfg.report.seed
-    pooled = rr.pooled_statistics(per_ep, arms, [*names, *rr.reference_names(arms)], pairs, n, seed)
-    paper = {f"{m}:{k}": v for m, row in PAPER_TABLE1.items() for k, v in row.items()}
-    claims = rr.claims(pooled, names, paper, n)
+    wanted = [*names, *rr.reference_names(arms)]
+    pooled = rr.pooled_statistics(data.per_ep, arms, wanted, pairs, n, seed)
+    return Claims(names, pairs, pooled, rr.claims(pooled, names, PAPER, n))
+
+
+def render(data: StudyData, out: ReportWriter) -> list[str]:
+    """The claims section and the pooled tables after it."""
+    cfg, summary, grid, arms, per_ep = data.cfg, data.summary, data.grid, data.arms, data.per_ep
+    found = claims_of(data)
+    names, pairs, pooled, claims = found.names, found.pairs, found.pooled, found.claims
+    n, seed, paper = cfg.report.bootstrap, cfg.report.seed, PAPER
     metric = rr.RULE_METRIC[cfg.thresholds.rule]
     carried, carry_arms = rr.carry_over_arms(grid, arms)
     carry, lacking = None, []

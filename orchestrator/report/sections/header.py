@@ -14,6 +14,12 @@ TEST_ROLES = {
 }
 
 
+def env_text(env_id: str, kwargs: dict) -> str:
+    """An env as the report names it: its id and kwargs."""
+    shown = ", ".join(f"{k}={v!r}" for k, v in sorted(kwargs.items()))
+    return f"`{env_id}`" + (f" ({shown})" if shown else "")
+
+
 def render(data: StudyData, out: ReportWriter) -> list[str]:
     """The title, the test episodes and expert, and the bootstrap behind the brackets."""
     cfg, summary = data.cfg, data.summary
@@ -22,10 +28,19 @@ def render(data: StudyData, out: ReportWriter) -> list[str]:
     handover = cfg.evaluation.loop().handover_rule().label()
     env = []  # the paper's HazardGrid goes unnamed (the reports of studies before env ids)
     if cfg.train.env != DEFAULT_ENV_ID:
-        kwargs = ", ".join(f"{k}={v!r}" for k, v in sorted(cfg.train.env_kwargs.items()))
-        env = [f"Environment: `{cfg.train.env}`" + (f" ({kwargs})" if kwargs else "") + ".", ""]
+        env = [f"Environment: {env_text(cfg.train.env, cfg.train.env_kwargs)}.", ""]
+    title = f"# HILQ study `{cfg.study}`"
+    if data.condition is not None:
+        title += f", test condition `{data.condition}`"
+        env = [
+            f"Trained in {env_text(cfg.train.env, cfg.train.env_kwargs)}; tested in "
+            f"{env_text(data.env.env_id, data.env.to_dict())} (split `test@{data.condition}`). "
+            "Every tau was chosen on training's validation episodes: this is the shift the "
+            "agents and their thresholds never saw.",
+            "",
+        ]
     return [
-        f"# HILQ study `{cfg.study}`",
+        title,
         "",
         *env,
         f"{n_test} test episodes per method (seeds [{cfg.seeds.test}, "

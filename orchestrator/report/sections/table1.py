@@ -47,7 +47,8 @@ def render(data: StudyData, out: ReportWriter) -> list[str]:
     """Table 1 and the references, with the exact ceiling of the study's environment."""
     cfg = data.cfg
     # The env's solver, looked up at call time (tests replace it); None: the env has none.
-    ceiling = cfg.env_spec.entry.exact_success_rate(**cfg.train.env_kwargs)
+    kwargs = cfg.train.env_kwargs if data.condition is None else data.env.to_dict()
+    ceiling = data.env.entry.exact_success_rate(**kwargs)
     ceiling = math.nan if ceiling is None else ceiling
     first = "; replicate 0, the base agent" if cfg.replicates.count > 1 else ""
     return [
