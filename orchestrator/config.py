@@ -515,7 +515,9 @@ class EvaluationStage(LoopConfig):
         _names_match(list(conditions), CONDITION_NAME, "condition")
         if len(conditions) > MAX_CONDITIONS:
             raise ValueError(f"{len(conditions)} conditions, at most {MAX_CONDITIONS}")
-        return conditions
+        # By name: `hilq report` reads the saved config.json (keys sorted) and must give the
+        # report `hilq run` wrote, whatever order the YAML listed them in.
+        return dict(sorted(conditions.items()))
 
     @field_validator("handover_methods")
     @classmethod

@@ -281,6 +281,9 @@ class StudyData:
     condition: str | None = None  # the test condition these rows are of (None: training's env)
     env_spec: EnvSpec | None = None  # the env the test rows played in (None: cfg.env_spec)
     conditions: dict[str, StudyData] = field(default_factory=dict)  # each condition's own data
+    # What sections compute from these rows and share (the claims: the conditions table and
+    # the claims section both read them), computed once per report.
+    memo: dict[str, Any] = field(default_factory=dict, compare=False, repr=False)
 
     @property
     def env(self) -> EnvSpec:

@@ -35,14 +35,17 @@ class Claims:
 
 
 def claims_of(data: StudyData) -> Claims:
-    """The claims of `data`'s test rows (`rr` computes them)."""
+    """The claims of `data`'s test rows (`rr` computes them; once per report)."""
+    if "claims" in data.memo:
+        return data.memo["claims"]
     cfg, arms = data.cfg, data.arms
     names = rr.names_in(arms, cfg.methods)
     pairs = rr.difference_pairs([m for m in cfg.methods if m in names], names)
     n, seed = cfg.report.bootstrap, cfg.report.seed
     wanted = [*names, *rr.reference_names(arms)]
     pooled = rr.pooled_statistics(data.per_ep, arms, wanted, pairs, n, seed)
-    return Claims(names, pairs, pooled, rr.claims(pooled, names, PAPER, n))
+    data.memo["claims"] = Claims(names, pairs, pooled, rr.claims(pooled, names, PAPER, n))
+    return data.memo["claims"]
 
 
 def render(data: StudyData, out: ReportWriter) -> list[str]:
