@@ -1,4 +1,4 @@
-"""The `hilq` command line: run, validate, report, status, methods, envs, demo, console.
+"""The `hilq` command line: run, suite, validate, report, status, methods, envs, demo, console.
 
 Exit codes: 0 success, 1 a stage failed (a trial, a shard, a selection rule), 2 bad input
 (a config that does not validate, a folder that is not a study, a changed config).
@@ -124,6 +124,29 @@ def load_config(path: str | Path) -> Any:
         raise ConfigError("\n".join(error_lines(err, f"{path}: ", MAX_ERROR_LINES))) from err
 
 
+def load_suite(path: str | Path) -> Any:
+    """Read and validate a suite YAML and every study it lists (paths relative to the suite
+    file's folder); every problem names the file and the field path."""
+    from pydantic import ValidationError
+
+    from orchestrator.config import error_lines
+    from orchestrator.suite import SuiteConfig, check_suite
+
+    path = Path(path)
+    data = _read_yaml(path)
+    if not isinstance(data, dict):
+        raise ConfigError(f"{path}: the top level must be a mapping (suite, storage, studies)")
+    try:
+        cfg = SuiteConfig.model_validate(data)
+    except ValidationError as err:
+        raise ConfigError("\n".join(error_lines(err, f"{path}: ", MAX_ERROR_LINES))) from err
+    files = [path.parent / study for study in cfg.studies]
+    try:
+        return check_suite(cfg, [load_config(f) for f in files], files)
+    except ValueError as err:
+        raise ConfigError(f"{path}: {err}") from err
+
+
 def explain(model: Any, prefix: str = "") -> list[str]:
     """One line per config field: its path, default and description."""
     from pydantic import BaseModel
@@ -158,6 +181,22 @@ def _run(args: argparse.Namespace) -> int:
     report = StudyPaths(root).report_md
     if report.exists():
         print(f"hilq: report at {report}")
+    return 0
+
+
+def _suite(args: argparse.Namespace) -> int:
+    from orchestrator.study import resolve_storage
+    from orchestrator.suite import run_suite, write_suite_report
+
+    suite = load_suite(args.suite)
+    t0 = time.perf_counter()
+    if args.report_only:
+        path = write_suite_report(suite, resolve_storage(args.storage or suite.cfg.storage))
+    else:
+        path = run_suite(suite, storage=args.storage, address=args.address, stages=args.stages)
+    took = time.perf_counter() - t0
+    print(f"hilq: suite {suite.cfg.suite}: {len(suite.studies)} studies in {took:.0f} s")
+    print(f"hilq: suite report at {path}")
     return 0
 
 
@@ -402,6 +441,27 @@ def build_parser() -> argparse.ArgumentParser:
         "when a config change does not affect the earlier stages)",
     )
     run.set_defaults(func=_run)
+
+    suite = sub.add_parser(
+        "suite",
+        help="run (or resume) a suite of studies, then its claims-by-condition report",
+        description="Run each study of a suite file in order (each resumes as `hilq run` "
+        "does), then write STORAGE/<suite>/report.md: the paper's claims in every study's "
+        "training env and test conditions.",
+    )
+    suite.add_argument("suite", help="suite YAML, e.g. tune_configs/suite_local.yaml")
+    suite.add_argument("--address", help="Ray cluster address ('auto', host:port); default local")
+    suite.add_argument("--storage", help="override the suite's storage folder (every study's)")
+    suite.add_argument(
+        "--stages", nargs="+", type=stage_name, choices=STAGES, metavar="STAGE",
+        help="run only these stages of each study (the suite's report needs every report)",
+    )  # fmt: skip
+    suite.add_argument(
+        "--report-only",
+        action="store_true",
+        help="run nothing: write the suite's report from the studies' finished reports",
+    )
+    suite.set_defaults(func=_suite)
 
     validate = sub.add_parser("validate", help="check a study config without running anything")
     validate.add_argument("config")

@@ -1,0 +1,46 @@
+# A local-scale study of stock MiniGrid Dynamic-Obstacles (two balls that move at random each
+# step; space-time A* oracle), trained on its 5x5 room and tested there, with a third ball
+# (more_obstacles) and in the 6x6 room with three balls (room_6x6). local.yaml's design (a
+# base, 2 members and 3 unregularised agents; 3 replicates by rotation; the same fits,
+# thresholds rule and test seeds) on a smaller budget: 60k env steps per agent, not 300k.
+# Measured (benchmarks/sweep_training.py, one regularised agent per env, two trials at once,
+# ~340 env steps/s each on a 2-core AMD EPYC): training success (sampled actions) is 97% by
+# 35k steps and 93-100% from there to 120k; README "Local scale: LavaGap and Dynamic-Obstacles".
+study: local_dynamic_obstacles
+storage: results
+methods: [random, ensemble, epinet, entropy]
+# Test seeds: a confirmatory range that no method, rule or config was chosen on (README
+# "Development and confirmation"); 1000000-1004999 were looked at while HILQ was developed.
+seeds: {epinet_data: 100000, validation: 500000, test: 3000000, test_role: confirmatory}
+train:
+  members: 2
+  unregularized: 3              # Table 2 per replicate (each of the 3 has its own)
+  env: HILQ/MiniGrid-Dynamic-Obstacles-5x5-v0
+  env_steps: 60000
+  max_seq_len: 8
+  num_envs_per_env_runner: 32
+  checkpoint_every: 20
+  compute_dtype: auto           # bf16 matmuls where the CPU has AMX/AVX512-BF16 (~1.5x faster), else fp32
+  ppo:
+    lr: 5.0e-4
+    lr_final: 5.0e-5
+    entropy_coeff: 0.12          # decays to 0; measured against 0.03-0.08 in benchmarks/sweeps/learning.yaml
+    entropy_coeff_final: 0.0
+    num_epochs: 4
+    minibatch_size: 256
+epinet: {data_steps: 20000, epochs: 50}
+thresholds:
+  episodes: 200
+  rule: lcb
+  random_matches: epinet
+  # Score scales move with the agents (and K): the paper's 0.49 (ensemble) was 2-3 on one set
+  # of agents trained here and 6-8 on the next. `auto` runs a pilot (agent alone) on the same
+  # validation episodes and spans the 0.2-0.4 queries/episode band from those scores.
+  grids: {ensemble: auto, epinet: auto, entropy: auto}
+replicates: {count: 3, mode: rotation, ensemble_with_actor: true}
+evaluation:
+  episodes: 1000
+  conditions:
+    more_obstacles: {env_kwargs: {n_obstacles: 3}}
+    room_6x6: {env: HILQ/MiniGrid-Dynamic-Obstacles-6x6-v0}
+report: {bootstrap: 2000}
