@@ -19,6 +19,10 @@ The sweep file:
       lambda_098: {ppo: {lambda_: 0.98}}
 
 Results go to `<out>/sweep_results.csv` (one row per trial) and a per-variant summary is printed.
+A variant may train on another env (`env: HILQ/MiniGrid-LavaGapS5-v0`): the scripted baselines
+above are HazardGrid's, so such a trial is reported by its learning curve instead (training
+success with sampled actions, and the env's other endings, at tenths of the budget; every
+iteration is in `<out>/sweep/learning_curves.parquet`), as `benchmarks/sweeps/envs.yaml` does.
 """
 
 from __future__ import annotations
@@ -36,10 +40,11 @@ from learning import TEST_SEED_START, agent_success, blocked_mask, scripted_succ
 from pydantic import ValidationError
 
 from agents.policy import Policy
+from envs.registry import DEFAULT_ENV_ID
 from orchestrator.cli import load_config
 from orchestrator.config import TrainConfig
 from orchestrator.ray_session import ray_session
-from orchestrator.training import TrialSpec, param_space, run_training
+from orchestrator.training import CURVES_FILE, TrialSpec, param_space, run_training
 
 
 def merge(base: dict[str, Any], over: dict[str, Any]) -> dict[str, Any]:
@@ -95,6 +100,16 @@ def score(checkpoint: Path, seeds: np.ndarray, blocked: np.ndarray) -> dict[str,
     }
 
 
+def print_curves(curves: pd.DataFrame, trials: dict[str, str]) -> None:
+    """Each trial's training endings (sampled actions) at tenths of its budget."""
+    for trial in trials:
+        curve = curves[curves["trial"] == trial].reset_index(drop=True)
+        rates = [c for c in curve.columns if c.endswith("_rate") and curve[c].notna().any()]
+        picks = sorted({min(len(curve) - 1, round(k * len(curve) / 10)) for k in range(1, 11)})
+        print(f"\n{trial}: training endings (sampled actions) by env steps")
+        print(curve.loc[picks, ["env_steps", *rates, "episode_len_mean"]].round(3).to_string())
+
+
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("sweep", type=Path)
@@ -136,6 +151,12 @@ def main() -> None:
         checkpoints = run_training(shared, args.out, "sweep", specs=specs, space=space)
     print(f"trained in {time.time() - t0:.0f} s", flush=True)
 
+    others = {n: v for n, (v, _) in trials.items() if variants[v].env != DEFAULT_ENV_ID}
+    if others:
+        print_curves(pd.read_parquet(args.out / "sweep" / CURVES_FILE), others)
+    checkpoints = {n: c for n, c in checkpoints.items() if n not in others}
+    if not checkpoints:
+        return
     test_seeds = np.arange(TEST_SEED_START, TEST_SEED_START + args.episodes)
     blocked = blocked_mask(test_seeds)
     best_blind = scripted_success("straight_else_border", test_seeds)

@@ -201,6 +201,12 @@ def _suite(args: argparse.Namespace) -> int:
 
 
 def _validate(args: argparse.Namespace) -> int:
+    data = _read_yaml(Path(args.config))
+    if isinstance(data, dict) and "suite" in data and "study" not in data:
+        suite = load_suite(args.config)
+        names = [s.study for s in suite.studies]
+        print(f"{args.config}: valid (suite {suite.cfg.suite!r}, studies {names})")
+        return 0
     cfg = load_config(args.config)
     print(f"{args.config}: valid (study {cfg.study!r}, methods {cfg.methods})")
     if args.explain:
@@ -463,7 +469,9 @@ def build_parser() -> argparse.ArgumentParser:
     )
     suite.set_defaults(func=_suite)
 
-    validate = sub.add_parser("validate", help="check a study config without running anything")
+    validate = sub.add_parser(
+        "validate", help="check a study (or suite) config without running anything"
+    )
     validate.add_argument("config")
     validate.add_argument("--explain", action="store_true", help="print every field, described")
     validate.set_defaults(func=_validate)

@@ -363,7 +363,8 @@ def run_training(
         if result.checkpoint is None:
             raise TrainingError(f"trial {trial} finished without a checkpoint ({experiment})")
         checkpoints[trial] = Path(result.checkpoint.path)
-        curves.append(learning_curve(trial, result.metrics_dataframe, cfg.env))
+        env_id = env_id_of(result.config["env_config"])  # a sweep's trials may differ
+        curves.append(learning_curve(trial, result.metrics_dataframe, env_id))
     order = [s.name for s in specs]
     checkpoints = {k: checkpoints[k] for k in order}
     atomic_write(experiment / CHECKPOINTS_FILE, checkpoints_json(experiment, checkpoints))

@@ -4,8 +4,9 @@
 # base, 2 members and 3 unregularised agents; 3 replicates by rotation; the same fits,
 # thresholds rule and test seeds) on a smaller budget: 60k env steps per agent, not 300k.
 # Measured (benchmarks/sweep_training.py, one regularised agent per env, two trials at once,
-# ~340 env steps/s each on a 2-core AMD EPYC): training success (sampled actions) is 97% by
-# 35k steps and 93-100% from there to 120k; README "Local scale: LavaGap and Dynamic-Obstacles".
+# ~340 env steps/s each on a 2-core AMD EPYC; benchmarks/sweeps/envs.yaml): training success
+# (sampled actions) is 86% at 27k steps, 96% at 39k, 93-100% to 120k; README "Local scale:
+# LavaGap and Dynamic-Obstacles".
 study: local_dynamic_obstacles
 storage: results
 methods: [random, ensemble, epinet, entropy]

@@ -4,9 +4,9 @@
 # (a base, 2 members and 3 unregularised agents; 3 replicates by rotation; the same fits,
 # thresholds rule and test seeds) on a smaller budget: 120k env steps per agent, not 300k.
 # Measured (benchmarks/sweep_training.py, one regularised agent per env, two trials at once,
-# ~340 env steps/s each on a 2-core AMD EPYC): LavaGapS5's training success (sampled actions)
-# reaches 74% by 35k steps and stays at 62-74% to 120k (the rest timeouts, lava under 3%);
-# README "Local scale: LavaGap and Dynamic-Obstacles".
+# ~340 env steps/s each on a 2-core AMD EPYC; benchmarks/sweeps/envs.yaml): LavaGapS5's
+# training success (sampled actions) is 73% at 27k steps, then 51-82% to 120k (the rest mostly
+# timeouts, lava under 3% from 50k); README "Local scale: LavaGap and Dynamic-Obstacles".
 study: local_lavagap
 storage: results
 methods: [random, ensemble, epinet, entropy]
