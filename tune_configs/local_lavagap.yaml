@@ -31,17 +31,20 @@ train:
     minibatch_size: 256
 epinet: {data_steps: 20000, epochs: 50}
 thresholds:
-  episodes: 200
-  rule: lcb
+  # 100 validation episodes per tau, not 200 (episodes here run 3-5x longer than HazardGrid's),
+  # and the budget rule (0.3 queries per episode), not lcb: the agents' policies are nearly
+  # deterministic, so the ensemble's disagreement takes few values, and on LavaGap no tau of the
+  # ensemble with its actor gave 0.2-0.4 queries per episode (0.50 at tau 3.34, 0.07 at 3.82):
+  # lcb refused. The budget rule picks each method's tau by query rate alone (accuracy plays no
+  # part), so the claims compare the methods at about the same rate of asking.
+  episodes: 100
+  rule: budget
+  target_queries: 0.3
   random_matches: epinet
-  # Score scales move with the agents (and K): the paper's 0.49 (ensemble) was 2-3 on one set
-  # of agents trained here and 6-8 on the next. `auto` runs a pilot (agent alone) on the same
-  # validation episodes and spans the 0.2-0.4 queries/episode band from those scores.
   grids: {ensemble: auto, epinet: auto, entropy: auto}
 replicates: {count: 3, mode: rotation, ensemble_with_actor: true}
 evaluation:
-  episodes: 1000
+  episodes: 500                 # not 1000: the episodes run 3-5x longer (see thresholds)
   conditions:
-    s6: {env: HILQ/MiniGrid-LavaGapS6-v0}
     s7: {env: HILQ/MiniGrid-LavaGapS7-v0}
 report: {bootstrap: 2000}
