@@ -31,8 +31,8 @@ train:
     minibatch_size: 256
 epinet: {data_steps: 20000, epochs: 50}
 thresholds:
-  # 100 validation episodes per tau, not 200 (episodes here run 3-5x longer than HazardGrid's),
-  # and the budget rule (0.3 queries per episode), not lcb: the agents' policies are nearly
+  # 100 validation episodes per tau, not 200 (to fit ~45 minutes: a shifted room's episodes run
+  # long, LavaGap S7's 83 steps on average against HazardGrid's 13.5), and the budget rule (0.3 queries per episode), not lcb: the agents' policies are nearly
   # deterministic, so the ensemble's disagreement takes few values, and on LavaGap no tau of the
   # ensemble with its actor gave 0.2-0.4 queries per episode (0.50 at tau 3.34, 0.07 at 3.82):
   # lcb refused. The budget rule picks each method's tau by query rate alone (accuracy plays no
@@ -44,7 +44,7 @@ thresholds:
   grids: {ensemble: auto, epinet: auto, entropy: auto}
 replicates: {count: 3, mode: rotation, ensemble_with_actor: true}
 evaluation:
-  episodes: 500                 # not 1000: the episodes run 3-5x longer (see thresholds)
+  episodes: 500                 # not 1000, for time (see thresholds)
   conditions:
     more_obstacles: {env_kwargs: {n_obstacles: 3}}
 report: {bootstrap: 2000}

@@ -1,8 +1,9 @@
 # A local-scale study of stock MiniGrid LavaGap (a lava wall with one gap, static; exact BFS
-# oracle), trained on S5 (a 5x5 room) and tested there and in the larger rooms the agents never
-# saw: S6 and S7 (the same 5x5 egocentric view, longer walls, more cells). local.yaml's design
-# (a base, 2 members and 3 unregularised agents; 3 replicates by rotation; the same fits,
-# thresholds rule and test seeds) on a smaller budget: 120k env steps per agent, not 300k.
+# oracle), trained on S5 (a 5x5 room) and tested there and in S7, a larger room the agents
+# never saw (the same 5x5 egocentric view, a longer wall, more cells). local.yaml's design (a
+# base, 2 members and 3 unregularised agents; 3 replicates by rotation; the same fits and test
+# seeds) on a smaller budget, 120k env steps per agent, not 300k, with the thresholds and
+# evaluation sized below.
 # Measured (benchmarks/sweep_training.py, one regularised agent per env, two trials at once,
 # ~340 env steps/s each on a 2-core AMD EPYC; benchmarks/sweeps/envs.yaml): LavaGapS5's
 # training success (sampled actions) is 73% at 27k steps, then 51-82% to 120k (the rest mostly
@@ -31,8 +32,8 @@ train:
     minibatch_size: 256
 epinet: {data_steps: 20000, epochs: 50}
 thresholds:
-  # 100 validation episodes per tau, not 200 (episodes here run 3-5x longer than HazardGrid's),
-  # and the budget rule (0.3 queries per episode), not lcb: the agents' policies are nearly
+  # 100 validation episodes per tau, not 200 (to fit ~45 minutes: a shifted room's episodes run
+  # long, LavaGap S7's 83 steps on average against HazardGrid's 13.5), and the budget rule (0.3 queries per episode), not lcb: the agents' policies are nearly
   # deterministic, so the ensemble's disagreement takes few values, and on LavaGap no tau of the
   # ensemble with its actor gave 0.2-0.4 queries per episode (0.50 at tau 3.34, 0.07 at 3.82):
   # lcb refused. The budget rule picks each method's tau by query rate alone (accuracy plays no
@@ -44,7 +45,7 @@ thresholds:
   grids: {ensemble: auto, epinet: auto, entropy: auto}
 replicates: {count: 3, mode: rotation, ensemble_with_actor: true}
 evaluation:
-  episodes: 500                 # not 1000: the episodes run 3-5x longer (see thresholds)
+  episodes: 500                 # not 1000, for time (see thresholds)
   conditions:
     s7: {env: HILQ/MiniGrid-LavaGapS7-v0}
 report: {bootstrap: 2000}

@@ -62,10 +62,19 @@ def test_the_local_env_studies_are_local_yaml_on_another_env_budget_and_shifts(n
 
     local, other = (identity(load_config(CONFIGS / f"{n}.yaml")) for n in ("local", name))
     assert (other["train"].pop("env"), other["train"].pop("env_steps")) == (env, steps)
-    assert len(other["evaluation"].pop("conditions")) == 2
+    assert len(other["evaluation"].pop("conditions")) == 1
+    # Sized for episodes 3-5x longer than HazardGrid's, and a rule that always picks a tau.
+    assert (other["evaluation"].pop("episodes"), other["thresholds"].pop("episodes")) == (500, 100)
+    assert (other["thresholds"].pop("rule"), other["thresholds"].pop("target_queries")) == (
+        "budget", 0.3,
+    )  # fmt: skip
     for key in ("env", "env_steps"):
         local["train"].pop(key)
-    local["evaluation"].pop("conditions")
+    for section, key in (
+        ("evaluation", "conditions"), ("evaluation", "episodes"), ("thresholds", "episodes"),
+        ("thresholds", "rule"), ("thresholds", "target_queries"),
+    ):  # fmt: skip
+        local[section].pop(key)
     assert (local.pop("study"), other.pop("study")) == ("local", name)
     assert local == other
 
@@ -81,7 +90,7 @@ def test_the_cluster_suite_lists_cluster_scale_studies_of_every_environment():
     local = load_suite(SUITES / "local.yaml")
     assert {s.train.env for s in suite.studies} == {s.train.env for s in local.studies}
     for cfg, small in zip(suite.studies, local.studies, strict=True):
-        assert cfg.evaluation.conditions == small.evaluation.conditions  # the same shifts
+        assert small.evaluation.conditions.items() <= cfg.evaluation.conditions.items()
         assert cfg.replicates.count >= 6 and cfg.train.members >= 5  # the paper's scale
         assert cfg.evaluation.episodes >= 1000 and cfg.thresholds.episodes >= 500
 
