@@ -185,13 +185,12 @@ def _run(args: argparse.Namespace) -> int:
 
 
 def _suite(args: argparse.Namespace) -> int:
-    from orchestrator.study import resolve_storage
-    from orchestrator.suite import run_suite, write_suite_report
+    from orchestrator.suite import run_suite, suite_storage, write_suite_report
 
     suite = load_suite(args.suite)
     t0 = time.perf_counter()
     if args.report_only:
-        path = write_suite_report(suite, resolve_storage(args.storage or suite.cfg.storage))
+        path = write_suite_report(suite, suite_storage(suite, args.storage))
     else:
         path = run_suite(suite, storage=args.storage, address=args.address, stages=args.stages)
     took = time.perf_counter() - t0
@@ -455,7 +454,7 @@ def build_parser() -> argparse.ArgumentParser:
         "does), then write STORAGE/<suite>/report.md: the paper's claims in every study's "
         "training env and test conditions.",
     )
-    suite.add_argument("suite", help="suite YAML, e.g. tune_configs/suite_local.yaml")
+    suite.add_argument("suite", help="suite YAML, e.g. tune_configs/suites/local.yaml")
     suite.add_argument("--address", help="Ray cluster address ('auto', host:port); default local")
     suite.add_argument("--storage", help="override the suite's storage folder (every study's)")
     suite.add_argument(

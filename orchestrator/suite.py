@@ -76,12 +76,12 @@ def check_suite(cfg: SuiteConfig, studies: Sequence[StudyConfig], files: Sequenc
     return Suite(cfg, list(studies), list(files))
 
 
-def study_roots(suite: Suite, storage: str | None = None) -> list[Path]:
-    """Each study's folder: under the suite's storage (or `storage`), whatever its own says."""
+def suite_storage(suite: Suite, storage: str | None = None) -> Path:
+    """The folder holding the suite's studies and report: `storage`, else the suite's own
+    (each study's `storage` gives way to it)."""
     from orchestrator.study import resolve_storage
 
-    base = resolve_storage(storage or suite.cfg.storage)
-    return [base / s.study for s in suite.studies]
+    return resolve_storage(storage or suite.cfg.storage)
 
 
 def run_suite(
@@ -93,9 +93,9 @@ def run_suite(
     progress: Callable[[str], None] = print,
 ) -> Path:
     """Run (or resume) every study in order, then write the suite's report; returns its path."""
-    from orchestrator.study import resolve_storage, run_study
+    from orchestrator.study import run_study
 
-    base = resolve_storage(storage or suite.cfg.storage)
+    base = suite_storage(suite, storage)
     for k, (cfg, file) in enumerate(zip(suite.studies, suite.files, strict=True), start=1):
         progress(f"suite {suite.cfg.suite}: study {k}/{len(suite.studies)}: {cfg.study} ({file})")
         run_study(cfg, storage=str(base), address=address, stages=stages, progress=progress)
