@@ -165,6 +165,7 @@ def explain(model: Any, prefix: str = "") -> list[str]:
 
 def _run(args: argparse.Namespace) -> int:
     from orchestrator.paths import StudyPaths
+    from orchestrator.progress import Console
     from orchestrator.study import run_study
 
     cfg = load_config(args.config)
@@ -176,6 +177,7 @@ def _run(args: argparse.Namespace) -> int:
         stages=args.stages,
         fresh=args.fresh,
         rerun_from=args.rerun_from,
+        progress=Console(verbose=args.verbose),
     )
     print(f"hilq: study {cfg.study} finished in {time.perf_counter() - t0:.0f} s: {root}")
     report = StudyPaths(root).report_md
@@ -185,6 +187,7 @@ def _run(args: argparse.Namespace) -> int:
 
 
 def _suite(args: argparse.Namespace) -> int:
+    from orchestrator.progress import Console
     from orchestrator.suite import run_suite, suite_storage, write_suite_report
 
     suite = load_suite(args.suite)
@@ -192,7 +195,13 @@ def _suite(args: argparse.Namespace) -> int:
     if args.report_only:
         path = write_suite_report(suite, suite_storage(suite, args.storage))
     else:
-        path = run_suite(suite, storage=args.storage, address=args.address, stages=args.stages)
+        path = run_suite(
+            suite,
+            storage=args.storage,
+            address=args.address,
+            stages=args.stages,
+            progress=Console(verbose=args.verbose),
+        )
     took = time.perf_counter() - t0
     print(f"hilq: suite {suite.cfg.suite}: {len(suite.studies)} studies in {took:.0f} s")
     print(f"hilq: suite report at {path}")
@@ -411,6 +420,12 @@ def _int_at_least(low: int) -> Callable[[str], int]:
     return parse
 
 
+VERBOSE_HELP = (
+    "print Ray's, Tune's and RLlib's output too (by default it goes to <study>/logs/ and the "
+    "terminal shows one progress line per stage)"
+)
+
+
 def build_parser() -> argparse.ArgumentParser:
     """The argument parser of `hilq`."""
     from orchestrator.paths import STAGES
@@ -445,6 +460,7 @@ def build_parser() -> argparse.ArgumentParser:
         help="wipe and rerun this stage and the later ones, keeping the earlier ones (allowed "
         "when a config change does not affect the earlier stages)",
     )
+    run.add_argument("--verbose", action="store_true", help=VERBOSE_HELP)
     run.set_defaults(func=_run)
 
     suite = sub.add_parser(
@@ -466,6 +482,7 @@ def build_parser() -> argparse.ArgumentParser:
         action="store_true",
         help="run nothing: write the suite's report from the studies' finished reports",
     )
+    suite.add_argument("--verbose", action="store_true", help=VERBOSE_HELP)
     suite.set_defaults(func=_suite)
 
     validate = sub.add_parser(

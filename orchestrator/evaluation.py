@@ -30,6 +30,7 @@ from core.replay import Play, prefix_key, run_shared
 from core.rollout import LoopConfig, LoopResult, add_stats, run_episodes
 from envs.spec import EnvSpec
 from estimators.base import StageOutputs
+from orchestrator.progress import meter
 
 
 class EvaluationError(RuntimeError):
@@ -356,6 +357,7 @@ def evaluate(
     attempts: collections.Counter[tuple[str, str]] = collections.Counter()
     t0, done_eps, failures = time.perf_counter(), 0, []
     stats: dict[str, int] = {}
+    episodes = meter(progress, "evaluate", total, "episodes")
     while queue or pending:
         while queue and idle:
             group, slot = queue.popleft(), idle.pop()
@@ -386,11 +388,13 @@ def evaluate(
             on_shard(summary)
         rate = done_eps / max(time.perf_counter() - t0, 1e-9)
         arms = summary["arm"] if len(summary["arm"]) <= 60 else f"{summary['arm'][:57]}..."
-        progress(
-            f"evaluate: {done_eps}/{total} episodes ({rate:.1f} episodes/s), "
+        episodes.update(
+            done_eps,
+            note=f"evaluate: {done_eps}/{total} episodes ({rate:.1f} episodes/s), "
             f"last {summary.get('shards', 1)} shard(s) {arms}: {summary.get('success', 0)}/"
-            f"{summary['episodes']} successes (node {summary.get('node', '?')})"
+            f"{summary['episodes']} successes (node {summary.get('node', '?')})",
         )
+    episodes.close()
     for actor in actors:
         ray.kill(actor)
     if failures:

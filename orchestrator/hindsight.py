@@ -18,6 +18,7 @@ from core import help_data
 from core.rollout import LoopConfig, add_stats
 from envs.spec import EnvSpec
 from orchestrator.evaluation import SeedRange
+from orchestrator.progress import meter
 
 SPLIT = "test"
 
@@ -100,6 +101,7 @@ def run_hindsight(
     t0, episodes, replays, stats = time.perf_counter(), 0, 0, {}
     total = sum(s.n_episodes for s in todo)
     failures = []
+    counter = meter(progress, "hindsight", total, "episodes")
     while pending:
         (ready,), _ = ray.wait(list(pending), num_returns=1)
         shard = pending.pop(ready)
@@ -111,11 +113,13 @@ def run_hindsight(
         episodes += summary["episodes"]
         replays += summary["replays"]
         add_stats(stats, summary["stats"])
-        progress(
-            f"hindsight: {episodes}/{total} episodes, last {shard.agent}/{shard.name}: "
-            f"{summary['replays']} replays, {summary['rescues']} rescue a failure "
-            f"({summary['seconds']:.0f} s)"
+        counter.update(
+            episodes,
+            note=f"hindsight: {episodes}/{total} episodes ({replays} replays), last "
+            f"{shard.agent}/{shard.name}: {summary['replays']} replays, {summary['rescues']} "
+            f"rescue a failure ({summary['seconds']:.0f} s)",
         )
+    counter.close()
     if failures:
         raise HindsightError(f"{len(failures)} hindsight shard(s) failed: {failures[0]}")
     return {

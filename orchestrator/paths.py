@@ -123,6 +123,11 @@ class StudyPaths:
         return self.console_data / f"{arm}.json"
 
     @property
+    def logs(self) -> Path:
+        """Each `hilq run`'s full output (Ray, Tune, RLlib), one `run-<time>.log` a run."""
+        return self.root / "logs"
+
+    @property
     def report_md(self) -> Path:
         """Report stage: the report."""
         return self.stage("report") / "report.md"

@@ -44,6 +44,7 @@ from orchestrator.config import StudyConfig
 from orchestrator.interrupts import check, handle_signals
 from orchestrator.lock import study_lock
 from orchestrator.paths import DONE_FILE, STAGES, StudyError, StudyPaths
+from orchestrator.progress import SECONDS_PER_UNIT, Console, detail, meter
 from orchestrator.stages import stage_name
 
 RUNTIME_KEYS = ("storage", "num_cpus")  # where and how fast, not what: not part of the identity
@@ -294,6 +295,29 @@ class Study:
         chosen = names if ev.handover_methods is None else ev.handover_methods
         return names + [f"{m}{HANDOVER_SEP}{rule}" for rule in ev.handovers for m in chosen]
 
+    # ------------------------------------------------------------------ progress
+    def work(self, stage: str) -> float:
+        """A rough count of a stage's units of work (`progress.SECONDS_PER_UNIT`), from the
+        config alone: for the study's expected remaining time before a stage has run."""
+        cfg, rep = self.cfg, self.cfg.replicates
+        if stage == "train":
+            from orchestrator.training import trial_specs
+
+            trials = trial_specs(cfg.train, rep.count if rep.mode == "independent" else 1)
+            return float(len(trials) * cfg.train.env_steps)
+        if stage == "fit":
+            return float(len(self.agents) * len(self.fits()))
+        reps = len(self.replicates())
+        if stage == "thresholds":  # a pilot, ~9 grid taus and ~3 refined ones per tuned name
+            return float(reps * (12 * len(self.tuned_names()) + 1) * cfg.thresholds.episodes)
+        if stage == "evaluate":
+            arms = len(dict.fromkeys([*cfg.methods, *self.tuned_names()])) + 2
+            splits = 1 + len(cfg.evaluation.conditions)
+            return float(reps * arms * splits * cfg.evaluation.episodes)
+        if stage == "hindsight":
+            return float(reps * cfg.hindsight.episodes)
+        return 1.0
+
     # ------------------------------------------------------------------ stages
     def run_train(self) -> dict[str, Any]:
         """Stage 1: the Tune trials."""
@@ -332,11 +356,15 @@ class Study:
         loop = self.cfg.evaluation.loop()
         # An unregularised agent acts only in Table 2's epinet arm: no other fit is read of it.
         unregularized = {r.unregularized for r in self.replicates() if r.unregularized}
-        for agent in self.agents:
-            policy = None
-            for fit in fits:
-                if agent in unregularized and fit != "epinet":
-                    continue
+        jobs = [
+            (agent, fit)
+            for agent in self.agents
+            for fit in fits
+            if agent not in unregularized or fit == "epinet"
+        ]
+        policies: dict[str, Any] = {}
+        with meter(self.progress, "fit", len(jobs), "fits") as done:
+            for agent, fit in jobs:
                 path, spec = self.paths.fit_params(fit, agent), specs[fit]
                 key = agent if fit == "epinet" else f"{agent}.{fit}"
                 wanted = json.dumps(self.fit_identity(fit, agent), sort_keys=True)
@@ -344,10 +372,13 @@ class Study:
                 if path.exists() and recorded.exists() and recorded.read_text() == wanted:
                     self.progress(f"{fit}[{agent}]: unchanged, kept {path.name}")
                     out[key] = {"kept": True}
+                    done.update(add=1)
                     continue
-                policy = policy or Policy.from_checkpoint(ckpts[agent])
+                if agent not in policies:  # one policy per agent, for all of its fits
+                    policies.clear()
+                    policies[agent] = Policy.from_checkpoint(ckpts[agent])
                 job = FitJob(
-                    agent, policy, path, self.cfg.fit_config(fit),
+                    agent, policies[agent], path, self.cfg.fit_config(fit),
                     getattr(self.cfg.seeds, spec.seeds), loop, self.cfg.env_spec,
                 )  # fmt: skip
                 summary = dict(spec.run(job))
@@ -355,6 +386,7 @@ class Study:
                 atomic_write(recorded, wanted)
                 out[key] = summary
                 self.progress(f"{fit}[{agent}]: {message}" if message else f"{fit}[{agent}]: done")
+                done.update(add=1)
         return out
 
     def threshold_templates(self) -> tuple[list[Arm], list[tuple[Arm, str]]]:
@@ -391,7 +423,7 @@ class Study:
             cfg.rule,
             cfg.query_band,
             cfg.target_queries,
-            lambda points, phase: th.run_grid(points, validation, phase),
+            lambda points, phase: th.run_grid(points, validation, phase, self.progress),
             lambda arm_id: th.pilot_scores(root, arm_id),
             expert=self.arm(ORACLE_ALONE, None, tau=-math.inf),
             alpha=cfg.cost_alpha,
@@ -399,11 +431,13 @@ class Study:
         th.save(self.paths.threshold_grid, self.paths.selected, grid, selected)
         for name, chosen in sorted(selected.items()):
             row = grid[grid.arm == chosen["arm"]].iloc[-1]
-            self.progress(
+            detail(
+                self.progress,
                 f"thresholds: {name} tau={chosen['tau']:.4g} ({chosen['arm']}) -> "
                 f"{row.queries_per_episode:.3f} queries/ep, accuracy {row.querying_accuracy:.3f} "
-                "(validation)"
+                "(validation)",
             )
+        self.progress(f"thresholds: {len(selected)} taus chosen ({self.paths.selected})")
         return {"selected": selected}
 
     def test_arms(self) -> list[Arm]:
@@ -535,18 +569,28 @@ def _run_locked(
     todo = _stages_to_run(cfg, root, wanted, fresh, rerun_from)  # again, under the lock
     prepare_folder(cfg, root, fresh, rerun_from, progress)
     study = Study(cfg, root, progress)
-    for stage in STAGES:
-        if stage in wanted and stage not in todo:
-            progress(f"stage {stage}: already done, skipped")
-    needs_ray = any(stages.STAGES[s].uses_ray for s in todo)
-    session = ray_session(address, cfg.num_cpus) if needs_ray else contextlib.nullcontext()
-    with session, handle_signals():  # after ray.init, which sets its own SIGTERM exit
-        for stage in todo:
-            t0 = time.perf_counter()
-            progress(f"stage {stage}: running")
-            info = stages.STAGES[stage].run(study)
-            wall = time.perf_counter() - t0
-            check(f"stage {stage}")  # a signal during the stage: never mark it done
-            study.paths.mark_done(stage, {"wall_s": wall, "finished": time.time(), **info})
-            progress(f"stage {stage}: done in {wall:.1f} s")
+    console = progress if isinstance(progress, Console) else None
+    # A console's run keeps its full output (Ray's, Tune's, RLlib's) in the study's logs/.
+    log = console.capture(study.paths.logs) if console else contextlib.nullcontext()
+    with log:
+        for stage in STAGES:
+            if stage in wanted and stage not in todo:
+                progress(f"stage {stage}: already done, skipped")
+        if console is not None:
+            console.plan({s: study.work(s) * SECONDS_PER_UNIT[s] for s in todo})
+        needs_ray = any(stages.STAGES[s].uses_ray for s in todo)
+        session = ray_session(address, cfg.num_cpus) if needs_ray else contextlib.nullcontext()
+        with session, handle_signals():  # after ray.init, which sets its own SIGTERM exit
+            for stage in todo:
+                t0 = time.perf_counter()
+                progress(f"stage {stage}: running")
+                if console is not None:
+                    console.stage_started(stage)
+                info = stages.STAGES[stage].run(study)
+                wall = time.perf_counter() - t0
+                check(f"stage {stage}")  # a signal during the stage: never mark it done
+                study.paths.mark_done(stage, {"wall_s": wall, "finished": time.time(), **info})
+                if console is not None:
+                    console.stage_finished(wall)
+                progress(f"stage {stage}: done in {wall:.1f} s")
     return root

@@ -59,6 +59,7 @@ from core.rollout import LoopConfig
 from envs.spec import EnvSpec
 from orchestrator.evaluation import Artifacts, EvalWorker, Shard, make_shards, shard_groups
 from orchestrator.interrupts import Interrupted, tune_fit
+from orchestrator.progress import meter
 
 AUTO = "auto"
 SPLIT = "validation"
@@ -165,12 +166,18 @@ def group_name(group: Sequence[Shard]) -> str:
     return f"{group[0].arm.agent}-{group[0].name}"
 
 
-def run_grid(points_: Sequence[GridPoint], validation: Validation, name: str) -> pd.DataFrame:
+def run_grid(
+    points_: Sequence[GridPoint],
+    validation: Validation,
+    name: str,
+    progress: Callable[[str], None] = print,
+) -> pd.DataFrame:
     """One Tune trial per shard group (an agent's arms on one seed range); the grid rows,
     read back from disk."""
     from ray import tune
 
     from orchestrator.training import legacy_tune_output
+    from orchestrator.tune_progress import MeterCallback, bind
 
     by_id = {p.arm.id: p for p in points_}
     if len(by_id) != len(points_):
@@ -204,10 +211,19 @@ def run_grid(points_: Sequence[GridPoint], validation: Validation, name: str) ->
                 parameter_columns={"group": "agent-seeds"},
                 max_report_frequency=30,
             ),
+            callbacks=[MeterCallback(f"thresholds-{name}")],
             verbose=1,
         ),
     )
-    with legacy_tune_output():
+
+    def arms_done(result: dict[str, Any]) -> float:
+        return float(result.get("arms", 0)) if result.get("done") else 0.0
+
+    with (
+        meter(progress, f"thresholds {name}", len(points_), "arms") as arms,
+        bind(f"thresholds-{name}", arms, arms_done),
+        legacy_tune_output(),
+    ):
         grid = tune_fit(tuner)
 
     def group_of(result: Any) -> str:

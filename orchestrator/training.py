@@ -37,6 +37,7 @@ from orchestrator.callbacks import (
 from orchestrator.config import TrainConfig
 from orchestrator.interrupts import Interrupted, tune_fit
 from orchestrator.paths import CHECKPOINTS_FILE, CURVES_FILE
+from orchestrator.progress import meter
 
 ENV_NAME = "hilq_hazard_grid"
 TRIAL_KEY = "hilq_trial"  # in env_config: which trial this is
@@ -277,9 +278,21 @@ def _trial_of(result: Any) -> str:
 
 def _steps_of(result: Any) -> int:
     """The env steps a trial reached by its last report (0 when it never reported)."""
-    metrics = result.metrics or {}
+    return steps_in(result.metrics or {})
+
+
+def steps_in(metrics: Mapping[str, Any]) -> int:
+    """The env steps in one reported result (0 in none)."""
     section, key = STEPS_KEY.split("/")  # Tune hands results back nested
-    return int(metrics.get(section, {}).get(key, metrics.get(STEPS_KEY, 0)))
+    return int((metrics.get(section) or {}).get(key, metrics.get(STEPS_KEY, 0)) or 0)
+
+
+def _trial_note(trial: Any, result: Mapping[str, Any]) -> str:
+    """A log line per trial result: its name, steps and success so far."""
+    runners = result.get("env_runners") or {}
+    success = runners.get("hilq_success", math.nan)
+    name = trial.config.get("env_config", {}).get(TRIAL_KEY, "?") if trial.config else "?"
+    return f"train: {name} at {steps_in(result)} env steps, success {success:.3f}"
 
 
 def _resolve_trainable():
@@ -315,6 +328,8 @@ def run_training(
     experiment = storage / name
     space = space if space is not None else param_space(cfg, specs)
     trainable = _resolve_trainable()
+    from orchestrator.tune_progress import MeterCallback, bind
+
     if tune.Tuner.can_restore(str(experiment)):
         progress(f"train: resuming the Tune experiment in {experiment}")
         tuner = tune.Tuner.restore(
@@ -340,10 +355,16 @@ def run_training(
                 ),
                 failure_config=tune.FailureConfig(max_failures=cfg.max_failures),
                 progress_reporter=progress_table(),
+                callbacks=[MeterCallback(name)],
                 verbose=1,
             ),
         )
-    with legacy_tune_output():
+    total = cfg.env_steps * len(specs)
+    with (
+        meter(progress, "train", total, "env steps") as steps,
+        bind(name, steps, lambda r: min(steps_in(r), cfg.env_steps), _trial_note),
+        legacy_tune_output(),
+    ):
         results = tune_fit(tuner)
     failed = [_trial_of(r) for r in results if r.error is not None]
     if failed:

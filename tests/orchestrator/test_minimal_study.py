@@ -144,3 +144,17 @@ def test_a_condition_s_report_is_recomputed_from_its_own_rows(minimal):
     assert "## The paper's claims by test condition" in main
     assert conditions.NO_CLAIMS in main  # random and entropy: no claim of the paper
     assert "`more_lava`: `HILQ/HazardGrid-7x7-v0` (n_lava=4)" in main
+
+
+def test_the_terminal_shows_hilq_lines_and_the_study_log_keeps_the_rest(minimal):
+    root, run = minimal
+    (log,) = sorted((root / "logs").glob("run-*.log"))
+    kept, shown = log.read_text(), run.stdout + run.stderr
+    assert f"hilq: full log in {log}" in run.stdout
+    for noise in ("Started a local Ray instance", "== Status ==", "new API stack"):
+        assert noise in kept and noise not in shown, noise  # Ray, Tune, RLlib: the log only
+    for stage in STAGES:
+        assert f"stage {stage}: done in" in kept
+    assert "train: 512/512 env steps in " in run.stdout  # each stage's counter, at its end
+    assert "evaluate: 160/160 episodes in " in run.stdout
+    assert len(run.stdout.splitlines()) <= 30, run.stdout
