@@ -51,6 +51,7 @@ from minigrid.core.grid import Grid
 from minigrid.core.world_object import Ball, Goal, Wall
 from minigrid.envs import DynamicObstaclesEnv as StockDynamicObstaclesEnv
 
+from envs import checks
 from envs.protocol import OracleAnswer
 
 Cell = tuple[int, int]
@@ -72,6 +73,9 @@ TIE_TOL = 1e-9
 # The exact tables hold (max_steps + 1) x 4 x (agent cell, obstacle cells) float64 values and
 # uint8 masks: bounded so that one table stays within a few hundred MB (6x6 with 3: 19.0M).
 MAX_EXACT_ENTRIES = 2**25
+# A room's side (walls included): a free cell besides the start and the goal at least, up to
+# the largest stock MiniGrid registers (5, 6, 8 and 16).
+MIN_SIZE, MAX_SIZE = 4, 16
 
 OracleKind = Literal["astar", "optimal"]
 
@@ -118,6 +122,13 @@ def is_interior(width: int, height: int, cell: Cell) -> bool:
 def goal_of(width: int, height: int) -> Cell:
     """The goal's cell: the bottom-right interior corner (as stock)."""
     return width - 2, height - 2
+
+
+def max_obstacles(size: int) -> int:
+    """The most obstacles a `size` x `size` room holds as asked: stock MiniGrid keeps
+    `n <= size / 2 + 1` (it reduces more to size / 2), and each needs a free cell of its own
+    besides the agent's (more would make the stock placement loop forever)."""
+    return min(size // 2 + 1, len(free_cells(size, size)) - 1)
 
 
 def free_cells(width: int, height: int) -> tuple[Cell, ...]:
@@ -281,14 +292,37 @@ class DynamicObstaclesEnv(StockDynamicObstaclesEnv):
         random_start_dir_prob: float = 0.0,
         **kwargs: Any,
     ) -> None:
-        """The stock room (stock defaults), with HILQ's spaces and shaping discount."""
-        if not 0.0 <= random_start_dir_prob <= 1.0:
-            raise ValueError(
-                f"random_start_dir_prob must be in [0, 1], got {random_start_dir_prob}"
-            )
-        self.random_start_dir_prob = float(random_start_dir_prob)
+        """The stock room (stock defaults), with HILQ's spaces and shaping discount.
+
+        Every kwarg is checked here, with the kwarg, the value and what is allowed: none is
+        clamped (stock MiniGrid silently reduces too many obstacles to size / 2, and plays a
+        negative count as none), so the env built is the one the kwargs ask for."""
+        size = checks.integer(
+            "size", size, MIN_SIZE, MAX_SIZE,
+            "walls included; stock MiniGrid registers 5, 6, 8 and 16",
+        )  # fmt: skip
+        n_obstacles = checks.integer(
+            "n_obstacles", n_obstacles, 0, max_obstacles(size),
+            f"in a {size}x{size} room: at most size // 2 + 1, as stock MiniGrid keeps, and "
+            "one free cell each besides the agent's",
+        )  # fmt: skip
         if agent_start_pos is not None:
-            agent_start_pos = (int(agent_start_pos[0]), int(agent_start_pos[1]))
+            agent_start_pos = checks.cell("agent_start_pos", agent_start_pos)
+            if agent_start_pos not in free_cells(size, size):
+                raise ValueError(
+                    f"agent_start_pos {agent_start_pos} must be an interior cell of the {size}x"
+                    f"{size} room other than the goal {goal_of(size, size)} (or null: random)"
+                )
+        agent_start_dir = checks.integer(
+            "agent_start_dir", agent_start_dir, 0, 3, "0 east, 1 south, 2 west, 3 north"
+        )
+        agent_view_size = checks.odd_view("agent_view_size", agent_view_size)
+        if max_steps is not None:
+            max_steps = checks.integer("max_steps", max_steps, 1, None, "default: 4 * size**2")
+        shaping_gamma = checks.real("shaping_gamma", shaping_gamma, 0, 1)
+        self.random_start_dir_prob = checks.real(
+            "random_start_dir_prob", random_start_dir_prob, 0, 1
+        )
         super().__init__(
             size=size,
             agent_start_pos=agent_start_pos,

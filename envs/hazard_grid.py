@@ -15,6 +15,8 @@ from minigrid.core.mission import MissionSpace
 from minigrid.core.world_object import Ball, Goal, Lava, Wall
 from minigrid.minigrid_env import MiniGridEnv
 
+from envs import checks
+
 Cell = tuple[int, int]
 
 LEFT, RIGHT, FORWARD = 0, 1, 2
@@ -297,19 +299,20 @@ class HazardGridEnv(MiniGridEnv):
         agent_view_size: int = 5,
         **kwargs: Any,
     ):
-        if not 5 <= size <= MAX_SIZE:
-            raise ValueError(
-                f"size must be in 5..{MAX_SIZE} (a 3x3 interior around the centre at least; the "
-                f"paper's room is 7), got {size}"
-            )
-        if not 1 <= max_steps <= MAX_STEPS:
-            raise ValueError(f"max_steps must be in 1..{MAX_STEPS} (paper: 100), got {max_steps}")
+        # Every kwarg is checked here, with the kwarg, the value and what is allowed: none is
+        # clamped or replaced (the study config refuses an env that does not keep its kwargs).
+        size = checks.integer(
+            "size", size, 5, MAX_SIZE,
+            "a 3x3 interior around the centre at least; the paper's room is 7",
+        )  # fmt: skip
+        max_steps = checks.integer("max_steps", max_steps, 1, MAX_STEPS, "paper: 100")
+        agent_view_size = checks.odd_view("agent_view_size", agent_view_size)
         mid = size // 2
-        self.agent_start_pos: Cell = tuple(agent_start_pos) if agent_start_pos else (mid, 1)
-        self.goal_pos: Cell = tuple(goal_pos) if goal_pos else (mid, size - 2)
-        self.agent_start_dir = int(agent_start_dir)
-        if self.agent_start_dir not in range(4):
-            raise ValueError(f"agent_start_dir must be in 0..3, got {agent_start_dir}")
+        self.agent_start_pos: Cell = (
+            checks.cell("agent_start_pos", agent_start_pos) if agent_start_pos else (mid, 1)
+        )
+        self.goal_pos: Cell = checks.cell("goal_pos", goal_pos) if goal_pos else (mid, size - 2)
+        self.agent_start_dir = checks.integer("agent_start_dir", agent_start_dir, 0, 3)
         for name, cell in (("agent_start_pos", self.agent_start_pos), ("goal_pos", self.goal_pos)):
             if not is_interior(size, size, cell):
                 raise ValueError(f"{name} {cell} is not an interior cell of a {size}x{size} grid")
@@ -321,14 +324,13 @@ class HazardGridEnv(MiniGridEnv):
             for x in range(mid - 1, mid + 2)
             if (x, y) not in (self.agent_start_pos, self.goal_pos)
         )
-        if not 0 <= n_lava <= len(self.lava_region):
-            raise ValueError(f"n_lava must be in 0..{len(self.lava_region)}, got {n_lava}")
-        if n_balls not in (0, 1):
-            raise ValueError(f"n_balls must be 0 or 1, got {n_balls}")
-        if not 0.0 <= random_start_dir_prob <= 1.0:
-            raise ValueError(
-                f"random_start_dir_prob must be in [0, 1], got {random_start_dir_prob}"
-            )
+        n_lava = checks.integer(
+            "n_lava", n_lava, 0, len(self.lava_region),
+            "lava is drawn in the central 3x3, start and goal excepted",
+        )  # fmt: skip
+        n_balls = checks.integer("n_balls", n_balls, 0, 1, "the room has one ball or none")
+        random_start_dir_prob = checks.real("random_start_dir_prob", random_start_dir_prob, 0, 1)
+        shaping_gamma = checks.real("shaping_gamma", shaping_gamma, 0, 1)
         self.n_lava = int(n_lava)
         self.n_balls = int(n_balls)
         self.random_start_dir_prob = float(random_start_dir_prob)

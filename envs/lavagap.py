@@ -22,6 +22,7 @@ from minigrid.core.grid import Grid
 from minigrid.core.world_object import Goal, Lava
 from minigrid.envs import LavaGapEnv as StockLavaGapEnv
 
+from envs import checks
 from envs.protocol import OracleAnswer
 
 Cell = tuple[int, int]
@@ -265,21 +266,18 @@ class LavaGapEnv(StockLavaGapEnv):
         random_start_dir_prob: float = 0.0,
         **kwargs: Any,
     ):
-        size = operator.index(size)  # TypeError for floats and strings
-        if not 0.0 <= random_start_dir_prob <= 1.0:
-            raise ValueError(
-                f"random_start_dir_prob must be in [0, 1], got {random_start_dir_prob}"
-            )
-        self.random_start_dir_prob = float(random_start_dir_prob)
-        if not MIN_SIZE <= size <= MAX_SIZE:
-            raise ValueError(f"size must be in {MIN_SIZE}..{MAX_SIZE}, got {size}")
-        agent_view_size = operator.index(agent_view_size)
-        if agent_view_size < 3 or agent_view_size % 2 == 0:
-            raise ValueError(f"agent_view_size must be odd and at least 3, got {agent_view_size}")
+        # Every kwarg is checked here, with the kwarg, the value and what is allowed: none is
+        # clamped or replaced (the study config refuses an env that does not keep its kwargs).
+        size = checks.integer(
+            "size", size, MIN_SIZE, MAX_SIZE,
+            "stock MiniGrid asserts 5; the oracle's tables stay small up to 15",
+        )  # fmt: skip
+        random_start_dir_prob = checks.real("random_start_dir_prob", random_start_dir_prob, 0, 1)
+        self.random_start_dir_prob = random_start_dir_prob
+        agent_view_size = checks.odd_view("agent_view_size", agent_view_size)
         if max_steps is not None:
-            max_steps = operator.index(max_steps)
-            if max_steps < 1:
-                raise ValueError(f"max_steps must be at least 1, got {max_steps}")
+            max_steps = checks.integer("max_steps", max_steps, 1, None, "default: 4 * size**2")
+        shaping_gamma = checks.real("shaping_gamma", shaping_gamma, 0, 1)
         self.shaping_gamma = float(shaping_gamma)
         super().__init__(
             size=size,

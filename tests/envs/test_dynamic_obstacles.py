@@ -740,3 +740,62 @@ def test_six_by_six_exact_ceiling_and_astar():
 def test_astar_on_eight_by_eight():
     causes, risky = astar_episodes("HILQ/MiniGrid-Dynamic-Obstacles-8x8-v0", 300)
     assert risky == 0 and causes.count("goal") / 300 >= 0.97
+
+
+@pytest.mark.parametrize(
+    ("kwargs", "error", "message"),
+    [
+        # stock MiniGrid plays a negative count as none and reduces too many to size / 2
+        ({"size": 6, "n_obstacles": -3}, ValueError, r"n_obstacles must be in 0\.\.4 .*got -3"),
+        ({"size": 5, "n_obstacles": 1_000_000}, ValueError, r"n_obstacles must be in 0\.\.3 "),
+        ({"size": 6, "n_obstacles": 5}, ValueError, r"in a 6x6 room: at most size // 2 \+ 1"),
+        ({"size": 4, "n_obstacles": 3}, ValueError, "one free cell each"),  # stock never ends
+        # an empty reason before (MiniGrid's bare assert), Python's comparison error for a str
+        ({"size": -5}, ValueError, r"size must be in 4\.\.16 \(walls included.*got -5"),
+        ({"size": "6"}, TypeError, r"size must be an integer in 4\.\.16 .*'6' \(str\)"),
+        ({"n_obstacles": "four"}, TypeError, r"n_obstacles must be an integer .*'four' \(str\)"),
+        ({"n_obstacles": 2.0}, TypeError, r"n_obstacles must be an integer .*2\.0 \(float\)"),
+        ({"n_obstacles": True}, TypeError, r"n_obstacles must be an integer .*True \(bool\)"),
+        ({"agent_start_pos": (3, 3)}, ValueError, r"agent_start_pos \(3, 3\) must be .* goal"),
+        ({"agent_start_pos": (0, 1)}, ValueError, "must be an interior cell"),
+        ({"agent_start_pos": "ab"}, TypeError, "agent_start_pos must be a cell"),
+        ({"agent_start_dir": 4}, ValueError, r"agent_start_dir must be in 0\.\.3"),
+        ({"agent_view_size": 4}, ValueError, "agent_view_size must be odd"),
+        ({"max_steps": 0}, ValueError, r"max_steps must be in 1\.\.inf"),
+        ({"shaping_gamma": "0.9"}, TypeError, r"shaping_gamma must be a number in \[0, 1\]"),
+    ],
+)
+def test_kwargs_the_stock_env_would_clamp_or_misread_are_refused_with_the_reason(
+    kwargs, error, message
+):
+    # Through the registry (the 5x5 id's own kwargs under these), as a study builds it.
+    with pytest.raises(error, match=message):
+        make(FIVE, **kwargs)
+
+
+def test_every_accepted_obstacle_count_is_the_one_built_and_played():
+    from envs.dynamic_obstacles import MAX_SIZE, MIN_SIZE, max_obstacles
+
+    assert max_obstacles(5) == 3 and max_obstacles(8) == 5 and max_obstacles(4) == 2
+    for size in (MIN_SIZE, 5, 6, 8, MAX_SIZE):
+        for n in range(max_obstacles(size) + 1):
+            env = make(FIVE, size=size, n_obstacles=n)
+            env.reset(seed=size + n)
+            # stock MiniGrid keeps each of these counts too (no clamp at the bound)
+            assert env.n_obstacles == StockEnv(size=size, n_obstacles=n).n_obstacles == n
+            assert len(env.state().obstacles) == n
+        with pytest.raises(ValueError, match="n_obstacles must be in"):
+            make(FIVE, size=size, n_obstacles=max_obstacles(size) + 1)
+
+
+def test_a_built_env_that_changed_a_kwarg_is_named_by_the_honour_check():
+    # Stock MiniGrid clamps: the check names the kwarg, the value asked and the one built.
+    from envs.checks import not_honoured
+
+    stock = StockEnv(size=6, n_obstacles=1_000_000)
+    assert not_honoured(stock, {"size": 6, "n_obstacles": 1_000_000}) == [
+        "n_obstacles: asked 1000000, built 3"
+    ]
+    # Ours keeps every kwarg it accepts (None asks for the default: nothing to compare).
+    asked = {"size": 6, "n_obstacles": 4, "agent_start_pos": (2, 3), "max_steps": None}
+    assert not_honoured(make(SIX, **asked), asked) == []

@@ -304,6 +304,31 @@ def test_invalid_construction_is_refused():
         HazardGridEnv().reset(seed=0, options={"lavas": []})
 
 
+@pytest.mark.parametrize(
+    ("kwargs", "error", "message"),
+    [
+        # Python's "'<=' not supported between ..." before: now the kwarg, the range, the value
+        ({"n_lava": "four"}, TypeError, r"n_lava must be an integer in 0\.\.9 .*'four' \(str\)"),
+        ({"n_lava": 10}, ValueError, r"n_lava must be in 0\.\.9 \(lava is drawn in the central"),
+        ({"n_balls": True}, TypeError, r"n_balls must be an integer in 0\.\.1 .*True \(bool\)"),
+        ({"size": 7.5}, TypeError, r"size must be an integer in 5\.\.15 .*7\.5 \(float\)"),
+        ({"max_steps": "100"}, TypeError, r"max_steps must be an integer in 1\.\.1000"),
+        ({"agent_start_dir": 1.5}, TypeError, r"agent_start_dir must be an integer in 0\.\.3"),
+        ({"agent_start_pos": [3, "1"]}, TypeError, "agent_start_pos must be a cell"),
+        ({"goal_pos": [1, 2, 3]}, TypeError, "goal_pos must be a cell"),
+        ({"agent_view_size": 6}, ValueError, "agent_view_size must be odd"),
+        # converted silently before: float("0.9") took a string
+        ({"shaping_gamma": "0.9"}, TypeError, r"shaping_gamma must be a number in \[0, 1\]"),
+        ({"shaping_gamma": 1.5}, ValueError, r"shaping_gamma must be in \[0, 1\], got 1\.5"),
+    ],
+)
+def test_mistyped_or_out_of_range_kwargs_name_the_kwarg_the_value_and_what_is_allowed(
+    kwargs, error, message
+):
+    with pytest.raises(error, match=message):
+        HazardGridEnv(**kwargs)
+
+
 def test_would_terminate_agrees_with_step_and_leaves_env_untouched():
     rng = np.random.default_rng(5)
     agreements = {True: 0, False: 0}

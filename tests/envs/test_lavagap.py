@@ -510,6 +510,22 @@ def test_bad_constructor_arguments_are_refused(kwargs, error):
         LavaGapEnv(**kwargs)
 
 
+@pytest.mark.parametrize(
+    ("kwargs", "error", "message"),
+    [
+        ({"size": "7"}, TypeError, r"size must be an integer in 5\.\.15 .*'7' \(str\)"),
+        ({"size": 16}, ValueError, r"size must be in 5\.\.15 \(stock MiniGrid asserts 5"),
+        ({"size": 7, "agent_view_size": 7.0}, TypeError, "agent_view_size must be an integer"),
+        ({"size": 7, "agent_view_size": 4}, ValueError, "agent_view_size must be odd"),
+        ({"size": 7, "max_steps": True}, TypeError, "max_steps must be an integer"),
+        ({"size": 7, "shaping_gamma": "x"}, TypeError, "shaping_gamma must be a number"),
+    ],
+)
+def test_refused_kwargs_say_which_kwarg_and_what_is_allowed(kwargs, error, message):
+    with pytest.raises(error, match=message):
+        LavaGapEnv(**kwargs)
+
+
 def test_reset_options_are_refused():
     with pytest.raises(ValueError, match="no reset options"):
         LavaGapEnv(size=5).reset(seed=0, options={"lava": []})
