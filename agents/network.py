@@ -24,6 +24,11 @@ from agents.gru_autograd import gru_layer_packed
 from agents.packing import Packing
 
 CONCRETE_DTYPES = ("float32", "bfloat16")
+# The widest egocentric view the network reads: 31 covers the largest registered room (16x16,
+# walls included) from any cell of it. The CNN's activations and the pooling matrix grow with
+# the view's area (38x the paper's 5x5 at 31; a 1001-wide view would need ~200 GB of
+# activations per 512-step minibatch), so a wider view fails in training, not here.
+MAX_VIEW = 31
 COMPUTE_DTYPES = (*CONCRETE_DTYPES, "auto")
 
 # Per GRU layer (w_ih [K, 3H, I], w_hh [K, 3H, H], b_ih [K, 3H], b_hh [K, 3H]); per linear layer
@@ -82,6 +87,11 @@ class NetworkConfig:
                 raise ValueError(f"NetworkConfig.{f.name} must be positive, got {value!r}")
         if len(self.obs_scale) != self.obs_shape[-1]:
             raise ValueError("NetworkConfig.obs_scale needs one factor per observation channel")
+        if max(self.obs_shape[:-1]) > MAX_VIEW:
+            raise ValueError(
+                f"the network reads views of at most {MAX_VIEW}x{MAX_VIEW} cells (its CNN's "
+                f"activations grow with the view's area), got {self.obs_shape[:-1]}"
+            )
 
     @property
     def cnn_features(self) -> int:

@@ -244,3 +244,17 @@ def test_config_is_validated():
     assert NetworkConfig.from_dict(NetworkConfig(head_hidden=8).to_dict()).head_hidden == 8
     with pytest.raises(ValueError, match="expected observations"):
         PPOGRUNet()(torch.zeros(1, 1, 7, 7, 3, dtype=torch.uint8), torch.zeros(1, 2, 512))
+
+
+def test_a_view_wider_than_the_network_reads_is_refused_and_the_widest_runs():
+    from agents.network import MAX_VIEW
+
+    with pytest.raises(ValueError, match=f"views of at most {MAX_VIEW}x{MAX_VIEW}"):
+        NetworkConfig(obs_shape=(MAX_VIEW + 2, MAX_VIEW + 2, 3))
+    with pytest.raises(ValueError, match="at most"):
+        NetworkConfig(obs_shape=(1001, 1001, 3))
+    wide = dataclasses.replace(SMALL, obs_shape=(MAX_VIEW, MAX_VIEW, 3))
+    net = PPOGRUNet(wide)
+    obs = torch.zeros((2, 1, MAX_VIEW, MAX_VIEW, 3), dtype=torch.uint8)
+    logits, *_ = net(obs, net.initial_state(2))
+    assert logits.shape == (2, 1, 3)
