@@ -2,10 +2,12 @@
 
 from __future__ import annotations
 
+import inspect
 from collections.abc import Mapping
 from dataclasses import dataclass
 from typing import Any
 
+from envs import checks
 from envs.protocol import HilqEnv, Oracle
 from envs.registry import DEFAULT_ENV_ID, EnvEntry, env_entry
 
@@ -42,6 +44,43 @@ class EnvSpec:
     def make(self) -> HilqEnv:
         """A new env (unwrapped: the loop and the oracles read its full state)."""
         return self.entry.make(**self.to_dict())
+
+    def asked(self) -> dict[str, Any]:
+        """The kwargs the constructor is called with: the id's registered ones, then these."""
+        return {**dict(self.entry.kwargs), **self.to_dict()}
+
+    def make_checked(self) -> HilqEnv:
+        """A new env, or `EnvKwargsError` where the built env does not keep the kwargs asked of
+        it (a value it clamped or replaced): each kwarg whose attribute of the same name holds
+        another value is named. The constructor's own refusals propagate."""
+        asked = self.asked()
+        env = self.entry.make(**self.to_dict())
+        wrong = checks.not_honoured(env, asked)
+        if wrong:
+            raise checks.EnvKwargsError(
+                f"the env built does not keep its kwargs ({'; '.join(wrong)}): it changed "
+                "them, so it would not be the env the config names"
+            )
+        return env
+
+    def settings(self) -> dict[str, Any]:
+        """What the built env holds of every constructor kwarg (its defaults included): two
+        specs with the same constructor and settings build the same env, however spelt."""
+        constructor = self.entry.constructor()
+        defaults = {
+            name: p.default
+            for name, p in inspect.signature(constructor).parameters.items()
+            if p.default is not inspect.Parameter.empty
+        }
+        return checks.settings_of(self.make(), {**defaults, **self.asked()})
+
+    def same_env(self, other: EnvSpec) -> bool:
+        """Whether `other` builds the env this spec builds (the same constructor and settings:
+        a spec that spells out the defaults, or another id of the same kwargs, is the same)."""
+        if self == other:
+            return True
+        same_class = self.entry.constructor() is other.entry.constructor()
+        return same_class and self.settings() == other.settings()
 
     def oracle(self) -> Oracle:
         """The env's expert: `query(env, kind, *, horizon) -> OracleAnswer`."""

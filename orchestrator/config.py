@@ -11,8 +11,11 @@ from __future__ import annotations
 import math
 import re
 import reprlib
+import traceback
+from pathlib import Path
 from typing import Annotated, Any, Literal
 
+from gymnasium import spaces
 from pydantic import (
     AfterValidator,
     BaseModel,
@@ -35,7 +38,7 @@ from core.arms import (
 from core.fits import fit_specs, fits_of
 from core.results import CONDITION_NAME
 from core.rollout import Handover, LoopConfig
-from envs.protocol import ProtocolError, check_env_protocol
+from envs.protocol import HilqEnv, ProtocolError, check_env_protocol
 from envs.registry import DEFAULT_ENV_ID, env_entry
 from envs.spec import EnvSpec
 from estimators import EstimatorError, known_methods, make_config, method_spec
@@ -272,25 +275,8 @@ class TrainConfig(_Strict):
         env_id = info.data.get("env")
         if env_id is None:  # the id failed its own check
             return value
-        try:
-            env = EnvSpec.of(value, env_id=env_id).make()
-        # MiniGrid asserts some types; an absurd size fails to allocate (Overflow/MemoryError).
-        except (TypeError, ValueError, AssertionError, OverflowError, MemoryError) as err:
-            raise ValueError(
-                f"{env_id} rejects {short_repr(value)}: {short_text(str(err))}"
-            ) from err
-        try:
-            check_env_protocol(env)
-        except ProtocolError as err:
-            raise ValueError(f"{env_id} with {short_repr(value)}: {err}") from err
-        # The network reads its input and output sizes off the env's spaces; its input
-        # scaling is MiniGrid's three (object, colour, state) channels.
-        channels = env.observation_space.shape[-1]
-        if channels != len(NetworkConfig().obs_scale):
-            raise ValueError(
-                f"{env_id} gives {channels}-channel observations; the agent's network scales "
-                f"MiniGrid's {len(NetworkConfig().obs_scale)} (object, colour, state) channels"
-            )
+        spec = EnvSpec.of(value, env_id=env_id)
+        checked_env(spec, f"{env_id} with {short_repr(value)}")
         return value
 
 
@@ -743,21 +729,17 @@ class _StudyConfigBase(_Strict):
             )
 
     def _check_condition(self, name: str) -> None:
-        """A condition's env builds, keeps the protocol, and its observations and actions are
-        the ones the agents were trained on; it is not training's env itself (the same spec: a
-        condition that spells out training's defaults is not caught)."""
+        """A condition's env builds as asked, keeps the protocol, and its observations and
+        actions are the ones the agents were trained on; it is not training's env itself (the
+        same constructor and settings: spelling out training's defaults is no shift)."""
         spec, train = self.condition_spec(name), self.env_spec
         where = f"evaluation.conditions.{name} ({spec.env_id}, {short_repr(spec.to_dict())})"
-        if spec == train:
-            raise ValueError(f"{where} is the training env itself: a condition is a shift")
-        try:
-            env = spec.make()
-        except (TypeError, ValueError, AssertionError, OverflowError, MemoryError) as err:
-            raise ValueError(f"{where} does not build: {short_text(str(err))}") from err
-        try:
-            check_env_protocol(env)
-        except ProtocolError as err:
-            raise ValueError(f"{where}: {err}") from err
+        env = checked_env(spec, where)
+        if spec.same_env(train):
+            raise ValueError(
+                f"{where} is the training env itself ({train.env_id}, "
+                f"{short_repr(train.to_dict())}, the same settings): a condition is a shift"
+            )
         trained = train.make()
         for what in ("observation_space", "action_space"):
             if getattr(env, what) != getattr(trained, what):
@@ -844,3 +826,55 @@ def _check_plain_values(kwargs: dict[str, Any]) -> None:
             todo += [(key, v, depth + 1) for v in value.values()]
         elif isinstance(value, list | tuple):
             todo += [(key, v, depth + 1) for v in value]
+
+
+# What env constructors raise for kwargs they refuse (MiniGrid asserts some types; an absurd size
+# fails to allocate).
+ENV_BUILD_ERRORS = (TypeError, ValueError, AssertionError, OverflowError, MemoryError)
+
+
+def reason_of(err: BaseException) -> str:
+    """An exception's message, cut; for one without a message (MiniGrid's bare asserts), its
+    type and the line that raised it, so that a refusal never reads as an empty reason."""
+    text = str(err).strip()
+    if text:
+        return short_text(text)
+    frames = traceback.extract_tb(err.__traceback__)
+    if not frames:
+        return f"{type(err).__name__} (no message)"
+    last = frames[-1]
+    line = f": {short_text(last.line, 120)}" if last.line else ""
+    return f"{type(err).__name__} (no message) at {Path(last.filename).name}:{last.lineno}{line}"
+
+
+def checked_env(spec: EnvSpec, where: str) -> HilqEnv:
+    """The env of `spec`, checked as a study uses it, or a ValueError beginning with `where`:
+    it builds with its kwargs as asked (the env's own checks, then that the built env kept
+    every kwarg: nothing clamped or replaced), the agents' network reads its observations
+    (MiniGrid's three channels, a view it can read), and it keeps the protocol (a seeded
+    episode, last: it is the one slow part, and a view too wide is refused before it)."""
+    try:
+        env = spec.make_checked()
+    except ENV_BUILD_ERRORS as err:
+        registered = dict(spec.entry.kwargs)
+        over = f" (over the id's own {short_repr(registered)})" if registered else ""
+        raise ValueError(f"{where}{over} does not build: {reason_of(err)}") from err
+    space = env.observation_space
+    if isinstance(space, spaces.Box) and len(space.shape) == 3:
+        # The network reads its input and output sizes off the env's spaces; its input
+        # scaling is MiniGrid's three (object, colour, state) channels.
+        channels, scale = space.shape[-1], NetworkConfig().obs_scale
+        if channels != len(scale):
+            raise ValueError(
+                f"{where} gives {channels}-channel observations; the agent's network scales "
+                f"MiniGrid's {len(scale)} (object, colour, state) channels"
+            )
+        try:
+            NetworkConfig(obs_shape=tuple(int(n) for n in space.shape))
+        except ValueError as err:
+            raise ValueError(f"{where}: the agents' network cannot read it: {err}") from err
+    try:
+        check_env_protocol(env)
+    except ProtocolError as err:
+        raise ValueError(f"{where}: {err}") from err
+    return env

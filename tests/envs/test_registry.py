@@ -64,3 +64,31 @@ def test_the_exact_ceiling_and_the_optimal_oracle_s_reach_are_per_env():
     assert not env_entry("HILQ/MiniGrid-Dynamic-Obstacles-8x8-v0").feasible()
     assert env_entry("HILQ/MiniGrid-Dynamic-Obstacles-8x8-v0").exact_success_rate() is None
     assert not env_entry(DEFAULT_ENV_ID).feasible(size=15)
+
+
+def test_specs_that_build_the_same_env_are_the_same_however_spelt():
+    paper = EnvSpec()
+    # training's defaults spelt out, or another id of the same constructor and kwargs
+    assert EnvSpec.of({"n_lava": 2}).same_env(paper)
+    assert EnvSpec.of({"n_balls": 0}).same_env(
+        EnvSpec.of({}, env_id="HILQ/HazardGrid-7x7-NoBall-v0")
+    )
+    five = "HILQ/MiniGrid-Dynamic-Obstacles-5x5-v0"
+    # max_steps None is stock's 4 * size**2: 100 in a 5x5 room
+    assert EnvSpec.of({"max_steps": 100}, env_id=five).same_env(EnvSpec.of({}, env_id=five))
+    assert not EnvSpec.of({"n_lava": 3}).same_env(paper)
+    assert not EnvSpec.of({"max_steps": 99}, env_id=five).same_env(EnvSpec.of({}, env_id=five))
+    lavagap = "HILQ/MiniGrid-LavaGapS7-v0"
+    assert not EnvSpec.of({}, env_id=lavagap).same_env(paper)  # another constructor
+    assert EnvSpec.of({"size": 7}, env_id="HILQ/MiniGrid-LavaGapS5-v0").same_env(
+        EnvSpec.of({}, env_id=lavagap)
+    )
+
+
+def test_a_checked_build_refuses_kwargs_the_env_does_not_keep():
+    # The id's registered kwargs are asked too: the 8x8 room's four obstacles do not fit 5x5.
+    eight = EnvSpec.of({"size": 5}, env_id="HILQ/MiniGrid-Dynamic-Obstacles-8x8-v0")
+    with pytest.raises(ValueError, match=r"n_obstacles must be in 0\.\.3 .*got 4"):
+        eight.make_checked()
+    env = EnvSpec.of({"size": 5, "n_obstacles": 3}, env_id=eight.env_id).make_checked()
+    assert env.n_obstacles == 3 and env.width == 5

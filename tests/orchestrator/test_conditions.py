@@ -80,6 +80,61 @@ def test_the_cli_refuses_a_bad_condition_before_anything_runs(tmp_path, capsys):
     assert not (tmp_path / "store").exists()
 
 
+LAVA_GAP = {"env": "HILQ/MiniGrid-LavaGapS7-v0"}
+SIX = "HILQ/MiniGrid-Dynamic-Obstacles-6x6-v0"
+
+
+@pytest.mark.parametrize(
+    ("conditions", "fragment"),
+    [
+        # training's defaults spelt out: the same env, no shift
+        ({"two": {"env_kwargs": {"n_lava": 2}}}, "is the training env itself"),
+        ({"same": {"env": "HILQ/HazardGrid-7x7-v0", "env_kwargs": {"n_balls": 1}}}, "itself"),
+        # kwargs the env would not honour, with the kwarg and what is allowed
+        ({"x": {"env_kwargs": {"n_lava": "four"}}}, r"n_lava must be an integer in 0\.\.9"),
+        ({"x": {"env": SIX, "env_kwargs": {"n_obstacles": -3}}}, r"n_obstacles must be in 0\.\.4"),
+        ({"x": {"env": SIX, "env_kwargs": {"n_obstacles": 10**6}}}, "got 1000000"),
+    ],
+)
+def test_conditions_that_are_no_shift_or_shadow_a_name_are_refused(conditions, fragment):
+    with pytest.raises(ValueError, match=fragment):
+        config(**conditions)
+
+
+def test_another_id_with_training_s_settings_is_no_shift():
+    with pytest.raises(ValueError, match="is the training env itself"):
+        StudyConfig(
+            **BASE,
+            train={"env_kwargs": {"n_balls": 0}},
+            evaluation={"conditions": {"no_ball": {"env": "HILQ/HazardGrid-7x7-NoBall-v0"}}},
+        )
+    # a real shift of the same env validates
+    assert config(more_lava=MORE_LAVA, lava_gap=LAVA_GAP).evaluation.conditions
+
+
+@pytest.mark.parametrize(
+    ("conditions", "fragment"),
+    [
+        ({"two": {"env_kwargs": {"n_lava": 2}}}, "is the training env itself"),
+    ],
+)
+def test_the_cli_refuses_a_condition_named_train_or_equal_to_training(
+    tmp_path, capsys, conditions, fragment
+):
+    from orchestrator.cli import main
+
+    def mutate(data):
+        data["evaluation"]["conditions"] = conditions
+
+    path = smoke_variant(tmp_path, mutate)
+    for command in ("validate", "run"):
+        assert main([command, str(path)]) == 2
+        err = capsys.readouterr().err
+        assert str(path) in err and "evaluation.conditions" in err and fragment in err, err
+        assert "Traceback" not in err
+    assert not (tmp_path / "store").exists()
+
+
 def test_condition_splits_are_named_and_checked():
     assert results.condition_split(None) == "test"
     assert results.condition_split("more_lava") == "test@more_lava"

@@ -106,6 +106,42 @@ def test_sizes_above_their_bound_are_refused_with_the_field(tmp_path, capsys, mu
     assert sorted(tmp_path.rglob("*")) == before
 
 
+def env_of(env_id, **kwargs):
+    return lambda d: d["train"].update(env=env_id, env_kwargs=kwargs)
+
+
+LAVA_GAP = "HILQ/MiniGrid-LavaGapS7-v0"
+OBSTACLES = "HILQ/MiniGrid-Dynamic-Obstacles-6x6-v0"
+
+
+@pytest.mark.parametrize(
+    ("mutate", "why"),
+    [
+        # values the env would clamp or replace: refused with the kwarg and what is allowed
+        (env_of(OBSTACLES, n_obstacles=-3), "n_obstacles must be in 0..4 (in a 6x6 room"),
+        (env_of(OBSTACLES, n_obstacles=1_000_000), "n_obstacles must be in 0..4"),
+        # a view the agents' network cannot read, refused before the protocol's episode
+        (env_of(LAVA_GAP, agent_view_size=1001), "the network reads views of at most 31x31"),
+        # reasons that were none: an empty message, Python's comparison error
+        (env_of(OBSTACLES, size=-5), "size must be in 4..16 (walls included"),
+        (env(n_lava="four"), "n_lava must be an integer in 0..9 (lava is drawn"),
+        # a bare MiniGrid assert still says what failed (the size sets the width): its line
+        (env(width=9), ("AssertionError (no message) at minigrid_env.py:", "assert width is None")),
+    ],
+)
+def test_env_kwargs_the_env_would_not_honour_are_refused_with_a_reason(
+    tmp_path, capsys, mutate, why
+):
+    path = smoke_variant(tmp_path, mutate)
+    for command in ("validate", "run"):
+        assert main([command, str(path)]) == 2
+        err = capsys.readouterr().err
+        whys = (why,) if isinstance(why, str) else why
+        assert str(path) in err and "train.env_kwargs" in err, err
+        assert all(w in err for w in whys) and "Traceback" not in err, err
+    assert not (tmp_path / "store").exists()
+
+
 def test_the_largest_accepted_sizes_validate(tmp_path):
     def edge(d):
         d["evaluation"].update(
