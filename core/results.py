@@ -41,6 +41,12 @@ SPLITS: tuple[str, ...] = ("validation", "test", "console")
 # in that condition's env (a shift from training's), so that every row says where it was played.
 CONDITION_SEP = "@"
 CONDITION_NAME = re.compile(r"^[a-z0-9_]{1,24}$")
+# The name under which reports show training's own env beside the conditions (the claims-by-
+# condition table's column, a suite's `<study>/train`): no condition may take it.
+TRAINING_CONDITION = "train"
+# Names a condition cannot have: training's column, and the splits' names (a column `test`
+# beside `train` would read as training's own test split, `test@test` as a typo).
+RESERVED_CONDITION_NAMES = frozenset({TRAINING_CONDITION, *SPLITS})
 EXPERTS: tuple[str, ...] = ("oracle", "human")  # who acts when the agent asks
 PARTITION_COLUMNS: tuple[str, ...] = ("arm", "split")
 # steps/2 added raw_reward (so success is recomputable from steps alone) and expert_acting;

@@ -36,7 +36,7 @@ from core.arms import (
     UNREG_EPINET,
 )
 from core.fits import fit_specs, fits_of
-from core.results import CONDITION_NAME
+from core.results import CONDITION_NAME, RESERVED_CONDITION_NAMES, TRAINING_CONDITION
 from core.rollout import Handover, LoopConfig
 from envs.protocol import HilqEnv, ProtocolError, check_env_protocol
 from envs.registry import DEFAULT_ENV_ID, env_entry
@@ -474,8 +474,9 @@ class EvaluationStage(LoopConfig):
     )
     conditions: dict[str, ShiftCondition] = Field(
         default_factory=dict,
-        description="test conditions by name: every test arm also runs on the test seeds in "
-        "each condition's env (split `test@<name>`), with the taus chosen on training's",
+        description="test conditions by name (not train, validation, test or console): every "
+        "test arm also runs on the test seeds in each condition's env (split `test@<name>`), "
+        "with the taus chosen on training's",
     )
 
     @field_validator("handovers")
@@ -499,6 +500,14 @@ class EvaluationStage(LoopConfig):
     @classmethod
     def _condition_names(cls, conditions: dict[str, ShiftCondition]) -> dict[str, ShiftCondition]:
         _names_match(list(conditions), CONDITION_NAME, "condition")
+        reserved = sorted(set(conditions) & RESERVED_CONDITION_NAMES)
+        if reserved:
+            raise ValueError(
+                f"condition names {reserved} are reserved: the reports show training's own env "
+                f"as `{TRAINING_CONDITION}` beside the conditions, and "
+                f"{sorted(RESERVED_CONDITION_NAMES - {TRAINING_CONDITION})} name splits; "
+                "name the shift by what it changes (e.g. more_lava)"
+            )
         if len(conditions) > MAX_CONDITIONS:
             raise ValueError(f"{len(conditions)} conditions, at most {MAX_CONDITIONS}")
         # By name: `hilq report` reads the saved config.json (keys sorted) and must give the

@@ -87,6 +87,16 @@ SIX = "HILQ/MiniGrid-Dynamic-Obstacles-6x6-v0"
 @pytest.mark.parametrize(
     ("conditions", "fragment"),
     [
+        # the report's column of training's own env, and the splits' names
+        ({"train": LAVA_GAP}, r"condition names \['train'\] are reserved"),
+        ({"test": LAVA_GAP}, r"\['test'\] are reserved"),
+        ({"validation": MORE_LAVA, "console": MORE_LAVA}, "are reserved"),
+        # names that would break a split (`test@<name>`) or a folder (`conditions/<name>/`)
+        ({"": MORE_LAVA}, "must be 1-24 lower-case"),
+        ({"a/b": MORE_LAVA}, "must be 1-24 lower-case"),
+        ({"a@b": MORE_LAVA}, "must be 1-24 lower-case"),
+        ({"a=b": MORE_LAVA}, "must be 1-24 lower-case"),
+        ({"..": MORE_LAVA}, "must be 1-24 lower-case"),
         # training's defaults spelt out: the same env, no shift
         ({"two": {"env_kwargs": {"n_lava": 2}}}, "is the training env itself"),
         ({"same": {"env": "HILQ/HazardGrid-7x7-v0", "env_kwargs": {"n_balls": 1}}}, "itself"),
@@ -115,6 +125,7 @@ def test_another_id_with_training_s_settings_is_no_shift():
 @pytest.mark.parametrize(
     ("conditions", "fragment"),
     [
+        ({"train": LAVA_GAP}, "reserved"),
         ({"two": {"env_kwargs": {"n_lava": 2}}}, "is the training env itself"),
     ],
 )

@@ -5,14 +5,14 @@ from __future__ import annotations
 
 import pandas as pd
 
-from core import metrics, replicated
+from core import metrics, replicated, results
 from orchestrator import report_replicates as rr
 from orchestrator.report.common import table
 from orchestrator.report.data import StudyData
 from orchestrator.report.sections import claims, header, table1, table2
 from orchestrator.report.writer import ReportWriter
 
-TRAINING = "train"  # the column of training's own env (no condition name can be it)
+TRAINING = results.TRAINING_CONDITION  # the column of training's own env (no condition is it)
 # A condition's report: what its test rows alone decide (the thresholds, the learning curves,
 # hindsight and the console are training's env's, in the main report).
 SUB_SECTIONS = (header, claims, table1, table2)
