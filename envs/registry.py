@@ -4,8 +4,10 @@ Each environment is declared once, as an `EnvEntry`: its id, its constructor and
 kwargs, its oracle (the expert the loop asks), and, where one is feasible, its exact success
 ceiling. The built-in ones are declared below; other installed packages add theirs through the
 `hilq.envs` entry point group (an entry point names an `EnvEntry` or a sequence of them),
-loaded on the first lookup in every process, Ray workers included. Every entry is also
-registered with gymnasium under its id, so `gymnasium.make(id)` builds it.
+loaded on the first lookup in every process, Ray workers included (`envs.plugins`: a broken
+entry point raises `EnvPluginError` naming it, once, and is left out; a plugin module that
+looks an env up while it is imported sees the built-ins and the entries registered before it).
+Every entry is also registered with gymnasium under its id, so `gymnasium.make(id)` builds it.
 
 Constructors and oracles may be given as `"module:attribute"` strings (as gymnasium's entry
 points are): they are imported on first use, so that the registry stays cheap to import.
@@ -14,15 +16,14 @@ points are): they are imported on first use, so that the registry stays cheap to
 from __future__ import annotations
 
 import importlib
-import threading
-from collections.abc import Callable, Iterable, Mapping
+from collections.abc import Callable, Mapping
 from dataclasses import dataclass, field
-from importlib import metadata
 from typing import Any
 
 from gymnasium.envs.registration import register as gym_register
 from gymnasium.envs.registration import registry as gym_registry
 
+from envs.plugins import EntryPointGroup
 from envs.protocol import HilqEnv, Oracle
 
 ENTRY_POINT_GROUP = "hilq.envs"
@@ -123,8 +124,8 @@ BUILTIN: tuple[EnvEntry, ...] = (
 
 REGISTRY: dict[str, EnvEntry] = {}
 ORIGINS: dict[str, str] = {}  # a plugin env's id -> "<distribution> (<entry point>)"
-_plugins_loaded = False
-_lock = threading.RLock()
+_PLUGINS = EntryPointGroup(ENTRY_POINT_GROUP, EnvEntry, EnvPluginError)
+_lock = _PLUGINS.lock  # one re-entrant lock for the registry and its plugins
 
 
 def _load(ref: Any) -> Any:
@@ -154,35 +155,22 @@ def register_builtins() -> None:
                 register(entry)
 
 
-def load_plugins() -> None:
+def _add_plugin(entry: EnvEntry, origin: str) -> None:
+    """Register one entry of a `hilq.envs` entry point."""
+    if entry.id in REGISTRY:
+        raise EnvPluginError(f"declares {entry.id!r}, an id already taken")
+    register(entry)
+    ORIGINS[entry.id] = origin
+
+
+def load_plugins(*, defer_errors: bool = False) -> None:
     """Register the built-ins and the entries of the `hilq.envs` entry points (once, on the
-    first lookup: a broken plugin fails the command that looks an env up, not an import)."""
-    global _plugins_loaded
+    first lookup: a broken plugin fails the command that looks an env up, not an import; with
+    `defer_errors`, the next call without it raises). See `envs.plugins` for what a failure or
+    a re-entrant lookup does."""
     with _lock:
-        if _plugins_loaded:
-            return
-        _plugins_loaded = True  # a failing plugin raises once, then is left out
         register_builtins()
-        for point in sorted(metadata.entry_points(group=ENTRY_POINT_GROUP), key=lambda e: e.name):
-            where = f"the {ENTRY_POINT_GROUP} entry point {point.name!r} ({point.value})"
-            try:
-                declared = point.load()
-            except Exception as err:
-                raise EnvPluginError(f"{where} failed to load: {err}") from err
-            entries = [declared] if isinstance(declared, EnvEntry) else declared
-            if not isinstance(entries, Iterable) or not all(
-                isinstance(e, EnvEntry) for e in entries
-            ):
-                raise EnvPluginError(
-                    f"{where} must name an EnvEntry or a sequence of them, "
-                    f"got {type(declared).__name__}"
-                )
-            dist = point.dist.name if point.dist else "?"
-            for entry in entries:
-                if entry.id in REGISTRY:
-                    raise EnvPluginError(f"{where} declares {entry.id!r}, an id already taken")
-                register(entry)
-                ORIGINS[entry.id] = f"{dist} ({point.value})"
+        _PLUGINS.load(_add_plugin, defer_errors=defer_errors)
 
 
 def environments() -> dict[str, EnvEntry]:
@@ -202,7 +190,8 @@ def env_entry(env_id: str) -> EnvEntry:
         return environments()[env_id]
     except (KeyError, TypeError):
         known = ", ".join(known_envs())
-        raise UnknownEnvError(f"unknown environment {env_id!r}; known: {known}") from None
+        loading = " (the hilq.envs plugins are still loading)" if _PLUGINS.loading else ""
+        raise UnknownEnvError(f"unknown environment {env_id!r}{loading}; known: {known}") from None
 
 
 def all_terminations() -> tuple[str, ...]:

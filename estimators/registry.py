@@ -4,7 +4,11 @@ Each method is declared once, as a `MethodSpec`: its config class, its builder, 
 it reads (the ensemble members, a stage-2 fit, the agent's intended action). The built-in ones
 are declared below; other installed packages add theirs through the `hilq.methods` entry point
 group (an entry point names a `MethodSpec` or a sequence of them), loaded on the first lookup in
-every process, Ray workers included, so that nothing depends on a `register()` having run.
+every process, Ray workers included, so that nothing depends on a `register()` having run. The
+loading is `envs.plugins`'s, as for the envs: a broken entry point is left out and raises
+`PluginError` naming it, once; a plugin module that looks a method up while it is imported
+(e.g. `method_spec("entropy")`, to reuse a built-in's config) does not wait for the loading it
+is part of: it sees the built-ins and the methods registered before it.
 
 `build_estimator(name, config, outputs)` validates the config (a mapping from YAML, an instance
 of the method's config class, or `None` for the defaults) and builds the estimator from the
@@ -13,12 +17,11 @@ study's artefacts. An unknown name raises `UnknownMethodError` listing the known
 
 from __future__ import annotations
 
-import threading
-from collections.abc import Callable, Iterable, Mapping
+from collections.abc import Callable, Mapping
 from dataclasses import dataclass
-from importlib import metadata
 from typing import Any
 
+from envs.plugins import EntryPointGroup
 from estimators.base import (
     LEGACY_PARAMS,
     ArtifactError,
@@ -66,48 +69,30 @@ class MethodSpec:
 
 REGISTRY: dict[str, MethodSpec] = {}
 ORIGINS: dict[str, str] = {}  # a plugin method's name -> "<distribution> (<entry point>)"
-_plugins_loaded = False
-_plugins_lock = threading.Lock()
+_PLUGINS = EntryPointGroup(ENTRY_POINT_GROUP, MethodSpec, PluginError)
 
 
 def register(spec: MethodSpec) -> MethodSpec:
     """Add a method; a name already taken raises."""
-    if spec.name in REGISTRY:
-        raise EstimatorError(f"estimator method {spec.name!r} is already registered")
-    REGISTRY[spec.name] = spec
+    with _PLUGINS.lock:
+        if spec.name in REGISTRY:
+            raise EstimatorError(f"estimator method {spec.name!r} is already registered")
+        REGISTRY[spec.name] = spec
     return spec
 
 
+def _add_plugin(spec: MethodSpec, origin: str) -> None:
+    """Register one method of a `hilq.methods` entry point."""
+    if spec.name in REGISTRY:
+        raise PluginError(f"declares {spec.name!r}, a name already taken")
+    register(spec)
+    ORIGINS[spec.name] = origin
+
+
 def load_plugins() -> None:
-    """Register the methods of the `hilq.methods` entry points (once per process)."""
-    global _plugins_loaded
-    with _plugins_lock:
-        if _plugins_loaded:
-            return
-        _plugins_loaded = True  # a failing plugin raises once, then is left out
-        for point in sorted(metadata.entry_points(group=ENTRY_POINT_GROUP), key=lambda e: e.name):
-            try:
-                declared = point.load()
-            except Exception as err:
-                raise PluginError(
-                    f"the {ENTRY_POINT_GROUP} entry point {point.name!r} ({point.value}) "
-                    f"failed to load: {err}"
-                ) from err
-            specs = [declared] if isinstance(declared, MethodSpec) else declared
-            if not isinstance(specs, Iterable) or not all(isinstance(s, MethodSpec) for s in specs):
-                raise PluginError(
-                    f"the {ENTRY_POINT_GROUP} entry point {point.name!r} ({point.value}) must "
-                    f"name a MethodSpec or a sequence of them, got {type(declared).__name__}"
-                )
-            dist = point.dist.name if point.dist else "?"
-            for spec in specs:
-                if spec.name in REGISTRY:
-                    raise PluginError(
-                        f"the {ENTRY_POINT_GROUP} entry point {point.name!r} ({point.value}) "
-                        f"declares {spec.name!r}, a name already taken"
-                    )
-                register(spec)
-                ORIGINS[spec.name] = f"{dist} ({point.value})"
+    """Register the methods of the `hilq.methods` entry points (once per process; see
+    `envs.plugins` for what a failure or a re-entrant lookup does)."""
+    _PLUGINS.load(_add_plugin)
 
 
 def methods() -> dict[str, MethodSpec]:
@@ -127,7 +112,10 @@ def method_spec(name: str) -> MethodSpec:
         return methods()[name]
     except (KeyError, TypeError):
         known = ", ".join(known_methods())
-        raise UnknownMethodError(f"unknown estimator method {name!r}; known: {known}") from None
+        loading = " (the hilq.methods plugins are still loading)" if _PLUGINS.loading else ""
+        raise UnknownMethodError(
+            f"unknown estimator method {name!r}{loading}; known: {known}"
+        ) from None
 
 
 def plugin_fits() -> dict[str, FitSpec]:

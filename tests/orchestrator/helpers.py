@@ -111,3 +111,18 @@ def hilq_with(site: Path, *args: str, timeout: int = 900) -> subprocess.Complete
         [sys.executable, "-m", "orchestrator", *args],
         capture_output=True, text=True, timeout=timeout, cwd=ROOT, env=env,
     )  # fmt: skip
+
+
+def fake_plugin(site: Path, dist: str, group: str, entry: str, module: str, source: str) -> Path:
+    """A one-module plugin distribution written into `site` without pip: `module.py` holding
+    `source`, and a dist-info whose entry_points.txt declares `entry` ("name = module:attr") in
+    `group` (what importlib.metadata reads of an installed package)."""
+    import textwrap
+
+    site = Path(site)
+    info = site / f"{dist.replace('-', '_')}-0.1.dist-info"
+    info.mkdir(parents=True, exist_ok=True)
+    (info / "METADATA").write_text(f"Metadata-Version: 2.1\nName: {dist}\nVersion: 0.1\n")
+    (info / "entry_points.txt").write_text(f"[{group}]\n{entry}\n")
+    (site / f"{module}.py").write_text(textwrap.dedent(source))
+    return site

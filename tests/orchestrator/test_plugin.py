@@ -11,7 +11,7 @@ import pytest
 import yaml
 
 from core import results
-from tests.orchestrator.helpers import ROOT, hilq_with, install_example
+from tests.orchestrator.helpers import ROOT, fake_plugin, hilq_with, install_example
 
 
 @pytest.fixture(scope="module")
@@ -46,6 +46,42 @@ def test_a_broken_entry_point_is_a_clear_usage_error(tmp_path):
     out = run_with_plugin(tmp_path / "site", "validate", "tune_configs/smoke.yaml")
     assert out.returncode == 2, out.stderr
     assert "entry point 'broken' (json:dumps) must name a MethodSpec" in out.stderr
+    assert "Traceback" not in out.stderr
+
+
+LOOKS_UP_AT_IMPORT = """
+    from estimators import MethodSpec, method_spec
+
+    _base = method_spec({name!r})  # a lookup while the hilq.methods entry points load
+    METHOD = MethodSpec("entropy_again", _base.config_type, _base.build, summary="looked up")
+"""
+
+
+def looking_up_at_import(folder, name: str):
+    """A plugin whose module looks up method `name` while it is imported."""
+    return fake_plugin(
+        folder / "site", "lookup-plugin", "hilq.methods", "entropy_again = lookup_plugin:METHOD",
+        "lookup_plugin", LOOKS_UP_AT_IMPORT.format(name=name),
+    )  # fmt: skip
+
+
+def test_a_plugin_that_looks_up_a_built_in_method_at_import_loads(tmp_path):
+    """The lookup from inside the loading sees the built-ins: no deadlock (it hung, silent)."""
+    out = run_with_plugin(looking_up_at_import(tmp_path, "entropy"), "methods", timeout=60)
+    assert out.returncode == 0, out.stderr[-2000:]
+    row = next(line for line in out.stdout.splitlines() if line.startswith("entropy_again"))
+    assert "lookup-plugin (lookup_plugin:METHOD)" in row
+    assert any(line.startswith("entropy ") for line in out.stdout.splitlines())
+
+
+def test_a_plugin_that_looks_up_a_method_not_yet_registered_is_a_clear_usage_error(tmp_path):
+    """A lookup of a name the loading has not reached is refused at once, naming the plugin."""
+    out = run_with_plugin(looking_up_at_import(tmp_path, "later_plugin"), "methods", timeout=60)
+    assert out.returncode == 2, out.stdout[-2000:] + out.stderr[-2000:]
+    assert "entry point 'entropy_again' (lookup_plugin:METHOD) failed to load" in out.stderr
+    assert "unknown estimator method 'later_plugin' (the hilq.methods plugins are still" in (
+        out.stderr
+    )
     assert "Traceback" not in out.stderr
 
 
