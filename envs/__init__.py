@@ -19,11 +19,10 @@ from envs.registry import (
     env_entry,
     environments,
     known_envs,
-    register_builtins,
+    load_plugins,
 )
 
 ENV_ID = DEFAULT_ENV_ID
-register_builtins()  # with gymnasium too; plugins load on the first lookup (`environments()`)
 # The built-in env ids -> their kwargs.
 REGISTERED: dict[str, dict] = {e.id: dict(e.kwargs) for e in BUILTIN}
 
@@ -49,3 +48,8 @@ __all__ = [
     "environments",
     "known_envs",
 ]
+
+# The built-ins and the plugins' envs, registered with gymnasium too, so that
+# `gymnasium.make(id)` finds a plugin's id after `import envs`. Last, so that a plugin module
+# importing `envs` finds every name; a broken plugin raises at the next lookup, not here.
+load_plugins(defer_errors=True)

@@ -4,10 +4,11 @@ Each environment is declared once, as an `EnvEntry`: its id, its constructor and
 kwargs, its oracle (the expert the loop asks), and, where one is feasible, its exact success
 ceiling. The built-in ones are declared below; other installed packages add theirs through the
 `hilq.envs` entry point group (an entry point names an `EnvEntry` or a sequence of them),
-loaded on the first lookup in every process, Ray workers included (`envs.plugins`: a broken
-entry point raises `EnvPluginError` naming it, once, and is left out; a plugin module that
-looks an env up while it is imported sees the built-ins and the entries registered before it).
-Every entry is also registered with gymnasium under its id, so `gymnasium.make(id)` builds it.
+loaded by `import envs` in every process, Ray workers included (`envs.plugins`: a broken entry
+point does not break the import; the next lookup raises `EnvPluginError` naming it, once, and
+it is left out). Every entry is also registered with gymnasium under its id, so
+`gymnasium.make(id)` builds it after `import envs`. A plugin module that looks an env up while
+it is imported sees the built-ins and the entries registered before it.
 
 Constructors and oracles may be given as `"module:attribute"` strings (as gymnasium's entry
 points are): they are imported on first use, so that the registry stays cheap to import.
@@ -148,7 +149,7 @@ def register(entry: EnvEntry) -> EnvEntry:
 
 
 def register_builtins() -> None:
-    """Register the built-in environments (with gymnasium too); `import envs` calls it."""
+    """Register the built-in environments (with gymnasium too)."""
     with _lock:
         for entry in BUILTIN:
             if entry.id not in REGISTRY:
@@ -164,10 +165,10 @@ def _add_plugin(entry: EnvEntry, origin: str) -> None:
 
 
 def load_plugins(*, defer_errors: bool = False) -> None:
-    """Register the built-ins and the entries of the `hilq.envs` entry points (once, on the
-    first lookup: a broken plugin fails the command that looks an env up, not an import; with
-    `defer_errors`, the next call without it raises). See `envs.plugins` for what a failure or
-    a re-entrant lookup does."""
+    """Register the built-ins and the entries of the `hilq.envs` entry points (once per
+    process; `import envs` calls it with `defer_errors`, so that a broken plugin fails the
+    next lookup, not the import). See `envs.plugins` for what a failure or a re-entrant
+    lookup does."""
     with _lock:
         register_builtins()
         _PLUGINS.load(_add_plugin, defer_errors=defer_errors)

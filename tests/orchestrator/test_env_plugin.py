@@ -4,6 +4,9 @@ and found through its `hilq.envs` entry point by the real CLI (driver and Ray wo
 from __future__ import annotations
 
 import json
+import os
+import subprocess
+import sys
 from pathlib import Path
 
 import pytest
@@ -11,6 +14,8 @@ import yaml
 
 from core import results
 from tests.orchestrator.helpers import (
+    ROOT,
+    fake_plugin,
     hilq,
     hilq_with,
     install_example,
@@ -78,6 +83,30 @@ def test_a_broken_env_entry_point_is_a_clear_usage_error(tmp_path, command):
     assert out.returncode == 2, out.stdout[-2000:] + out.stderr[-2000:]
     assert "entry point 'broken' (json:dumps) must name an EnvEntry" in out.stderr
     assert "Traceback" not in out.stderr
+
+
+def test_import_envs_registers_the_plugin_ids_with_gymnasium(plugin_site):
+    """`import envs` is enough for `gymnasium.make(<plugin id>)`; a broken entry point beside
+    it breaks neither the import nor the good plugin: the first lookup names it, once."""
+    site = fake_plugin(plugin_site.parent / "broken-site", "broken", "hilq.envs",
+                       "broken = json:dumps", "unused_module", "")  # fmt: skip
+    script = (
+        "import gymnasium, envs\n"
+        f"print(type(gymnasium.make({ENV_ID!r}).unwrapped).__name__)\n"
+        "from envs.registry import EnvPluginError, known_envs\n"
+        "try:\n    known_envs()\nexcept EnvPluginError as err:\n    print('refused:', err)\n"
+        f"print({ENV_ID!r} in known_envs())\n"
+    )
+    path = os.pathsep.join([str(plugin_site), str(site), str(ROOT)])
+    out = subprocess.run(
+        [sys.executable, "-c", script], capture_output=True, text=True, timeout=120, cwd=ROOT,
+        env={**os.environ, "PYTHONPATH": path},
+    )  # fmt: skip
+    assert out.returncode == 0, out.stderr[-2000:]
+    made, refused, known = out.stdout.splitlines()
+    assert made == "TinyGridEnv"
+    assert refused.startswith("refused: the hilq.envs entry point 'broken' (json:dumps) must")
+    assert known == "True"
 
 
 def tiny_study_config(folder: Path) -> dict:
