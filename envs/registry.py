@@ -10,6 +10,11 @@ it is left out). Every entry is also registered with gymnasium under its id, so
 `gymnasium.make(id)` builds it after `import envs`. A plugin module that looks an env up while
 it is imported sees the built-ins and the entries registered before it.
 
+An entry whose env breaks the protocol (`envs.protocol`) fails the commands that build it
+(`EnvSpec.check_protocol` names its entry point and what it lacks), not the others: the
+registry itself reads nothing of it but its declaration, and `all_terminations` leaves it out
+with a one-line warning.
+
 Constructors and oracles may be given as `"module:attribute"` strings (as gymnasium's entry
 points are): they are imported on first use, so that the registry stays cheap to import.
 """
@@ -17,6 +22,7 @@ points are): they are imported on first use, so that the registry stays cheap to
 from __future__ import annotations
 
 import importlib
+import logging
 from collections.abc import Callable, Mapping
 from dataclasses import dataclass, field
 from typing import Any
@@ -127,6 +133,7 @@ REGISTRY: dict[str, EnvEntry] = {}
 ORIGINS: dict[str, str] = {}  # a plugin env's id -> "<distribution> (<entry point>)"
 _PLUGINS = EntryPointGroup(ENTRY_POINT_GROUP, EnvEntry, EnvPluginError)
 _lock = _PLUGINS.lock  # one re-entrant lock for the registry and its plugins
+_log = logging.getLogger(__name__)
 
 
 def _load(ref: Any) -> Any:
@@ -195,16 +202,53 @@ def env_entry(env_id: str) -> EnvEntry:
         raise UnknownEnvError(f"unknown environment {env_id!r}{loading}; known: {known}") from None
 
 
+def describe(env_id: str) -> str:
+    """`env_id`, and for a plugin's env the entry point that declares it (for messages)."""
+    origin = ORIGINS.get(env_id)
+    if origin is None:
+        return env_id
+    return f"{env_id} (from the {ENTRY_POINT_GROUP} entry point of {origin})"
+
+
+def terminations_of(entry: EnvEntry) -> tuple[str, ...]:
+    """The terminations `entry`'s env declares: its class's, else (a factory, or terminations
+    set per instance) those of one env built from it. Raises what building or reading raises."""
+    names = getattr(entry.constructor(), "terminations", None)
+    if not isinstance(names, tuple | list | set | frozenset):  # none, or a property
+        names = entry.make().terminations
+    names = tuple(names)
+    if not all(isinstance(n, str) for n in names):
+        raise TypeError(f"terminations must be strings, got {names!r}")
+    return names
+
+
 def all_terminations() -> tuple[str, ...]:
-    """Every termination any registered env declares, sorted (what a results row may hold)."""
+    """Every termination any registered env declares, sorted (what a results row may hold).
+
+    An env whose terminations cannot be read (it breaks the protocol) is left out, with a
+    one-line warning naming its entry point: it fails the commands that use it, not these."""
     with _lock:
         if _TERMINATIONS:
             return _TERMINATIONS[0]
         names = set()
-        for entry in environments().values():
-            names.update(entry.constructor().terminations)
-        _TERMINATIONS.append(tuple(sorted(names)))
-        return _TERMINATIONS[0]
+        for env_id, entry in environments().items():
+            try:
+                names.update(terminations_of(entry))
+            except Exception as err:
+                _log.warning(
+                    "hilq: warning: %s is left out of the known terminations: %s",
+                    describe(env_id),
+                    _lacks(err),
+                )
+        known = tuple(sorted(names))
+        if not _PLUGINS.loading:  # a lookup while plugins load sees part of them: not cached
+            _TERMINATIONS.append(known)
+        return known
+
+
+def _lacks(err: Exception) -> str:
+    """An env's failure, in one line."""
+    return f"{type(err).__name__}: {err}".splitlines()[0]
 
 
 _TERMINATIONS: list[tuple[str, ...]] = []  # the cached `all_terminations` (one entry)

@@ -6,8 +6,8 @@ from collections.abc import Mapping
 from dataclasses import dataclass
 from typing import Any
 
-from envs.protocol import HilqEnv, Oracle
-from envs.registry import DEFAULT_ENV_ID, EnvEntry, env_entry
+from envs.protocol import HilqEnv, Oracle, ProtocolError, check_env_protocol
+from envs.registry import DEFAULT_ENV_ID, EnvEntry, describe, env_entry
 
 
 @dataclass(frozen=True)
@@ -43,6 +43,30 @@ class EnvSpec:
         """A new env (unwrapped: the loop and the oracles read its full state)."""
         return self.entry.make(**self.to_dict())
 
+    def check_protocol(self, env: HilqEnv | None = None) -> None:
+        """Raise `ProtocolError` unless this spec's env keeps HILQ's env protocol
+        (`check_env_protocol` on `env`, one built from this spec, or a new one), naming the env
+        and, for a plugin's, its entry point. The verdict is kept per spec and process, so a
+        config validated again, or naming the spec twice, stays fast."""
+        try:
+            verdict = _PROTOCOL_VERDICTS.get(self, False)
+        except TypeError:  # a kwarg value that is no hashable (a mapping): not kept
+            verdict = False
+        if verdict is False:
+            verdict, env = None, self.make() if env is None else env
+            try:
+                check_env_protocol(env)
+            except ProtocolError as err:
+                verdict = str(err)
+            except Exception as err:  # a plugin's env that fails while it is checked
+                verdict = f"checking it raised {type(err).__name__}: {err}"
+            try:
+                _PROTOCOL_VERDICTS[self] = verdict
+            except TypeError:
+                pass
+        if verdict is not None:
+            raise ProtocolError(f"{describe(self.env_id)} breaks the env protocol: {verdict}")
+
     def oracle(self) -> Oracle:
         """The env's expert: `query(env, kind, *, horizon) -> OracleAnswer`."""
         return self.entry.expert()
@@ -51,6 +75,9 @@ class EnvSpec:
         """What fit files record of the env: its kwargs, and its id unless it is the default."""
         data = self.to_dict()
         return data if self.env_id == DEFAULT_ENV_ID else {"env_id": self.env_id, **data}
+
+
+_PROTOCOL_VERDICTS: dict[EnvSpec, str | None] = {}  # spec -> None (keeps it) or the problem
 
 
 def _frozen(value: Any) -> Any:

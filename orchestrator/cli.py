@@ -324,14 +324,17 @@ def _envs(args: argparse.Namespace) -> int:
 
 def _demo(args: argparse.Namespace) -> int:
     """Run the oracle alone on seeded episodes and compare with the exact ceiling."""
+    from envs.protocol import ProtocolError
     from envs.registry import UnknownEnvError, env_entry
+    from envs.spec import EnvSpec
 
     try:
         entry = env_entry(args.env)
-    except UnknownEnvError as err:
+        env, query = entry.make(), entry.expert()
+        EnvSpec.of(env_id=args.env).check_protocol(env)
+    except (UnknownEnvError, ProtocolError) as err:
         print(f"hilq: {err}", file=sys.stderr)
         return EXIT_USAGE
-    env, query = entry.make(), entry.expert()
     if args.oracle == "optimal" and not entry.feasible():
         print(f"hilq: {args.env} is too large for the optimal oracle: use astar", file=sys.stderr)
         return EXIT_USAGE

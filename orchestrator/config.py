@@ -35,7 +35,7 @@ from core.arms import (
 from core.fits import fit_specs, fits_of
 from core.results import CONDITION_NAME
 from core.rollout import Handover, LoopConfig
-from envs.protocol import ProtocolError, check_env_protocol
+from envs.protocol import ProtocolError
 from envs.registry import DEFAULT_ENV_ID, env_entry
 from envs.spec import EnvSpec
 from estimators import EstimatorError, known_methods, make_config, method_spec
@@ -239,6 +239,7 @@ class TrainConfig(_Strict):
     )
     env_kwargs: dict[str, Any] = Field(
         default_factory=dict,
+        validate_default=True,  # the env of an id alone is built and checked too
         description="constructor kwargs over the env id's own (e.g. n_balls: 0)",
     )
     ppo: PPOSettings = Field(default_factory=PPOSettings, description="PPO hyperparameters")
@@ -272,17 +273,18 @@ class TrainConfig(_Strict):
         env_id = info.data.get("env")
         if env_id is None:  # the id failed its own check
             return value
+        spec = EnvSpec.of(value, env_id=env_id)
         try:
-            env = EnvSpec.of(value, env_id=env_id).make()
+            env = spec.make()
         # MiniGrid asserts some types; an absurd size fails to allocate (Overflow/MemoryError).
         except (TypeError, ValueError, AssertionError, OverflowError, MemoryError) as err:
             raise ValueError(
                 f"{env_id} rejects {short_repr(value)}: {short_text(str(err))}"
             ) from err
         try:
-            check_env_protocol(env)
+            spec.check_protocol(env)  # kept per (id, kwargs)
         except ProtocolError as err:
-            raise ValueError(f"{env_id} with {short_repr(value)}: {err}") from err
+            raise ValueError(f"{err} (with env_kwargs {short_repr(value)})") from err
         # The network reads its input and output sizes off the env's spaces; its input
         # scaling is MiniGrid's three (object, colour, state) channels.
         channels = env.observation_space.shape[-1]
@@ -755,7 +757,7 @@ class _StudyConfigBase(_Strict):
         except (TypeError, ValueError, AssertionError, OverflowError, MemoryError) as err:
             raise ValueError(f"{where} does not build: {short_text(str(err))}") from err
         try:
-            check_env_protocol(env)
+            spec.check_protocol(env)  # kept per (id, kwargs)
         except ProtocolError as err:
             raise ValueError(f"{where}: {err}") from err
         trained = train.make()

@@ -64,3 +64,24 @@ def test_the_exact_ceiling_and_the_optimal_oracle_s_reach_are_per_env():
     assert not env_entry("HILQ/MiniGrid-Dynamic-Obstacles-8x8-v0").feasible()
     assert env_entry("HILQ/MiniGrid-Dynamic-Obstacles-8x8-v0").exact_success_rate() is None
     assert not env_entry(DEFAULT_ENV_ID).feasible(size=15)
+
+
+def test_the_protocol_verdict_is_kept_per_spec():
+    """`EnvSpec.check_protocol` checks a spec's env once per process: validating a config again
+    (or naming its env twice) does not play the check's episode again."""
+    from envs.protocol import ProtocolError
+
+    class NotAnEnv:
+        """Nothing of the protocol."""
+
+    spec = EnvSpec.of({"n_balls": 0, "max_steps": 37})
+    spec.check_protocol(spec.make())
+    spec.check_protocol(NotAnEnv())  # the verdict on this spec is kept: not checked again
+    other = EnvSpec.of({"n_balls": 0, "max_steps": 38})
+    with pytest.raises(ProtocolError, match=r"HILQ/HazardGrid-7x7-v0 breaks the env protocol: "):
+        other.check_protocol(NotAnEnv())
+    with pytest.raises(ProtocolError, match="NotAnEnv lacks"):
+        other.check_protocol(other.make())  # its verdict, kept: the first env's
+    unhashable = EnvSpec.of({"n_balls": 0, "options": {"a": 1}})  # a mapping: not kept
+    with pytest.raises(ProtocolError, match="NotAnEnv lacks"):
+        unhashable.check_protocol(NotAnEnv())

@@ -7,6 +7,7 @@ import json
 import os
 import subprocess
 import sys
+import time
 from pathlib import Path
 
 import pytest
@@ -83,6 +84,90 @@ def test_a_broken_env_entry_point_is_a_clear_usage_error(tmp_path, command):
     assert out.returncode == 2, out.stdout[-2000:] + out.stderr[-2000:]
     assert "entry point 'broken' (json:dumps) must name an EnvEntry" in out.stderr
     assert "Traceback" not in out.stderr
+
+
+BROKEN_ID = "Plug/Empty-v0"
+BROKEN_POINT = "bad_env_plugin:ENTRIES"
+
+
+def protocol_breaking_plugin(folder: Path) -> Path:
+    """A plugin declaring stock MiniGrid's EmptyEnv: a gymnasium env without HILQ's protocol
+    (no terminations, hazards, would_terminate, snapshot, ...)."""
+    return fake_plugin(
+        folder / "site", "bad-env-plugin", "hilq.envs", f"empty = {BROKEN_POINT}",
+        "bad_env_plugin",
+        f"""
+        from envs.registry import EnvEntry
+
+        ENTRIES = [
+            EnvEntry({BROKEN_ID!r}, "minigrid.envs.empty:EmptyEnv", "envs.oracle:query",
+                     {{"size": 5}}, summary="stock MiniGrid, not HILQ's protocol")
+        ]
+        """,
+    )  # fmt: skip
+
+
+def hazard_grid_study_with_a_shard(storage: Path) -> Path:
+    """A HazardGrid (smoke) study folder with one valid evaluation episodes shard."""
+    import pyarrow as pa
+
+    from core.results import EPISODES_SCHEMA, shard_name, write_shard
+    from orchestrator.cli import load_config
+    from orchestrator.paths import StudyPaths
+    from orchestrator.study import prepare_folder
+    from tests.core.test_results import episode_row
+
+    cfg = load_config(ROOT / "tune_configs" / "smoke.yaml")
+    root = storage / cfg.study
+    prepare_folder(cfg, root, fresh=False, progress=lambda _: None)
+    rows = [episode_row(0, 5, 1.0, 0, False, "goal"), episode_row(1, 3, -1.0, 1, True, "ball")]
+    table = pa.Table.from_pylist(rows, EPISODES_SCHEMA)
+    write_shard(StudyPaths(root).test_data, "episodes", table, shard_name(0, 1))
+    return root
+
+
+def test_an_env_breaking_the_protocol_fails_only_the_commands_that_use_it(tmp_path):
+    site = protocol_breaking_plugin(tmp_path)
+    study = hazard_grid_study_with_a_shard(tmp_path / "studies")
+    status = run_with_plugin(site, "status", str(study), timeout=120)
+    assert status.returncode == 0, status.stdout[-2000:] + status.stderr[-2000:]
+    assert "1 valid, 0 corrupt" in status.stdout
+    warning = [line for line in status.stderr.splitlines() if BROKEN_POINT in line]
+    assert len(warning) == 1 and BROKEN_ID in warning[0] and "terminations" in warning[0]
+    for command in (("demo", "--episodes", "2"), ("envs",), ("methods",)):
+        out = run_with_plugin(site, *command, timeout=120)
+        assert out.returncode == 0, (command, out.stderr[-2000:])
+        assert "Traceback" not in out.stderr
+
+    demo = run_with_plugin(site, "demo", "--env", BROKEN_ID, "--episodes", "2", timeout=120)
+    assert demo.returncode == 2, demo.stdout[-2000:] + demo.stderr[-2000:]
+    assert f"{BROKEN_ID} (from the hilq.envs entry point of bad-env-plugin ({BROKEN_POINT}))" in (
+        demo.stderr
+    )
+    assert "breaks the env protocol: EmptyEnv lacks [" in demo.stderr
+    assert "'terminations'" in demo.stderr and "Traceback" not in demo.stderr
+
+
+def test_validate_checks_the_protocol_of_an_env_named_by_id_alone(tmp_path):
+    """`train: {env: <id>}` without env_kwargs is built and checked, as every condition is."""
+    site = protocol_breaking_plugin(tmp_path)
+    for where, mutate in (
+        ("train.env_kwargs", lambda data: data["train"].update(env=BROKEN_ID)),
+        (
+            "evaluation.conditions.empty",
+            lambda data: data["evaluation"].update(conditions={"empty": {"env": BROKEN_ID}}),
+        ),
+    ):
+        (tmp_path / where).mkdir()
+        path = smoke_variant(tmp_path / where, mutate)
+        start = time.monotonic()
+        out = run_with_plugin(site, "validate", str(path), timeout=120)
+        assert out.returncode == 2, out.stdout[-2000:] + out.stderr[-2000:]
+        assert time.monotonic() - start < 60
+        assert f"{path}: " in out.stderr and where in out.stderr
+        assert f"{BROKEN_ID} (from the hilq.envs entry point of bad-env-plugin" in out.stderr
+        assert "breaks the env protocol: EmptyEnv lacks [" in out.stderr
+        assert "Traceback" not in out.stderr
 
 
 def test_import_envs_registers_the_plugin_ids_with_gymnasium(plugin_site):
