@@ -31,7 +31,7 @@ from gymnasium.envs.registration import register as gym_register
 from gymnasium.envs.registration import registry as gym_registry
 
 from envs.plugins import EntryPointGroup
-from envs.protocol import HilqEnv, Oracle
+from envs.protocol import HilqEnv, Oracle, ProtocolError
 
 ENTRY_POINT_GROUP = "hilq.envs"
 DEFAULT_ENV_ID = "HILQ/HazardGrid-7x7-v0"
@@ -61,16 +61,26 @@ class EnvEntry:
     exact_feasible: str | Callable[..., bool] | None = None
 
     def constructor(self) -> Callable[..., HilqEnv]:
-        """The env's constructor."""
-        return _load(self.env)
+        """The env's constructor (`ProtocolError` where its "module:attribute" fails to load,
+        naming the entry point of a plugin's env)."""
+        return self._part("env", self.env)
 
     def make(self, **overrides: Any) -> HilqEnv:
         """A new env of this id, `overrides` applied over its registered kwargs."""
         return self.constructor()(**{**dict(self.kwargs), **overrides})
 
     def expert(self) -> Oracle:
-        """The oracle's query function."""
-        return _load(self.oracle)
+        """The oracle's query function (`ProtocolError` where it fails to load)."""
+        return self._part("oracle", self.oracle)
+
+    def _part(self, what: str, ref: Any) -> Any:
+        """`ref` loaded; a "module:attribute" that fails to import is the env's fault."""
+        try:
+            return _load(ref)
+        except (ImportError, AttributeError) as err:
+            raise ProtocolError(
+                f"{describe(self.id)}: its {what} {ref!r} fails to load: {err}"
+            ) from err
 
     def feasible(self, **overrides: Any) -> bool:
         """Whether the "optimal" oracle solves the env of these kwargs (its tables fit)."""
@@ -234,6 +244,8 @@ def all_terminations() -> tuple[str, ...]:
         for env_id, entry in environments().items():
             try:
                 names.update(terminations_of(entry))
+            except ProtocolError as err:  # its message names the env
+                _log.warning("hilq: warning: %s; left out of the known terminations", err)
             except Exception as err:
                 _log.warning(
                     "hilq: warning: %s is left out of the known terminations: %s",

@@ -170,6 +170,25 @@ def test_validate_checks_the_protocol_of_an_env_named_by_id_alone(tmp_path):
         assert "Traceback" not in out.stderr
 
 
+def test_an_env_whose_constructor_fails_to_load_is_refused_naming_its_entry_point(tmp_path):
+    """An entry whose "module:attribute" does not import: validate and demo refuse (exit 2)."""
+    site = fake_plugin(
+        tmp_path / "site", "missing-env", "hilq.envs", "m = missing_env:ENTRY", "missing_env",
+        """
+        from envs.registry import EnvEntry
+
+        ENTRY = EnvEntry("Plug/Missing-v0", "no_such_module:Env", "envs.oracle:query")
+        """,
+    )  # fmt: skip
+    path = smoke_variant(tmp_path, lambda data: data["train"].update(env="Plug/Missing-v0"))
+    said = "Plug/Missing-v0 (from the hilq.envs entry point of missing-env (missing_env:ENTRY)): "
+    said += "its env 'no_such_module:Env' fails to load: No module named 'no_such_module'"
+    for command in (("validate", str(path)), ("demo", "--env", "Plug/Missing-v0")):
+        out = run_with_plugin(site, *command, timeout=120)
+        assert out.returncode == 2, out.stdout[-2000:] + out.stderr[-2000:]
+        assert said in out.stderr and "Traceback" not in out.stderr
+
+
 def test_import_envs_registers_the_plugin_ids_with_gymnasium(plugin_site):
     """`import envs` is enough for `gymnasium.make(<plugin id>)`; a broken entry point beside
     it breaks neither the import nor the good plugin: the first lookup names it, once."""
