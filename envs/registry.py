@@ -4,8 +4,16 @@ Each environment is declared once, as an `EnvEntry`: its id, its constructor and
 kwargs, its oracle (the expert the loop asks), and, where one is feasible, its exact success
 ceiling. The built-in ones are declared below; other installed packages add theirs through the
 `hilq.envs` entry point group (an entry point names an `EnvEntry` or a sequence of them),
-loaded on the first lookup in every process, Ray workers included. Every entry is also
-registered with gymnasium under its id, so `gymnasium.make(id)` builds it.
+loaded by `import envs` in every process, Ray workers included (`envs.plugins`: a broken entry
+point does not break the import; the next lookup raises `EnvPluginError` naming it, once, and
+it is left out). Every entry is also registered with gymnasium under its id, so
+`gymnasium.make(id)` builds it after `import envs`. A plugin module that looks an env up while
+it is imported sees the built-ins and the entries registered before it.
+
+An entry whose env breaks the protocol (`envs.protocol`) fails the commands that build it
+(`EnvSpec.check_protocol` names its entry point and what it lacks), not the others: the
+registry itself reads nothing of it but its declaration, and `all_terminations` leaves it out
+with a one-line warning.
 
 Constructors and oracles may be given as `"module:attribute"` strings (as gymnasium's entry
 points are): they are imported on first use, so that the registry stays cheap to import.
@@ -14,16 +22,16 @@ points are): they are imported on first use, so that the registry stays cheap to
 from __future__ import annotations
 
 import importlib
-import threading
-from collections.abc import Callable, Iterable, Mapping
+import logging
+from collections.abc import Callable, Mapping
 from dataclasses import dataclass, field
-from importlib import metadata
 from typing import Any
 
 from gymnasium.envs.registration import register as gym_register
 from gymnasium.envs.registration import registry as gym_registry
 
-from envs.protocol import HilqEnv, Oracle
+from envs.plugins import EntryPointGroup
+from envs.protocol import HilqEnv, Oracle, ProtocolError
 
 ENTRY_POINT_GROUP = "hilq.envs"
 DEFAULT_ENV_ID = "HILQ/HazardGrid-7x7-v0"
@@ -53,16 +61,26 @@ class EnvEntry:
     exact_feasible: str | Callable[..., bool] | None = None
 
     def constructor(self) -> Callable[..., HilqEnv]:
-        """The env's constructor."""
-        return _load(self.env)
+        """The env's constructor (`ProtocolError` where its "module:attribute" fails to load,
+        naming the entry point of a plugin's env)."""
+        return self._part("env", self.env)
 
     def make(self, **overrides: Any) -> HilqEnv:
         """A new env of this id, `overrides` applied over its registered kwargs."""
         return self.constructor()(**{**dict(self.kwargs), **overrides})
 
     def expert(self) -> Oracle:
-        """The oracle's query function."""
-        return _load(self.oracle)
+        """The oracle's query function (`ProtocolError` where it fails to load)."""
+        return self._part("oracle", self.oracle)
+
+    def _part(self, what: str, ref: Any) -> Any:
+        """`ref` loaded; a "module:attribute" that fails to import is the env's fault."""
+        try:
+            return _load(ref)
+        except (ImportError, AttributeError) as err:
+            raise ProtocolError(
+                f"{describe(self.id)}: its {what} {ref!r} fails to load: {err}"
+            ) from err
 
     def feasible(self, **overrides: Any) -> bool:
         """Whether the "optimal" oracle solves the env of these kwargs (its tables fit)."""
@@ -123,8 +141,9 @@ BUILTIN: tuple[EnvEntry, ...] = (
 
 REGISTRY: dict[str, EnvEntry] = {}
 ORIGINS: dict[str, str] = {}  # a plugin env's id -> "<distribution> (<entry point>)"
-_plugins_loaded = False
-_lock = threading.RLock()
+_PLUGINS = EntryPointGroup(ENTRY_POINT_GROUP, EnvEntry, EnvPluginError)
+_lock = _PLUGINS.lock  # one re-entrant lock for the registry and its plugins
+_log = logging.getLogger(__name__)
 
 
 def _load(ref: Any) -> Any:
@@ -147,42 +166,29 @@ def register(entry: EnvEntry) -> EnvEntry:
 
 
 def register_builtins() -> None:
-    """Register the built-in environments (with gymnasium too); `import envs` calls it."""
+    """Register the built-in environments (with gymnasium too)."""
     with _lock:
         for entry in BUILTIN:
             if entry.id not in REGISTRY:
                 register(entry)
 
 
-def load_plugins() -> None:
-    """Register the built-ins and the entries of the `hilq.envs` entry points (once, on the
-    first lookup: a broken plugin fails the command that looks an env up, not an import)."""
-    global _plugins_loaded
+def _add_plugin(entry: EnvEntry, origin: str) -> None:
+    """Register one entry of a `hilq.envs` entry point."""
+    if entry.id in REGISTRY:
+        raise EnvPluginError(f"declares {entry.id!r}, an id already taken")
+    register(entry)
+    ORIGINS[entry.id] = origin
+
+
+def load_plugins(*, defer_errors: bool = False) -> None:
+    """Register the built-ins and the entries of the `hilq.envs` entry points (once per
+    process; `import envs` calls it with `defer_errors`, so that a broken plugin fails the
+    next lookup, not the import). See `envs.plugins` for what a failure or a re-entrant
+    lookup does."""
     with _lock:
-        if _plugins_loaded:
-            return
-        _plugins_loaded = True  # a failing plugin raises once, then is left out
         register_builtins()
-        for point in sorted(metadata.entry_points(group=ENTRY_POINT_GROUP), key=lambda e: e.name):
-            where = f"the {ENTRY_POINT_GROUP} entry point {point.name!r} ({point.value})"
-            try:
-                declared = point.load()
-            except Exception as err:
-                raise EnvPluginError(f"{where} failed to load: {err}") from err
-            entries = [declared] if isinstance(declared, EnvEntry) else declared
-            if not isinstance(entries, Iterable) or not all(
-                isinstance(e, EnvEntry) for e in entries
-            ):
-                raise EnvPluginError(
-                    f"{where} must name an EnvEntry or a sequence of them, "
-                    f"got {type(declared).__name__}"
-                )
-            dist = point.dist.name if point.dist else "?"
-            for entry in entries:
-                if entry.id in REGISTRY:
-                    raise EnvPluginError(f"{where} declares {entry.id!r}, an id already taken")
-                register(entry)
-                ORIGINS[entry.id] = f"{dist} ({point.value})"
+        _PLUGINS.load(_add_plugin, defer_errors=defer_errors)
 
 
 def environments() -> dict[str, EnvEntry]:
@@ -202,19 +208,59 @@ def env_entry(env_id: str) -> EnvEntry:
         return environments()[env_id]
     except (KeyError, TypeError):
         known = ", ".join(known_envs())
-        raise UnknownEnvError(f"unknown environment {env_id!r}; known: {known}") from None
+        loading = " (the hilq.envs plugins are still loading)" if _PLUGINS.loading else ""
+        raise UnknownEnvError(f"unknown environment {env_id!r}{loading}; known: {known}") from None
+
+
+def describe(env_id: str) -> str:
+    """`env_id`, and for a plugin's env the entry point that declares it (for messages)."""
+    origin = ORIGINS.get(env_id)
+    if origin is None:
+        return env_id
+    return f"{env_id} (from the {ENTRY_POINT_GROUP} entry point of {origin})"
+
+
+def terminations_of(entry: EnvEntry) -> tuple[str, ...]:
+    """The terminations `entry`'s env declares: its class's, else (a factory, or terminations
+    set per instance) those of one env built from it. Raises what building or reading raises."""
+    names = getattr(entry.constructor(), "terminations", None)
+    if not isinstance(names, tuple | list | set | frozenset):  # none, or a property
+        names = entry.make().terminations
+    names = tuple(names)
+    if not all(isinstance(n, str) for n in names):
+        raise TypeError(f"terminations must be strings, got {names!r}")
+    return names
 
 
 def all_terminations() -> tuple[str, ...]:
-    """Every termination any registered env declares, sorted (what a results row may hold)."""
+    """Every termination any registered env declares, sorted (what a results row may hold).
+
+    An env whose terminations cannot be read (it breaks the protocol) is left out, with a
+    one-line warning naming its entry point: it fails the commands that use it, not these."""
     with _lock:
         if _TERMINATIONS:
             return _TERMINATIONS[0]
         names = set()
-        for entry in environments().values():
-            names.update(entry.constructor().terminations)
-        _TERMINATIONS.append(tuple(sorted(names)))
-        return _TERMINATIONS[0]
+        for env_id, entry in environments().items():
+            try:
+                names.update(terminations_of(entry))
+            except ProtocolError as err:  # its message names the env
+                _log.warning("hilq: warning: %s; left out of the known terminations", err)
+            except Exception as err:
+                _log.warning(
+                    "hilq: warning: %s is left out of the known terminations: %s",
+                    describe(env_id),
+                    _lacks(err),
+                )
+        known = tuple(sorted(names))
+        if not _PLUGINS.loading:  # a lookup while plugins load sees part of them: not cached
+            _TERMINATIONS.append(known)
+        return known
+
+
+def _lacks(err: Exception) -> str:
+    """An env's failure, in one line."""
+    return f"{type(err).__name__}: {err}".splitlines()[0]
 
 
 _TERMINATIONS: list[tuple[str, ...]] = []  # the cached `all_terminations` (one entry)

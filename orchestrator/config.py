@@ -38,7 +38,7 @@ from core.arms import (
 from core.fits import fit_specs, fits_of
 from core.results import CONDITION_NAME, RESERVED_CONDITION_NAMES, TRAINING_CONDITION
 from core.rollout import Handover, LoopConfig
-from envs.protocol import HilqEnv, ProtocolError, check_env_protocol
+from envs.protocol import HilqEnv, ProtocolError
 from envs.registry import DEFAULT_ENV_ID, env_entry
 from envs.spec import EnvSpec
 from estimators import EstimatorError, known_methods, make_config, method_spec
@@ -242,6 +242,7 @@ class TrainConfig(_Strict):
     )
     env_kwargs: dict[str, Any] = Field(
         default_factory=dict,
+        validate_default=True,  # the env of an id alone is built and checked too
         description="constructor kwargs over the env id's own (e.g. n_balls: 0)",
     )
     ppo: PPOSettings = Field(default_factory=PPOSettings, description="PPO hyperparameters")
@@ -883,7 +884,7 @@ def checked_env(spec: EnvSpec, where: str) -> HilqEnv:
         except ValueError as err:
             raise ValueError(f"{where}: the agents' network cannot read it: {err}") from err
     try:
-        check_env_protocol(env)
+        spec.check_protocol(env)  # kept per (id, kwargs); names a plugin's entry point
     except ProtocolError as err:
         raise ValueError(f"{where}: {err}") from err
     return env

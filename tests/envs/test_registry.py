@@ -92,3 +92,24 @@ def test_a_checked_build_refuses_kwargs_the_env_does_not_keep():
         eight.make_checked()
     env = EnvSpec.of({"size": 5, "n_obstacles": 3}, env_id=eight.env_id).make_checked()
     assert env.n_obstacles == 3 and env.width == 5
+
+
+def test_the_protocol_verdict_is_kept_per_spec():
+    """`EnvSpec.check_protocol` checks a spec's env once per process: validating a config again
+    (or naming its env twice) does not play the check's episode again."""
+    from envs.protocol import ProtocolError
+
+    class NotAnEnv:
+        """Nothing of the protocol."""
+
+    spec = EnvSpec.of({"n_balls": 0, "max_steps": 37})
+    spec.check_protocol(spec.make())
+    spec.check_protocol(NotAnEnv())  # the verdict on this spec is kept: not checked again
+    other = EnvSpec.of({"n_balls": 0, "max_steps": 38})
+    with pytest.raises(ProtocolError, match=r"HILQ/HazardGrid-7x7-v0 breaks the env protocol: "):
+        other.check_protocol(NotAnEnv())
+    with pytest.raises(ProtocolError, match="NotAnEnv lacks"):
+        other.check_protocol(other.make())  # its verdict, kept: the first env's
+    unhashable = EnvSpec.of({"n_balls": 0, "options": {"a": 1}})  # a mapping: not kept
+    with pytest.raises(ProtocolError, match="NotAnEnv lacks"):
+        unhashable.check_protocol(NotAnEnv())
