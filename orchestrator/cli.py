@@ -23,18 +23,42 @@ import yaml
 EXIT_FAILED, EXIT_USAGE = 1, 2
 EXIT_PIPE = 128 + 13  # as if killed by SIGPIPE: what a shell reports for `yes` in `yes | head`
 MAX_ERROR_LINES = 50  # a config with thousands of problems needs its first few fixed first
+# Values (YAML nodes, aliases expanded) in one config file: the largest valid study config (1000
+# taus for each of a dozen methods, 16 conditions of 1000 env-kwargs values) has about 30_000.
+MAX_YAML_NODES = 50_000
 
 
 class ConfigError(ValueError):
     """A config file that cannot be read or does not validate (the message names the fields)."""
 
 
+class _TooManyNodes(Exception):
+    """A YAML document of more than MAX_YAML_NODES values."""
+
+
 class _UniqueKeyLoader(yaml.SafeLoader):
-    """`yaml.safe_load`'s loader (the same tags and types) that refuses a key given twice."""
+    """`yaml.safe_load`'s loader (the same tags and types) that refuses a key given twice, and a
+    document of more than MAX_YAML_NODES values (aliases expanded) before building it."""
 
     def __init__(self, stream: Any) -> None:
         super().__init__(stream)
         self._checked: set[int] = set()  # ids of the mapping nodes whose keys were checked
+        self._nodes = 0  # nodes composed so far (parsing stops at the bound)
+
+    def compose_node(self, parent: Any, index: Any) -> Any:
+        """Count every node (an alias too) as it is parsed: a long list stops at the bound."""
+        self._nodes += 1
+        if self._nodes > MAX_YAML_NODES:
+            raise _TooManyNodes
+        return super().compose_node(parent, index)
+
+    def get_single_node(self) -> Any:
+        """The document's node graph, refused if its aliases expand it past the bound (a
+        "billion laughs" document is a few lines of anchors)."""
+        node = super().get_single_node()
+        if node is not None and _expanded_size(node, {}) > MAX_YAML_NODES:
+            raise _TooManyNodes
+        return node
 
     def flatten_mapping(self, node: yaml.MappingNode) -> None:
         """Check the keys as written, then expand merge keys (`<<: *base`) as usual."""
@@ -70,10 +94,32 @@ class _UniqueKeyLoader(yaml.SafeLoader):
             first_line[key] = key_node.start_mark.line
 
 
+def _expanded_size(node: yaml.Node, memo: dict[int, int]) -> int:
+    """How many values `node` stands for once every alias is expanded (a node met again inside
+    itself, a recursive document, counts once)."""
+    key = id(node)
+    if key in memo:
+        return memo[key]
+    memo[key] = 1  # while its children are counted: a recursive reference adds one
+    children: list[yaml.Node] = []
+    if isinstance(node, yaml.SequenceNode):
+        children = list(node.value)
+    elif isinstance(node, yaml.MappingNode):
+        children = [n for pair in node.value for n in pair]
+    total = 1
+    for child in children:
+        total += _expanded_size(child, memo)
+        if total > MAX_YAML_NODES:
+            break  # enough to refuse: the rest need not be counted
+    memo[key] = total
+    return total
+
+
 def _read_yaml(path: Path) -> Any:
     """The one YAML document of `path`, read as `yaml.safe_load` does but refusing repeated keys;
     every problem is a ConfigError that names the file."""
     from orchestrator.config import short_text
+    from orchestrator.files import MAX_CONFIG_BYTES, FileTooLargeError, read_bytes
 
     if path.is_dir():
         raise ConfigError(f"{path}: is a directory, not a config file")
@@ -82,7 +128,9 @@ def _read_yaml(path: Path) -> Any:
     if not path.is_file():
         raise ConfigError(f"{path}: not a regular file")
     try:
-        raw = path.read_bytes()
+        raw = read_bytes(path, MAX_CONFIG_BYTES, "config file")
+    except FileTooLargeError as err:
+        raise ConfigError(str(err)) from err
     except OSError as err:
         raise ConfigError(f"{path}: cannot be read: {err.strerror}") from err
     try:
@@ -104,6 +152,11 @@ def _read_yaml(path: Path) -> Any:
         raise ConfigError(f"{path}: not valid YAML: {short_text(str(err), 1000)}") from err
     except RecursionError as err:
         raise ConfigError(f"{path}: not valid YAML: nested too deeply") from err
+    except _TooManyNodes as err:
+        raise ConfigError(
+            f"{path}: more than {MAX_YAML_NODES:_} values (aliases expanded), the bound for a "
+            "config file: is it the right file?"
+        ) from err
     except ValueError as err:  # a scalar Python refuses: an int of over 4300 digits, a bad date
         raise ConfigError(f"{path}: not valid YAML: {short_text(str(err))}") from err
 
@@ -572,6 +625,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     """Entry point of the `hilq` console script."""
     from envs.registry import EnvPluginError
     from estimators.base import PluginError
+    from orchestrator.files import FileTooLargeError
     from orchestrator.paths import StudyError
 
     try:
@@ -582,7 +636,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     except ConfigError as err:
         print(f"hilq: invalid config:\n{err}", file=sys.stderr)
         return EXIT_USAGE
-    except (StudyError, PluginError, EnvPluginError) as err:
+    except (StudyError, PluginError, EnvPluginError, FileTooLargeError) as err:
         print(f"hilq: {err}", file=sys.stderr)
         return EXIT_USAGE
     except BrokenPipeError as err:

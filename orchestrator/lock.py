@@ -17,6 +17,7 @@ from collections.abc import Iterator
 from pathlib import Path
 from typing import Any
 
+from orchestrator.files import MAX_LOCK_BYTES, FileTooLargeError, read_json
 from orchestrator.paths import StudyError
 
 
@@ -32,9 +33,10 @@ def lock_path(root: Path) -> Path:
 def read_holder(root: Path) -> dict[str, Any] | None:
     """The lock holder's record, or None when the study is not locked (or the file is junk)."""
     try:
-        return json.loads(lock_path(root).read_text())
-    except (FileNotFoundError, json.JSONDecodeError, UnicodeDecodeError):
+        holder = read_json(lock_path(root), MAX_LOCK_BYTES, "lock file")
+    except (FileNotFoundError, json.JSONDecodeError, UnicodeDecodeError, FileTooLargeError):
         return None
+    return holder if isinstance(holder, dict) else None
 
 
 def holder_alive(holder: dict[str, Any]) -> bool | None:

@@ -9,6 +9,7 @@ from typing import Any
 
 from core.atomic import atomic_write
 from core.fits import fit_specs
+from orchestrator.files import MAX_RECORD_BYTES, read_json
 from orchestrator.stages import RENAMED, STAGE_NAMES
 
 STAGES = STAGE_NAMES
@@ -54,7 +55,7 @@ class StudyPaths:
     def info(self, name: str) -> dict[str, Any]:
         """The completion marker's contents ({} while not done, or if it is corrupt)."""
         try:
-            info = json.loads((self.stage(name) / DONE_FILE).read_text())
+            info = read_json(self.stage(name) / DONE_FILE, MAX_RECORD_BYTES, "stage marker")
         except (FileNotFoundError, json.JSONDecodeError, UnicodeDecodeError):
             return {}
         return info if isinstance(info, dict) and info else {}

@@ -41,6 +41,7 @@ from core.fits import fit_specs, fits_of
 from estimators import FitJob, method_spec
 from orchestrator import stages
 from orchestrator.config import StudyConfig
+from orchestrator.files import MAX_CONFIG_BYTES, MAX_RECORD_BYTES, read_json, read_text
 from orchestrator.interrupts import check, handle_signals
 from orchestrator.lock import study_lock
 from orchestrator.paths import DONE_FILE, STAGES, StudyError, StudyPaths
@@ -78,7 +79,7 @@ def check_folder(cfg: StudyConfig, root: Path, fresh: bool, rerun_from: str | No
     if fresh or not saved.exists():
         return
     try:
-        old = json.loads(saved.read_text())
+        old = read_json(saved, MAX_CONFIG_BYTES, "study config")
     except (json.JSONDecodeError, UnicodeDecodeError) as err:
         raise StudyError(f"{saved} is corrupt ({err}); --fresh moves the study aside") from None
     old_identity = {k: v for k, v in old.items() if k not in RUNTIME_KEYS}
@@ -172,7 +173,7 @@ def load_study_config(root: Path) -> StudyConfig:
     path = StudyPaths(root).config
     if not path.exists():
         raise StudyError(f"{root} is not a study folder (no {path.name})")
-    return StudyConfig.model_validate(json.loads(path.read_text()))
+    return StudyConfig.model_validate(read_json(path, MAX_CONFIG_BYTES, "study config"))
 
 
 @dataclass(frozen=True)
@@ -341,7 +342,11 @@ class Study:
                 key = agent if fit == "epinet" else f"{agent}.{fit}"
                 wanted = json.dumps(self.fit_identity(fit, agent), sort_keys=True)
                 recorded = path.with_name(path.name + ".json")
-                if path.exists() and recorded.exists() and recorded.read_text() == wanted:
+                if (
+                    path.exists()
+                    and recorded.exists()
+                    and read_text(recorded, MAX_RECORD_BYTES, "fit record") == wanted
+                ):
                     self.progress(f"{fit}[{agent}]: unchanged, kept {path.name}")
                     out[key] = {"kept": True}
                     continue

@@ -58,6 +58,7 @@ from core.atomic import atomic_write
 from core.rollout import LoopConfig
 from envs.spec import EnvSpec
 from orchestrator.evaluation import Artifacts, EvalWorker, Shard, make_shards, shard_groups
+from orchestrator.files import MAX_RECORD_BYTES, read_json
 from orchestrator.interrupts import Interrupted, tune_fit
 
 AUTO = "auto"
@@ -404,7 +405,7 @@ def save(paths_grid: Path, paths_selected: Path, table: pd.DataFrame, selected: 
 
 def load_selected(path: Path) -> dict[str, dict[str, Any]]:
     """The chosen arms written by `save`: name -> {"arm": id, "tau": tau}."""
-    return json.loads(Path(path).read_text())
+    return read_json(path, MAX_RECORD_BYTES, "selection file")
 
 
 RunPhase = Callable[[Sequence[GridPoint], str], pd.DataFrame]

@@ -35,6 +35,7 @@ from orchestrator.callbacks import (
     env_metric_names,
 )
 from orchestrator.config import TrainConfig
+from orchestrator.files import MAX_RECORD_BYTES, read_json
 from orchestrator.interrupts import Interrupted, tune_fit
 from orchestrator.paths import CHECKPOINTS_FILE, CURVES_FILE
 
@@ -266,7 +267,7 @@ def checkpoints_json(experiment: Path, checkpoints: Mapping[str, Path]) -> str:
 
 def read_checkpoints(experiment: Path) -> dict[str, Path]:
     """The checkpoints file, as absolute paths under the experiment folder wherever it is now."""
-    data = json.loads((experiment / CHECKPOINTS_FILE).read_text())
+    data = read_json(experiment / CHECKPOINTS_FILE, MAX_RECORD_BYTES, "checkpoints file")
     return {k: (experiment / v).resolve() for k, v in data.items()}
 
 

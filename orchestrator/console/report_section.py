@@ -2,7 +2,6 @@
 
 from __future__ import annotations
 
-import json
 from pathlib import Path
 
 import numpy as np
@@ -11,6 +10,7 @@ import pyarrow as pa
 
 from core import metrics, results
 from orchestrator.console.manifest import TWIN_SUFFIX, fingerprint
+from orchestrator.files import MAX_RECORD_BYTES, read_json
 from orchestrator.paths import StudyPaths
 
 # Long format, as metrics.parquet: the summary's metrics (expert steps per episode among them)
@@ -105,7 +105,7 @@ def _stale_arms(root: Path, arms: list[str]) -> list[str]:
     for arm in arms:
         path = paths.console_manifest(arm)
         try:
-            manifest = json.loads(path.read_text())
+            manifest = read_json(path, MAX_RECORD_BYTES, "console manifest")
             if manifest["artefacts"] != fingerprint(paths, manifest["stages"]):
                 stale.append(arm)
         except (OSError, ValueError, KeyError):  # no, or a foreign, manifest: cannot tell

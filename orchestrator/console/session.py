@@ -35,6 +35,7 @@ from core.rollout import ExpertAnswer, ExpertRequest, run_episodes
 from envs.hazard_grid import ACTION_NAMES
 from estimators import method_spec
 from orchestrator.console.manifest import TWIN_SUFFIX, fingerprint
+from orchestrator.files import MAX_RECORD_BYTES, read_json
 from orchestrator.paths import StudyError, StudyPaths
 
 ACTIONS: dict[str, int] = {name: k for k, name in enumerate(ACTION_NAMES)}
@@ -234,7 +235,7 @@ class ConsoleSession:
             atomic_write(path, json.dumps(self.manifest, indent=2, sort_keys=True))
             return
         try:
-            saved = json.loads(path.read_text())
+            saved = read_json(path, MAX_RECORD_BYTES, "console manifest")
         except (json.JSONDecodeError, UnicodeDecodeError) as err:
             raise ConsoleError(f"{path} is corrupt ({err}); move it aside to start over") from None
         diff = {k: (saved.get(k), v) for k, v in self.manifest.items() if saved.get(k) != v}

@@ -7,7 +7,6 @@ runs on a study's files live here too.
 
 from __future__ import annotations
 
-import json
 from dataclasses import dataclass, field, replace
 from pathlib import Path
 from typing import Any
@@ -19,6 +18,7 @@ from core import help_data, metrics, replicated, results
 from envs.spec import EnvSpec
 from orchestrator import report_replicates as rr
 from orchestrator.config import StudyConfig, error_lines, short_text
+from orchestrator.files import MAX_CONFIG_BYTES, MAX_RECORD_BYTES, FileTooLargeError, read_json
 from orchestrator.paths import DONE_FILE, StudyError, StudyPaths
 
 MAX_CONFIG_ERRORS = 10  # a foreign config.json fails on every field: the first few say enough
@@ -49,7 +49,9 @@ def read_study_config(root: Path) -> StudyConfig:
     if not path.exists():
         raise StudyError(f"{root} is not a study folder (no {path.name})")
     try:
-        data = json.loads(path.read_text(encoding="utf-8"))
+        data = read_json(path, MAX_CONFIG_BYTES, "study config")
+    except FileTooLargeError as err:
+        raise StudyDataError(str(err)) from err
     except OSError as err:
         raise StudyDataError(f"{path}: cannot be read: {err.strerror or err}") from err
     except (ValueError, RecursionError) as err:  # JSONDecodeError and UnicodeDecodeError
@@ -67,8 +69,9 @@ def read_study_config(root: Path) -> StudyConfig:
 def read_marker(path: Path) -> dict[str, Any]:
     """A stage's `_DONE` marker; an unreadable one is "corrupt marker: <path> (<why>)"."""
     try:
-        text = path.read_text(encoding="utf-8")
-        info = json.loads(text)
+        info = read_json(path, MAX_RECORD_BYTES, "stage marker")
+    except FileTooLargeError as err:
+        raise StudyDataError(f"corrupt marker: {err}") from err
     except OSError as err:
         raise StudyDataError(f"corrupt marker: {path} ({err.strerror or err})") from err
     except (ValueError, RecursionError) as err:  # JSONDecodeError and UnicodeDecodeError

@@ -133,15 +133,15 @@ def snapshot(folder: Path) -> dict[str, bytes]:
     return {str(p.relative_to(folder)): p.read_bytes() for p in folder.rglob("*") if p.is_file()}
 
 
-@pytest.fixture(scope="module")
-def healthy(tmp_path_factory) -> Path:
-    """A study with every stage done, validation and test shards, and a good report."""
-    cfg = load_config(SMOKE)
-    root = tmp_path_factory.mktemp("store") / "smoke"
+def build_healthy(root: Path, cfg=None) -> Path:
+    """A study of `cfg` (smoke.yaml's by default) in `root` with every stage done, validation
+    and test shards (of its test conditions too), and a good report."""
+    cfg = cfg or load_config(SMOKE)
     prepare_folder(cfg, root, fresh=False, progress=lambda _: None)
     paths = StudyPaths(root)
     write_split(paths.validation_data, "validation", cfg.seeds.validation)
-    write_split(paths.test_data, "test", cfg.seeds.test)
+    for condition in [None, *cfg.evaluation.conditions]:
+        write_split(paths.test_data, results.condition_split(condition), cfg.seeds.test)
     write_stage_tables(paths)
     for stage in STAGES:
         paths.mark_done(stage, {"wall_s": 1.0})
@@ -150,6 +150,12 @@ def healthy(tmp_path_factory) -> Path:
         mp.setattr("envs.oracle.exact_success_rate", lambda **_: 0.96)
         assert main(["report", str(root)]) == 0
     return root
+
+
+@pytest.fixture(scope="module")
+def healthy(tmp_path_factory) -> Path:
+    """A study with every stage done, validation and test shards, and a good report."""
+    return build_healthy(tmp_path_factory.mktemp("store") / "smoke")
 
 
 @pytest.fixture
