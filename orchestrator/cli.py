@@ -252,14 +252,25 @@ def _suite(args: argparse.Namespace) -> int:
     return 0
 
 
+def _storage_folder(storage: str) -> Path:
+    """Where a config's storage is, for the checks `validate` makes there (it writes nothing,
+    so a folder it cannot write is `run`'s to refuse)."""
+    return Path(storage).expanduser().resolve()
+
+
 def _validate(args: argparse.Namespace) -> int:
+    from orchestrator.paths import refuse_suite_folder
+    from orchestrator.suite import check_folders
+
     data = _read_yaml(Path(args.config))
     if isinstance(data, dict) and "suite" in data and "study" not in data:
         suite = load_suite(args.config)
+        check_folders(suite, _storage_folder(suite.cfg.storage))
         names = [s.study for s in suite.studies]
         print(f"{args.config}: valid (suite {suite.cfg.suite!r}, studies {names})")
         return 0
     cfg = load_config(args.config)
+    refuse_suite_folder(_storage_folder(cfg.storage) / cfg.study)
     print(f"{args.config}: valid (study {cfg.study!r}, methods {cfg.methods})")
     if args.explain:
         print("\n".join(explain(cfg)))

@@ -17,10 +17,21 @@ CONFIG_FILE = "config.json"
 DONE_FILE = "_DONE"
 CHECKPOINTS_FILE = "checkpoints.json"  # in a Tune training experiment's folder
 CURVES_FILE = "learning_curves.parquet"  # likewise
+SUITE_FILE = "suite.json"  # in a suite's folder (`orchestrator.suite`): what its report read
 
 
 class StudyError(RuntimeError):
     """A study cannot run as asked (changed config, missing stage, locked or bad folder)."""
+
+
+def refuse_suite_folder(root: Path) -> None:
+    """Refuse to use `root` as a study folder when it is a suite's (it holds SUITE_FILE): the
+    study would be built inside the suite's report folder."""
+    if (Path(root) / SUITE_FILE).exists():
+        raise StudyError(
+            f"{root} is the folder of suite {Path(root).name!r} (it holds {SUITE_FILE}): a study "
+            "cannot share it; give the study (or the suite) another name"
+        )
 
 
 @dataclass(frozen=True)

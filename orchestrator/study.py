@@ -44,7 +44,7 @@ from orchestrator.config import StudyConfig
 from orchestrator.files import MAX_CONFIG_BYTES, MAX_RECORD_BYTES, read_json, read_text
 from orchestrator.interrupts import check, handle_signals
 from orchestrator.lock import study_lock
-from orchestrator.paths import DONE_FILE, STAGES, StudyError, StudyPaths
+from orchestrator.paths import DONE_FILE, STAGES, StudyError, StudyPaths, refuse_suite_folder
 from orchestrator.stages import stage_name
 
 RUNTIME_KEYS = ("storage", "num_cpus")  # where and how fast, not what: not part of the identity
@@ -504,6 +504,7 @@ def run_study(
     if rerun_from is not None and rerun_from not in STAGES:
         raise StudyError(f"unknown stage {rerun_from!r}; stages are {list(STAGES)}")
     root = resolve_storage(storage or cfg.storage) / cfg.study
+    refuse_suite_folder(root)  # a suite's report folder is never a study's
     if not root.exists():  # refuse before the lock creates the study's folders
         _stages_to_run(cfg, root, wanted, fresh, rerun_from)
     with study_lock(root):  # StudyLocked (a usage error) if another driver holds it

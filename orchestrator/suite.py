@@ -20,8 +20,16 @@ from pydantic import Field, field_validator
 from core import replicated
 from core.atomic import atomic_write
 from orchestrator import report_replicates as rr
-from orchestrator.config import StudyConfig, _Strict
-from orchestrator.paths import DONE_FILE, StudyError, StudyPaths
+from orchestrator.config import StudyConfig, _Strict, short_text
+from orchestrator.lock import lock_path
+from orchestrator.paths import (
+    CONFIG_FILE,
+    DONE_FILE,
+    SUITE_FILE,
+    StudyError,
+    StudyPaths,
+    refuse_suite_folder,
+)
 from orchestrator.report.common import table
 from orchestrator.report.sections import conditions, header
 from orchestrator.report.writer import ReportWriter
@@ -76,6 +84,19 @@ def check_suite(cfg: SuiteConfig, studies: Sequence[StudyConfig], files: Sequenc
     return Suite(cfg, list(studies), list(files))
 
 
+def check_folders(suite: Suite, base: Path) -> None:
+    """Refuse, before anything is run or written, a suite whose report folder `<base>/<suite>`
+    is a study's, or a study of it whose folder is another suite's."""
+    folder = base / suite.cfg.suite
+    if (folder / CONFIG_FILE).exists() or lock_path(folder).exists():
+        raise StudyError(
+            f"{folder} is the folder of study {suite.cfg.suite!r}: suite {suite.cfg.suite!r} would "
+            "write its report into it; give the suite (or the study) another name"
+        )
+    for cfg in suite.studies:
+        refuse_suite_folder(base / cfg.study)
+
+
 def suite_storage(suite: Suite, storage: str | None = None) -> Path:
     """The folder holding the suite's studies and report: `storage`, else the suite's own
     (each study's `storage` gives way to it)."""
@@ -96,29 +117,52 @@ def run_suite(
     from orchestrator.study import run_study
 
     base = suite_storage(suite, storage)
+    check_folders(suite, base)
     for k, (cfg, file) in enumerate(zip(suite.studies, suite.files, strict=True), start=1):
         progress(f"suite {suite.cfg.suite}: study {k}/{len(suite.studies)}: {cfg.study} ({file})")
         run_study(cfg, storage=str(base), address=address, stages=stages, progress=progress)
     return write_suite_report(suite, base)
 
 
+def _read_claims(path: Path, root: Path) -> pd.DataFrame:
+    """A study report's claims table; missing or unreadable names the file and the fix."""
+    import pyarrow as pa
+
+    fix = f"`hilq report {root}` writes it again from the study's rows"
+    if not path.exists():
+        raise StudyError(f"{path}: missing from the study's finished report: {fix}")
+    try:
+        return pd.read_parquet(path)
+    except (pa.ArrowException, OSError, ValueError) as err:
+        why = short_text(str(err))
+        raise StudyError(f"{path}: unreadable Parquet file ({why}): {fix}") from err
+
+
 def study_claims(root: Path) -> tuple[StudyConfig, pd.DataFrame]:
     """A finished study's config and claims, one row per (condition, claim); refuses a study
-    whose report stage is not done (its claims are what the report saved)."""
+    whose report stage is not done (its claims are what the report saved), and a report whose
+    claims lack some of the study's conditions (a lost or older file)."""
     from orchestrator.report import read_study_config
 
     cfg = read_study_config(root)
     report = StudyPaths(root).stage("report")
     if not (report / DONE_FILE).exists():
         raise StudyError(f"study {cfg.study} in {root} has no finished report: run it first")
-    by_condition = report / FILE
-    if by_condition.exists():
-        frame = pd.read_parquet(by_condition)
+    if cfg.evaluation.conditions:
+        frame = _read_claims(report / FILE, root)
     else:  # a study without conditions: its claims are training env's alone
-        frame = pd.read_parquet(report / "claims.parquet").assign(condition=conditions.TRAINING)
+        frame = _read_claims(report / "claims.parquet", root)
+        frame = frame.assign(condition=conditions.TRAINING)
     missing = [c for c in ("condition", *rr.CLAIM_COLUMNS) if c not in frame.columns]
     if missing:
         raise StudyError(f"{report}: claims lack the columns {missing} (an older report?)")
+    wanted = [conditions.TRAINING, *cfg.evaluation.conditions]
+    absent = [c for c in wanted if c not in set(frame["condition"])]
+    if len(frame) and absent:  # a study whose methods test no claim has no rows at all
+        raise StudyError(
+            f"{report / FILE}: no claims of condition(s) {absent} of study {cfg.study}: "
+            f"`hilq report {root}` writes them again from the study's rows"
+        )
     return cfg, frame[["condition", *rr.CLAIM_COLUMNS]]
 
 
@@ -155,6 +199,7 @@ def env_line(cfg: StudyConfig) -> str:
 
 def write_suite_report(suite: Suite, base: Path) -> Path:
     """`<base>/<suite>/report.md` and `claims_by_condition.parquet` from the studies' claims."""
+    check_folders(suite, base)
     found = [study_claims(base / s.study) for s in suite.studies]
     frames, columns, legend = [], [], []
     for cfg, frame in found:
@@ -172,6 +217,12 @@ def write_suite_report(suite: Suite, base: Path) -> Path:
     frame = pd.concat(frames, ignore_index=True)
     folder = base / suite.cfg.suite
     folder.mkdir(parents=True, exist_ok=True)
+    # First: the folder is marked a suite's (no study may take it) before its report lands.
+    resolved = {
+        "suite": suite.cfg.model_dump(mode="json"),
+        "studies": {s.study: str(base / s.study) for s in suite.studies},
+    }
+    atomic_write(folder / SUITE_FILE, json.dumps(resolved, indent=2, sort_keys=True) + "\n")
     out = ReportWriter(folder)
     saved = frame[["study", "env", "condition", *rr.CLAIM_COLUMNS]]
     out.table(FILE, saved)
@@ -194,9 +245,4 @@ def write_suite_report(suite: Suite, base: Path) -> Path:
         "",
     ]
     out.text("report.md", "\n".join(lines))
-    resolved = {
-        "suite": suite.cfg.model_dump(mode="json"),
-        "studies": {s.study: str(base / s.study) for s in suite.studies},
-    }
-    atomic_write(folder / "suite.json", json.dumps(resolved, indent=2, sort_keys=True) + "\n")
     return folder / "report.md"
