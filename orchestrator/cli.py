@@ -441,7 +441,7 @@ def _console(args: argparse.Namespace) -> int:
     )
     try:
         status = serve(session, args.host, args.port, exit_when_done=args.exit_when_done)
-    except KeyboardInterrupt:  # uvicorn shuts down, then re-raises the signal it caught
+    except KeyboardInterrupt:  # a signal: the server shut down, `serve` raises Interrupted
         kept = f"{len(session.written)} of {session.n_episodes} episodes kept"
         print(f"hilq console: stopped; {kept} in {session.data}", file=sys.stderr)
         raise

@@ -41,6 +41,12 @@ def signal_name() -> str:
     return signal.Signals(_state["signal"] or signal.SIGINT).name
 
 
+def record(signum: int) -> None:
+    """Remember `signum` as the signal that stopped the run (for one that another handler took:
+    the console's server)."""
+    _state["signal"] = signum
+
+
 def check(what: str) -> None:
     """Raise `Interrupted` if a signal arrived (call before marking `what` done)."""
     if _state["signal"] is not None:

@@ -2,11 +2,16 @@
 
 from __future__ import annotations
 
+import contextlib
 import errno
 import ipaddress
+import signal
 import socket
+import threading
+from collections.abc import Callable, Iterator
 from pathlib import Path
 
+from orchestrator import interrupts
 from orchestrator.console.session import ConsoleError, ConsoleSession
 
 
@@ -55,7 +60,12 @@ def serve(session: ConsoleSession, host: str, port: int, *, exit_when_done: bool
 
         session.on_finish = finished
     where = f"http://{host if ':' not in host else f'[{host}]'}:{port}/"
-    with study_lock(Path(session.root)):  # no `hilq run` may replace the agent meanwhile
+
+    def stop() -> None:  # a signal before uvicorn takes the signals over
+        server.should_exit = True
+
+    # From the first line that says where to open: a signal then stops the server cleanly.
+    with study_lock(Path(session.root)), _signals_seen(stop) as seen:
         session.progress(
             f"hilq console: {session.arm.id} (method {session.arm.method_name}, tau "
             f"{session.state()['tau_text']}), {len(session.written)} of {session.n_episodes} "
@@ -71,4 +81,34 @@ def serve(session: ConsoleSession, host: str, port: int, *, exit_when_done: bool
             server.run()
         finally:
             session.close()
+    if seen:  # as `hilq run` does: the shell sees the signal (130 / 143), not a success
+        interrupts.record(seen[0])
+        raise interrupts.Interrupted(f"the console was stopped by {signal.Signals(seen[0]).name}")
     return session.status
+
+
+@contextlib.contextmanager
+def _signals_seen(stop: Callable[[], None]) -> Iterator[list[int]]:
+    """The SIGINT / SIGTERM that stopped the server, in the order they came (one that comes
+    before uvicorn takes the signals over calls `stop`).
+
+    uvicorn takes both signals while it serves and, once shut down, raises them again against
+    the handlers it found: ours, which remembers them. (With Python's own SIGINT handler there
+    instead, asyncio's runner would take that second SIGINT and drop it once its task is done,
+    and the console would exit 0.)
+    """
+    seen: list[int] = []
+    if threading.current_thread() is not threading.main_thread():
+        yield seen  # no signal reaches another thread's server
+        return
+
+    def remember(signum: int, frame: object) -> None:
+        seen.append(signum)
+        stop()
+
+    previous = {s: signal.signal(s, remember) for s in interrupts.EXIT_CODES}
+    try:
+        yield seen
+    finally:
+        for s, handler in previous.items():
+            signal.signal(s, handler)
