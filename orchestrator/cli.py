@@ -277,17 +277,86 @@ def _validate(args: argparse.Namespace) -> int:
     return 0
 
 
+MAX_LISTED = 10  # missing files an error message names (`hilq status` lists them all)
+# How the stage that wrote a dataset writes its lost shards again.
+REWRITE = {
+    "thresholds": "rerun `hilq run` with the study's config and `--rerun-from thresholds`",
+    "evaluate": "remove {marker} and rerun `hilq run` with the study's config: the evaluate "
+    "stage writes the missing shards again and keeps the others",
+}
+
+
+def _missing_files(root: Path, cfg: Any, stage: str) -> list[Path]:
+    """The shard files a finished stage (thresholds: its validation data; evaluate: the test
+    data it planned) should have written and that are not there."""
+    from core.results import condition_split
+    from orchestrator.paths import StudyPaths
+    from orchestrator.report import missing_shards
+    from orchestrator.study import planned_test_shards
+
+    paths = StudyPaths(root)
+    if stage == "thresholds":  # its grid arms are its own: each shard's pair is checked
+        return missing_shards(paths.validation_data, planned=())
+    splits = [condition_split(c) for c in (None, *cfg.evaluation.conditions)]
+    return missing_shards(paths.test_data, planned_test_shards(cfg, root), splits)
+
+
+def _rewrite_hint(root: Path, stage: str) -> str:
+    from orchestrator.paths import DONE_FILE, StudyPaths
+
+    return REWRITE[stage].format(marker=StudyPaths(root).stage(stage) / DONE_FILE)
+
+
+def _listing(items: Sequence[Any]) -> str:
+    """One indented line per item, the first MAX_LISTED of them."""
+    more = [f"... and {len(items) - MAX_LISTED} more"] if len(items) > MAX_LISTED else []
+    return "".join(f"\n  {item}" for item in [*items[:MAX_LISTED], *more])
+
+
 def _report(args: argparse.Namespace) -> int:
-    from orchestrator.report import StudyDataError, read_study_config, write_report
+    from orchestrator.paths import StudyPaths
+    from orchestrator.report import StudyDataError, check_shards, read_study_config, write_report
 
     root = Path(args.study_dir)
     cfg = read_study_config(root)
+    paths = StudyPaths(root)
+    data = {"evaluate": paths.test_data, "thresholds": paths.validation_data}
+    for stage, folder in data.items():  # the files the report reads: all there, before any
+        missing = _missing_files(root, cfg, stage) if paths.done(stage) else []
+        if missing:
+            bad = check_shards(folder).bad  # a lost file may be a moved one: name both ends
+            corrupt = f"\nand {len(bad)} corrupt:{_listing(bad)}" if bad else ""
+            raise StudyDataError(
+                f"no report written: {len(missing)} shard file(s) of the {stage} stage are "
+                f"missing:{_listing(missing)}{corrupt}\n{_rewrite_hint(root, stage)} "
+                f"(`hilq status {root}` lists every problem)"
+            )
+    _check_writable(root)
     try:
         path = write_report(root, cfg)
     except StudyDataError as err:  # corrupt or foreign data: exit 2, the file and the reason
         raise StudyDataError(f"no report written: {err}") from err
+    except PermissionError as err:  # what access() could not tell (an ACL, a root squash)
+        raise StudyDataError(
+            f"no report written: {err.filename or root} is not writable here ({err.strerror}); "
+            "the report is written inside the study folder"
+        ) from err
     print(f"hilq: report written to {path}")
     return 0
+
+
+def _check_writable(root: Path) -> None:
+    """Refuse a study folder (or its report folder) this process cannot write: read-only
+    storage, another user's study."""
+    from orchestrator.paths import StudyError, StudyPaths
+
+    report = StudyPaths(root).stage("report")
+    for folder in (root, report):
+        if folder.exists() and not os.access(folder, os.W_OK | os.X_OK):
+            raise StudyError(
+                f"no report written: {folder} is not writable here (read-only storage, or "
+                "another user's study); the report is written inside the study folder"
+            )
 
 
 def _methods(args: argparse.Namespace) -> int:
@@ -310,12 +379,7 @@ def _methods(args: argparse.Namespace) -> int:
 def _status(args: argparse.Namespace) -> int:
     from orchestrator.lock import describe, holder_alive, read_holder
     from orchestrator.paths import DONE_FILE, STAGES, StudyError, StudyPaths
-    from orchestrator.report import (
-        check_help_shards,
-        check_shards,
-        read_marker,
-        read_study_config,
-    )
+    from orchestrator.report import check_help_shards, check_shards, read_marker, read_study_config
 
     root = Path(args.study_dir).expanduser().resolve()
     cfg = read_study_config(root)
@@ -336,6 +400,7 @@ def _status(args: argparse.Namespace) -> int:
         "hindsight": ("hindsight (help)", check_help_shards(paths.help_data)),
     }
     corrupt = 0
+    missing: dict[str, list[Path]] = {}  # a finished stage -> the shard files it lost
     for stage in STAGES:
         marker = paths.stage(stage) / DONE_FILE
         if marker.exists():
@@ -348,7 +413,12 @@ def _status(args: argparse.Namespace) -> int:
             wall = info.get("wall_s")
             wall = wall if isinstance(wall, int | float) else float("nan")
             n_bad = len(checks[stage][1].bad) if stage in checks else 0
-            warn = f", but {n_bad} corrupt shard(s) (below)" if n_bad else ""
+            if stage in REWRITE:
+                missing[stage] = _missing_files(root, cfg, stage)
+            n_gone = len(missing.get(stage, []))
+            problems = [f"{n_bad} corrupt shard(s)"] if n_bad else []
+            problems += [f"{n_gone} missing shard file(s)"] if n_gone else []
+            warn = f", but {' and '.join(problems)} (below)" if problems else ""
             print(f"  {stage:10s} done     ({wall:.0f} s){warn}")
         elif paths.stage(stage).exists():
             print(f"  {stage:10s} started  ({unfinished})")
@@ -364,8 +434,22 @@ def _status(args: argparse.Namespace) -> int:
         for problem in check.bad:
             print(f"    corrupt: {problem}")
         corrupt += len(check.bad)
+    for stage, gone in missing.items():
+        if gone:
+            print(f"  {stage} stage: {len(gone)} shard file(s) missing (each arm and shard has "
+                  "a steps and an episodes file):")  # fmt: skip
+            for path in gone:
+                print(f"    missing: {path}")
     if corrupt:
         print(f"hilq: {root}: {corrupt} corrupt file(s), listed above", file=sys.stderr)
+    for stage, gone in missing.items():
+        if gone:
+            print(
+                f"hilq: {root}: {len(gone)} shard file(s) of the {stage} stage missing, listed "
+                f"above: {_rewrite_hint(root, stage)}",
+                file=sys.stderr,
+            )
+    if corrupt or any(missing.values()):
         return EXIT_USAGE
     return 0
 

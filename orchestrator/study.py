@@ -36,7 +36,7 @@ from core.arms import (
     replicate_arm,
     unregularized_agent,
 )
-from core.atomic import atomic_write
+from core.atomic import atomic_write, remove_stale_temporaries
 from core.fits import fit_specs, fits_of
 from estimators import FitJob, method_spec
 from orchestrator import stages
@@ -146,6 +146,11 @@ def prepare_folder(
                 shutil.rmtree(folder)
     text = json.dumps(cfg.model_dump(mode="json"), indent=2, sort_keys=True)
     atomic_write(StudyPaths(root).config, text)
+    # A writer killed outright (SIGKILL, a Ray worker stopped with its driver) leaves its hidden
+    # temporary file: under the lock, before any stage runs, no one else is writing here.
+    stale = remove_stale_temporaries(root)
+    if stale:
+        progress(f"study: removed {len(stale)} temporary file(s) an interrupted run left")
 
 
 _URI = re.compile(r"^[A-Za-z][A-Za-z0-9+.-]*://")
@@ -432,22 +437,34 @@ class Study:
                     arms.append(self.arm(unreg_epinet, "epinet", rep.unregularized, tau))
         return arms
 
-    def run_evaluate(self) -> dict[str, Any]:
-        """Stage 4: the test episodes of every arm on Ray actors."""
-        from orchestrator.evaluation import evaluate, make_shards
-
-        ev, cfg = self.cfg.evaluation, self.cfg
-        # Every arm on the test seeds in training's env, then in each condition's (a shift).
-        splits = {results.condition_split(None): cfg.env_spec} | {
-            results.condition_split(name): cfg.condition_spec(name) for name in ev.conditions
+    def test_splits(self) -> dict[str, Any]:
+        """The evaluate stage's splits and their envs: training's, then each condition's."""
+        cfg = self.cfg
+        return {results.condition_split(None): cfg.env_spec} | {
+            results.condition_split(name): cfg.condition_spec(name)
+            for name in cfg.evaluation.conditions
         }
-        shards = [
+
+    def test_shards(self) -> list:
+        """Every shard the evaluate stage runs: every test arm on the test seeds in training's
+        env, then in each condition's (a shift)."""
+        from orchestrator.evaluation import make_shards
+
+        ev, arms = self.cfg.evaluation, self.test_arms()
+        return [
             shard
-            for split in splits
+            for split in self.test_splits()
             for shard in make_shards(
-                self.test_arms(), split, ev.episodes, cfg.seeds.test, ev.shard_episodes
+                arms, split, ev.episodes, self.cfg.seeds.test, ev.shard_episodes
             )
         ]
+
+    def run_evaluate(self) -> dict[str, Any]:
+        """Stage 4: the test episodes of every arm on Ray actors."""
+        from orchestrator.evaluation import evaluate
+
+        ev = self.cfg.evaluation
+        splits, shards = self.test_splits(), self.test_shards()
         return evaluate(
             shards,
             (*self.worker_args(self.paths.test_data), splits),
@@ -479,6 +496,17 @@ class Study:
         out = write_report(self.paths.root, self.cfg)
         self.progress(f"report: {out}")
         return {"report": str(out)}
+
+
+def planned_test_shards(cfg: StudyConfig, root: Path) -> list[tuple[str, str, str]] | None:
+    """(arm id, split, shard name) of every shard the evaluate stage of the study in `root`
+    runs, from its config and its chosen taus; None when they cannot be read (no thresholds'
+    choice: the checks then rest on the files alone)."""
+    try:
+        shards = Study(cfg, root, progress=lambda _: None).test_shards()
+    except Exception:  # a missing or damaged selected.json, a plugin method gone: not ours here
+        return None
+    return [(s.arm.id, s.split, s.name) for s in shards]
 
 
 def run_study(

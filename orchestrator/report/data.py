@@ -7,6 +7,7 @@ runs on a study's files live here too.
 
 from __future__ import annotations
 
+from collections.abc import Iterable
 from dataclasses import dataclass, field, replace
 from pathlib import Path
 from typing import Any
@@ -160,6 +161,59 @@ def _bad_files(files: list[Path], read: Any) -> list[str]:
             # the readers' messages name the file; a bare OSError may not.
             bad.append(str(err) if str(f) in str(err) else f"{f}: {err}")
     return bad
+
+
+def _listed(data: Path, kind: str) -> set[tuple[str, str, str]]:
+    """(arm, split, shard name) of every shard file of one dataset, as its folders name them
+    (stray entries are `check_shards`' to report; the folders are listed, no file is read)."""
+    found: set[tuple[str, str, str]] = set()
+    base = data / kind
+    if not base.is_dir():
+        return found
+    for a_dir in _visible(base):
+        if not (a_dir.is_dir() and a_dir.name.startswith("arm=")):
+            continue
+        for s_dir in _visible(a_dir):
+            if not (s_dir.is_dir() and s_dir.name.startswith("split=")):
+                continue
+            arm, split = a_dir.name.removeprefix("arm="), s_dir.name.removeprefix("split=")
+            found |= {(arm, split, f.stem) for f in _visible(s_dir) if f.suffix == ".parquet"}
+    return found
+
+
+def missing_shards(
+    data: Path,
+    planned: Iterable[tuple[str, str, str]] | None = None,
+    splits: Iterable[str] = (),
+) -> list[Path]:
+    """The shard files of the `steps`/`episodes` datasets under `data` that are not there but
+    should be: each (arm, split, shard name) of `planned` in both datasets, and the partner of
+    every file present (a steps shard's episodes shard, and the reverse).
+
+    `planned` None: the evaluate stage's rule, read off the files: every arm present runs in
+    every split of `splits` (and every split present), on every shard name that split has
+    (a split with no shard at all: its partition folder is named). Only folders are listed.
+    """
+    present = {kind: _listed(data, kind) for kind in results.KINDS}
+    seen = present["steps"] | present["episodes"]
+    empty: list[Path] = []
+    if planned is None:
+        arms = sorted({arm for arm, _, _ in seen})
+        names: dict[str, set[str]] = {split: set() for split in splits}
+        for _, split, name in seen:
+            names.setdefault(split, set()).add(name)
+        planned = {(a, s, n) for a in arms for s, ns in names.items() for n in ns}
+        if seen:
+            empty = [
+                results.partition_dir(data, "steps", a, s) for s, ns in names.items() if not ns
+                for a in arms
+            ]  # fmt: skip
+    return empty + [
+        results.shard_path(data, kind, *key)
+        for key in sorted(set(planned) | seen)
+        for kind in results.KINDS
+        if key not in present[kind]
+    ]
 
 
 def check_help_shards(root: Path) -> ShardCheck:

@@ -20,6 +20,20 @@ def env_text(env_id: str, kwargs: dict) -> str:
     return f"`{env_id}`" + (f" ({shown})" if shown else "")
 
 
+def brackets(n_resamples: int) -> str:
+    """What the report's brackets are: the two intervals `core.replicated` and `core.metrics`
+    make, and where each one is used."""
+    return (
+        "Brackets: 95% CIs. Over replicates (the claims, the tables over replicates, the paired "
+        "differences, the payoff): the spread of the replicate values (Student's t) and the "
+        "episode error the replicates share (they ran the same test seeds), added in "
+        "quadrature, the shared part from a bootstrap that resamples the test episodes once "
+        f"for every replicate and arm ({n_resamples} resamples); within one replicate (Table 1, "
+        "Table 2, the ranking): a bootstrap over its test episodes "
+        f"({n_resamples} resamples)."
+    )
+
+
 def render(data: StudyData, out: ReportWriter) -> list[str]:
     """The title, the test episodes and expert, and the bootstrap behind the brackets."""
     cfg, summary = data.cfg, data.summary
@@ -46,8 +60,8 @@ def render(data: StudyData, out: ReportWriter) -> list[str]:
         f"{n_test} test episodes per method (seeds [{cfg.seeds.test}, "
         f"{cfg.seeds.test + cfg.evaluation.episodes}): {TEST_ROLES[cfg.seeds.test_role]}), expert: "
         f"`{cfg.evaluation.oracle}`, handover: {handover}, GRU "
-        f"reset on handover: {cfg.evaluation.handover_reset}. Brackets: bootstrap 95% CIs over "
-        f"episodes ({cfg.report.bootstrap} resamples). Every number is recomputed from the "
-        "`evaluate/` Parquet rows by `core.metrics` (also in `metrics.parquet`).",
+        f"reset on handover: {cfg.evaluation.handover_reset}. {brackets(cfg.report.bootstrap)} "
+        "Every number is recomputed from the `evaluate/` Parquet rows by `core.metrics` (also "
+        "in `metrics.parquet`).",
         "",
     ]
