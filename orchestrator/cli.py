@@ -23,9 +23,12 @@ import yaml
 EXIT_FAILED, EXIT_USAGE = 1, 2
 EXIT_PIPE = 128 + 13  # as if killed by SIGPIPE: what a shell reports for `yes` in `yes | head`
 MAX_ERROR_LINES = 50  # a config with thousands of problems needs its first few fixed first
-# Values (YAML nodes, aliases expanded) in one config file: the largest valid study config (1000
-# taus for each of a dozen methods, 16 conditions of 1000 env-kwargs values) has about 30_000.
+# Values (YAML nodes) written in one config file: the largest valid study config (1000 taus for
+# each of a dozen methods, 16 conditions of 1000 env-kwargs values) has about 30_000.
 MAX_YAML_NODES = 50_000
+# ... and once its aliases are expanded: past this, a "billion laughs" of a few lines. Below it,
+# the config's own bounds name the field (env_kwargs: MAX_ENV_KWARGS_VALUES).
+MAX_YAML_EXPANDED = 10_000_000
 
 
 class ConfigError(ValueError):
@@ -33,12 +36,13 @@ class ConfigError(ValueError):
 
 
 class _TooManyNodes(Exception):
-    """A YAML document of more than MAX_YAML_NODES values."""
+    """A YAML document of more than MAX_YAML_NODES values, or MAX_YAML_EXPANDED expanded."""
 
 
 class _UniqueKeyLoader(yaml.SafeLoader):
     """`yaml.safe_load`'s loader (the same tags and types) that refuses a key given twice, and a
-    document of more than MAX_YAML_NODES values (aliases expanded) before building it."""
+    document of more than MAX_YAML_NODES values (MAX_YAML_EXPANDED, aliases expanded) before
+    building it."""
 
     def __init__(self, stream: Any) -> None:
         super().__init__(stream)
@@ -49,15 +53,15 @@ class _UniqueKeyLoader(yaml.SafeLoader):
         """Count every node (an alias too) as it is parsed: a long list stops at the bound."""
         self._nodes += 1
         if self._nodes > MAX_YAML_NODES:
-            raise _TooManyNodes
+            raise _TooManyNodes(f"more than {MAX_YAML_NODES:_} values")
         return super().compose_node(parent, index)
 
     def get_single_node(self) -> Any:
         """The document's node graph, refused if its aliases expand it past the bound (a
         "billion laughs" document is a few lines of anchors)."""
         node = super().get_single_node()
-        if node is not None and _expanded_size(node, {}) > MAX_YAML_NODES:
-            raise _TooManyNodes
+        if node is not None and _expanded_size(node, {}) > MAX_YAML_EXPANDED:
+            raise _TooManyNodes(f"more than {MAX_YAML_EXPANDED:_} values once its aliases expand")
         return node
 
     def flatten_mapping(self, node: yaml.MappingNode) -> None:
@@ -109,7 +113,7 @@ def _expanded_size(node: yaml.Node, memo: dict[int, int]) -> int:
     total = 1
     for child in children:
         total += _expanded_size(child, memo)
-        if total > MAX_YAML_NODES:
+        if total > MAX_YAML_EXPANDED:
             break  # enough to refuse: the rest need not be counted
     memo[key] = total
     return total
@@ -154,8 +158,7 @@ def _read_yaml(path: Path) -> Any:
         raise ConfigError(f"{path}: not valid YAML: nested too deeply") from err
     except _TooManyNodes as err:
         raise ConfigError(
-            f"{path}: more than {MAX_YAML_NODES:_} values (aliases expanded), the bound for a "
-            "config file: is it the right file?"
+            f"{path}: {err}, the bound for a config file: is it the right file?"
         ) from err
     except ValueError as err:  # a scalar Python refuses: an int of over 4300 digits, a bad date
         raise ConfigError(f"{path}: not valid YAML: {short_text(str(err))}") from err

@@ -15,7 +15,10 @@ from pathlib import Path
 from typing import Any
 
 KIB, MIB = 1 << 10, 1 << 20
-MAX_CONFIG_BYTES = 1 * MIB  # a study or suite YAML, a study's config.json (the shipped: ~5 KiB)
+MAX_CONFIG_BYTES = 1 * MIB  # a study or suite YAML (the shipped ones: a few KiB)
+# A study's config.json: hilq writes it from a validated config, every default filled in and
+# indented, so it may be a few times its YAML's size.
+MAX_SAVED_CONFIG_BYTES = 16 * MIB
 MAX_RECORD_BYTES = 16 * MIB  # a stage's marker, selected.json, checkpoints.json, a manifest
 MAX_LOCK_BYTES = 64 * KIB  # a lock holder's record: host, pid, time
 

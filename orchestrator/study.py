@@ -41,7 +41,7 @@ from core.fits import fit_specs, fits_of
 from estimators import FitJob, method_spec
 from orchestrator import stages
 from orchestrator.config import StudyConfig
-from orchestrator.files import MAX_CONFIG_BYTES, MAX_RECORD_BYTES, read_json, read_text
+from orchestrator.files import MAX_RECORD_BYTES, MAX_SAVED_CONFIG_BYTES, read_json, read_text
 from orchestrator.interrupts import check, handle_signals
 from orchestrator.lock import study_lock
 from orchestrator.paths import DONE_FILE, STAGES, StudyError, StudyPaths, refuse_suite_folder
@@ -79,7 +79,7 @@ def check_folder(cfg: StudyConfig, root: Path, fresh: bool, rerun_from: str | No
     if fresh or not saved.exists():
         return
     try:
-        old = read_json(saved, MAX_CONFIG_BYTES, "study config")
+        old = read_json(saved, MAX_SAVED_CONFIG_BYTES, "saved study config")
     except (json.JSONDecodeError, UnicodeDecodeError) as err:
         raise StudyError(f"{saved} is corrupt ({err}); --fresh moves the study aside") from None
     old_identity = {k: v for k, v in old.items() if k not in RUNTIME_KEYS}
@@ -178,7 +178,7 @@ def load_study_config(root: Path) -> StudyConfig:
     path = StudyPaths(root).config
     if not path.exists():
         raise StudyError(f"{root} is not a study folder (no {path.name})")
-    return StudyConfig.model_validate(read_json(path, MAX_CONFIG_BYTES, "study config"))
+    return StudyConfig.model_validate(read_json(path, MAX_SAVED_CONFIG_BYTES, "saved study config"))
 
 
 @dataclass(frozen=True)

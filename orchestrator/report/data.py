@@ -19,7 +19,12 @@ from core import help_data, metrics, replicated, results
 from envs.spec import EnvSpec
 from orchestrator import report_replicates as rr
 from orchestrator.config import StudyConfig, error_lines, short_text
-from orchestrator.files import MAX_CONFIG_BYTES, MAX_RECORD_BYTES, FileTooLargeError, read_json
+from orchestrator.files import (
+    MAX_RECORD_BYTES,
+    MAX_SAVED_CONFIG_BYTES,
+    FileTooLargeError,
+    read_json,
+)
 from orchestrator.paths import DONE_FILE, StudyError, StudyPaths
 
 MAX_CONFIG_ERRORS = 10  # a foreign config.json fails on every field: the first few say enough
@@ -50,7 +55,7 @@ def read_study_config(root: Path) -> StudyConfig:
     if not path.exists():
         raise StudyError(f"{root} is not a study folder (no {path.name})")
     try:
-        data = read_json(path, MAX_CONFIG_BYTES, "study config")
+        data = read_json(path, MAX_SAVED_CONFIG_BYTES, "saved study config")
     except FileTooLargeError as err:
         raise StudyDataError(str(err)) from err
     except OSError as err:

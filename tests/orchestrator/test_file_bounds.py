@@ -11,8 +11,8 @@ from pathlib import Path
 import pytest
 import yaml
 
-from orchestrator.cli import MAX_YAML_NODES, main
-from orchestrator.files import MAX_CONFIG_BYTES, MAX_RECORD_BYTES
+from orchestrator.cli import MAX_YAML_EXPANDED, MAX_YAML_NODES, main
+from orchestrator.files import MAX_CONFIG_BYTES, MAX_RECORD_BYTES, MAX_SAVED_CONFIG_BYTES
 from orchestrator.paths import DONE_FILE, StudyPaths
 from tests.orchestrator.test_corrupt_data import build_healthy
 
@@ -45,7 +45,7 @@ def test_a_long_list_in_a_small_file_is_refused_by_its_values(tmp_path, capsys):
     path.write_text(f"suite: s\nstudies: [{entries}]\n")
     assert path.stat().st_size < MAX_CONFIG_BYTES
     err = refused(capsys, "validate", str(path))
-    assert f"{path}: more than {MAX_YAML_NODES:_} values (aliases expanded)" in err, err
+    assert f"{path}: more than {MAX_YAML_NODES:_} values, the bound for a config" in err, err
 
 
 def test_aliases_that_expand_past_the_bound_are_refused(tmp_path, capsys):
@@ -57,7 +57,7 @@ def test_aliases_that_expand_past_the_bound_are_refused(tmp_path, capsys):
     path = tmp_path / "bomb.yaml"
     path.write_text("\n".join(lines) + "\n")
     err = refused(capsys, "validate", str(path))
-    assert f"{path}: more than {MAX_YAML_NODES:_} values (aliases expanded)" in err, err
+    assert f"{path}: more than {MAX_YAML_EXPANDED:_} values once its aliases expand" in err, err
 
 
 def test_a_study_config_over_the_bound_is_refused_and_one_under_it_is_valid(tmp_path, capsys):
@@ -87,11 +87,11 @@ def study(healthy, tmp_path) -> Path:
 def test_a_study_s_config_json_over_the_bound_is_refused(study, capsys):
     path = StudyPaths(study).config
     data = json.loads(path.read_text())
-    path.write_text(json.dumps(data) + " " * MAX_CONFIG_BYTES)  # still valid JSON
+    path.write_text(json.dumps(data) + " " * MAX_SAVED_CONFIG_BYTES)  # still valid JSON
     size = path.stat().st_size
     for command in ("status", "report"):
         err = refused(capsys, command, str(study))
-        assert f"{path}: {size:,} bytes, over the 1 MiB bound for a study config" in err, err
+        assert f"{path}: {size:,} bytes, over the 16 MiB bound for a saved study config" in err
 
 
 def test_a_stage_marker_over_the_bound_is_named_by_status(study, capsys):
