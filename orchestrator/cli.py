@@ -23,18 +23,46 @@ import yaml
 EXIT_FAILED, EXIT_USAGE = 1, 2
 EXIT_PIPE = 128 + 13  # as if killed by SIGPIPE: what a shell reports for `yes` in `yes | head`
 MAX_ERROR_LINES = 50  # a config with thousands of problems needs its first few fixed first
+# Values (YAML nodes) written in one config file: the largest valid study config (1000 taus for
+# each of a dozen methods, 16 conditions of 1000 env-kwargs values) has about 30_000.
+MAX_YAML_NODES = 50_000
+# ... and once its aliases are expanded: past this, a "billion laughs" of a few lines. Below it,
+# the config's own bounds name the field (env_kwargs: MAX_ENV_KWARGS_VALUES).
+MAX_YAML_EXPANDED = 10_000_000
 
 
 class ConfigError(ValueError):
     """A config file that cannot be read or does not validate (the message names the fields)."""
 
 
+class _TooManyNodes(Exception):
+    """A YAML document of more than MAX_YAML_NODES values, or MAX_YAML_EXPANDED expanded."""
+
+
 class _UniqueKeyLoader(yaml.SafeLoader):
-    """`yaml.safe_load`'s loader (the same tags and types) that refuses a key given twice."""
+    """`yaml.safe_load`'s loader (the same tags and types) that refuses a key given twice, and a
+    document of more than MAX_YAML_NODES values (MAX_YAML_EXPANDED, aliases expanded) before
+    building it."""
 
     def __init__(self, stream: Any) -> None:
         super().__init__(stream)
         self._checked: set[int] = set()  # ids of the mapping nodes whose keys were checked
+        self._nodes = 0  # nodes composed so far (parsing stops at the bound)
+
+    def compose_node(self, parent: Any, index: Any) -> Any:
+        """Count every node (an alias too) as it is parsed: a long list stops at the bound."""
+        self._nodes += 1
+        if self._nodes > MAX_YAML_NODES:
+            raise _TooManyNodes(f"more than {MAX_YAML_NODES:_} values")
+        return super().compose_node(parent, index)
+
+    def get_single_node(self) -> Any:
+        """The document's node graph, refused if its aliases expand it past the bound (a
+        "billion laughs" document is a few lines of anchors)."""
+        node = super().get_single_node()
+        if node is not None and _expanded_size(node, {}) > MAX_YAML_EXPANDED:
+            raise _TooManyNodes(f"more than {MAX_YAML_EXPANDED:_} values once its aliases expand")
+        return node
 
     def flatten_mapping(self, node: yaml.MappingNode) -> None:
         """Check the keys as written, then expand merge keys (`<<: *base`) as usual."""
@@ -70,10 +98,32 @@ class _UniqueKeyLoader(yaml.SafeLoader):
             first_line[key] = key_node.start_mark.line
 
 
+def _expanded_size(node: yaml.Node, memo: dict[int, int]) -> int:
+    """How many values `node` stands for once every alias is expanded (a node met again inside
+    itself, a recursive document, counts once)."""
+    key = id(node)
+    if key in memo:
+        return memo[key]
+    memo[key] = 1  # while its children are counted: a recursive reference adds one
+    children: list[yaml.Node] = []
+    if isinstance(node, yaml.SequenceNode):
+        children = list(node.value)
+    elif isinstance(node, yaml.MappingNode):
+        children = [n for pair in node.value for n in pair]
+    total = 1
+    for child in children:
+        total += _expanded_size(child, memo)
+        if total > MAX_YAML_EXPANDED:
+            break  # enough to refuse: the rest need not be counted
+    memo[key] = total
+    return total
+
+
 def _read_yaml(path: Path) -> Any:
     """The one YAML document of `path`, read as `yaml.safe_load` does but refusing repeated keys;
     every problem is a ConfigError that names the file."""
     from orchestrator.config import short_text
+    from orchestrator.files import MAX_CONFIG_BYTES, FileTooLargeError, read_bytes
 
     if path.is_dir():
         raise ConfigError(f"{path}: is a directory, not a config file")
@@ -82,7 +132,9 @@ def _read_yaml(path: Path) -> Any:
     if not path.is_file():
         raise ConfigError(f"{path}: not a regular file")
     try:
-        raw = path.read_bytes()
+        raw = read_bytes(path, MAX_CONFIG_BYTES, "config file")
+    except FileTooLargeError as err:
+        raise ConfigError(str(err)) from err
     except OSError as err:
         raise ConfigError(f"{path}: cannot be read: {err.strerror}") from err
     try:
@@ -104,6 +156,10 @@ def _read_yaml(path: Path) -> Any:
         raise ConfigError(f"{path}: not valid YAML: {short_text(str(err), 1000)}") from err
     except RecursionError as err:
         raise ConfigError(f"{path}: not valid YAML: nested too deeply") from err
+    except _TooManyNodes as err:
+        raise ConfigError(
+            f"{path}: {err}, the bound for a config file: is it the right file?"
+        ) from err
     except ValueError as err:  # a scalar Python refuses: an int of over 4300 digits, a bad date
         raise ConfigError(f"{path}: not valid YAML: {short_text(str(err))}") from err
 
@@ -208,31 +264,111 @@ def _suite(args: argparse.Namespace) -> int:
     return 0
 
 
+def _storage_folder(storage: str) -> Path:
+    """Where a config's storage is, for the checks `validate` makes there (it writes nothing,
+    so a folder it cannot write is `run`'s to refuse)."""
+    return Path(storage).expanduser().resolve()
+
+
 def _validate(args: argparse.Namespace) -> int:
+    from orchestrator.paths import refuse_suite_folder
+    from orchestrator.suite import check_folders
+
     data = _read_yaml(Path(args.config))
     if isinstance(data, dict) and "suite" in data and "study" not in data:
         suite = load_suite(args.config)
+        check_folders(suite, _storage_folder(suite.cfg.storage))
         names = [s.study for s in suite.studies]
         print(f"{args.config}: valid (suite {suite.cfg.suite!r}, studies {names})")
         return 0
     cfg = load_config(args.config)
+    refuse_suite_folder(_storage_folder(cfg.storage) / cfg.study)
     print(f"{args.config}: valid (study {cfg.study!r}, methods {cfg.methods})")
     if args.explain:
         print("\n".join(explain(cfg)))
     return 0
 
 
+MAX_LISTED = 10  # missing files an error message names (`hilq status` lists them all)
+# How the stage that wrote a dataset writes its lost shards again.
+REWRITE = {
+    "thresholds": "rerun `hilq run` with the study's config and `--rerun-from thresholds`",
+    "evaluate": "remove {marker} and rerun `hilq run` with the study's config: the evaluate "
+    "stage writes the missing shards again and keeps the others",
+}
+
+
+def _missing_files(root: Path, cfg: Any, stage: str) -> list[Path]:
+    """The shard files a finished stage (thresholds: its validation data; evaluate: the test
+    data it planned) should have written and that are not there."""
+    from core.results import condition_split
+    from orchestrator.paths import StudyPaths
+    from orchestrator.report import missing_shards
+    from orchestrator.study import planned_test_shards
+
+    paths = StudyPaths(root)
+    if stage == "thresholds":  # its grid arms are its own: each shard's pair is checked
+        return missing_shards(paths.validation_data, planned=())
+    splits = [condition_split(c) for c in (None, *cfg.evaluation.conditions)]
+    return missing_shards(paths.test_data, planned_test_shards(cfg, root), splits)
+
+
+def _rewrite_hint(root: Path, stage: str) -> str:
+    from orchestrator.paths import DONE_FILE, StudyPaths
+
+    return REWRITE[stage].format(marker=StudyPaths(root).stage(stage) / DONE_FILE)
+
+
+def _listing(items: Sequence[Any]) -> str:
+    """One indented line per item, the first MAX_LISTED of them."""
+    more = [f"... and {len(items) - MAX_LISTED} more"] if len(items) > MAX_LISTED else []
+    return "".join(f"\n  {item}" for item in [*items[:MAX_LISTED], *more])
+
+
 def _report(args: argparse.Namespace) -> int:
-    from orchestrator.report import StudyDataError, read_study_config, write_report
+    from orchestrator.paths import StudyPaths
+    from orchestrator.report import StudyDataError, check_shards, read_study_config, write_report
 
     root = Path(args.study_dir)
     cfg = read_study_config(root)
+    paths = StudyPaths(root)
+    data = {"evaluate": paths.test_data, "thresholds": paths.validation_data}
+    for stage, folder in data.items():  # the files the report reads: all there, before any
+        missing = _missing_files(root, cfg, stage) if paths.done(stage) else []
+        if missing:
+            bad = check_shards(folder).bad  # a lost file may be a moved one: name both ends
+            corrupt = f"\nand {len(bad)} corrupt:{_listing(bad)}" if bad else ""
+            raise StudyDataError(
+                f"no report written: {len(missing)} shard file(s) of the {stage} stage are "
+                f"missing:{_listing(missing)}{corrupt}\n{_rewrite_hint(root, stage)} "
+                f"(`hilq status {root}` lists every problem)"
+            )
+    _check_writable(root)
     try:
         path = write_report(root, cfg)
     except StudyDataError as err:  # corrupt or foreign data: exit 2, the file and the reason
         raise StudyDataError(f"no report written: {err}") from err
+    except PermissionError as err:  # what access() could not tell (an ACL, a root squash)
+        raise StudyDataError(
+            f"no report written: {err.filename or root} is not writable here ({err.strerror}); "
+            "the report is written inside the study folder"
+        ) from err
     print(f"hilq: report written to {path}")
     return 0
+
+
+def _check_writable(root: Path) -> None:
+    """Refuse a study folder (or its report folder) this process cannot write: read-only
+    storage, another user's study."""
+    from orchestrator.paths import StudyError, StudyPaths
+
+    report = StudyPaths(root).stage("report")
+    for folder in (root, report):
+        if folder.exists() and not os.access(folder, os.W_OK | os.X_OK):
+            raise StudyError(
+                f"no report written: {folder} is not writable here (read-only storage, or "
+                "another user's study); the report is written inside the study folder"
+            )
 
 
 def _methods(args: argparse.Namespace) -> int:
@@ -255,12 +391,7 @@ def _methods(args: argparse.Namespace) -> int:
 def _status(args: argparse.Namespace) -> int:
     from orchestrator.lock import describe, holder_alive, read_holder
     from orchestrator.paths import DONE_FILE, STAGES, StudyError, StudyPaths
-    from orchestrator.report import (
-        check_help_shards,
-        check_shards,
-        read_marker,
-        read_study_config,
-    )
+    from orchestrator.report import check_help_shards, check_shards, read_marker, read_study_config
 
     root = Path(args.study_dir).expanduser().resolve()
     cfg = read_study_config(root)
@@ -281,6 +412,7 @@ def _status(args: argparse.Namespace) -> int:
         "hindsight": ("hindsight (help)", check_help_shards(paths.help_data)),
     }
     corrupt = 0
+    missing: dict[str, list[Path]] = {}  # a finished stage -> the shard files it lost
     for stage in STAGES:
         marker = paths.stage(stage) / DONE_FILE
         if marker.exists():
@@ -293,7 +425,12 @@ def _status(args: argparse.Namespace) -> int:
             wall = info.get("wall_s")
             wall = wall if isinstance(wall, int | float) else float("nan")
             n_bad = len(checks[stage][1].bad) if stage in checks else 0
-            warn = f", but {n_bad} corrupt shard(s) (below)" if n_bad else ""
+            if stage in REWRITE:
+                missing[stage] = _missing_files(root, cfg, stage)
+            n_gone = len(missing.get(stage, []))
+            problems = [f"{n_bad} corrupt shard(s)"] if n_bad else []
+            problems += [f"{n_gone} missing shard file(s)"] if n_gone else []
+            warn = f", but {' and '.join(problems)} (below)" if problems else ""
             print(f"  {stage:10s} done     ({wall:.0f} s){warn}")
         elif paths.stage(stage).exists():
             print(f"  {stage:10s} started  ({unfinished})")
@@ -309,8 +446,22 @@ def _status(args: argparse.Namespace) -> int:
         for problem in check.bad:
             print(f"    corrupt: {problem}")
         corrupt += len(check.bad)
+    for stage, gone in missing.items():
+        if gone:
+            print(f"  {stage} stage: {len(gone)} shard file(s) missing (each arm and shard has "
+                  "a steps and an episodes file):")  # fmt: skip
+            for path in gone:
+                print(f"    missing: {path}")
     if corrupt:
         print(f"hilq: {root}: {corrupt} corrupt file(s), listed above", file=sys.stderr)
+    for stage, gone in missing.items():
+        if gone:
+            print(
+                f"hilq: {root}: {len(gone)} shard file(s) of the {stage} stage missing, listed "
+                f"above: {_rewrite_hint(root, stage)}",
+                file=sys.stderr,
+            )
+    if corrupt or any(missing.values()):
         return EXIT_USAGE
     return 0
 
@@ -389,7 +540,7 @@ def _console(args: argparse.Namespace) -> int:
     )
     try:
         status = serve(session, args.host, args.port, exit_when_done=args.exit_when_done)
-    except KeyboardInterrupt:  # uvicorn shuts down, then re-raises the signal it caught
+    except KeyboardInterrupt:  # a signal: the server shut down, `serve` raises Interrupted
         kept = f"{len(session.written)} of {session.n_episodes} episodes kept"
         print(f"hilq console: stopped; {kept} in {session.data}", file=sys.stderr)
         raise
@@ -592,6 +743,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     """Entry point of the `hilq` console script."""
     from envs.registry import EnvPluginError
     from estimators.base import PluginError
+    from orchestrator.files import FileTooLargeError
     from orchestrator.paths import StudyError
 
     try:
@@ -602,7 +754,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     except ConfigError as err:
         print(f"hilq: invalid config:\n{err}", file=sys.stderr)
         return EXIT_USAGE
-    except (StudyError, PluginError, EnvPluginError) as err:
+    except (StudyError, PluginError, EnvPluginError, FileTooLargeError) as err:
         print(f"hilq: {err}", file=sys.stderr)
         return EXIT_USAGE
     except BrokenPipeError as err:

@@ -9,6 +9,7 @@ from typing import Any
 
 from core.atomic import atomic_write
 from core.fits import fit_specs
+from orchestrator.files import MAX_RECORD_BYTES, read_json
 from orchestrator.stages import RENAMED, STAGE_NAMES
 
 STAGES = STAGE_NAMES
@@ -16,10 +17,21 @@ CONFIG_FILE = "config.json"
 DONE_FILE = "_DONE"
 CHECKPOINTS_FILE = "checkpoints.json"  # in a Tune training experiment's folder
 CURVES_FILE = "learning_curves.parquet"  # likewise
+SUITE_FILE = "suite.json"  # in a suite's folder (`orchestrator.suite`): what its report read
 
 
 class StudyError(RuntimeError):
     """A study cannot run as asked (changed config, missing stage, locked or bad folder)."""
+
+
+def refuse_suite_folder(root: Path) -> None:
+    """Refuse to use `root` as a study folder when it is a suite's (it holds SUITE_FILE): the
+    study would be built inside the suite's report folder."""
+    if (Path(root) / SUITE_FILE).exists():
+        raise StudyError(
+            f"{root} is the folder of suite {Path(root).name!r} (it holds {SUITE_FILE}): a study "
+            "cannot share it; give the study (or the suite) another name"
+        )
 
 
 @dataclass(frozen=True)
@@ -54,7 +66,7 @@ class StudyPaths:
     def info(self, name: str) -> dict[str, Any]:
         """The completion marker's contents ({} while not done, or if it is corrupt)."""
         try:
-            info = json.loads((self.stage(name) / DONE_FILE).read_text())
+            info = read_json(self.stage(name) / DONE_FILE, MAX_RECORD_BYTES, "stage marker")
         except (FileNotFoundError, json.JSONDecodeError, UnicodeDecodeError):
             return {}
         return info if isinstance(info, dict) and info else {}

@@ -36,14 +36,15 @@ from core.arms import (
     replicate_arm,
     unregularized_agent,
 )
-from core.atomic import atomic_write
+from core.atomic import atomic_write, remove_stale_temporaries
 from core.fits import fit_specs, fits_of
 from estimators import FitJob, method_spec
 from orchestrator import stages
 from orchestrator.config import StudyConfig
+from orchestrator.files import MAX_RECORD_BYTES, MAX_SAVED_CONFIG_BYTES, read_json, read_text
 from orchestrator.interrupts import check, handle_signals
 from orchestrator.lock import study_lock
-from orchestrator.paths import DONE_FILE, STAGES, StudyError, StudyPaths
+from orchestrator.paths import DONE_FILE, STAGES, StudyError, StudyPaths, refuse_suite_folder
 from orchestrator.progress import SECONDS_PER_UNIT, Console, detail, meter
 from orchestrator.stages import stage_name
 
@@ -79,7 +80,7 @@ def check_folder(cfg: StudyConfig, root: Path, fresh: bool, rerun_from: str | No
     if fresh or not saved.exists():
         return
     try:
-        old = json.loads(saved.read_text())
+        old = read_json(saved, MAX_SAVED_CONFIG_BYTES, "saved study config")
     except (json.JSONDecodeError, UnicodeDecodeError) as err:
         raise StudyError(f"{saved} is corrupt ({err}); --fresh moves the study aside") from None
     old_identity = {k: v for k, v in old.items() if k not in RUNTIME_KEYS}
@@ -146,6 +147,11 @@ def prepare_folder(
                 shutil.rmtree(folder)
     text = json.dumps(cfg.model_dump(mode="json"), indent=2, sort_keys=True)
     atomic_write(StudyPaths(root).config, text)
+    # A writer killed outright (SIGKILL, a Ray worker stopped with its driver) leaves its hidden
+    # temporary file: under the lock, before any stage runs, no one else is writing here.
+    stale = remove_stale_temporaries(root)
+    if stale:
+        progress(f"study: removed {len(stale)} temporary file(s) an interrupted run left")
 
 
 _URI = re.compile(r"^[A-Za-z][A-Za-z0-9+.-]*://")
@@ -173,7 +179,7 @@ def load_study_config(root: Path) -> StudyConfig:
     path = StudyPaths(root).config
     if not path.exists():
         raise StudyError(f"{root} is not a study folder (no {path.name})")
-    return StudyConfig.model_validate(json.loads(path.read_text()))
+    return StudyConfig.model_validate(read_json(path, MAX_SAVED_CONFIG_BYTES, "saved study config"))
 
 
 @dataclass(frozen=True)
@@ -369,7 +375,11 @@ class Study:
                 key = agent if fit == "epinet" else f"{agent}.{fit}"
                 wanted = json.dumps(self.fit_identity(fit, agent), sort_keys=True)
                 recorded = path.with_name(path.name + ".json")
-                if path.exists() and recorded.exists() and recorded.read_text() == wanted:
+                if (
+                    path.exists()
+                    and recorded.exists()
+                    and read_text(recorded, MAX_RECORD_BYTES, "fit record") == wanted
+                ):
                     self.progress(f"{fit}[{agent}]: unchanged, kept {path.name}")
                     out[key] = {"kept": True}
                     done.update(add=1)
@@ -461,22 +471,34 @@ class Study:
                     arms.append(self.arm(unreg_epinet, "epinet", rep.unregularized, tau))
         return arms
 
-    def run_evaluate(self) -> dict[str, Any]:
-        """Stage 4: the test episodes of every arm on Ray actors."""
-        from orchestrator.evaluation import evaluate, make_shards
-
-        ev, cfg = self.cfg.evaluation, self.cfg
-        # Every arm on the test seeds in training's env, then in each condition's (a shift).
-        splits = {results.condition_split(None): cfg.env_spec} | {
-            results.condition_split(name): cfg.condition_spec(name) for name in ev.conditions
+    def test_splits(self) -> dict[str, Any]:
+        """The evaluate stage's splits and their envs: training's, then each condition's."""
+        cfg = self.cfg
+        return {results.condition_split(None): cfg.env_spec} | {
+            results.condition_split(name): cfg.condition_spec(name)
+            for name in cfg.evaluation.conditions
         }
-        shards = [
+
+    def test_shards(self) -> list:
+        """Every shard the evaluate stage runs: every test arm on the test seeds in training's
+        env, then in each condition's (a shift)."""
+        from orchestrator.evaluation import make_shards
+
+        ev, arms = self.cfg.evaluation, self.test_arms()
+        return [
             shard
-            for split in splits
+            for split in self.test_splits()
             for shard in make_shards(
-                self.test_arms(), split, ev.episodes, cfg.seeds.test, ev.shard_episodes
+                arms, split, ev.episodes, self.cfg.seeds.test, ev.shard_episodes
             )
         ]
+
+    def run_evaluate(self) -> dict[str, Any]:
+        """Stage 4: the test episodes of every arm on Ray actors."""
+        from orchestrator.evaluation import evaluate
+
+        ev = self.cfg.evaluation
+        splits, shards = self.test_splits(), self.test_shards()
         return evaluate(
             shards,
             (*self.worker_args(self.paths.test_data), splits),
@@ -510,6 +532,17 @@ class Study:
         return {"report": str(out)}
 
 
+def planned_test_shards(cfg: StudyConfig, root: Path) -> list[tuple[str, str, str]] | None:
+    """(arm id, split, shard name) of every shard the evaluate stage of the study in `root`
+    runs, from its config and its chosen taus; None when they cannot be read (no thresholds'
+    choice: the checks then rest on the files alone)."""
+    try:
+        shards = Study(cfg, root, progress=lambda _: None).test_shards()
+    except Exception:  # a missing or damaged selected.json, a plugin method gone: not ours here
+        return None
+    return [(s.arm.id, s.split, s.name) for s in shards]
+
+
 def run_study(
     cfg: StudyConfig,
     *,
@@ -533,6 +566,7 @@ def run_study(
     if rerun_from is not None and rerun_from not in STAGES:
         raise StudyError(f"unknown stage {rerun_from!r}; stages are {list(STAGES)}")
     root = resolve_storage(storage or cfg.storage) / cfg.study
+    refuse_suite_folder(root)  # a suite's report folder is never a study's
     if not root.exists():  # refuse before the lock creates the study's folders
         _stages_to_run(cfg, root, wanted, fresh, rerun_from)
     with study_lock(root):  # StudyLocked (a usage error) if another driver holds it
