@@ -383,6 +383,33 @@ class ThresholdStage(_Strict):
         return band
 
 
+class UntilDecided(_Strict):
+    """Sequential replicates: start with `start`, then add `step` at a time (new training
+    trials, stages 2-6 for the new replicates only) until every claim is decided, `max` is
+    reached or the agents' training time passes `max_agent_hours`. Every look spends part of
+    the family's error (`core.sequential`: alpha spending with Holm over the claims)."""
+
+    start: int = Field(3, ge=2, description="replicates of the first round")
+    step: int = Field(2, ge=1, description="replicates added per round")
+    max: int = Field(12, ge=2, le=MAX_MEMBERS, description="the most replicates (the last look)")
+    max_agent_hours: float | None = Field(
+        None, gt=0, description="stop adding rounds once the agents' training took this long"
+    )
+    spending: Literal["obrien_fleming", "pocock"] = Field(
+        "obrien_fleming", description="the alpha-spending function over the looks"
+    )
+
+    @model_validator(mode="after")
+    def _ordered(self) -> UntilDecided:
+        if self.max < self.start:
+            raise ValueError(f"until_decided: max={self.max} is below start={self.start}")
+        return self
+
+    def looks(self) -> tuple[int, ...]:
+        """The replicates at each planned look: start, start + step, ..., max."""
+        return (*range(self.start, self.max, self.step), self.max)
+
+
 class ReplicateConfig(_Strict):
     """Replicates: the study's question answered R times, each with its own acting agent.
 
@@ -390,6 +417,10 @@ class ReplicateConfig(_Strict):
     independent PPO-GRU runs) take turns; replicate r acts with agent r and its ensemble is the
     other N - 1, so R <= N replicates cost no extra training. `independent`: replicate r trains
     its own base, members (and unregularised agent), exactly as a study with train.seed + r.
+    With `until_decided`, `count` is the first round's (`start`); by rotation a later
+    replicate r >= N acts with a newly trained regularised agent (`member_<r-1>`) and its
+    ensemble is the K agents trained just before it (fixed once chosen, so no earlier
+    replicate changes when the pool grows).
     """
 
     count: int = Field(1, ge=1, le=MAX_MEMBERS, description="replicates R (1: one acting agent)")
@@ -402,6 +433,32 @@ class ReplicateConfig(_Strict):
         False,
         description="also run `ensemble_with_actor`: the ensemble with the acting agent in it",
     )
+    until_decided: UntilDecided | None = Field(
+        None, description="add replicates in rounds until the claims are decided (sequential)"
+    )
+
+    @model_validator(mode="before")
+    @classmethod
+    def _count_from_start(cls, data: Any) -> Any:
+        """With `until_decided`, `count` defaults to its `start` (and must equal it)."""
+        if isinstance(data, dict) and isinstance(data.get("until_decided"), dict):
+            start = data["until_decided"].get("start", UntilDecided.model_fields["start"].default)
+            data = {"count": start, **data}
+        return data
+
+    @model_validator(mode="after")
+    def _start_is_count(self) -> ReplicateConfig:
+        if self.until_decided is not None and self.count != self.until_decided.start:
+            raise ValueError(
+                f"replicates.count={self.count} with until_decided: the first round has "
+                f"until_decided.start={self.until_decided.start} replicates (drop count)"
+            )
+        return self
+
+    @property
+    def most(self) -> int:
+        """The most replicates the study can have (`max` when sequential)."""
+        return self.until_decided.max if self.until_decided else self.count
 
 
 def _names_match(names: list[str], pattern: re.Pattern[str], what: str) -> None:
@@ -630,7 +687,7 @@ class _StudyConfigBase(_Strict):
         if any(method_spec(m).uses_members for m in self.methods) and self.train.members < 2:
             raise ValueError("the ensemble methods need train.members >= 2")
         rep = self.replicates
-        if rep.mode == "rotation" and rep.count > self.train.members + 1:
+        if rep.mode == "rotation" and rep.count > self.train.members + 1 and not rep.until_decided:
             raise ValueError(
                 f"replicates.count={rep.count} by rotation needs as many regularised agents: the "
                 f"study trains {self.train.members + 1} (base + train.members); raise "
@@ -646,7 +703,7 @@ class _StudyConfigBase(_Strict):
             raise ValueError(
                 f"train.unregularized={unreg}: independent replicates train one each (0 or 1)"
             )
-        if rep.mode == "independent" and (self.train.seed + rep.count - 1) > MAX_TRAIN_SEED:
+        if rep.mode == "independent" and (self.train.seed + rep.most - 1) > MAX_TRAIN_SEED:
             raise ValueError("independent replicates use train.seed + r: past the seed limit")
         if rep.ensemble_with_actor and "ensemble" not in self.methods:
             raise ValueError("replicates.ensemble_with_actor needs `ensemble` in methods")
@@ -703,11 +760,14 @@ class _StudyConfigBase(_Strict):
         """Products of sizes that the sections bound one by one (memory and Tune grids)."""
         rep, train = self.replicates, self.train
         per = 1 + train.members + train.unregularized
-        trials = per * (rep.count if rep.mode == "independent" else 1)
+        if rep.mode == "independent":
+            trials = per * rep.most
+        else:  # by rotation each replicate past the first N trains its agent (and unregularised)
+            trials = per + (rep.most - rep.count) * (2 if train.unregularized == rep.count else 1)
         if trials > MAX_TRIALS:
             raise ValueError(
-                f"replicates.count={rep.count} independent replicates of {per} agents each are "
-                f"{trials} training trials, at most {MAX_TRIALS}: use rotation or fewer replicates"
+                f"{rep.most} replicates ({rep.mode}) need {trials} training trials, at most "
+                f"{MAX_TRIALS}: use rotation or fewer replicates"
             )
         widest = max(
             (len(t) if isinstance(t, list) else 10 for t in self.thresholds.grids.values()),
@@ -715,10 +775,10 @@ class _StudyConfigBase(_Strict):
         )  # an auto grid spans about 10 taus (and refines once)
         names = len(self.methods) + 2  # the ensemble with its actor, the unregularised epinet
         names *= 1 + len(self.evaluation.handovers)
-        arms = rep.count * names * widest
+        arms = rep.most * names * widest
         if arms > MAX_GRID_ARMS:
             raise ValueError(
-                f"the thresholds stage would run about {arms:_} arms ({rep.count} replicates x "
+                f"the thresholds stage would run about {arms:_} arms ({rep.most} replicates x "
                 f"{names} tuned names x {widest} taus), at most {MAX_GRID_ARMS:_}"
             )
         cells = self.report.bootstrap * max(self.evaluation.episodes, self.thresholds.episodes)

@@ -20,7 +20,7 @@ import time
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 from core import results
 from core.arms import (
@@ -39,15 +39,26 @@ from core.arms import (
 from core.atomic import atomic_write
 from core.fits import fit_specs, fits_of
 from estimators import FitJob, method_spec
-from orchestrator import stages
-from orchestrator.config import StudyConfig
+from orchestrator import rounds, stages
+from orchestrator.config import StudyConfig, TrainConfig
 from orchestrator.interrupts import check, handle_signals
 from orchestrator.lock import study_lock
-from orchestrator.paths import DONE_FILE, STAGES, StudyError, StudyPaths
+from orchestrator.paths import (
+    CHECKPOINTS_FILE,
+    CURVES_FILE,
+    DONE_FILE,
+    STAGES,
+    StudyError,
+    StudyPaths,
+)
 from orchestrator.progress import SECONDS_PER_UNIT, Console, detail, meter
 from orchestrator.stages import stage_name
 
+if TYPE_CHECKING:
+    from orchestrator.training import TrialSpec
+
 RUNTIME_KEYS = ("storage", "num_cpus")  # where and how fast, not what: not part of the identity
+CLAIMS_FILE = "claims.parquet"  # the report's claims rows (`report/sections/claims.py`)
 
 
 def identity(cfg: StudyConfig) -> dict[str, Any]:
@@ -96,12 +107,18 @@ def check_folder(cfg: StudyConfig, root: Path, fresh: bool, rerun_from: str | No
         )
 
 
-def planned_done(paths: StudyPaths, fresh: bool, rerun_from: str | None) -> set[str]:
-    """The stages that will count as done once `fresh` / `rerun_from` are applied."""
+def planned_done(
+    paths: StudyPaths, fresh: bool, rerun_from: str | None, replicates: int | None = None
+) -> set[str]:
+    """The stages that will count as done once `fresh` / `rerun_from` are applied (with
+    `replicates`, a sequential study's current round: done for that many replicates)."""
     if fresh:
         return set()
     keep = STAGES[: STAGES.index(rerun_from)] if rerun_from else STAGES
-    return {s for s in keep if paths.done(s)}
+    done = {s for s in keep if paths.done(s)}
+    if replicates is None:
+        return done
+    return {s for s in done if paths.info(s).get("replicates", replicates) == replicates}
 
 
 def move_aside(root: Path) -> Path:
@@ -135,6 +152,7 @@ def prepare_folder(
     if fresh and root.exists():
         progress(f"study: --fresh: the previous {root.name} is kept as {move_aside(root)}")
     if rerun_from is not None:
+        rounds.forget(root)  # the looks read what is rerun: they start again from the first
         paths = StudyPaths(root)
         for stage in STAGES[STAGES.index(rerun_from) :]:
             folder = paths.stage(stage)
@@ -202,21 +220,106 @@ class Study:
     def __init__(self, cfg: StudyConfig, root: Path, progress: Callable[[str], None] = print):
         self.cfg, self.paths, self.progress = cfg, StudyPaths(Path(root)), progress
 
+    # ------------------------------------------------------------------ rounds
+    @property
+    def n_replicates(self) -> int:
+        """The replicates of the current round (`replicates.count` unless sequential)."""
+        return rounds.read(self.paths.root, self.cfg.replicates).replicates
+
+    def train_config(self, n: int) -> TrainConfig:
+        """The train section that trains the agents of `n` replicates: by rotation, replicate
+        r >= N = K + 1 adds a regularised agent (`member_<r-1>`) and, when every replicate
+        of the first round has its own unregularised agent, one of those too."""
+        rep, train = self.cfg.replicates, self.cfg.train
+        if rep.mode != "rotation" or rep.until_decided is None:
+            return train
+        unreg = n if train.unregularized == rep.count else train.unregularized
+        members = max(train.members, n - 1)
+        return train.model_copy(update={"members": members, "unregularized": unreg})
+
+    def trial_specs(self, n: int) -> list[TrialSpec]:
+        """The training trials of `n` replicates."""
+        from orchestrator.training import trial_specs
+
+        independent = self.cfg.replicates.mode == "independent"
+        return trial_specs(self.train_config(n), n if independent else 1)
+
+    def experiments(self) -> list[tuple[Path, str, list[TrialSpec]]]:
+        """Each round's Tune experiment up to the current one: (storage, name, its new
+        trials); round 0 is `train/` itself, round k `train/round-<k>/`."""
+        out, seen = [], set()
+        train = self.paths.stage("train")
+        looks = [n for n in rounds.schedule(self.cfg.replicates) if n <= self.n_replicates]
+        for k, n in enumerate(looks or [self.n_replicates]):
+            specs = [s for s in self.trial_specs(n) if s.name not in seen]
+            seen.update(s.name for s in specs)
+            storage, name = (train.parent, train.name) if k == 0 else (train, f"round-{k}")
+            if specs:
+                out.append((storage, name, specs))
+        return out
+
+    def agent_hours(self) -> float:
+        """The agents' training time so far, in hours (each trial's own, summed)."""
+        import pandas as pd
+
+        total = 0.0
+        for storage, name, _ in self.experiments():
+            curves = storage / name / CURVES_FILE
+            if curves.exists():
+                frame = pd.read_parquet(curves, columns=["trial", "total_s"])
+                total += float(frame.groupby("trial")["total_s"].max().sum())
+        return total / 3600
+
+    def look(self) -> bool:
+        """After a round's report: record its look (once) and say what it decided; True when
+        another round follows (its replicates are then the current ones)."""
+        rep, root = self.cfg.replicates, self.paths.root
+        state = rounds.read(root, rep)
+        n = state.replicates
+        look = next((old for old in state.looks if old.replicates == n), None)
+        if look is None:
+            import pandas as pd
+
+            claims_file = self.paths.stage("report") / CLAIMS_FILE
+            claims = pd.read_parquet(claims_file, columns=["verdict"])
+            decided = int(claims["verdict"].isin(rounds.DECIDED).sum())
+            hours = self.agent_hours()
+            stop = rounds.stop_reason(rep, n, decided, len(claims), hours)
+            look = rounds.Look(n, decided, len(claims), hours, stop)
+            rounds.record_look(root, state, claims_file, look)
+            self.progress(
+                f"look at {n} replicates: {decided} of {len(claims)} claims decided "
+                f"({hours:.2f} agent-hours of training so far)"
+            )
+        if look.stop is not None:
+            self.progress(f"study: no more rounds after {n} replicates: {look.stop}")
+            return False
+        state.replicates = rounds.next_replicates(rep, n)
+        rounds.write(root, state)
+        self.progress(f"study: round with {state.replicates} replicates ({n} so far)")
+        return True
+
     # ------------------------------------------------------------------ artefacts
     def replicates(self) -> list[Replicate]:
-        """The study's replicates (`replicates` in the config): who acts in each, who forms
-        its ensemble and its unregularised agent."""
-        rep, train = self.cfg.replicates, self.cfg.train
+        """The study's replicates (`replicates` in the config, the current round's when
+        sequential): who acts in each, who forms its ensemble and its unregularised agent."""
+        rep, n = self.cfg.replicates, self.n_replicates
+        train = self.train_config(n)
         members = [f"member_{k}" for k in range(train.members)]
         out = []
         if rep.mode == "rotation":
             pool = [BASE_AGENT, *members]
-            for r in range(rep.count):
+            first = pool[: self.cfg.train.members + 1]  # the first N agents take turns
+            k = self.cfg.train.members
+            for r in range(n):
                 unreg = unregularized_agent(r) if r < train.unregularized else None
-                others = tuple(a for a in pool if a != pool[r])
-                out.append(Replicate(r, pool[r], others, unreg))
+                if r < len(first):
+                    ensemble = tuple(a for a in first if a != pool[r])
+                else:  # a later replicate: the K agents trained just before its own
+                    ensemble = tuple(pool[r - k : r])
+                out.append(Replicate(r, pool[r], ensemble, unreg))
         else:
-            for r in range(rep.count):
+            for r in range(n):
                 unreg = replicate_arm(UNREG_AGENT, r) if train.unregularized else None
                 names = tuple(replicate_arm(m, r) for m in members)
                 out.append(Replicate(r, replicate_arm(BASE_AGENT, r), names, unreg))
@@ -229,10 +332,15 @@ class Study:
         return [r.agent for r in reps] + [r.unregularized for r in reps if r.unregularized]
 
     def checkpoints(self) -> dict[str, str]:
-        """Train-stage output: trial name -> checkpoint path (under this study folder)."""
+        """Train-stage output: trial name -> checkpoint path (under this study folder), over
+        every round's experiment."""
         from orchestrator.training import read_checkpoints
 
-        return {k: str(v) for k, v in read_checkpoints(self.paths.stage("train")).items()}
+        out: dict[str, str] = {}
+        for storage, name, _ in self.experiments():
+            if (storage / name / CHECKPOINTS_FILE).exists() or not out:
+                out |= {k: str(v) for k, v in read_checkpoints(storage / name).items()}
+        return out
 
     def artifacts(self):
         """What evaluation workers load: every trained agent (actors and ensemble members), the
@@ -320,18 +428,19 @@ class Study:
 
     # ------------------------------------------------------------------ stages
     def run_train(self) -> dict[str, Any]:
-        """Stage 1: the Tune trials."""
+        """Stage 1: the Tune trials (each round's new ones as an experiment of their own; a
+        round whose checkpoints are written is not run again)."""
         from orchestrator.training import run_training
 
-        rep = self.cfg.replicates
-        ckpts = run_training(
-            self.cfg.train,
-            self.paths.root,
-            name="train",
-            progress=self.progress,
-            replicates=rep.count if rep.mode == "independent" else 1,
-        )
-        return {"trials": sorted(ckpts)}
+        trials = []
+        train = self.train_config(self.n_replicates)
+        for storage, name, specs in self.experiments():
+            if (storage / name / CHECKPOINTS_FILE).exists():
+                trials += [s.name for s in specs]
+                continue
+            ckpts = run_training(train, storage, name=name, progress=self.progress, specs=specs)
+            trials += sorted(ckpts)
+        return {"trials": sorted(trials)}
 
     def fits(self) -> list[str]:
         """The stage-2 fits the study's methods read (`epinet`, `epinet_ref`, `risk`, ...)."""
@@ -545,7 +654,9 @@ def _stages_to_run(
     """The stages to run; refuses a changed config or a stage whose inputs no stage provides.
     Reads the folder, writes nothing."""
     check_folder(cfg, root, fresh, rerun_from)
-    done = planned_done(StudyPaths(root), fresh, rerun_from)
+    restart = fresh or rerun_from is not None  # the rounds (if any) start again
+    current = cfg.replicates.count if restart else rounds.read(root, cfg.replicates).replicates
+    done = planned_done(StudyPaths(root), fresh, rerun_from, current)
     todo = [s for s in STAGES if s in wanted and (s == "report" or s not in done)]
     for stage in todo:
         missing = [n for n in stages.STAGES[stage].needs if n not in done and n not in todo]
@@ -578,19 +689,31 @@ def _run_locked(
                 progress(f"stage {stage}: already done, skipped")
         if console is not None:
             console.plan({s: study.work(s) * SECONDS_PER_UNIT[s] for s in todo})
+        # A sequential study adds rounds after its report while its claims are undecided.
+        rounds_on = cfg.replicates.until_decided is not None and set(wanted) == set(STAGES)
+        state = rounds.read(root, cfg.replicates)
         needs_ray = any(stages.STAGES[s].uses_ray for s in todo)
+        needs_ray = needs_ray or (rounds_on and state.stopped is None)
         session = ray_session(address, cfg.num_cpus) if needs_ray else contextlib.nullcontext()
         with session, handle_signals():  # after ray.init, which sets its own SIGTERM exit
-            for stage in todo:
-                t0 = time.perf_counter()
-                progress(f"stage {stage}: running")
+            while True:
+                n = study.n_replicates
+                for stage in todo:
+                    t0 = time.perf_counter()
+                    progress(f"stage {stage}: running")
+                    if console is not None:
+                        console.stage_started(stage)
+                    info = stages.STAGES[stage].run(study)
+                    wall = time.perf_counter() - t0
+                    check(f"stage {stage}")  # a signal during the stage: never mark it done
+                    marker = {"wall_s": wall, "finished": time.time(), "replicates": n, **info}
+                    study.paths.mark_done(stage, marker)
+                    if console is not None:
+                        console.stage_finished(wall)
+                    progress(f"stage {stage}: done in {wall:.1f} s")
+                if not rounds_on or not study.look():
+                    break
+                todo = list(STAGES)  # the next round: each stage does the new replicates' work
                 if console is not None:
-                    console.stage_started(stage)
-                info = stages.STAGES[stage].run(study)
-                wall = time.perf_counter() - t0
-                check(f"stage {stage}")  # a signal during the stage: never mark it done
-                study.paths.mark_done(stage, {"wall_s": wall, "finished": time.time(), **info})
-                if console is not None:
-                    console.stage_finished(wall)
-                progress(f"stage {stage}: done in {wall:.1f} s")
+                    console.plan({s: study.work(s) * SECONDS_PER_UNIT[s] for s in todo})
     return root
