@@ -45,6 +45,8 @@ HIERARCHICAL_COLUMNS: tuple[str, ...] = (
     "n_replicates",
     "per_replicate",
     "n_episodes",
+    "denominator",
+    "degenerate",
 )
 # metric -> (numerator column, denominator column; None: one per episode), as declared.
 RATIOS: dict[str, tuple[str, str | None]] = {
@@ -224,6 +226,13 @@ class _Replicate:
             terms=tuple(terms),
         )
 
+    def pairs(self) -> tuple[np.ndarray, np.ndarray]:
+        """Per (arm, metric) pair: its ratio and its denominator's sum over all episodes."""
+        sums = {g: m.sum(axis=0) for g, m in self.matrices.items()}
+        num = np.array([sums[g][c] for g, c in self.num], dtype=np.float64)
+        den = np.array([sums[g][c] for g, c in self.den], dtype=np.float64)
+        return metrics.ratio(num, den), den
+
     def values(self, counts: Mapping[int, np.ndarray] | None, n_draws: int = 1) -> np.ndarray:
         """(draws, statistics) values under per-set episode `counts` (each (draws, episodes));
         None: the point estimate, one row."""
@@ -368,9 +377,15 @@ def half_width(
     return max(math.sqrt(t * t * var_replicates + z * z * var_shared), floor)
 
 
-def combine(per_rep: np.ndarray, draws: np.ndarray | None, confidence: float = 0.95) -> Interval:
+def combine(
+    per_rep: np.ndarray,
+    draws: np.ndarray | None,
+    confidence: float = 0.95,
+    *,
+    floor: float = 0.0,
+) -> Interval:
     """The interval of mean(per_rep) from R replicate values and their (resamples, R) shared
-    episode bootstrap values.
+    episode bootstrap values; the episode part is never below `floor` (`episode_floor`).
 
     Write replicate r's value as mu + a_r + e_r, e_r its episode error. The replicates ran the
     same episodes, so e_r = e + u_r: a part e that all of them share and their own parts u_r.
@@ -393,7 +408,7 @@ def combine(per_rep: np.ndarray, draws: np.ndarray | None, confidence: float = 0
             cov = np.atleast_2d(np.cov(draws[ok], rowvar=False))
     if not np.isfinite(value) or cov is None:
         return Interval(value, nan, nan, nan, nan, nan, r, undefined)
-    episodes = max(float(cov.sum()) / r**2, 0.0)
+    episodes = max(float(cov.sum()) / r**2, 0.0, floor)
     if r > 1:
         shared = max(float((cov.sum() - np.trace(cov)) / (r * (r - 1))), 0.0)
         spread = float(np.var(per_rep, ddof=1)) / r
@@ -410,11 +425,13 @@ def p_value(
     var_episodes: float,
     n_replicates: int,
     null: float = 0.0,
+    *,
+    denominator: float = math.nan,
 ) -> float:
     """Two-sided p of `value` against `null`: the 1 - confidence at which the interval's edge
-    reaches `null`, so p < 0.05 exactly when the 95% interval excludes it (NaN if undefined)."""
-    from scipy.optimize import brentq
-
+    reaches `null`, so p < 0.05 exactly when the 95% interval excludes it (NaN if undefined).
+    A finite `denominator`: the value is a rate in [0, 1] whose interval, where the symmetric
+    one reaches a bound, is its union with `score_interval` (`hierarchical`)."""
     if not (np.isfinite(value) and np.isfinite(var_shared) and np.isfinite(var_episodes)):
         return float("nan")
     if n_replicates >= 2 and not np.isfinite(var_replicates):
@@ -423,14 +440,40 @@ def p_value(
     if gap == 0:
         return 1.0
     parts = (var_replicates, var_shared, var_episodes, n_replicates)
+    p = _p_of_gap(gap, parts)
+    if not np.isfinite(denominator):
+        return p
+    # The score interval holds `null` when |value - null| <= sqrt(k null (1 - null)): with
+    # k = half^2 / (value (1 - value)), when half >= the gap rescaled to the value's own
+    # variance; at a bound (k = z^2 / denominator), when z >= a closed-form gap.
+    # Below `switch` (the 1 - confidence at which the symmetric interval reaches the nearer
+    # bound) the interval is the union: the null is excluded when both exclude it.
+    at_null, at_value = null * (1.0 - null), value * (1.0 - value)
+    switch = _p_of_gap(min(value, 1.0 - value), parts) if at_value > 0 else 1.0
+    if p >= switch or at_null <= 0:
+        return p  # the symmetric interval decides; no score interval reaches another bound
+    if at_value <= 0:
+        from scipy.special import ndtr
+
+        score = max(float(2.0 * ndtr(-gap * math.sqrt(denominator / at_null))), _P_FLOOR)
+    else:
+        score = _p_of_gap(gap * math.sqrt(at_value / at_null), parts)
+    return min(switch, max(p, score))
+
+
+_P_FLOOR = 1e-15  # below what a double resolves: reported as "< 1e-15"
+
+
+def _p_of_gap(gap: float, parts: tuple[float, float, float, int]) -> float:
+    """The 1 - confidence at which `half_width` of `parts` equals `gap`."""
+    from scipy.optimize import brentq
 
     def excess(alpha: float) -> float:
         return half_width(*parts, 1.0 - alpha) - gap
 
-    floor = 1e-15
-    if excess(floor) <= 0:
-        return floor  # below what a double resolves: reported as "< 1e-15"
-    return float(brentq(excess, floor, 1.0, xtol=1e-18, rtol=1e-10))
+    if excess(_P_FLOOR) <= 0:
+        return _P_FLOOR
+    return float(brentq(excess, _P_FLOOR, 1.0, xtol=1e-18, rtol=1e-10))
 
 
 def holm(p_values: Sequence[float]) -> np.ndarray:
@@ -450,6 +493,62 @@ def holm(p_values: Sequence[float]) -> np.ndarray:
     return out
 
 
+def score_interval(
+    value: float, half: float, denominator: float, confidence: float = 0.95
+) -> tuple[float, float]:
+    """Wilson's score interval of a rate in [0, 1], with the effective number of episodes that
+    makes its width at the estimate `half` (the variance re-evaluated at each candidate rate
+    instead of at the estimate: asymmetric near a bound, where the symmetric interval misses
+    on one side); at a bound, where the episodes show no noise to measure, with
+    `denominator` episodes (one replicate's: as if every replicate had met the same ones with
+    the same outcomes), so never zero-width: [n / (n + z^2), 1] when every episode succeeded."""
+    from scipy.special import ndtri
+
+    at_value = value * (1.0 - value)
+    if at_value > 0:
+        k = half * half / at_value
+    else:
+        z = float(ndtri(0.5 + confidence / 2))
+        k = z * z / denominator
+    center = (value + k / 2) / (1 + k)
+    radius = math.sqrt(k * at_value + k * k / 4) / (1 + k)
+    # Rounding must not put the estimate outside (at a bound the edge is exactly the bound).
+    return min(max(center - radius, 0.0), value), max(min(center + radius, 1.0), value)
+
+
+def episode_floor(terms: Sequence[Term], denominators: np.ndarray) -> float:
+    """The least episode variance of a statistic of several terms on bounded metrics: per term,
+    half a pseudo-episode each way among its mean per-replicate `denominators` (the
+    Agresti-Min interval of a paired difference with no discordant episode, +-z / n), so that a
+    difference of two rates at their bound is never zero-width; 0 for unbounded metrics."""
+    floor = 0.0
+    for term, n in zip(terms, denominators, strict=True):
+        low, high = RANGES[term.metric]
+        if math.isfinite(high - low) and n > 0:
+            floor += (term.sign * (high - low)) ** 2 / (2.0 * n * n)
+    return floor
+
+
+def _scored(terms: Sequence[Term]) -> bool:
+    """Whether a statistic is one rate in [0, 1] (its interval: `score_interval`)."""
+    return len(terms) == 1 and terms[0].sign == 1.0 and RANGES[terms[0].metric] == (0.0, 1.0)
+
+
+def degenerate(terms: Sequence[Term], ratios: np.ndarray, per_rep: np.ndarray) -> str:
+    """Why a statistic's replicate values cannot carry an interval of their own, or "": every
+    term at its metric's bound in every replicate (`ratios`: replicates x terms; the episodes
+    show no noise), or all replicates equal (no spread to estimate)."""
+    if not np.isfinite(per_rep).all():
+        return ""
+    ranges = np.array([RANGES[t.metric] for t in terms])
+    at_bound = (ratios == ranges[:, 0]) | (ratios == ranges[:, 1])
+    if np.isfinite(ranges).all() and at_bound.all():
+        return "every replicate at the metric's bound"
+    if per_rep.size > 1 and (per_rep == per_rep[0]).all():
+        return "all replicates equal"
+    return ""
+
+
 def hierarchical(
     per_ep: pd.DataFrame,
     arm_of: Mapping[int, Mapping[str, str]],
@@ -461,12 +560,35 @@ def hierarchical(
 ) -> pd.DataFrame:
     """Per statistic: the mean over replicates (in sorted key order of `arm_of`) of its
     per-replicate value and its interval (`combine`: the replicate-level t interval widened by
-    the shared episodes' part of the variance; clipped to the statistic's range), with the
-    p-value against 0."""
+    the shared episodes' part of the variance, floored by `episode_floor`; a single rate's,
+    where it reaches the bound, joined with its `score_interval`; clipped to the statistic's
+    range), the p-value against 0, and a `degenerate` flag."""
+    rows = hierarchical_looks(
+        per_ep, arm_of, stats, [len(arm_of)], n_resamples=n_resamples, confidence=confidence,
+        seed=seed,
+    )  # fmt: skip
+    return rows[0]
+
+
+def hierarchical_looks(
+    per_ep: pd.DataFrame,
+    arm_of: Mapping[int, Mapping[str, str]],
+    stats: Stats,
+    looks: Sequence[int],
+    *,
+    n_resamples: int = 2000,
+    confidence: float = 0.95,
+    seed: int = 0,
+) -> list[pd.DataFrame]:
+    """`hierarchical` of the first looks[k] replicates (sorted key order of `arm_of`) for each
+    k, from one set of bootstrap draws: the numbers `hierarchical` gives each subset when all
+    replicates ran the same episodes (a sequential study's looks)."""
     if n_resamples < 0 or not 0.0 < confidence < 1.0:
         raise ValueError("need n_resamples >= 0 and 0 < confidence < 1")
     if not arm_of:
         raise ValueError("need at least one replicate")
+    if not looks or any(not 1 <= r <= len(arm_of) for r in looks):
+        raise ValueError(f"looks must lie in 1..{len(arm_of)}, got {list(looks)}")
     checked = _check_stats(stats)
     order = sorted(arm_of)
     sets: dict[bytes, _EpisodeSet] = {}
@@ -474,38 +596,66 @@ def hierarchical(
     reps = [_Replicate.build(table, r, arm_of[r], checked, sets) for r in order]
     n_stats = len(checked)
     per_rep = np.vstack([rep.values(None) for rep in reps])  # (replicates, statistics)
+    pairs = [rep.pairs() for rep in reps]  # per replicate: (ratios, denominators) per pair
     draws = (
         shared_episode_draws(reps, sets, n_stats, n_resamples, seed)
         if n_resamples > 1 and n_stats
         else None
     )
-    n_total = int(sum(union.size for union, _ in _components(list(sets.values()))))
-    records = []
-    for s, (key, terms) in enumerate(checked):
-        iv = combine(per_rep[:, s], None if draws is None else draws[:, :, s], confidence)
-        low, high = stat_range(terms)
-        records.append(
-            {
-                "stat": key,
-                "value": iv.value,
-                "ci_low": max(iv.ci_low, low) if np.isfinite(iv.ci_low) else iv.ci_low,
-                "ci_high": min(iv.ci_high, high) if np.isfinite(iv.ci_high) else iv.ci_high,
-                "p_value": p_value(
-                    iv.value, iv.var_replicates, iv.var_shared, iv.var_episodes, len(reps)
-                ),
-                "var_replicates": iv.var_replicates,
-                "var_shared": iv.var_shared,
-                "var_episodes": iv.var_episodes,
-                "undefined_resamples": iv.undefined_resamples,
-                "n_replicates": len(reps),
-                "per_replicate": [float(v) for v in per_rep[:, s]],
-                "n_episodes": n_total,
-            }
-        )
-    frame = pd.DataFrame.from_records(records, columns=list(HIERARCHICAL_COLUMNS))
-    floats = ("value", "ci_low", "ci_high", "p_value", "var_replicates", "var_shared")
-    floats += ("var_episodes",)
-    return frame.astype(dict.fromkeys(floats, "float64"))
+    by_index = {e.index: e for e in sets.values()}
+    out = []
+    for n_reps in looks:
+        used = sorted({g for rep in reps[:n_reps] for g in rep.matrices})
+        n_total = int(sum(u.size for u, _ in _components([by_index[g] for g in used])))
+        records = []
+        for s, (key, terms) in enumerate(checked):
+            idx = reps[0].terms[s][0]
+            ratios = np.array([pairs[i][0][idx] for i in range(n_reps)])
+            dens = np.array([pairs[i][1][idx] for i in range(n_reps)]).mean(axis=0)
+            values = per_rep[:n_reps, s]
+            scored = _scored(terms)
+            iv = combine(
+                values,
+                None if draws is None else draws[:, :n_reps, s],
+                confidence,
+                floor=0.0 if scored else episode_floor(terms, dens),
+            )
+            low, high = stat_range(terms)
+            denominator = float(dens[0]) if scored else math.nan
+            ci_low, ci_high = iv.ci_low, iv.ci_high
+            reaches = np.isfinite(ci_low) and (ci_low <= low or ci_high >= high)
+            if scored and reaches and np.isfinite(denominator):
+                # Where the symmetric interval reaches the bound, its union with the score
+                # interval of the same width: the score edge holds where the estimate's
+                # variance is understated near the bound (few failures by chance), the
+                # symmetric one where the variance does not shrink like a binomial's towards
+                # the bound (agent spread, shared hard episodes).
+                lo, hi = score_interval(iv.value, iv.ci_high - iv.value, denominator, confidence)
+                ci_low, ci_high = min(ci_low, lo), max(ci_high, hi)
+            parts = (iv.var_replicates, iv.var_shared, iv.var_episodes, n_reps)
+            records.append(
+                {
+                    "stat": key,
+                    "value": iv.value,
+                    "ci_low": max(ci_low, low) if np.isfinite(ci_low) else ci_low,
+                    "ci_high": min(ci_high, high) if np.isfinite(ci_high) else ci_high,
+                    "p_value": p_value(iv.value, *parts, denominator=denominator),
+                    "var_replicates": iv.var_replicates,
+                    "var_shared": iv.var_shared,
+                    "var_episodes": iv.var_episodes,
+                    "undefined_resamples": iv.undefined_resamples,
+                    "n_replicates": n_reps,
+                    "per_replicate": [float(v) for v in values],
+                    "n_episodes": n_total,
+                    "denominator": denominator,
+                    "degenerate": degenerate(terms, ratios, values),
+                }
+            )
+        frame = pd.DataFrame.from_records(records, columns=list(HIERARCHICAL_COLUMNS))
+        floats = ("value", "ci_low", "ci_high", "p_value", "var_replicates", "var_shared")
+        floats += ("var_episodes", "denominator")
+        out.append(frame.astype(dict.fromkeys(floats, "float64")))
+    return out
 
 
 def pooled_stats(names: Iterable[str], metrics: Iterable[str]) -> dict[str, tuple[Term, ...]]:
@@ -565,7 +715,8 @@ class ClaimTest:
 def check_claim(row: Any, claim: str, *, margin: float = 0.0, n_resamples: int = 0) -> ClaimTest:
     """Test a claim ("greater" than 0, "less" than 0, "not_less" than -margin) on a
     `hierarchical` row; a statistic with one replicate, undefined in some replicate, or in more
-    than MAX_UNDEFINED_SHARE of `n_resamples` draws, gets a reason and no direction."""
+    than MAX_UNDEFINED_SHARE of `n_resamples` draws, or with degenerate replicate values (its
+    `degenerate` flag), gets a reason and no direction."""
     verdict(0.0, 0.0, claim, margin=margin)  # validates claim and margin
     r = int(row.n_replicates)
     undefined = [k for k, v in enumerate(row.per_replicate) if not np.isfinite(v)]
@@ -576,9 +727,13 @@ def check_claim(row: Any, claim: str, *, margin: float = 0.0, n_resamples: int =
     share = int(row.undefined_resamples) / n_resamples if n_resamples else 0.0
     if share > MAX_UNDEFINED_SHARE:
         return ClaimTest(math.nan, 0, f"undefined in {100 * share:.1f}% of resamples", r)
+    flag = getattr(row, "degenerate", "")
+    if isinstance(flag, str) and flag:
+        return ClaimTest(math.nan, 0, f"degenerate replicate values: {flag}", r)
     null = -margin if claim == "not_less" else 0.0
     parts = (float(row.var_replicates), float(row.var_shared), float(row.var_episodes))
-    p = p_value(float(row.value), *parts, r, null)
+    denominator = float(getattr(row, "denominator", math.nan))
+    p = p_value(float(row.value), *parts, r, null, denominator=denominator)
     if not np.isfinite(p):
         return ClaimTest(math.nan, 0, "no interval (no resamples)", r)
     side = float(np.sign(row.value - null)) * (-1.0 if claim == "less" else 1.0)

@@ -13,13 +13,20 @@ population mean over agents and episodes) is known exactly:
   same outcome);
 - querying accuracy (a ratio): queries ~ Poisson(lam) per episode, each wrong with probability
   w = w0 + a_r + d_i (+ delta + b_r + f_i in arm A); the queries do not depend on w, so the
-  per-agent ratio's expectation is w0 + a_r (+ delta + b_r).
+  per-agent ratio's expectation is w0 + a_r (+ delta + b_r);
+- a bimodal agent population (`failing_share` > 0, as on LavaGap, where one agent in three
+  fails): each agent fails with that probability, and a failing agent's level and effect are
+  `failing_level` and `failing_delta`; the estimand is the mixture's mean.
+
+`BOUNDARY_SCENARIOS` are the cases at a metric's bound: single-arm success near 99% (R = 3 and
+6), every replicate perfect (one arm and a difference), and the bimodal population at R = 3.
 
 `python -m tests.core.coverage_sim` prints the coverage of the report's intervals, of the
 replicate-then-independent-episodes percentile bootstrap that HILQ used before (`old_interval`)
 and of the plain shared-episode two-level percentile bootstrap (`naive_interval`);
 `python -m tests.core.coverage_sim N floors` the report's interval under each floor of
-`FLOORS`.
+`FLOORS`; `python -m tests.core.coverage_sim N boundary` the boundary scenarios, with the
+symmetric interval the report printed before issue 38 (`symmetric_interval`).
 """
 
 from __future__ import annotations
@@ -34,7 +41,7 @@ import pandas as pd
 from scipy import stats
 
 from core import metrics
-from core.replicated import difference_stats, hierarchical, pooled_stats
+from core.replicated import difference_stats, half_width, hierarchical, pooled_stats
 
 
 @dataclass(frozen=True)
@@ -55,11 +62,16 @@ class Scenario:
     hard_effect: float = 0.06  # g: how much more the method changes a hard episode
     coupling: float = 0.85  # share of episodes where both arms see the same uniform
     queries: float = 0.4  # lam: queries per episode (ratio metric)
+    failing_share: float = 0.0  # share of failing agents (a bimodal population)
+    failing_level: float = 0.2  # a failing agent's p0 or w0
+    failing_delta: float = 0.0  # the true A - B of a failing agent
 
     @property
     def truth(self) -> float:
         """The estimand: the population mean over agents and episodes."""
-        return self.delta if self.difference else self.level + self.delta
+        q = self.failing_share
+        delta = (1 - q) * self.delta + q * self.failing_delta
+        return delta if self.difference else (1 - q) * self.level + q * self.failing_level + delta
 
 
 def simulate(sc: Scenario, rng: np.random.Generator) -> tuple[pd.DataFrame, dict]:
@@ -74,8 +86,9 @@ def simulate(sc: Scenario, rng: np.random.Generator) -> tuple[pd.DataFrame, dict
     for k in range(r):
         a = rng.uniform(-sc.agent_spread, sc.agent_spread)
         b = rng.uniform(-sc.effect_spread, sc.effect_spread)
-        p_b = sc.level + a + d
-        p_a = p_b + sc.delta + b + f
+        failing = sc.failing_share > 0 and rng.random() < sc.failing_share
+        p_b = (sc.failing_level if failing else sc.level) + a + d
+        p_a = p_b + (sc.failing_delta if failing else sc.delta) + b + f
         u = rng.random(n)
         u_a = np.where(rng.random(n) < sc.coupling, u, rng.random(n))
         for arm, p, uu in (("A", p_a, u_a), ("B", p_b, u)):
@@ -114,6 +127,18 @@ def report_interval(
     """The interval the report prints (`core.replicated.hierarchical`)."""
     row = hierarchical(per_ep, arm_of, stats_of(sc), n_resamples=n_resamples, seed=seed).iloc[0]
     return float(row.ci_low), float(row.ci_high)
+
+
+def symmetric_interval(
+    per_ep: pd.DataFrame, arm_of: dict, sc: Scenario, n_resamples: int, seed: int
+) -> tuple[float, float]:
+    """The report's interval before issue 38: value +- `half_width` of the same variance parts
+    (no score interval for a rate, no pseudo-count floor), clipped to the range."""
+    row = hierarchical(per_ep, arm_of, stats_of(sc), n_resamples=n_resamples, seed=seed).iloc[0]
+    parts = (row.var_replicates, row.var_shared, row.var_episodes, sc.replicates)
+    half = half_width(*parts)
+    low, high = (-1.0, 1.0) if sc.difference else (0.0, 1.0)
+    return max(row.value - half, low), min(row.value + half, high)
 
 
 def old_interval(
@@ -228,6 +253,51 @@ SCENARIOS: tuple[Scenario, ...] = tuple(
 )
 
 
+def _near_bound(r: int, shared: bool = False) -> Scenario:
+    """Single-arm success near 99%: about one failure per replicate in 100 episodes, or
+    (`shared`) five in 500 with the failures concentrated on hard episodes all agents share."""
+    kind = "hard episodes shared" if shared else "100 episodes"
+    return Scenario(
+        f"success A near 99% ({kind}), R = {r}", metrics.SUCCESS_RATE, r, False,
+        n_episodes=500 if shared else 100, level=0.985, delta=0.005,
+        agent_spread=0.006 if shared else 0.004, effect_spread=0.001, hard_share=0.05,
+        hard_shift=0.2 if shared else 0.1, hard_effect=0.0,
+    )  # fmt: skip
+
+
+def _perfect(difference: bool) -> Scenario:
+    """Every episode of every replicate succeeds, in both arms."""
+    return Scenario(
+        f"success {'A - B' if difference else 'A'} all perfect, R = 3", metrics.SUCCESS_RATE, 3,
+        difference, level=1.0, delta=0.0, agent_spread=0.0, effect_spread=0.0, hard_shift=0.0,
+        hard_effect=0.0,
+    )  # fmt: skip
+
+
+def _bimodal(metric: str, short: str, difference: bool) -> Scenario:
+    """One agent in three fails (its level far lower, asking helps it more): R = 3."""
+    return Scenario(
+        f"{short} {'A - B' if difference else 'A'} bimodal agents, R = 3", metric, 3,
+        difference, level=0.85, delta=0.02, agent_spread=0.03, effect_spread=0.02,
+        hard_shift=0.1, hard_effect=0.02, failing_share=1 / 3, failing_level=0.15,
+        failing_delta=0.1,
+    )  # fmt: skip
+
+
+BOUNDARY_SCENARIOS: tuple[Scenario, ...] = (
+    _near_bound(3),
+    _near_bound(6),
+    _near_bound(3, shared=True),
+    _near_bound(6, shared=True),
+    _perfect(False),
+    _perfect(True),
+    _bimodal(metrics.SUCCESS_RATE, "success", False),
+    _bimodal(metrics.SUCCESS_RATE, "success", True),
+    _bimodal(metrics.QUERYING_ACCURACY, "accuracy", False),
+    _bimodal(metrics.QUERYING_ACCURACY, "accuracy", True),
+)
+
+
 def main(n_studies: int = 400) -> None:
     """Print the coverage of both intervals in every scenario (and agent-free variants)."""
     extra = tuple(
@@ -261,9 +331,35 @@ def compare_floors(n_studies: int = 400) -> None:
     print(f"{'mean':<45} " + " ".join(f"{np.mean(v):10.3f}" for v in got.values()))
 
 
+def boundary(n_studies: int = 400) -> None:
+    """Print the boundary scenarios' coverage (report and symmetric), the share of their
+    misses below the truth, and the widths (the all-perfect cases' intervals)."""
+    print(f"coverage of nominal 95% intervals over {n_studies} simulated studies each")
+    print(f"{'scenario':<45} {'report':>8} {'low miss':>8} {'symm.':>8} {'low miss':>8}")
+    for sc in BOUNDARY_SCENARIOS:
+        line = f"{sc.name:<45}"
+        for f in (report_interval, symmetric_interval):
+            rng = np.random.default_rng(0)
+            hits = below = 0
+            for k in range(n_studies):
+                per_ep, arm_of = simulate(sc, rng)
+                lo, hi = f(per_ep, arm_of, sc, 400, k)
+                hits += int(lo <= sc.truth <= hi)
+                below += int(hi < sc.truth)
+            line += f" {hits / n_studies:8.3f} {below / max(n_studies - hits, 1):8.2f}"
+        print(line, flush=True)
+    for sc in BOUNDARY_SCENARIOS[4:6]:
+        per_ep, arm_of = simulate(sc, np.random.default_rng(0))
+        row = hierarchical(per_ep, arm_of, stats_of(sc), n_resamples=400).iloc[0]
+        print(f"{sc.name}: {row.value:.4f} [{row.ci_low:.4f}, {row.ci_high:.4f}] "
+              f"p {row.p_value:.3g}, degenerate: {row.degenerate!r}")  # fmt: skip
+
+
 if __name__ == "__main__":
     n = int(sys.argv[1]) if len(sys.argv) > 1 else 400
     if sys.argv[2:] == ["floors"]:
         compare_floors(n)
+    elif sys.argv[2:] == ["boundary"]:
+        boundary(n)
     else:
         main(n)

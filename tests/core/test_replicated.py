@@ -171,7 +171,7 @@ def test_ratios_of_per_episode_sums_equal_summary_table():
 # hierarchical
 
 
-def test_one_replicate_gets_the_normal_interval_of_its_episode_bootstrap():
+def test_one_replicate_gets_the_interval_of_its_episode_bootstrap():
     ep = synthetic("x", 300, np.random.default_rng(4))
     got = hierarchical(ep, {7: {"m": "x"}}, pooled_stats(["m"], RATIOS), n_resamples=500, seed=3)
     # Recomputed by hand: the one episode set draws from the seed's first child stream.
@@ -183,8 +183,17 @@ def test_one_replicate_gets_the_normal_interval_of_its_episode_bootstrap():
         sd = np.std((counts @ ep[num].to_numpy()) / (counts @ d), ddof=1)
         r = row(got, f"m:{metric}")
         assert r.value == pytest.approx(value), metric
-        assert r.ci_low == pytest.approx(value - 1.959964 * sd, rel=1e-6), metric
-        assert r.ci_high == pytest.approx(value + 1.959964 * sd, rel=1e-6), metric
+        want = (value - 1.959964 * sd, value + 1.959964 * sd)  # normal, unbounded metrics
+        if replicated.RANGES[metric] == (0.0, 1.0):  # a rate: joined with its score interval
+            score = replicated.score_interval(value, 1.959964 * sd, d.sum())
+            assert r.denominator == d.sum()  # the score side that is longer is towards 1/2
+            assert (score[1] - value > value - score[0]) == (value < 0.5), metric
+            if want[0] <= 0 or want[1] >= 1:  # only where the symmetric one reaches a bound
+                want = (min(want[0], score[0]), max(want[1], score[1]))
+        else:
+            assert math.isnan(r.denominator)
+        assert (r.ci_low, r.ci_high) == pytest.approx(want, rel=1e-6), metric
+        assert r.degenerate == ""
         assert r.n_replicates == 1 and r.n_episodes == 300 and r.per_replicate == [r.value]
         assert math.isnan(r.var_replicates) and r.var_shared == pytest.approx(sd**2)
         assert r.var_episodes == pytest.approx(sd**2)
@@ -215,8 +224,17 @@ def test_paired_differences_of_identical_arms_are_exactly_zero():
         **difference_stats([("a", "b", m) for m in RATIOS]),
         "self": (Term(1.0, "a", ACCURACY), Term(-1.0, "a", ACCURACY)),
     }
-    got = hierarchical(pd.concat(parts), arm_of, stats, n_resamples=300)
-    assert (got[["value", "ci_low", "ci_high"]].to_numpy() == 0.0).all()
+    got = hierarchical(pd.concat(parts), arm_of, stats, n_resamples=300).set_index("stat")
+    assert (got["value"] == 0.0).all() and (got["degenerate"] == "all replicates equal").all()
+    # A rate's difference is never zero-width: +-z / n at least (n: the replicates' mean
+    # denominator); unbounded metrics have no such floor.
+    for key, terms in stats.items():
+        metric = terms[0].metric
+        den = RATIOS[metric][1]
+        n = np.mean([len(p) if den is None else p[den].sum() for p in parts[::2]])
+        half = 1.959964 / n if replicated.RANGES[metric] == (0.0, 1.0) else 0.0
+        assert (got.ci_low[key], got.ci_high[key]) == pytest.approx((-half, half), rel=1e-6)
+        assert check_claim(got.loc[key], "greater").reason.startswith("degenerate"), key
 
 
 def test_replicates_that_disagree_in_sign_give_a_ci_containing_zero():
@@ -488,3 +506,24 @@ def test_decide_corrects_the_family_and_marks_few_replicates_provisional():
     assert [d.provisional for d in got] == [False, False, True, False]
     assert got[3].reason == "one replicate: x" and math.isnan(got[3].p_adjusted)
     assert decide([ClaimTest(0.06, 1, "", 6)])[0].verdict == "inconclusive"
+
+
+def test_a_rate_at_its_bound_has_p_values_that_agree_with_its_interval():
+    # The union with the score interval where the symmetric one reaches the bound: p < 0.05
+    # exactly when the 95% interval excludes the null, on either side and at the bound.
+    rng = np.random.default_rng(13)
+    for _ in range(60):
+        n = int(rng.integers(50, 400))
+        parts = [rates(f"r{r}", list((rng.random(n) < rng.uniform(0.97, 1.0)).astype(int)))
+                 for r in range(int(rng.integers(2, 7)))]  # fmt: skip
+        arm_of = {r: {"a": f"r{r}"} for r in range(len(parts))}
+        got = row(hierarchical(pd.concat(parts), arm_of, pooled_stats(["a"], [SUCCESS]),
+                               n_resamples=200))  # fmt: skip
+        assert got.ci_high - got.ci_low > 0 and got.ci_low <= got.value <= got.ci_high
+        parts_ = (got.var_replicates, got.var_shared, got.var_episodes, int(got.n_replicates))
+        for null in np.linspace(got.ci_low - 0.02, 0.9999, 25):
+            if min(abs(null - got.ci_low), abs(null - got.ci_high)) < 1e-7:
+                continue
+            p = p_value(got.value, *parts_, null=null, denominator=got.denominator)
+            outside = null < got.ci_low or null > got.ci_high
+            assert (p < 0.05) == outside, (null, got.ci_low, got.ci_high, p)
