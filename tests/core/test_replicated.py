@@ -527,3 +527,15 @@ def test_a_rate_at_its_bound_has_p_values_that_agree_with_its_interval():
             p = p_value(got.value, *parts_, null=null, denominator=got.denominator)
             outside = null < got.ci_low or null > got.ci_high
             assert (p < 0.05) == outside, (null, got.ci_low, got.ci_high, p)
+
+
+def test_the_looks_are_the_rows_of_each_look_s_replicates():
+    rng = np.random.default_rng(14)
+    per_ep = pd.concat([synthetic(f"{s}{r}", 90, rng) for r in range(4) for s in "ab"])
+    arm_of = {r: {"a": f"a{r}", "b": f"b{r}"} for r in range(4)}
+    stats = {**pooled_stats(["a"], RATIOS), **difference_stats([("a", "b", SUCCESS)])}
+    looks = replicated.hierarchical_looks(per_ep, arm_of, stats, [2, 4], n_resamples=200, seed=4)
+    for n, got in zip((2, 4), looks, strict=True):
+        first = {r: arm_of[r] for r in range(n)}
+        want = hierarchical(per_ep, first, stats, n_resamples=200, seed=4)
+        pd.testing.assert_frame_equal(got, want)
