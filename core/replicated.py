@@ -637,3 +637,124 @@ def decide(tests: Sequence[ClaimTest], alpha: float = 0.05) -> list[Decision]:
         provisional = not t.reason and t.n_replicates < MIN_FIRM_REPLICATES
         out.append(Decision(v, float(p), provisional, t.reason))
     return out
+
+
+# ---------------------------------------------------------------------------------------------
+# Equivalence: what an undecided claim rules out (two one-sided tests on the same interval)
+
+EQUIVALENT = "equivalent"
+VERDICTS: tuple[str, ...] = (SUPPORTED, REFUTED, EQUIVALENT, INCONCLUSIVE)
+# The two-sided confidence whose interval a TOST at level alpha reads: 1 - 2 alpha.
+EQUIVALENCE_CONFIDENCE = 0.90
+
+
+def one_sided_p(
+    value: float,
+    var_replicates: float,
+    var_shared: float,
+    var_episodes: float,
+    n_replicates: int,
+    null: float,
+    side: int,
+) -> float:
+    """One-sided p of "the statistic is above `null`" (`side` +1) or below it (-1), on the
+    report's interval: half the two-sided `p_value` when the estimate lies on that side, one
+    minus half of it otherwise (the level-a one-sided test rejects exactly when the two-sided
+    1 - 2a interval's edge on that side is past `null`)."""
+    p = p_value(value, var_replicates, var_shared, var_episodes, n_replicates, null)
+    if not np.isfinite(p):
+        return float("nan")
+    beyond = (value - null) * side > 0
+    return p / 2 if beyond else 1.0 - p / 2
+
+
+def tost_p(
+    value: float,
+    var_replicates: float,
+    var_shared: float,
+    var_episodes: float,
+    n_replicates: int,
+    margin: float,
+) -> float:
+    """The equivalence p of two one-sided tests (Schuirmann's TOST) against (-margin, +margin):
+    the larger of the one-sided p's of "above -margin" and "below +margin". p < alpha exactly
+    when the report's two-sided (1 - 2 alpha) interval (90% for alpha = 0.05) lies inside
+    (-margin, +margin): each one-sided test at alpha reads one edge of that interval, and both
+    must reject (an intersection-union test, so no correction between the two)."""
+    if not (np.isfinite(margin) and margin > 0):
+        raise ValueError(f"an equivalence margin must be > 0, got {margin!r}")
+    parts = (value, var_replicates, var_shared, var_episodes, n_replicates)
+    return max(one_sided_p(*parts, -margin, +1), one_sided_p(*parts, margin, -1))
+
+
+def check_equivalence(row: Any, margin: float, *, n_resamples: int = 0) -> ClaimTest:
+    """The TOST of a `hierarchical` row against (-margin, +margin): its p, direction +1 when
+    the estimate lies inside the margins (0 otherwise), and the reason `check_claim` gives
+    when the row cannot be decided at all (one replicate, undefined values, ...)."""
+    tested = check_claim(row, "greater", n_resamples=n_resamples)
+    if tested.reason:
+        return ClaimTest(math.nan, 0, tested.reason, tested.n_replicates)
+    r = int(row.n_replicates)
+    parts = (float(row.var_replicates), float(row.var_shared), float(row.var_episodes))
+    p = tost_p(float(row.value), *parts, r, margin)
+    if not np.isfinite(p):
+        return ClaimTest(math.nan, 0, "no interval (no resamples)", r)
+    return ClaimTest(p, int(abs(float(row.value)) < margin), "", r)
+
+
+def all_equivalent(tests: Sequence[ClaimTest]) -> tuple[ClaimTest, int]:
+    """A claim over several comparisons is equivalent when each comparison is (the TOST p is
+    the largest of theirs: an intersection-union test, no correction), with the index of the
+    comparison that decides it (the weakest one); a comparison with a reason gives the claim
+    that reason."""
+    if not tests:
+        raise ValueError("all_equivalent needs at least one comparison")
+    r = min(t.n_replicates for t in tests)
+    if any(t.reason for t in tests):
+        k = next(k for k, t in enumerate(tests) if t.reason)
+        return ClaimTest(math.nan, 0, tests[k].reason, r), k
+    k = int(np.argmax([t.p_value for t in tests]))
+    return ClaimTest(tests[k].p_value, min(t.direction for t in tests), "", r), k
+
+
+def with_equivalence(
+    decisions: Sequence[Decision], equivalence: Sequence[ClaimTest], alpha: float = 0.05
+) -> list[tuple[Decision, float]]:
+    """The family's verdicts with the fourth one: a claim its own test leaves inconclusive
+    (with no reason) reads **equivalent** when its TOST's Holm-adjusted p is below `alpha`.
+    Each pair: the decision and that adjusted TOST p (NaN where not tested).
+
+    The TOST p-values are their own Holm family over the same claims (every claim without a
+    reason counts, decided or not), so the directional verdicts are exactly `decisions`' and
+    the error of each kind is controlled on its own: P(some claim supported or refuted
+    wrongly) <= alpha (as `decide` says) and P(some claim called equivalent while its true
+    effect lies outside its margins) <= alpha; P(any wrong verdict of either kind) <=
+    2 alpha. A claim supported or refuted whose effect also lies within its margins keeps its
+    directional verdict (its adjusted TOST p shows that too)."""
+    if len(decisions) != len(equivalence):
+        raise ValueError("one equivalence test per decision")
+    adjusted = holm([t.p_value if not t.reason else math.nan for t in equivalence])
+    out = []
+    for d, t, p in zip(decisions, equivalence, adjusted, strict=True):
+        inside = not t.reason and t.direction > 0 and np.isfinite(p) and p < alpha
+        if d.verdict == INCONCLUSIVE and not d.reason and inside:
+            d = Decision(EQUIVALENT, d.p_adjusted, d.provisional, d.reason)
+        out.append((d, float(p)))
+    return out
+
+
+def interval_at(
+    row: Any, confidence: float, bounds: tuple[float, float] = (-math.inf, math.inf)
+) -> tuple[float, float]:
+    """A `hierarchical` row's interval at another confidence (the equivalence test's 90%),
+    from its variance parts as `half_width` combines them, clipped to `bounds` (the
+    statistic's range); NaN where the parts are undefined."""
+    parts = (float(row.var_replicates), float(row.var_shared), float(row.var_episodes))
+    r = int(row.n_replicates)
+    value = float(row.value)
+    if not np.isfinite(value) or not all(np.isfinite(parts[1:])):
+        return math.nan, math.nan
+    if r >= 2 and not np.isfinite(parts[0]):
+        return math.nan, math.nan
+    half = half_width(*parts, r, confidence)
+    return max(value - half, bounds[0]), min(value + half, bounds[1])

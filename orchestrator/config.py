@@ -546,6 +546,59 @@ class HindsightStage(_Strict):
     )
 
 
+# The keys of the paper's claims that `report_replicates.paper_claims` tests (the `key` column
+# of claims.parquet; `report.equivalence.claims` names claims by them), in the table's order.
+CLAIM_KEYS: tuple[str, ...] = (
+    *(
+        f"{metric}_{a}_{b}"
+        for metric in ("accuracy", "avoidance")
+        for a, b in (("epinet", "ensemble"), ("ensemble", "random"), ("epinet", "random"))
+    ),
+    "success_highest",
+    "success_over_alone",
+    "table2_unregularised_hurt",
+    "table2_regularised_not_hurt",
+)
+
+
+class EquivalenceMargins(_Strict):
+    """Each claim's equivalence margin m, as a fraction (0.01 = 1 point): a claim whose
+    directional test leaves it inconclusive reads **equivalent** when two one-sided tests put
+    its effect inside (-m, +m) (the 90% interval inside the margins, Holm over the claims).
+    A claim's margin is its metric's, unless `claims` names the claim."""
+
+    success_rate: float = Field(
+        0.01, gt=0, le=1, description="margin of the success claims (0.01: 1 point)"
+    )
+    querying_accuracy: float = Field(
+        0.05, gt=0, le=1, description="margin of the querying-accuracy claims (0.05: 5 points)"
+    )
+    terminal_avoidance: float = Field(
+        0.01, gt=0, le=1, description="margin of the terminal-state avoidance claims (1 point)"
+    )
+    claims: dict[str, Annotated[float, Field(gt=0, le=1)]] = Field(
+        default_factory=dict,
+        description="per-claim margins by claim key (the `key` column of claims.parquet, e.g. "
+        "success_over_alone: 0.02), over their metric's",
+    )
+
+    @field_validator("claims")
+    @classmethod
+    def _claim_keys_known(cls, claims: dict[str, float]) -> dict[str, float]:
+        unknown = [k for k in claims if k not in CLAIM_KEYS]
+        if unknown:
+            raise ValueError(
+                f"unknown claim keys {short_repr(unknown)}; the claims are {list(CLAIM_KEYS)}"
+            )
+        return dict(sorted(claims.items()))
+
+    def margin(self, key: str, metric: str) -> float:
+        """The equivalence margin of claim `key` about `metric`."""
+        if key in self.claims:
+            return self.claims[key]
+        return float(getattr(self, metric))
+
+
 class ReportStage(_Strict):
     """The report stage."""
 
@@ -555,6 +608,10 @@ class ReportStage(_Strict):
     ] = Field(2000, ge=0, description="bootstrap resamples for 95% CIs")
     seed: Annotated[int, _at_most(SEED_LIMIT - 1, "seeds stay below 2**31")] = Field(
         0, ge=0, description="bootstrap seed"
+    )
+    equivalence: EquivalenceMargins = Field(
+        default_factory=EquivalenceMargins,
+        description="the claims' equivalence margins (the fourth verdict, `equivalent`)",
     )
 
 

@@ -24,6 +24,7 @@ from core.arms import (
     UNREG_EPINET,
     split_replicate,
 )
+from orchestrator.config import CLAIM_KEYS, EquivalenceMargins
 
 METRICS = (
     metrics.QUERYING_ACCURACY,
@@ -132,6 +133,9 @@ def _diff_key(a: str, b: str, metric: str) -> str:
 
 # The methods of the paper's Table 1: "Epinet's success is the highest" is about these only.
 PAPER_METHODS = ("random", "ensemble", "epinet")
+# The paper's Table 2 effects of the oracle's queries on success (0.639 - 0.811, 0.757 - 0.744).
+PAPER_QUERIES_EFFECT_UNREGULARISED = -0.172
+PAPER_QUERIES_EFFECT_REGULARISED = 0.013
 CLAIM_COLUMNS = (
     "claim",
     "stat",
@@ -146,19 +150,61 @@ CLAIM_COLUMNS = (
     "verdict",
     "provisional",
     "reason",
+    # what an undecided claim rules out (the claim's units: those of value, a fraction)
+    "key",
+    "kind",
+    "null",
+    "paper_effect",
+    "paper_size_refuted",
+    "largest_allowed",
+    "equivalence_margin",
+    "ci90_low",
+    "ci90_high",
+    "p_equivalence",
+    "p_equivalence_holm",
+    # the variance parts of the row's interval (`hilq plan` reads them)
+    "var_replicates",
+    "var_shared",
+    "var_episodes",
+)
+_METRIC_KEYS = {
+    metrics.QUERYING_ACCURACY: "accuracy",
+    metrics.TERMINAL_AVOIDANCE: "avoidance",
+}
+_PAIRS = (
+    ("epinet", "ensemble", "Epinet", "Deep ensemble"),
+    ("ensemble", "random", "Deep ensemble", "Random"),
+    ("epinet", "random", "Epinet", "Random"),
 )
 
 
 @dataclass(frozen=True)
 class Claim:
-    """One of the paper's claims: the comparisons it rests on (all must hold), its direction
-    and the paper's figure."""
+    """One of the paper's claims: the comparisons it rests on (all must hold), its direction,
+    the paper's figure (`paper` as printed; `paper_effects`, one per comparison, in the
+    statistic's units) and its key."""
 
     text: str
     stats: tuple[str, ...]  # pooled stat keys; several: "A beats each of them"
     kind: str  # core.replicated.CLAIMS
     paper: str
-    margin: float = 0.0
+    margin: float = 0.0  # the non-inferiority margin of a "not_less" claim
+    key: str = ""
+    paper_effects: tuple[float, ...] = ()
+
+    def __post_init__(self) -> None:
+        if self.key not in CLAIM_KEYS:
+            raise ValueError(f"claim key {self.key!r} is not in config.CLAIM_KEYS")
+
+    @property
+    def metric(self) -> str:
+        """The metric the claim's comparisons are about."""
+        return self.stats[0].partition(":")[2]
+
+    @property
+    def null(self) -> float:
+        """The value the claim's test is against (-margin for non-inferiority)."""
+        return -self.margin if self.kind == "not_less" else 0.0
 
 
 def paper_claims(methods: list[str], paper: Mapping[str, float]) -> list[Claim]:
@@ -168,19 +214,19 @@ def paper_claims(methods: list[str], paper: Mapping[str, float]) -> list[Claim]:
     def pts(metric: str, x: float) -> str:
         return f"{metrics.format_value(metric, x, points=True, signed=True, decimals=2)} pts"
 
+    def gap(a: str, b: str, metric: str) -> float:
+        return paper.get(f"{a}:{metric}", np.nan) - paper.get(f"{b}:{metric}", np.nan)
+
     for metric, label in (
         (metrics.QUERYING_ACCURACY, "Querying accuracy"),
         (metrics.TERMINAL_AVOIDANCE, "Terminal-state avoidance"),
     ):
-        for a, b, la, lb in (
-            ("epinet", "ensemble", "Epinet", "Deep ensemble"),
-            ("ensemble", "random", "Deep ensemble", "Random"),
-            ("epinet", "random", "Epinet", "Random"),
-        ):
+        for a, b, la, lb in _PAIRS:
             if a in methods and b in methods:
-                gap = paper.get(f"{a}:{metric}", np.nan) - paper.get(f"{b}:{metric}", np.nan)
+                g = gap(a, b, metric)
                 out.append(Claim(f"{label}: {la} > {lb}", (_diff_key(a, b, metric),), "greater",
-                                 pts(metric, gap)))  # fmt: skip
+                                 pts(metric, g), key=f"{_METRIC_KEYS[metric]}_{a}_{b}",
+                                 paper_effects=(g,)))  # fmt: skip
     if "epinet" not in methods:
         return out
     success = metrics.SUCCESS_RATE
@@ -192,36 +238,62 @@ def paper_claims(methods: list[str], paper: Mapping[str, float]) -> list[Claim]:
                 tuple(_diff_key("epinet", m, success) for m in rivals),
                 "greater",
                 "+3.20 pts over the next (random)",
+                key="success_highest",
+                paper_effects=tuple(gap("epinet", m, success) for m in rivals),
             )
         )
     alone = _diff_key("epinet", AGENT_ALONE, success)
     margin = metrics.format_value(success, NON_INFERIORITY_MARGIN, points=True, decimals=0)
+    reg, unreg = PAPER_QUERIES_EFFECT_REGULARISED, PAPER_QUERIES_EFFECT_UNREGULARISED
     out += [
-        Claim("Success: Epinet + oracle > agent alone", (alone,), "greater", "+1.30 pts"),
+        Claim("Success: Epinet + oracle > agent alone", (alone,), "greater", pts(success, reg),
+              key="success_over_alone", paper_effects=(reg,)),
         Claim(
             "Table 2: oracle queries hurt the unregularised agent",
             (_diff_key(UNREG_EPINET, UNREG_ALONE, success),),
             "less",
-            "-17.20 pts",
+            pts(success, unreg),
+            key="table2_unregularised_hurt",
+            paper_effects=(unreg,),
         ),
         Claim(
             f"Table 2: ... not the regularised one ({margin}-pt margin)",
             (alone,),
             "not_less",
-            "+1.30 pts",
+            pts(success, reg),
             NON_INFERIORITY_MARGIN,
+            key="table2_regularised_not_hurt",
+            paper_effects=(reg,),
         ),
-    ]
+    ]  # fmt: skip
     return out
 
 
+def _finite(*xs: float) -> bool:
+    return all(np.isfinite(x) for x in xs)
+
+
 def claims(
-    pooled: Pooled, methods: list[str], paper: Mapping[str, float], n_resamples: int
+    pooled: Pooled,
+    methods: list[str],
+    paper: Mapping[str, float],
+    n_resamples: int,
+    equivalence: EquivalenceMargins | None = None,
 ) -> pd.DataFrame:
-    """The paper's claims with our paired differences, tested as one Holm-corrected family:
-    each claim's row shows the comparison that decided it (for "highest": the weakest one when
-    supported, the refuting one when refuted)."""
-    found, tests = [], []
+    """The paper's claims with our paired differences, tested as one Holm-corrected family,
+    and what each rules out: each claim's row shows the comparison that decided it (for
+    "highest": the weakest one when supported, the refuting one when refuted, the least
+    equivalent one when equivalent).
+
+    Beside the verdict: the paper's effect in the statistic's units (`paper_effect`) and
+    whether our 95% interval excludes it (`paper_size_refuted`; per claim, uncorrected, like
+    the interval shown; False where either is undefined or the claim has a reason); the
+    largest effect in the claim's direction the interval allows (`largest_allowed`: ci_high
+    for "greater" and "not_less", ci_low for "less"); the equivalence margin, the 90%
+    interval the equivalence test reads, its TOST p and that p Holm-adjusted over the claims
+    (`core.replicated.with_equivalence`: the fourth verdict, **equivalent**)."""
+    equivalence = equivalence if equivalence is not None else EquivalenceMargins()
+    found, tests, eq_tests = [], [], []
     for claim in paper_claims(methods, paper):
         rows = [pooled.get(key) for key in claim.stats]
         if any(r is None for r in rows):
@@ -231,10 +303,30 @@ def claims(
             for r in rows
         ]
         test, k = replicated.all_of(each)
-        found.append((claim, rows[k]))
+        margin = equivalence.margin(claim.key, claim.metric)
+        eq_each = [replicated.check_equivalence(r, margin, n_resamples=n_resamples) for r in rows]
+        eq_test, j = replicated.all_equivalent(eq_each)
+        found.append((claim, rows, k, j, margin))
         tests.append(test)
+        eq_tests.append(eq_test)
+    decided = replicated.with_equivalence(replicated.decide(tests), eq_tests)
     records = []
-    for (claim, row), test, decision in zip(found, tests, replicated.decide(tests), strict=True):
+    for (claim, rows, k, j, margin), test, eq_test, (decision, p_eq) in zip(
+        found, tests, eq_tests, decided, strict=True
+    ):
+        shown = j if decision.verdict == replicated.EQUIVALENT else k
+        row = rows[shown]
+        lo, hi = replicated.RANGES[claim.metric]
+        low90, high90 = replicated.interval_at(
+            row, replicated.EQUIVALENCE_CONFIDENCE, (lo - hi, hi - lo)
+        )
+        effect = claim.paper_effects[shown] if claim.paper_effects else np.nan
+        ci_low, ci_high = float(row.ci_low), float(row.ci_high)
+        refuted = (
+            not decision.reason
+            and _finite(effect, ci_low, ci_high)
+            and not ci_low <= effect <= ci_high
+        )
         records.append(
             {
                 "claim": claim.text,
@@ -242,17 +334,36 @@ def claims(
                 "n_comparisons": len(claim.stats),
                 "paper": claim.paper,
                 "value": row.value,
-                "ci_low": row.ci_low,
-                "ci_high": row.ci_high,
+                "ci_low": ci_low,
+                "ci_high": ci_high,
                 "p_value": test.p_value,
                 "p_holm": decision.p_adjusted,
                 "n_replicates": int(row.n_replicates),
                 "verdict": decision.verdict,
                 "provisional": decision.provisional,
                 "reason": decision.reason,
+                "key": claim.key,
+                "kind": claim.kind,
+                "null": claim.null,
+                "paper_effect": effect,
+                "paper_size_refuted": bool(refuted),
+                "largest_allowed": ci_low if claim.kind == "less" else ci_high,
+                "equivalence_margin": margin,
+                "ci90_low": low90,
+                "ci90_high": high90,
+                "p_equivalence": eq_test.p_value,
+                "p_equivalence_holm": p_eq,
+                "var_replicates": float(row.var_replicates),
+                "var_shared": float(row.var_shared),
+                "var_episodes": float(row.var_episodes),
             }
         )
-    return pd.DataFrame.from_records(records, columns=list(CLAIM_COLUMNS))
+    frame = pd.DataFrame.from_records(records, columns=list(CLAIM_COLUMNS))
+    floats = ["value", "ci_low", "ci_high", "p_value", "p_holm", "null", "paper_effect"]
+    floats += ["largest_allowed", "equivalence_margin", "ci90_low", "ci90_high"]
+    floats += ["p_equivalence", "p_equivalence_holm", "var_replicates", "var_shared"]
+    floats += ["var_episodes"]
+    return frame.astype({**dict.fromkeys(floats, "float64"), "paper_size_refuted": bool})
 
 
 def ci_text(metric: str, row: pd.Series, signed: bool = False) -> str:
@@ -289,6 +400,28 @@ def verdict_text(verdict: str, provisional: bool, reason: str) -> str:
     return text
 
 
+def rules_out(r: object) -> tuple[str, str, str]:
+    """A claim's (paper's size, largest effect allowed, equivalence) cells."""
+    _, _, metric = str(r.stat).partition(":")
+
+    def pts(x: float, signed: bool = True) -> str:
+        return metrics.format_value(metric, x, points=True, signed=signed, decimals=2)
+
+    if r.reason or not np.isfinite(r.paper_effect) or not np.isfinite(r.ci_low):
+        size = "n/a"
+    else:
+        size = "**refuted**" if r.paper_size_refuted else "within our CI"
+    allowed = f"{pts(r.largest_allowed)} pts" if np.isfinite(r.largest_allowed) else "n/a"
+    margin = f"±{pts(r.equivalence_margin, signed=False)} pts"
+    if r.reason or not np.isfinite(r.ci90_low):
+        equivalence = f"{margin}: n/a"
+    else:
+        interval = f"[{pts(r.ci90_low)}, {pts(r.ci90_high)}]"
+        p = f"{p_text(r.p_equivalence)} ({p_text(r.p_equivalence_holm)})"
+        equivalence = f"{margin}: 90% CI {interval}, p {p}"
+    return size, allowed, equivalence
+
+
 def claims_table(frame: pd.DataFrame, table: Table, labels: Mapping[str, str]) -> str:
     """The claims as markdown; a claim over several comparisons names the one that decided."""
     rows = []
@@ -315,6 +448,7 @@ def claims_table(frame: pd.DataFrame, table: Table, labels: Mapping[str, str]) -
                 f"{p_text(r.p_value)} ({p_text(r.p_holm)})",
                 str(r.n_replicates),
                 verdict_text(r.verdict, bool(r.provisional), r.reason),
+                *rules_out(r),
             ]
         )
     header = [
@@ -324,6 +458,9 @@ def claims_table(frame: pd.DataFrame, table: Table, labels: Mapping[str, str]) -
         "p (Holm over the claims)",
         "Replicates",
         "Verdict",
+        "The paper's size",
+        "Largest effect allowed",
+        "Equivalence margin: TOST (Holm)",
     ]
     return table(header, rows)
 

@@ -28,7 +28,7 @@ from orchestrator.report.writer import ReportWriter
 
 MAX_STUDIES = 32  # each one is a whole study: more is a cluster's work, split into suites
 FILE = conditions.FILE  # the suite's table, as a study's: one row per (study, condition, claim)
-VERDICTS = (replicated.SUPPORTED, replicated.REFUTED, replicated.INCONCLUSIVE)
+VERDICTS = replicated.VERDICTS
 
 
 class SuiteConfig(_Strict):

@@ -488,3 +488,45 @@ def test_decide_corrects_the_family_and_marks_few_replicates_provisional():
     assert [d.provisional for d in got] == [False, False, True, False]
     assert got[3].reason == "one replicate: x" and math.isnan(got[3].p_adjusted)
     assert decide([ClaimTest(0.06, 1, "", 6)])[0].verdict == "inconclusive"
+
+
+# ---------------------------------------------------------------------------------------------
+# equivalence: two one-sided tests on the report's interval
+
+
+@pytest.mark.parametrize("value", [0.0, 0.004, -0.006, 0.009, 0.02])
+def test_tost_p_is_below_alpha_exactly_when_the_90_percent_interval_is_inside(value):
+    parts = (4e-6, 1e-6, 2e-6, 6)
+    half90 = half_width(*parts, confidence=0.90)
+    p = replicated.tost_p(value, *parts, margin=0.01)
+    inside = -0.01 < value - half90 and value + half90 < 0.01
+    assert (p < 0.05) == inside
+    if inside:  # at the p itself the (1 - 2p) interval touches a margin
+        edge = half_width(*parts, confidence=1 - 2 * p)
+        assert min(value - edge + 0.01, 0.01 - value - edge) == pytest.approx(0, abs=1e-9)
+    assert replicated.one_sided_p(value, *parts, -0.01, +1) <= 0.5 or value <= -0.01
+    with pytest.raises(ValueError):
+        replicated.tost_p(value, *parts, margin=0.0)
+
+
+def test_equivalence_is_a_fourth_verdict_with_its_own_holm_family():
+    near = stat_row(0.001, [0.0, 0.001, 0.002], spread=1e-6, shared=1e-6)
+    far = stat_row(0.05, [0.04, 0.05, 0.06], spread=1e-5, shared=1e-5)
+    eq = [replicated.check_equivalence(r, 0.01) for r in (near, far, stat_row(0.1, [0.1]))]
+    assert eq[0].direction == 1 and eq[0].p_value < 0.01 and eq[1].p_value > 0.5
+    assert "one replicate" in eq[2].reason
+    tests = [check_claim(r, "greater") for r in (near, far, stat_row(0.1, [0.1]))]
+    got = replicated.with_equivalence(decide(tests), eq)
+    verdicts = [d.verdict for d, _ in got]
+    # The near-zero claim is undecided by its own test, equivalent by the TOST; the far one
+    # keeps its directional verdict; the one-replicate claim stays inconclusive, untested.
+    assert verdicts == ["equivalent", "supported", "inconclusive"]
+    assert [d.p_adjusted for d, _ in got][:2] == [d.p_adjusted for d in decide(tests)][:2]
+    # Holm over the two tested TOST p's: the smaller one counts twice.
+    assert got[0][1] == pytest.approx(2 * eq[0].p_value) and math.isnan(got[2][1])
+    # A claim over several comparisons is equivalent only when each one is (the largest p).
+    both, k = replicated.all_equivalent([eq[0], eq[1]])
+    assert k == 1 and both.p_value == eq[1].p_value
+    lo, hi = replicated.interval_at(near, 0.90)
+    assert lo == pytest.approx(0.001 - half_width(1e-6, 1e-6, 1e-6, 3, 0.90))
+    assert hi == pytest.approx(0.001 + half_width(1e-6, 1e-6, 1e-6, 3, 0.90))

@@ -337,7 +337,77 @@ def test_claims_have_verdicts_that_follow_their_tests():
     out = claims(Pooled(rows), ["random", "ensemble", "epinet"], {}, 2000).set_index("claim")
     assert out.loc["Querying accuracy: Epinet > Deep ensemble", "verdict"] == "supported"
     assert out.loc["Querying accuracy: Deep ensemble > Random", "verdict"] == "refuted"
-    assert out.loc["Querying accuracy: Epinet > Random", "verdict"] == "inconclusive"
+    # No difference, and a 90% CI of +-2 points inside the 5-point margin: equivalent.
+    assert out.loc["Querying accuracy: Epinet > Random", "verdict"] == "equivalent"
     highest = out.loc["Success: Epinet's is the highest (vs random, ensemble)"]
     assert highest.stat == "epinet-ensemble:success_rate" and highest.verdict == "inconclusive"
     assert not out.loc["Querying accuracy: Epinet > Deep ensemble", "provisional"]
+    # A 1-point margin for that claim alone (a per-claim override): no longer equivalent.
+    from orchestrator.config import EquivalenceMargins
+
+    strict = EquivalenceMargins(claims={"accuracy_epinet_random": 0.01})
+    out = claims(Pooled(rows), ["random", "ensemble", "epinet"], {}, 2000, strict)
+    row = out.set_index("claim").loc["Querying accuracy: Epinet > Random"]
+    assert row.verdict == "inconclusive" and row.equivalence_margin == 0.01
+    assert row.p_equivalence_holm >= 0.05 and row.ci90_low < -0.01
+
+
+def interval_row(key: str, value: float, spread: float, r: int = 6) -> dict:
+    """A pooled row whose 95% CI is the report's, from its variance parts."""
+    parts = (spread, 1e-6, 1e-5)
+    half = replicated.half_width(*parts, r)
+    return {
+        "stat": key, "value": value, "ci_low": value - half, "ci_high": value + half,
+        "p_value": replicated.p_value(value, *parts, r), "var_replicates": spread,
+        "var_shared": 1e-6, "var_episodes": 1e-5, "undefined_resamples": 0, "n_replicates": r,
+        "per_replicate": [value] * r, "n_episodes": 1000,
+    }  # fmt: skip
+
+
+def test_claims_say_what_they_rule_out():
+    from orchestrator.report.common import table
+    from orchestrator.report.sections.claims import PAPER
+    from orchestrator.report_replicates import (
+        CLAIM_COLUMNS,
+        PAPER_QUERIES_EFFECT_UNREGULARISED,
+        Pooled,
+        claims_table,
+        rules_out,
+    )
+
+    rows = pd.DataFrame(
+        [
+            # Table 2 as measured here: +0.5 [-0.7, +1.7] where the paper saw -17.2 points.
+            interval_row("epinet_unregularized-agent_unregularized:success_rate", 0.005, 2.5e-5),
+            interval_row("epinet-agent:success_rate", 0.002, 4e-6),
+            interval_row("epinet-ensemble:querying_accuracy", 0.15, 2.5e-3, r=3),
+        ]
+    )
+    out = claims(Pooled(rows), ["ensemble", "epinet"], PAPER, 2000)
+    assert list(out.columns) == list(CLAIM_COLUMNS)
+    by = out.set_index("key")
+    hurt = by.loc["table2_unregularised_hurt"]
+    assert hurt.paper_effect == pytest.approx(PAPER_QUERIES_EFFECT_UNREGULARISED)
+    assert hurt.verdict == "inconclusive" and hurt.paper_size_refuted
+    assert hurt.largest_allowed == hurt.ci_low < 0  # "less": the most negative effect allowed
+    assert (hurt.kind, hurt.null) == ("less", 0.0)
+    # The regularised agent: within 1 point both ways, so equivalent where "greater" is not
+    # decided; non-inferiority (null -1 point) is supported by the same interval.
+    alone = by.loc["success_over_alone"]
+    assert alone.verdict == "equivalent" and alone.equivalence_margin == 0.01
+    assert -0.01 < alone.ci90_low and alone.ci90_high < 0.01
+    assert alone.ci_low < alone.ci90_low and alone.ci90_high < alone.ci_high
+    assert alone.largest_allowed == alone.ci_high and alone.paper_size_refuted
+    not_hurt = by.loc["table2_regularised_not_hurt"]
+    assert not_hurt.verdict == "supported" and not_hurt.null == -0.01
+    # Epinet vs the ensemble: the paper's +9.9 points lies inside our wide CI.
+    acc = by.loc["accuracy_epinet_ensemble"]
+    assert acc.paper_effect == pytest.approx(PAPER["epinet:querying_accuracy"] - 0.8576)
+    assert not acc.paper_size_refuted and acc.ci_low < acc.paper_effect < acc.ci_high
+    for name in ("var_replicates", "var_shared", "var_episodes"):
+        np.testing.assert_allclose(by[name], rows.set_index("stat").loc[by.stat, name])
+    # The printed table carries the three cells.
+    size, allowed, equivalence = rules_out(hurt)
+    assert size == "**refuted**" and allowed.endswith(" pts") and "90% CI" in equivalence
+    text = claims_table(out, table, {})
+    assert "**equivalent**" in text and "The paper's size" in text and "**refuted**" in text

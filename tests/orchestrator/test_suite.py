@@ -128,9 +128,9 @@ def test_a_suite_of_studies_not_run_reports_nothing_and_says_why(tmp_path):
 
 def test_a_claim_s_tally_counts_each_verdict():
     assert suite_mod.tally(["supported", "refuted", "refuted", "inconclusive"]) == (
-        "1 supported, 2 refuted, 1 inconclusive"
+        "1 supported, 2 refuted, 0 equivalent, 1 inconclusive"
     )
-    assert suite_mod.tally([]) == "0 supported, 0 refuted, 0 inconclusive"
+    assert suite_mod.tally([]) == "0 supported, 0 refuted, 0 equivalent, 0 inconclusive"
 
 
 def tiny_study(folder: Path, study: str, env: str, shift: dict, unregularized: int) -> str:

@@ -44,7 +44,8 @@ def claims_of(data: StudyData) -> Claims:
     n, seed = cfg.report.bootstrap, cfg.report.seed
     wanted = [*names, *rr.reference_names(arms)]
     pooled = rr.pooled_statistics(data.per_ep, arms, wanted, pairs, n, seed)
-    data.memo["claims"] = Claims(names, pairs, pooled, rr.claims(pooled, names, PAPER, n))
+    found = rr.claims(pooled, names, PAPER, n, cfg.report.equivalence)
+    data.memo["claims"] = Claims(names, pairs, pooled, found)
     return data.memo["claims"]
 
 
@@ -102,8 +103,14 @@ def render(data: StudyData, out: ReportWriter) -> list[str]:
         "refuted when its Holm-adjusted p (in brackets) is below 0.05 on / against the claim's "
         "side, else inconclusive; a claim resting on one replicate, or undefined in some "
         "replicate, is inconclusive, and one on fewer than "
-        f"{replicated.MIN_FIRM_REPLICATES} replicates is provisional. Numbers in "
-        "`claims.parquet`, `pooled.parquet`.",
+        f"{replicated.MIN_FIRM_REPLICATES} replicates is provisional. What a claim rules "
+        "out: the paper's size is **refuted** when our 95% CI excludes the paper's effect; the "
+        "largest effect allowed is the CI's edge in the claim's direction; a claim left "
+        "inconclusive reads **equivalent** when two one-sided tests put its effect inside "
+        "(-margin, +margin) (`report.equivalence`): its 90% CI inside the margins, its TOST p "
+        "Holm-adjusted (in brackets) over the claims below 0.05, a family of its own. Numbers "
+        "in `claims.parquet`, `pooled.parquet`; `hilq plan` reads the first to say how many "
+        "replicates each claim needs.",
         "",
         rr.claims_table(claims, table, labels),
         "",
