@@ -1,4 +1,5 @@
-"""The `hilq` command line: run, suite, validate, report, status, methods, envs, demo, console.
+"""The `hilq` command line: run, suite, validate, report, plan, status, methods, envs, demo,
+console.
 
 Exit codes: 0 success, 1 a stage failed (a trial, a shard, a selection rule), 2 bad input
 (a config that does not validate, a folder that is not a study, a changed config).
@@ -233,6 +234,33 @@ def _report(args: argparse.Namespace) -> int:
         raise StudyDataError(f"no report written: {err}") from err
     print(f"hilq: report written to {path}")
     return 0
+
+
+def _plan(args: argparse.Namespace) -> int:
+    """`hilq plan STUDY`: the replicates each claim needs, and their cost."""
+    from orchestrator.plan import plan_lines
+
+    lines = plan_lines(
+        Path(args.study_dir),
+        nodes=args.nodes,
+        node_cpus=args.node_cpus,
+        target=args.power,
+        alpha=args.alpha,
+        step=args.step,
+    )
+    print("\n".join(lines))
+    return 0
+
+
+def _fraction(text: str) -> float:
+    """An argparse type: a number strictly between 0 and 1."""
+    try:
+        value = float(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"not a number: {text!r}") from None
+    if not 0.0 < value < 1.0:
+        raise argparse.ArgumentTypeError(f"must be between 0 and 1, got {text}")
+    return value
 
 
 def _methods(args: argparse.Namespace) -> int:
@@ -495,6 +523,32 @@ def build_parser() -> argparse.ArgumentParser:
     report = sub.add_parser("report", help="regenerate a study's report from its datasets")
     report.add_argument("study_dir")
     report.set_defaults(func=_report)
+
+    plan = sub.add_parser(
+        "plan",
+        help="how many replicates each claim of a finished study needs, and their cost",
+        description="Read STUDY_DIR/report/claims.parquet (each claim's variance parts) and "
+        "print, per claim, the replicates for the given power to decide it at the observed "
+        "effect and at the paper's, the agents to train and their hours here and on a "
+        "cluster of N nodes.",
+    )
+    plan.add_argument("study_dir", help="a study folder whose report stage is done")
+    plan.add_argument("--nodes", type=_int_at_least(1), default=1, help="cluster nodes (default 1)")
+    plan.add_argument(
+        "--node-cpus",
+        type=_int_at_least(1),
+        help="CPUs per cluster node (default: the study's num_cpus, else this machine's)",
+    )
+    plan.add_argument("--power", type=_fraction, default=0.8, help="target power (0.8)")
+    plan.add_argument("--alpha", type=_fraction, default=0.05, help="family-wise level (0.05)")
+    plan.add_argument(
+        "--step",
+        choices=("worst", "holm"),
+        default="worst",
+        help="each claim's level: alpha/m (Holm's first step, the worst case) or the Holm "
+        "step its current p sits at",
+    )
+    plan.set_defaults(func=_plan)
 
     listing = sub.add_parser("methods", help="the installed methods (built-in and plugins)")
     listing.set_defaults(func=_methods)
