@@ -822,10 +822,11 @@ class _StudyConfigBase(_Strict):
             trials = per * rep.most
         else:  # by rotation each replicate past the first N trains its agent (and unregularised)
             trials = per + (rep.most - rep.count) * (2 if train.unregularized == rep.count else 1)
+        field = "replicates.until_decided.max" if rep.until_decided else "replicates.count"
         if trials > MAX_TRIALS:
             raise ValueError(
-                f"{rep.most} replicates ({rep.mode}) need {trials} training trials, at most "
-                f"{MAX_TRIALS}: use rotation or fewer replicates"
+                f"{field}={rep.most} {rep.mode} replicates need {trials} training trials, at "
+                f"most {MAX_TRIALS}: use rotation or fewer replicates"
             )
         widest = max(
             (len(t) if isinstance(t, list) else 10 for t in self.thresholds.grids.values()),

@@ -8,13 +8,14 @@ differences are taken within a replicate on the same test episodes (paired), the
 
 from __future__ import annotations
 
+import math
 from collections.abc import Callable, Mapping, Sequence
 from dataclasses import dataclass
 
 import numpy as np
 import pandas as pd
 
-from core import metrics, replicated
+from core import metrics, replicated, sequential
 from core.arms import (
     AGENT_ALONE,
     ENSEMBLE_WITH_ACTOR,
@@ -166,6 +167,10 @@ CLAIM_COLUMNS = (
     "var_replicates",
     "var_shared",
     "var_episodes",
+    # a sequential study's looks (`core.sequential`): where a verdict was reached, and the
+    # nominal p threshold it met (undecided: the one the next step would need); NaN if fixed
+    "decided_at",
+    "nominal_level",
 )
 _METRIC_KEYS = {
     metrics.QUERYING_ACCURACY: "accuracy",
@@ -273,12 +278,137 @@ def _finite(*xs: float) -> bool:
     return all(np.isfinite(x) for x in xs)
 
 
+@dataclass(frozen=True)
+class Looks:
+    """A sequential study's looks so far: the pooled statistics at each (the last is the
+    current one), the replicates at each, and how the family's error is spent over them."""
+
+    pooled: tuple[Pooled, ...]
+    replicates: tuple[int, ...]
+    maximum: int
+    spending: str
+    final: bool  # the latest look is the study's last (it spends what is left)
+
+
+def pooled_looks(
+    per_ep: pd.DataFrame,
+    arms: Mapping[int, Mapping[str, str]],
+    names: list[str],
+    pairs: list[tuple[str, str, str]],
+    n_resamples: int,
+    seed: int,
+    looks: Sequence[int],
+    metric_names: Sequence[str] = METRICS,
+) -> list[Pooled]:
+    """`pooled_statistics` of the first looks[k] replicates for each k, one bootstrap per
+    statistic for all looks (`core.replicated.hierarchical_looks`): the numbers each look's
+    report gave, recomputed from the rows."""
+    frames: list[list[pd.DataFrame]] = [[] for _ in looks]
+
+    def add(stats: replicated.Stats, present: Mapping[int, Mapping[str, str]]) -> None:
+        counts = [sum(1 for r in present if r < n) for n in looks]
+        wanted = sorted({c for c in counts if c > 0})
+        if not wanted:
+            return
+        rows = replicated.hierarchical_looks(
+            per_ep, present, stats, wanted, n_resamples=n_resamples, seed=seed
+        )
+        by_count = dict(zip(wanted, rows, strict=True))
+        for k, c in enumerate(counts):
+            if c:
+                frames[k].append(by_count[c])
+
+    for name in names:
+        present = where_present(arms, [name])
+        if present:
+            add(replicated.pooled_stats([name], metric_names), present)
+    for a, b, metric in pairs:
+        present = where_present(arms, [a, b])
+        if present:
+            add(replicated.difference_stats([(a, b, metric)]), present)
+    empty = pd.DataFrame(columns=replicated.HIERARCHICAL_COLUMNS)
+    return [Pooled(pd.concat(f, ignore_index=True) if f else empty) for f in frames]
+
+
+def _sequential(
+    found: list[tuple],
+    looks: Looks,
+    methods: list[str],
+    paper: Mapping[str, float],
+    n_resamples: int,
+    equivalence: EquivalenceMargins,
+) -> list[tuple[replicated.Decision, float, float, float]]:
+    """Per claim (as `found` at the latest look): its decision over the looks, the adjusted
+    equivalence p (NaN: the sequential family has none), the replicates it was decided at and
+    the nominal threshold. Directional claims and equivalence are two families, each spending
+    its error over the looks (`core.sequential.decide_over_looks`)."""
+    keys = [claim.key for claim, *_ in found]
+    history, eq_history = [], []
+    for pooled in looks.pooled:
+        at = {c.key: (t, e) for c, t, e in _tests(pooled, methods, paper, n_resamples, equivalence)}
+        missing = replicated.ClaimTest(math.nan, 0, "not testable at this look", 0)
+        history.append([at.get(k, (missing, missing))[0] for k in keys])
+        eq_history.append([at.get(k, (missing, missing))[1] for k in keys])
+    design = (looks.replicates, looks.maximum, 0.05, looks.spending)
+    directional = sequential.decide_over_looks(history, *design, final=looks.final)
+    equivalent = sequential.decide_over_looks(eq_history, *design, final=looks.final)
+    out = []
+    for d, e in zip(directional, equivalent, strict=True):
+        verdict, at, nominal = d.verdict, d.look, d.nominal
+        inside = e.verdict == replicated.SUPPORTED  # its TOST decided: within the margins
+        if verdict == replicated.INCONCLUSIVE and not d.reason and inside:
+            verdict, at, nominal = replicated.EQUIVALENT, e.look, e.nominal
+        decided_at = float(looks.replicates[at]) if at is not None else math.nan
+        decision = replicated.Decision(verdict, math.nan, d.provisional, d.reason)
+        out.append((decision, math.nan, decided_at, nominal))
+    return out
+
+
+def _tests(
+    pooled: Pooled,
+    methods: list[str],
+    paper: Mapping[str, float],
+    n_resamples: int,
+    equivalence: EquivalenceMargins,
+) -> list[tuple[Claim, replicated.ClaimTest, replicated.ClaimTest]]:
+    """Each testable claim with its directional and its equivalence test on `pooled`."""
+    return [(claim, test, eq) for claim, _, _, _, _, test, eq in
+            _found(pooled, methods, paper, n_resamples, equivalence)]  # fmt: skip
+
+
+def _found(
+    pooled: Pooled,
+    methods: list[str],
+    paper: Mapping[str, float],
+    n_resamples: int,
+    equivalence: EquivalenceMargins,
+) -> list[tuple]:
+    """Per testable claim: (claim, its rows, the deciding comparison, the least equivalent
+    one, its margin, its test, its equivalence test)."""
+    out = []
+    for claim in paper_claims(methods, paper):
+        rows = [pooled.get(key) for key in claim.stats]
+        if any(r is None for r in rows):
+            continue
+        each = [
+            replicated.check_claim(r, claim.kind, margin=claim.margin, n_resamples=n_resamples)
+            for r in rows
+        ]
+        test, k = replicated.all_of(each)
+        margin = equivalence.margin(claim.key, claim.metric)
+        eq_each = [replicated.check_equivalence(r, margin, n_resamples=n_resamples) for r in rows]
+        eq_test, j = replicated.all_equivalent(eq_each)
+        out.append((claim, rows, k, j, margin, test, eq_test))
+    return out
+
+
 def claims(
     pooled: Pooled,
     methods: list[str],
     paper: Mapping[str, float],
     n_resamples: int,
     equivalence: EquivalenceMargins | None = None,
+    looks: Looks | None = None,
 ) -> pd.DataFrame:
     """The paper's claims with our paired differences, tested as one Holm-corrected family,
     and what each rules out: each claim's row shows the comparison that decided it (for
@@ -293,25 +423,16 @@ def claims(
     interval the equivalence test reads, its TOST p and that p Holm-adjusted over the claims
     (`core.replicated.with_equivalence`: the fourth verdict, **equivalent**)."""
     equivalence = equivalence if equivalence is not None else EquivalenceMargins()
-    found, tests, eq_tests = [], [], []
-    for claim in paper_claims(methods, paper):
-        rows = [pooled.get(key) for key in claim.stats]
-        if any(r is None for r in rows):
-            continue
-        each = [
-            replicated.check_claim(r, claim.kind, margin=claim.margin, n_resamples=n_resamples)
-            for r in rows
-        ]
-        test, k = replicated.all_of(each)
-        margin = equivalence.margin(claim.key, claim.metric)
-        eq_each = [replicated.check_equivalence(r, margin, n_resamples=n_resamples) for r in rows]
-        eq_test, j = replicated.all_equivalent(eq_each)
-        found.append((claim, rows, k, j, margin))
-        tests.append(test)
-        eq_tests.append(eq_test)
-    decided = replicated.with_equivalence(replicated.decide(tests), eq_tests)
+    found = _found(pooled, methods, paper, n_resamples, equivalence)
+    tests = [f[5] for f in found]
+    eq_tests = [f[6] for f in found]
+    if looks is None:  # one look: the Holm family at full alpha
+        fixed = replicated.with_equivalence(replicated.decide(tests), eq_tests)
+        decided = [(d, p, math.nan, math.nan) for d, p in fixed]
+    else:
+        decided = _sequential(found, looks, methods, paper, n_resamples, equivalence)
     records = []
-    for (claim, rows, k, j, margin), test, eq_test, (decision, p_eq) in zip(
+    for (claim, rows, k, j, margin, _, _), test, eq_test, (decision, p_eq, at, nominal) in zip(
         found, tests, eq_tests, decided, strict=True
     ):
         shown = j if decision.verdict == replicated.EQUIVALENT else k
@@ -356,22 +477,34 @@ def claims(
                 "var_replicates": float(row.var_replicates),
                 "var_shared": float(row.var_shared),
                 "var_episodes": float(row.var_episodes),
+                "decided_at": at,
+                "nominal_level": nominal,
             }
         )
     frame = pd.DataFrame.from_records(records, columns=list(CLAIM_COLUMNS))
     floats = ["value", "ci_low", "ci_high", "p_value", "p_holm", "null", "paper_effect"]
     floats += ["largest_allowed", "equivalence_margin", "ci90_low", "ci90_high"]
     floats += ["p_equivalence", "p_equivalence_holm", "var_replicates", "var_shared"]
-    floats += ["var_episodes"]
+    floats += ["var_episodes", "decided_at", "nominal_level"]
     return frame.astype({**dict.fromkeys(floats, "float64"), "paper_size_refuted": bool})
+
+
+DEGENERATE_MARK = "†"  # beside an interval whose replicate values are degenerate
+DEGENERATE_NOTE = (
+    f"{DEGENERATE_MARK}: degenerate replicate values (all equal, or every replicate at the "
+    "metric's bound): the interval rests on the episodes' floor alone, and no verdict on it."
+)
 
 
 def ci_text(metric: str, row: pd.Series, signed: bool = False) -> str:
     """value [low, high] (`signed`: a difference, in points); "n/a" where the value is
-    undefined (no queries in some replicate)."""
-    return metrics.format_interval(
+    undefined (no queries in some replicate); marked where its replicate values are
+    degenerate (`core.replicated.degenerate`)."""
+    text = metrics.format_interval(
         metric, row.value, row.ci_low, row.ci_high, points=signed, signed=signed
     )
+    flag = getattr(row, "degenerate", "")
+    return f"{text} {DEGENERATE_MARK}" if isinstance(flag, str) and flag else text
 
 
 Table = Callable[[list[str], list[list[str]]], str]
@@ -440,22 +573,31 @@ def claims_table(frame: pd.DataFrame, table: Table, labels: Mapping[str, str]) -
         )
         if r.n_comparisons > 1:
             shown += f" (decided by {labels.get(a, a)} - {labels.get(b, b)})"
+        sequential_row = np.isfinite(r.nominal_level) or np.isfinite(r.decided_at)
+        if sequential_row:  # the threshold its look's spent error sets, where it was decided
+            p_cell = f"{p_text(r.p_value)} (< {p_text(r.nominal_level)})"
+            at = f" (decided at {r.decided_at:.0f})" if np.isfinite(r.decided_at) else ""
+        else:
+            p_cell, at = f"{p_text(r.p_value)} ({p_text(r.p_holm)})", ""
         rows.append(
             [
                 r.claim,
                 r.paper,
                 shown,
-                f"{p_text(r.p_value)} ({p_text(r.p_holm)})",
-                str(r.n_replicates),
+                p_cell,
+                f"{r.n_replicates}{at}",
                 verdict_text(r.verdict, bool(r.provisional), r.reason),
                 *rules_out(r),
             ]
         )
+    sequential_table = bool(
+        len(frame) and (frame["nominal_level"].notna() | frame["decided_at"].notna()).any()
+    )
     header = [
         "Claim of the paper",
         "Paper",
         "Ours: paired difference (95% CI)",
-        "p (Holm over the claims)",
+        "p (its look's threshold)" if sequential_table else "p (Holm over the claims)",
         "Replicates",
         "Verdict",
         "The paper's size",
@@ -463,6 +605,48 @@ def claims_table(frame: pd.DataFrame, table: Table, labels: Mapping[str, str]) -
         "Equivalence margin: TOST (Holm)",
     ]
     return table(header, rows)
+
+
+LOOK_COLUMNS = ("claim", "key", "look", "replicates", "value", "ci_low", "ci_high", "p_value")
+
+
+def look_rows(looks: Looks, methods: list[str], paper: Mapping[str, float], n: int) -> pd.DataFrame:
+    """Each claim's interval at each look (`looks.parquet`): the comparison each look's
+    claims row shows, as `claims` picks it at that look."""
+    records = []
+    for k, (pooled, reps) in enumerate(zip(looks.pooled, looks.replicates, strict=True)):
+        for claim, rows, i, *_ in _found(pooled, methods, paper, n, EquivalenceMargins()):
+            row = rows[i]
+            records.append(
+                {"claim": claim.text, "key": claim.key, "look": k, "replicates": reps,
+                 "value": row.value, "ci_low": row.ci_low, "ci_high": row.ci_high,
+                 "p_value": float(row.p_value)}
+            )  # fmt: skip
+    return pd.DataFrame.from_records(records, columns=list(LOOK_COLUMNS))
+
+
+def looks_table(rows: pd.DataFrame, claims_frame: pd.DataFrame, table: Table) -> str:
+    """The claims' 95% intervals at each look (points), and where each was decided."""
+    reps = sorted(set(rows["replicates"]))
+    header = ["Claim", *[f"R = {r}" for r in reps], "Verdict"]
+    body = []
+    for c in claims_frame.itertuples(index=False):
+        cells = []
+        metric = c.stat.partition(":")[2]
+        for r in reps:
+            hit = rows[(rows["key"] == c.key) & (rows["replicates"] == r)]
+            if hit.empty:
+                cells.append("n/a")
+                continue
+            h = hit.iloc[0]
+            cells.append(
+                metrics.format_interval(
+                    metric, h.value, h.ci_low, h.ci_high, points=True, signed=True, decimals=2
+                )
+            )
+        at = f" at R = {c.decided_at:.0f}" if np.isfinite(c.decided_at) else ""
+        body.append([c.claim, *cells, f"{c.verdict}{at}"])
+    return table(header, body)
 
 
 def pooled_table1(

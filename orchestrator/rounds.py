@@ -24,6 +24,7 @@ from typing import Any
 from core.atomic import atomic_write
 from orchestrator.config import ReplicateConfig
 from orchestrator.files import MAX_RECORD_BYTES, read_json
+from orchestrator.paths import CURVES_FILE
 
 ROUNDS_FILE = "rounds.json"
 LOOKS_DIR = "looks"
@@ -125,6 +126,20 @@ def record_look(root: Path, rounds: Rounds, claims_file: Path, look: Look) -> No
     atomic_write(target, claims_file.read_bytes())
     rounds.looks = [old for old in rounds.looks if old.replicates != look.replicates] + [look]
     write(root, rounds)
+
+
+def agent_hours(root: Path) -> float:
+    """The agents' training time so far, in hours: each trial's own, summed over every
+    round's experiment (`train/` and `train/round-<k>/`)."""
+    import pandas as pd
+
+    train = Path(root) / "train"
+    total = 0.0
+    for curves in [train / CURVES_FILE, *sorted(train.glob(f"round-*/{CURVES_FILE}"))]:
+        if curves.exists():
+            frame = pd.read_parquet(curves, columns=["trial", "total_s"])
+            total += float(frame.groupby("trial")["total_s"].max().sum())
+    return total / 3600
 
 
 def forget(root: Path) -> None:

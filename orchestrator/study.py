@@ -46,7 +46,6 @@ from orchestrator.interrupts import check, handle_signals
 from orchestrator.lock import study_lock
 from orchestrator.paths import (
     CHECKPOINTS_FILE,
-    CURVES_FILE,
     DONE_FILE,
     STAGES,
     StudyError,
@@ -265,18 +264,6 @@ class Study:
                 out.append((storage, name, specs))
         return out
 
-    def agent_hours(self) -> float:
-        """The agents' training time so far, in hours (each trial's own, summed)."""
-        import pandas as pd
-
-        total = 0.0
-        for storage, name, _ in self.experiments():
-            curves = storage / name / CURVES_FILE
-            if curves.exists():
-                frame = pd.read_parquet(curves, columns=["trial", "total_s"])
-                total += float(frame.groupby("trial")["total_s"].max().sum())
-        return total / 3600
-
     def look(self) -> bool:
         """After a round's report: record its look (once) and say what it decided; True when
         another round follows (its replicates are then the current ones)."""
@@ -290,7 +277,7 @@ class Study:
             claims_file = self.paths.stage("report") / CLAIMS_FILE
             claims = pd.read_parquet(claims_file, columns=["verdict"])
             decided = int(claims["verdict"].isin(rounds.DECIDED).sum())
-            hours = self.agent_hours()
+            hours = rounds.agent_hours(root)
             stop = rounds.stop_reason(rep, n, decided, len(claims), hours)
             look = rounds.Look(n, decided, len(claims), hours, stop)
             rounds.record_look(root, state, claims_file, look)

@@ -9,6 +9,7 @@ import json
 import signal
 from pathlib import Path
 
+import numpy as np
 import pandas as pd
 import pytest
 import yaml
@@ -195,3 +196,56 @@ def test_a_study_stopped_in_its_second_round_resumes_with_nothing_trained_or_wri
     assert (test.groupby("arm").size() == 20).all()
     metrics = pd.read_parquet(root / "report" / "metrics.parquet")
     assert {int(r) for r in metrics["replicate"]} == {0, 1, 2}
+
+
+def pooled_row(key: str, value: float, spread: float, r: int) -> dict:
+    """A pooled row with these variance parts (its CI as the report makes it)."""
+    from core import replicated
+
+    parts = (spread, 1e-7, 1e-6)
+    half = replicated.half_width(*parts, r)
+    return {
+        "stat": key, "value": value, "ci_low": value - half, "ci_high": value + half,
+        "p_value": replicated.p_value(value, *parts, r), "var_replicates": spread,
+        "var_shared": 1e-7, "var_episodes": 1e-6, "undefined_resamples": 0, "n_replicates": r,
+        "per_replicate": [value + 0.01 * k for k in range(r)], "n_episodes": 1000,
+        "degenerate": "",
+    }  # fmt: skip
+
+
+def test_sequential_claims_spend_the_error_over_the_looks_and_say_where_they_were_decided():
+    from orchestrator.report_replicates import Looks, Pooled, claims
+
+    methods = ["random", "ensemble", "epinet"]
+    strong, moderate = "epinet-ensemble:querying_accuracy", "ensemble-random:querying_accuracy"
+    null = "epinet-random:querying_accuracy"
+
+    def look(r: int, spread: float) -> Pooled:
+        return Pooled(pd.DataFrame([
+            pooled_row(strong, 0.30, 1e-6, r),  # decided at once
+            pooled_row(moderate, 0.06, spread, r),  # p ~ 0.01 at 3: not yet
+            pooled_row(null, 0.0, 1e-6, r),  # no difference, a narrow interval
+        ]))  # fmt: skip
+
+    first = look(3, 4e-5)
+    fixed = claims(first, methods, {}, 2000).set_index("claim")
+    design = Looks((first,), (3,), 12, "obrien_fleming", False)
+    seq = claims(first, methods, {}, 2000, looks=design).set_index("claim")
+    a = "Querying accuracy: Epinet > Deep ensemble"
+    b = "Querying accuracy: Deep ensemble > Random"
+    c = "Querying accuracy: Epinet > Random"
+    for claim in (a, b):  # Holm at full alpha decides both at once...
+        assert fixed.loc[claim, "verdict"] == "supported", claim
+        assert np.isnan(fixed.loc[claim, "decided_at"])
+    # ... the first of 12 planned looks spends almost nothing (2 degrees of freedom: no t
+    # statistic reaches its threshold)
+    assert (seq.loc[[a, b], "verdict"] == "inconclusive").all()
+    assert seq.loc[b, "nominal_level"] < 1e-5 and np.isnan(seq.loc[b, "decided_at"])
+    second, later = look(5, 1e-4), look(7, 1e-5)  # b: p ~ 0.004 at 5, tiny at 7
+    design = Looks((first, second, later), (3, 5, 7), 12, "obrien_fleming", False)
+    seq = claims(later, methods, {}, 2000, looks=design).set_index("claim")
+    assert seq.loc[a, "verdict"] == "supported" and seq.loc[a, "decided_at"] == 5
+    assert seq.loc[b, "verdict"] == "supported" and seq.loc[b, "decided_at"] == 7
+    assert seq.loc[b, "p_value"] < seq.loc[b, "nominal_level"]
+    assert seq.loc[c, "verdict"] == "equivalent"
+    assert seq.loc[a, "value"] == 0.30 and seq.loc[a, "n_replicates"] == 7  # the latest look

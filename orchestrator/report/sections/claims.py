@@ -3,6 +3,7 @@ differences and threshold carry-over; `pooled.parquet` and `claims.parquet` hold
 
 from __future__ import annotations
 
+import dataclasses
 from dataclasses import dataclass
 
 import pandas as pd
@@ -10,6 +11,7 @@ import pandas as pd
 from core import metrics, replicated
 from core.arms import AGENT_ALONE
 from orchestrator import report_replicates as rr
+from orchestrator import rounds
 from orchestrator.report.common import PAPER_TABLE1, PAPER_TABLE2, REPLICATE_LABELS, table
 from orchestrator.report.data import StudyData, chosen_validation_arms
 from orchestrator.report.writer import ReportWriter
@@ -32,6 +34,7 @@ class Claims:
     pairs: list[tuple[str, str]]  # the paired differences
     pooled: rr.Pooled
     claims: pd.DataFrame  # rr.claims: one row per claim of the paper
+    looks: rr.Looks | None = None  # a sequential study's looks (the pooled numbers at each)
 
 
 def claims_of(data: StudyData) -> Claims:
@@ -43,10 +46,63 @@ def claims_of(data: StudyData) -> Claims:
     pairs = rr.difference_pairs([m for m in cfg.methods if m in names], names)
     n, seed = cfg.report.bootstrap, cfg.report.seed
     wanted = [*names, *rr.reference_names(arms)]
-    pooled = rr.pooled_statistics(data.per_ep, arms, wanted, pairs, n, seed)
-    found = rr.claims(pooled, names, PAPER, n, cfg.report.equivalence)
-    data.memo["claims"] = Claims(names, pairs, pooled, found)
+    looks = study_looks(data)
+    if looks is None:
+        pooled = rr.pooled_statistics(data.per_ep, arms, wanted, pairs, n, seed)
+        found = rr.claims(pooled, names, PAPER, n, cfg.report.equivalence)
+    else:  # a sequential study: every look's numbers from the rows, the error spent over them
+        at = rr.pooled_looks(data.per_ep, arms, wanted, pairs, n, seed, looks.replicates)
+        looks = dataclasses.replace(looks, pooled=tuple(at))
+        pooled = at[-1]
+        found = rr.claims(pooled, names, PAPER, n, cfg.report.equivalence, looks)
+    data.memo["claims"] = Claims(names, pairs, pooled, found, looks)
     return data.memo["claims"]
+
+
+def study_looks(data: StudyData) -> rr.Looks | None:
+    """A sequential study's looks up to its current replicates (None for a fixed design):
+    the latest is final at `max` or once training passed the agent-hour budget."""
+    rep = data.cfg.replicates
+    until = rep.until_decided
+    if until is None:
+        return None
+    n = len(data.arms)
+    looks = (*(r for r in rounds.schedule(rep) if r < n), n)
+    budget = until.max_agent_hours
+    final = n >= until.max or (budget is not None and rounds.agent_hours(data.root) >= budget)
+    return rr.Looks((), looks, until.max, until.spending, final)
+
+
+def looks_section(data: StudyData, found: Claims, out: ReportWriter) -> list[str]:
+    """A sequential study's looks: each claim's interval at each, and how the error was
+    spent (`looks.parquet`); nothing for a fixed design."""
+    looks = found.looks
+    if looks is None:
+        return []
+    cfg = data.cfg
+    until = cfg.replicates.until_decided
+    rows = rr.look_rows(looks, found.names, PAPER, cfg.report.bootstrap)
+    out.table("looks.parquet", rows)
+    state = rounds.read(data.root, cfg.replicates)
+    stopped = state.stopped or ("this is the last look" if looks.final else "the study goes on")
+    spending = until.spending.replace("_", "-") if until else ""
+    return [
+        "## The looks: replicates added until the claims are decided",
+        "",
+        f"Looks at {', '.join(str(r) for r in looks.replicates)} replicates (planned: "
+        f"{', '.join(str(r) for r in rounds.schedule(cfg.replicates))}; {stopped}). Each look "
+        "spends part of the family's 5%: the claims form one Holm family at every look, and "
+        f"the step with j claims left tests at the {spending}-type alpha-spending boundary of "
+        "level 0.05 / j (Lan-DeMets, exact for the looks' joint normal; Maurer & Bretz 2013), "
+        "so the chance that any claim reads supported or refuted wrongly, over all looks, is "
+        "at most 5% (`core.sequential`, checked by simulation). Equivalence is a second "
+        "family, spent the same way. A claim decided at a look keeps its verdict; the claims "
+        "table shows the latest interval. Each look's numbers are recomputed from the rows "
+        "of its first R replicates (`looks.parquet`).",
+        "",
+        rr.looks_table(rows, found.claims, table),
+        "",
+    ]
 
 
 def render(data: StudyData, out: ReportWriter) -> list[str]:
@@ -114,11 +170,14 @@ def render(data: StudyData, out: ReportWriter) -> list[str]:
         "",
         rr.claims_table(claims, table, labels),
         "",
+        *looks_section(data, found, out),
         "## Table 1 over replicates (test split)",
         "",
         "Mean over replicates of each replicate's figure [95% CI, as above].",
         "",
         rr.pooled_table1(pooled, [*names, *rr.reference_names(arms)], labels, paper, table),
+        "",
+        rr.DEGENERATE_NOTE,
         "",
         "Querying accuracy per replicate:",
         "",
