@@ -311,7 +311,9 @@ def _missing_files(root: Path, cfg: Any, stage: str) -> list[Path]:
     if stage == "thresholds":  # its grid arms are its own: each shard's pair is checked
         return missing_shards(paths.validation_data, planned=())
     splits = [condition_split(c) for c in (None, *cfg.evaluation.conditions)]
-    return missing_shards(paths.test_data, planned_test_shards(cfg, root), splits)
+    done_for = paths.info(stage).get("replicates")  # a sequential study: the round it finished
+    done_for = done_for if isinstance(done_for, int) else None
+    return missing_shards(paths.test_data, planned_test_shards(cfg, root, done_for), splits)
 
 
 def _rewrite_hint(root: Path, stage: str) -> str:
@@ -459,11 +461,22 @@ def _status(args: argparse.Namespace) -> int:
             problems = [f"{n_bad} corrupt shard(s)"] if n_bad else []
             problems += [f"{n_gone} missing shard file(s)"] if n_gone else []
             warn = f", but {' and '.join(problems)} (below)" if problems else ""
-            print(f"  {stage:10s} done     ({wall:.0f} s){warn}")
+            reps = info.get("replicates") if cfg.replicates.until_decided else None
+            at = f", {reps} replicates" if isinstance(reps, int) else ""
+            print(f"  {stage:10s} done     ({wall:.0f} s{at}){warn}")
         elif paths.stage(stage).exists():
             print(f"  {stage:10s} started  ({unfinished})")
         else:
             print(f"  {stage:10s} pending")
+    if cfg.replicates.until_decided is not None:
+        from orchestrator import rounds
+
+        state = rounds.read(root, cfg.replicates)
+        looks = ", ".join(f"{k.replicates} ({k.decided}/{k.claims} decided)" for k in state.looks)
+        print(
+            f"  rounds     {state.replicates} replicates now; looks at {looks or 'none yet'}; "
+            f"{state.stopped or 'not stopped'} (planned: {rounds.schedule(cfg.replicates)})"
+        )
     console = ("console (human expert)", check_shards(paths.console_data))
     for label, check in [*checks.values(), console]:
         if not check.total:

@@ -223,13 +223,22 @@ class Replicate:
 class Study:
     """One study's stages, run against a Ray that the caller has started."""
 
-    def __init__(self, cfg: StudyConfig, root: Path, progress: Callable[[str], None] = print):
+    def __init__(
+        self,
+        cfg: StudyConfig,
+        root: Path,
+        progress: Callable[[str], None] = print,
+        replicates: int | None = None,
+    ):
         self.cfg, self.paths, self.progress = cfg, StudyPaths(Path(root)), progress
+        self._replicates = replicates  # as of an earlier round (a stage marker's), else None
 
     # ------------------------------------------------------------------ rounds
     @property
     def n_replicates(self) -> int:
         """The replicates of the current round (`replicates.count` unless sequential)."""
+        if self._replicates is not None:
+            return self._replicates
         return rounds.read(self.paths.root, self.cfg.replicates).replicates
 
     def train_config(self, n: int) -> TrainConfig:
@@ -629,12 +638,15 @@ class Study:
         return {"report": str(out)}
 
 
-def planned_test_shards(cfg: StudyConfig, root: Path) -> list[tuple[str, str, str]] | None:
+def planned_test_shards(
+    cfg: StudyConfig, root: Path, replicates: int | None = None
+) -> list[tuple[str, str, str]] | None:
     """(arm id, split, shard name) of every shard the evaluate stage of the study in `root`
-    runs, from its config and its chosen taus; None when they cannot be read (no thresholds'
+    runs (for `replicates`, a sequential study's round its marker records; default the current
+    one), from its config and its chosen taus; None when they cannot be read (no thresholds'
     choice: the checks then rest on the files alone)."""
     try:
-        shards = Study(cfg, root, progress=lambda _: None).test_shards()
+        shards = Study(cfg, root, lambda _: None, replicates).test_shards()
     except Exception:  # a missing or damaged selected.json, a plugin method gone: not ours here
         return None
     return [(s.arm.id, s.split, s.name) for s in shards]

@@ -169,6 +169,9 @@ def test_a_study_stopped_in_its_second_round_resumes_with_nothing_trained_or_wri
     code, out = run_and_signal(tmp_path, in_second_round, signal.SIGINT, config=str(config))
     assert code == 130, out[-3000:]
     assert "look at 2 replicates" in out and "rerun the same command to resume" in out
+    status = hilq("status", str(root))  # an unfinished round is no damage
+    assert status.returncode == 0, status.stdout + status.stderr
+    assert "rounds     3 replicates now; looks at 2 (0/0 decided)" in status.stdout
     run = hilq("run", str(config), "--storage", str(tmp_path))
     assert run.returncode == 0, run.stdout[-3000:] + run.stderr[-3000:]
     assert "stage train: already done, skipped" in run.stdout  # round 2's agent was trained
