@@ -6,12 +6,16 @@ STAMP := $(VENV)/.installed-stamp
 
 .PHONY: study demo test test-slow test-studies lint bench lock browser
 
+# pip's own output (this machine's index warnings among it) goes to $(VENV)/install.log; its
+# last lines are shown if the install fails.
 $(STAMP): pyproject.toml requirements.lock
-	test -x $(PY) || $(PYTHON) -m venv $(VENV)
-	$(PY) -m pip install -q --upgrade "pip>=24"
-	# Exact versions from the lock; torch==2.13.0 resolves to the CPU build on this machine kind.
-	$(PY) -m pip install -q -c requirements.lock -e ".[test,dev,plots]"
-	touch $(STAMP)
+	@echo "make: setting up $(VENV) from requirements.lock (pip's output: $(VENV)/install.log)"
+	@test -x $(PY) || $(PYTHON) -m venv $(VENV)
+	@# Exact versions from the lock; torch==2.13.0 resolves to the CPU build on this machine kind.
+	@{ $(PY) -m pip install -q --upgrade "pip>=24" && \
+	  $(PY) -m pip install -q -c requirements.lock -e ".[test,dev,plots]"; \
+	} > $(VENV)/install.log 2>&1 || { tail -n 40 $(VENV)/install.log; exit 1; }
+	@touch $(STAMP)
 
 study: $(STAMP)
 	$(VENV)/bin/hilq run tune_configs/local.yaml

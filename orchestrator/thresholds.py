@@ -217,8 +217,11 @@ def run_grid(
         ),
     )
 
+    # A trial runs one seed range of each of its agent's arms: an arm is done over its ranges.
+    per_arm = sum(len(g) for g in groups.values()) / max(len(points_), 1)
+
     def arms_done(result: dict[str, Any]) -> float:
-        return float(result.get("arms", 0)) if result.get("done") else 0.0
+        return float(result.get("arms", 0)) / per_arm if result.get("done") else 0.0
 
     with (
         meter(progress, f"thresholds {name}", len(points_), "arms") as arms,

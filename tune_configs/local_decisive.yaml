@@ -5,11 +5,13 @@
 # decided (supported, refuted or equivalent within report.equivalence's margins), 10
 # replicates are reached, or training has taken 12 agent-hours. Every look spends part of the
 # family's 5% (O'Brien-Fleming-type alpha spending with Holm over the claims: the report's
-# "The looks" section). Everything else is local.yaml's: run it after `make study` and
-# copy results/local/train to results/local_decisive/train to reuse the first round's agents
-# (the same trials and seeds: train is the one stage whose view leaves out the replicates).
-study: local_decisive
-storage: results
+# "The looks" section). Everything else is local.yaml's, the study's name too: it is the local
+# study continued, in a storage of its own. To reuse a finished `make study`'s first round
+# (its agents, fits and rows are this config's), copy results/local to results/decisive/local
+# and run `hilq run tune_configs/local_decisive.yaml --rerun-from thresholds` (the replicates
+# section changes the thresholds stage's view, not the training's or the fits').
+study: local
+storage: results/decisive
 methods: [random, ensemble, epinet, entropy]
 seeds: {epinet_data: 100000, validation: 500000, test: 3000000, test_role: confirmatory}
 train:

@@ -46,15 +46,20 @@ def lose_a_worker_node_mid_evaluation(cluster, tmp_path, *extra: str) -> None:
     c, workers = cluster
     config = paper_methods_smoke(tmp_path)
     args = ["run", config, "--address", c.address, "--storage", str(tmp_path), *extra]
+    paths = StudyPaths(tmp_path / "smoke")
+    earlier = set(paths.logs.glob("run-*.log"))  # the copied study's own runs
     proc = start_hilq(*args)
     lines: list[str] = []
     reader = threading.Thread(target=lambda: lines.extend(proc.stdout), daemon=True)
     reader.start()
-    paths = StudyPaths(tmp_path / "smoke")
+
+    def shard_lines() -> str:  # each shard's line (its node) is in this run's log
+        return "".join(p.read_text() for p in set(paths.logs.glob("run-*.log")) - earlier)
+
     by_id = {w.node_id[:8]: w for w in workers}
     deadline, killed = time.time() + 600, None
     while proc.poll() is None and time.time() < deadline:
-        seen = re.findall(r"successes \(node ([0-9a-f]+)\)", "".join(lines))
+        seen = re.findall(r"successes \(node ([0-9a-f]+)\)", shard_lines())
         busy = [n for n in seen if n in by_id]
         if busy:  # a worker node that runs evaluation actors: lose it mid-run, like a dead VM
             killed = busy[0]
@@ -67,7 +72,7 @@ def lose_a_worker_node_mid_evaluation(cluster, tmp_path, *extra: str) -> None:
     reader.join(timeout=10)
     out = "".join(lines)
     assert proc.returncode == 0, out[-4000:]
-    nodes = re.findall(r"successes \(node ([0-9a-f]+)\)", out)
+    nodes = re.findall(r"successes \(node ([0-9a-f]+)\)", shard_lines())
     assert len(set(nodes)) >= 2, nodes  # the evaluation actors ran on more than one node
     after = nodes[nodes.index(killed) + 1 :]
     assert after and killed not in after[-1:], nodes  # the rest ran elsewhere
