@@ -331,7 +331,7 @@ def pooled_looks(
 
 
 def _sequential(
-    found: list[tuple],
+    found: list[_Found],
     looks: Looks,
     methods: list[str],
     paper: Mapping[str, float],
@@ -342,13 +342,13 @@ def _sequential(
     equivalence p (NaN: the sequential family has none), the replicates it was decided at and
     the nominal threshold. Directional claims and equivalence are two families, each spending
     its error over the looks (`core.sequential.decide_over_looks`)."""
-    keys = [claim.key for claim, *_ in found]
+    keys = [f.claim.key for f in found]
+    missing = replicated.ClaimTest(math.nan, 0, "not testable at this look", 0)
     history, eq_history = [], []
     for pooled in looks.pooled:
-        at = {c.key: (t, e) for c, t, e in _tests(pooled, methods, paper, n_resamples, equivalence)}
-        missing = replicated.ClaimTest(math.nan, 0, "not testable at this look", 0)
-        history.append([at.get(k, (missing, missing))[0] for k in keys])
-        eq_history.append([at.get(k, (missing, missing))[1] for k in keys])
+        at = {f.claim.key: f for f in _found(pooled, methods, paper, n_resamples, equivalence)}
+        history.append([at[k].test if k in at else missing for k in keys])
+        eq_history.append([at[k].equivalence if k in at else missing for k in keys])
     design = (looks.replicates, looks.maximum, 0.05, looks.spending)
     directional = sequential.decide_over_looks(history, *design, final=looks.final)
     equivalent = sequential.decide_over_looks(eq_history, *design, final=looks.final)
@@ -364,16 +364,17 @@ def _sequential(
     return out
 
 
-def _tests(
-    pooled: Pooled,
-    methods: list[str],
-    paper: Mapping[str, float],
-    n_resamples: int,
-    equivalence: EquivalenceMargins,
-) -> list[tuple[Claim, replicated.ClaimTest, replicated.ClaimTest]]:
-    """Each testable claim with its directional and its equivalence test on `pooled`."""
-    return [(claim, test, eq) for claim, _, _, _, _, test, eq in
-            _found(pooled, methods, paper, n_resamples, equivalence)]  # fmt: skip
+@dataclass(frozen=True)
+class _Found:
+    """A claim testable on a study's pooled rows, tested both ways."""
+
+    claim: Claim
+    rows: list[pd.Series]  # one per comparison it rests on
+    shown: int  # the comparison that decides it
+    shown_equivalent: int  # the least equivalent comparison
+    margin: float
+    test: replicated.ClaimTest
+    equivalence: replicated.ClaimTest
 
 
 def _found(
@@ -382,9 +383,8 @@ def _found(
     paper: Mapping[str, float],
     n_resamples: int,
     equivalence: EquivalenceMargins,
-) -> list[tuple]:
-    """Per testable claim: (claim, its rows, the deciding comparison, the least equivalent
-    one, its margin, its test, its equivalence test)."""
+) -> list[_Found]:
+    """The claims `pooled` can test, each with its directional and its equivalence test."""
     out = []
     for claim in paper_claims(methods, paper):
         rows = [pooled.get(key) for key in claim.stats]
@@ -398,7 +398,7 @@ def _found(
         margin = equivalence.margin(claim.key, claim.metric)
         eq_each = [replicated.check_equivalence(r, margin, n_resamples=n_resamples) for r in rows]
         eq_test, j = replicated.all_equivalent(eq_each)
-        out.append((claim, rows, k, j, margin, test, eq_test))
+        out.append(_Found(claim, rows, k, j, margin, test, eq_test))
     return out
 
 
@@ -424,17 +424,17 @@ def claims(
     (`core.replicated.with_equivalence`: the fourth verdict, **equivalent**)."""
     equivalence = equivalence if equivalence is not None else EquivalenceMargins()
     found = _found(pooled, methods, paper, n_resamples, equivalence)
-    tests = [f[5] for f in found]
-    eq_tests = [f[6] for f in found]
+    tests = [f.test for f in found]
+    eq_tests = [f.equivalence for f in found]
     if looks is None:  # one look: the Holm family at full alpha
         fixed = replicated.with_equivalence(replicated.decide(tests), eq_tests)
         decided = [(d, p, math.nan, math.nan) for d, p in fixed]
     else:
         decided = _sequential(found, looks, methods, paper, n_resamples, equivalence)
     records = []
-    for (claim, rows, k, j, margin, _, _), test, eq_test, (decision, p_eq, at, nominal) in zip(
-        found, tests, eq_tests, decided, strict=True
-    ):
+    for f, (decision, p_eq, at, nominal) in zip(found, decided, strict=True):
+        claim, rows, k, j, margin = f.claim, f.rows, f.shown, f.shown_equivalent, f.margin
+        test, eq_test = f.test, f.equivalence
         shown = j if decision.verdict == replicated.EQUIVALENT else k
         row = rows[shown]
         lo, hi = replicated.RANGES[claim.metric]
@@ -615,10 +615,10 @@ def look_rows(looks: Looks, methods: list[str], paper: Mapping[str, float], n: i
     claims row shows, as `claims` picks it at that look."""
     records = []
     for k, (pooled, reps) in enumerate(zip(looks.pooled, looks.replicates, strict=True)):
-        for claim, rows, i, *_ in _found(pooled, methods, paper, n, EquivalenceMargins()):
-            row = rows[i]
+        for f in _found(pooled, methods, paper, n, EquivalenceMargins()):
+            row = f.rows[f.shown]
             records.append(
-                {"claim": claim.text, "key": claim.key, "look": k, "replicates": reps,
+                {"claim": f.claim.text, "key": f.claim.key, "look": k, "replicates": reps,
                  "value": row.value, "ci_low": row.ci_low, "ci_high": row.ci_high,
                  "p_value": float(row.p_value)}
             )  # fmt: skip

@@ -22,6 +22,7 @@ from orchestrator.config import ReplicateConfig, StudyConfig
 from orchestrator.study import Study
 from tests.orchestrator.helpers import hilq
 from tests.orchestrator.test_minimal_study import minimal_config
+from tests.orchestrator.test_replicates import interval_row
 from tests.orchestrator.test_study import run_and_signal
 
 ROOT = Path(__file__).resolve().parents[2]
@@ -201,21 +202,6 @@ def test_a_study_stopped_in_its_second_round_resumes_with_nothing_trained_or_wri
     assert {int(r) for r in metrics["replicate"]} == {0, 1, 2}
 
 
-def pooled_row(key: str, value: float, spread: float, r: int) -> dict:
-    """A pooled row with these variance parts (its CI as the report makes it)."""
-    from core import replicated
-
-    parts = (spread, 1e-7, 1e-6)
-    half = replicated.half_width(*parts, r)
-    return {
-        "stat": key, "value": value, "ci_low": value - half, "ci_high": value + half,
-        "p_value": replicated.p_value(value, *parts, r), "var_replicates": spread,
-        "var_shared": 1e-7, "var_episodes": 1e-6, "undefined_resamples": 0, "n_replicates": r,
-        "per_replicate": [value + 0.01 * k for k in range(r)], "n_episodes": 1000,
-        "degenerate": "",
-    }  # fmt: skip
-
-
 def test_sequential_claims_spend_the_error_over_the_looks_and_say_where_they_were_decided():
     from orchestrator.report_replicates import Looks, Pooled, claims
 
@@ -225,9 +211,9 @@ def test_sequential_claims_spend_the_error_over_the_looks_and_say_where_they_wer
 
     def look(r: int, spread: float) -> Pooled:
         return Pooled(pd.DataFrame([
-            pooled_row(strong, 0.30, 1e-6, r),  # decided at once
-            pooled_row(moderate, 0.06, spread, r),  # p ~ 0.01 at 3: not yet
-            pooled_row(null, 0.0, 1e-6, r),  # no difference, a narrow interval
+            interval_row(strong, 0.30, 1e-6, r),  # decided at once
+            interval_row(moderate, 0.06, spread, r),  # p ~ 0.01 at 3: not yet
+            interval_row(null, 0.0, 1e-6, r),  # no difference, a narrow interval
         ]))  # fmt: skip
 
     first = look(3, 4e-5)
