@@ -38,6 +38,7 @@ from core.arms import (
 from core.fits import fit_specs, fits_of
 from core.results import CONDITION_NAME, RESERVED_CONDITION_NAMES, TRAINING_CONDITION
 from core.rollout import Handover, LoopConfig
+from core.sequential import look_schedule
 from envs.protocol import HilqEnv, ProtocolError
 from envs.registry import DEFAULT_ENV_ID, env_entry
 from envs.spec import EnvSpec
@@ -408,7 +409,7 @@ class UntilDecided(_Strict):
 
     def looks(self) -> tuple[int, ...]:
         """The replicates at each planned look: start, start + step, ..., max."""
-        return (*range(self.start, self.max, self.step), self.max)
+        return look_schedule(self.start, self.step, self.max)
 
 
 class ReplicateConfig(_Strict):
