@@ -23,8 +23,8 @@ from typing import Any
 
 from core.atomic import atomic_write
 from orchestrator.config import ReplicateConfig
-from orchestrator.files import MAX_RECORD_BYTES, read_json
-from orchestrator.paths import CURVES_FILE
+from orchestrator.files import MAX_RECORD_BYTES, FileTooLargeError, read_json
+from orchestrator.paths import CURVES_FILE, StudyError
 
 ROUNDS_FILE = "rounds.json"
 LOOKS_DIR = "looks"
@@ -77,8 +77,23 @@ def read(root: Path, rep: ReplicateConfig) -> Rounds:
     path = rounds_path(root)
     if rep.until_decided is None or not path.exists():
         return Rounds(rep.count)
-    data = read_json(path, MAX_RECORD_BYTES, "rounds file")
-    return Rounds(int(data["replicates"]), [Look(**look) for look in data.get("looks", [])])
+    try:
+        data = read_json(path, MAX_RECORD_BYTES, "rounds file")
+        state = Rounds(int(data["replicates"]), [Look(**look) for look in data.get("looks", [])])
+    except FileTooLargeError as err:
+        raise StudyError(str(err)) from None
+    except (OSError, ValueError, TypeError, KeyError, AttributeError) as err:
+        raise StudyError(
+            f"{path}: corrupt rounds file ({type(err).__name__}: {err}); `hilq run ... "
+            "--rerun-from thresholds` starts the looks again from the first round, keeping the "
+            "agents"
+        ) from None
+    if state.replicates not in schedule(rep):
+        raise StudyError(
+            f"{path}: {state.replicates} replicates is not a planned look "
+            f"({schedule(rep)}): the file does not belong to this config"
+        )
+    return state
 
 
 def write(root: Path, rounds: Rounds) -> None:

@@ -139,6 +139,21 @@ def test_a_sequential_config_validates_beyond_the_rotation_pool_and_is_bounded(t
     assert run.returncode == 2 and "training trials, at most" in run.stderr, run.stderr
 
 
+@pytest.mark.parametrize(
+    "text, why",
+    [("{not json", "corrupt rounds file"), ('{"looks": []}', "corrupt rounds file"),
+     ('{"replicates": 4, "looks": []}', "is not a planned look")],
+)  # fmt: skip
+def test_a_damaged_rounds_file_is_refused_naming_it(tmp_path, text, why):
+    from orchestrator.paths import StudyError
+
+    cfg = local(mode="rotation", until_decided={"start": 3, "step": 2, "max": 7})
+    rounds.rounds_path(tmp_path).write_text(text)
+    with pytest.raises(StudyError, match=why) as err:
+        rounds.read(tmp_path, cfg.replicates)
+    assert str(rounds.rounds_path(tmp_path)) in str(err.value)
+
+
 def sequential_config(folder: Path) -> Path:
     """The minimal study (random and entropy, no fits) by rotation over sequential rounds:
     2 replicates, then 3."""
