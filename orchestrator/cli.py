@@ -443,6 +443,11 @@ def _status(args: argparse.Namespace) -> int:
     }
     corrupt = 0
     missing: dict[str, list[Path]] = {}  # a finished stage -> the shard files it lost
+    current = None  # a sequential study's current round: its replicates
+    if cfg.replicates.until_decided is not None:
+        from orchestrator import rounds
+
+        current = rounds.read(root, cfg.replicates).replicates
     for stage in STAGES:
         marker = paths.stage(stage) / DONE_FILE
         if marker.exists():
@@ -461,16 +466,18 @@ def _status(args: argparse.Namespace) -> int:
             problems = [f"{n_bad} corrupt shard(s)"] if n_bad else []
             problems += [f"{n_gone} missing shard file(s)"] if n_gone else []
             warn = f", but {' and '.join(problems)} (below)" if problems else ""
-            reps = info.get("replicates") if cfg.replicates.until_decided else None
+            reps = info.get("replicates") if current is not None else None
+            if isinstance(reps, int) and reps != current:  # done for an earlier round only
+                print(f"  {stage:10s} started  (a round of {current} replicates; done for "
+                      f"{reps}: {unfinished})")  # fmt: skip
+                continue
             at = f", {reps} replicates" if isinstance(reps, int) else ""
             print(f"  {stage:10s} done     ({wall:.0f} s{at}){warn}")
         elif paths.stage(stage).exists():
             print(f"  {stage:10s} started  ({unfinished})")
         else:
             print(f"  {stage:10s} pending")
-    if cfg.replicates.until_decided is not None:
-        from orchestrator import rounds
-
+    if current is not None:
         state = rounds.read(root, cfg.replicates)
         looks = ", ".join(f"{k.replicates} ({k.decided}/{k.claims} decided)" for k in state.looks)
         print(
