@@ -148,8 +148,13 @@ def plan_lines(
     step: str = "worst",
 ) -> list[str]:
     """The plan as printed: a header, one line per (claim, effect), the reasons."""
+    from orchestrator.study import Study
+
     cfg, frame, path = read_claims(root)
-    rep, train = cfg.replicates, cfg.train
+    rep = cfg.replicates
+    study = Study(cfg, root, lambda _: None)  # a sequential study: what its rounds trained
+    current = study.n_replicates
+    train = study.train_config(current)
     node_cpus = node_cpus or cfg.num_cpus or os.cpu_count() or 1
     costs = study_costs(root, cfg, node_cpus)
     m = len(frame)
@@ -161,7 +166,7 @@ def plan_lines(
     )
     unreg = f", {train.unregularized} unregularised" if train.unregularized else ""
     lines = [
-        f"hilq plan: study {cfg.study} ({path}): {rep.count} replicate(s) by {rep.mode}, "
+        f"hilq plan: study {cfg.study} ({path}): {current} replicate(s) by {rep.mode}, "
         f"{train.members + 1} regularised agents{unreg} trained",
         f"Replicates for {target:.0%} power to decide each claim (supported or refuted; "
         f"equivalent on the equivalence lines) by the report's test, two-sided at {alpha:g} "
@@ -217,11 +222,11 @@ def plan_lines(
                 notes.append(f"- {r.claim}, {label}: {why}")
                 continue
             reg, unr = planning.agents_to_train(
-                rep.mode, train.members, train.unregularized, rep.count, need.replicates
+                rep.mode, train.members, train.unregularized, current, need.replicates
             )
             agents = reg + unr
             h = costs.hours_per_agent
-            later = max(need.replicates - rep.count, 0) * costs.later_hours_per_replicate
+            later = max(need.replicates - current, 0) * costs.later_hours_per_replicate
             here = planning.wall_hours(agents, h, costs.parallel_here) + later
             cluster = planning.wall_hours(agents, h, nodes * costs.per_node)
             rows.append(
