@@ -36,40 +36,48 @@ The oracles (`query(env, kind)`):
 
 from __future__ import annotations
 
-import heapq
 import math
-import operator
-from collections.abc import Iterable
+from collections.abc import Iterable, Mapping
 from dataclasses import dataclass
 from functools import lru_cache
 from itertools import permutations
 from typing import Any, ClassVar, Literal
 
 import numpy as np
-from gymnasium import spaces
 from minigrid.core.grid import Grid
-from minigrid.core.world_object import Ball, Goal, Wall
+from minigrid.core.world_object import Ball, Goal
 from minigrid.envs import DynamicObstaclesEnv as StockDynamicObstaclesEnv
 
 from envs import checks
+from envs.base import (
+    ACTIONS,
+    DEFAULT_HORIZON,
+    DIR_TO_VEC,
+    FORWARD,
+    LEFT,
+    RIGHT,
+    TIE_TOL,
+    Cell,
+    GridOracle,
+    HilqGridEnv,
+    Pose,
+    astar_costs,
+    best_of,
+    goal_distances,
+    is_interior,
+    padded_encoding,
+    pick,
+    view_of,
+)
+from envs.base import EnvSnapshot as EnvSnapshot  # re-exported: what `snapshot` returns
 from envs.protocol import OracleAnswer
 
-Cell = tuple[int, int]
-Pose = tuple[int, int, int]  # (x, y, direction)
-
-LEFT, RIGHT, FORWARD = 0, 1, 2
-ACTIONS = (LEFT, RIGHT, FORWARD)
-ACTION_NAMES = ("left", "right", "forward")
-# MiniGrid's direction convention: 0 east, 1 south, 2 west, 3 north (y grows downwards).
-DIR_TO_VEC: tuple[Cell, ...] = ((1, 0), (0, 1), (-1, 0), (0, -1))
 TERMINATIONS = ("goal", "obstacle", "wall", "timeout")
 HAZARDS = frozenset({"obstacle", "wall"})
 # The stock step re-places each obstacle with `place_obj(max_tries=100)`, which gives up (and
 # leaves the obstacle where it is) only once `num_tries > max_tries`: after 101 draws.
 PLACE_MAX_TRIES = 100
 PLACE_DRAWS = PLACE_MAX_TRIES + 1
-DEFAULT_HORIZON = 6
-TIE_TOL = 1e-9
 # The exact tables hold (max_steps + 1) x 4 x (agent cell, obstacle cells) float64 values and
 # uint8 masks: bounded so that one table stays within a few hundred MB (6x6 with 3: 19.0M).
 MAX_EXACT_ENTRIES = 2**25
@@ -104,21 +112,7 @@ class DynamicObstaclesState:
         return collision(self.width, self.height, self.obstacles, self.front, action)
 
 
-@dataclass(frozen=True, slots=True)
-class EnvSnapshot:
-    """An episode's full state at one step, RNG included: `restore` continues it exactly."""
-
-    state: DynamicObstaclesState
-    termination: str | None
-    rng: dict[str, Any]  # the env RNG's bit-generator state
-
-
 # ------------------------------------------------------------------------- the rules, pure
-def is_interior(width: int, height: int, cell: Cell) -> bool:
-    """Whether `cell` is inside the outer wall of a `width` x `height` room."""
-    return 0 < cell[0] < width - 1 and 0 < cell[1] < height - 1
-
-
 def goal_of(width: int, height: int) -> Cell:
     """The goal's cell: the bottom-right interior corner (as stock)."""
     return width - 2, height - 2
@@ -191,7 +185,7 @@ def obstacles_distribution(
 
 
 # ------------------------------------------------------------------------- the env
-class DynamicObstaclesEnv(StockDynamicObstaclesEnv):
+class DynamicObstaclesEnv(HilqGridEnv, StockDynamicObstaclesEnv):
     """
     ## Description
 
@@ -276,9 +270,9 @@ class DynamicObstaclesEnv(StockDynamicObstaclesEnv):
     - `HILQ/MiniGrid-Dynamic-Obstacles-8x8-v0`: size 8, 4 obstacles
     """
 
-    action_names: ClassVar[tuple[str, ...]] = ACTION_NAMES
     terminations: ClassVar[tuple[str, ...]] = TERMINATIONS
     hazards: ClassVar[frozenset[str]] = HAZARDS
+    reset_options: ClassVar[frozenset[str]] = frozenset({"agent_pos", "agent_dir", "obstacles"})
 
     def __init__(
         self,
@@ -334,49 +328,29 @@ class DynamicObstaclesEnv(StockDynamicObstaclesEnv):
         )
         self.shaping_gamma = float(shaping_gamma)
         self.goal_pos: Cell = goal_of(self.width, self.height)
-        self.action_space = spaces.Discrete(3)
-        self.observation_space = spaces.Box(
-            low=0, high=255, shape=(agent_view_size, agent_view_size, 3), dtype=np.uint8
-        )
+        self._declare_spaces(agent_view_size)
         self.reward_range = (-2.0, 2.0)
         self.obstacles: list[Ball] = []
-        self.termination: str | None = None
         self._options: dict[str, Any] = {}
 
     # ----------------------------------------------------------------- episode generation
-    def reset(
-        self, *, seed: int | None = None, options: dict[str, Any] | None = None
-    ) -> tuple[np.ndarray, dict[str, Any]]:
-        """Start an episode (the stock draws); `options` may then fix the agent and obstacles."""
-        allowed = {"agent_pos", "agent_dir", "obstacles"}
-        if options and not set(options) <= allowed:
-            raise ValueError(
-                f"unknown reset options {sorted(set(options) - allowed)}; known: {sorted(allowed)}"
-            )
-        self.termination = None
-        obs, _ = super().reset(seed=seed)
-        if options:
-            state = self.state()
-            pos = options.get("agent_pos", state.agent_pos)
-            cells = options.get("obstacles", state.obstacles)
-            self._set_state(
-                agent_pos=(int(pos[0]), int(pos[1])),
-                agent_dir=int(options.get("agent_dir", state.agent_dir)),
-                obstacles=tuple((int(c[0]), int(c[1])) for c in cells),
-                step_count=0,
-            )
-            obs = self.gen_obs()
-        return obs, {"termination": None, "raw_reward": 0.0}
+    def _reset_options(self, options: Mapping[str, Any]) -> None:
+        """Fix the agent's pose and the obstacles' cells after the stock draws."""
+        state = self.state()
+        pos = options.get("agent_pos", state.agent_pos)
+        cells = options.get("obstacles", state.obstacles)
+        self._set_state(
+            agent_pos=(int(pos[0]), int(pos[1])),
+            agent_dir=int(options.get("agent_dir", state.agent_dir)),
+            obstacles=tuple((int(c[0]), int(c[1])) for c in cells),
+            step_count=0,
+        )
 
     def _gen_grid(self, width: int, height: int) -> None:
         """The stock layout, then (HILQ's training regularisation, as HazardGrid's) a uniform
         start direction in a share `random_start_dir_prob` of episodes."""
         super()._gen_grid(width, height)
-        if (
-            self.random_start_dir_prob > 0.0
-            and self.np_random.random() < self.random_start_dir_prob
-        ):
-            self.agent_dir = int(self.np_random.integers(4))
+        self._random_start_dir()
 
     def _set_state(
         self, agent_pos: Cell, agent_dir: int, obstacles: tuple[Cell, ...], step_count: int
@@ -414,14 +388,8 @@ class DynamicObstaclesEnv(StockDynamicObstaclesEnv):
             max_steps=int(self.max_steps),
         )
 
-    def snapshot(self) -> EnvSnapshot:
-        """The episode's full state now (random state included), for `restore`."""
-        return EnvSnapshot(self.state(), self.termination, self.np_random.bit_generator.state)
-
-    def restore(self, snap: EnvSnapshot) -> np.ndarray:
-        """Put the env in the state `snap` was taken in (any env of the same constructor
-        kwargs) and return its observation; stepping on replays the episode exactly."""
-        state = snap.state
+    def _restore_state(self, state: DynamicObstaclesState) -> None:
+        """Put the env in `state` (a state of a room of this size and step limit)."""
         if (state.width, state.height, state.max_steps) != (
             self.width,
             self.height,
@@ -432,23 +400,11 @@ class DynamicObstaclesEnv(StockDynamicObstaclesEnv):
                 f"steps does not fit this {self.width}x{self.height} one with {self.max_steps}"
             )
         self._set_state(state.agent_pos, state.agent_dir, state.obstacles, state.step_count)
-        self.termination = snap.termination
-        self.np_random.bit_generator.state = snap.rng
-        return self.gen_obs()
 
     # ----------------------------------------------------------------- dynamics
-    @staticmethod
-    def _check_action(action: Any) -> int:
-        """`action` as an int, or TypeError / ValueError: actions are never remapped."""
-        a = operator.index(action)  # TypeError for floats, strings, arrays
-        if a not in ACTIONS:
-            raise ValueError(
-                f"invalid action {action!r}: the actions are 0 (left), 1 (right), 2 (forward)"
-            )
-        return a
-
-    def _collision(self, action: int) -> str | None:
-        """What `action` collides with now (the stock `not_clear`, named), read off the grid."""
+    def _cause(self, action: int) -> str | None:
+        """What `action` collides with now (the stock `not_clear`, named), read off the grid:
+        exactly the hazard it ends the episode by (no random draw decides it)."""
         if action != FORWARD:
             return None
         cell = self.grid.get(*self.front_pos)
@@ -466,18 +422,13 @@ class DynamicObstaclesEnv(StockDynamicObstaclesEnv):
             except RecursionError:  # all 101 draws rejected: it stays
                 pass
 
-    def step(self, action: Any) -> tuple[np.ndarray, float, bool, bool, dict[str, Any]]:
+    def _advance(self, action: int) -> str | None:
         """Read the front cell, move the obstacles, then the agent (see the class docstring)."""
-        if self.termination is not None:
-            raise RuntimeError("step() called after the episode ended; call reset()")
-        a = self._check_action(action)
-        cause = self._collision(a)
+        cause = self._cause(action)
         self._move_obstacles()
-        self.step_count += 1
-        phi_before = self._potential(self.agent_pos)
-        if a == LEFT:
+        if action == LEFT:
             self.agent_dir = (self.agent_dir - 1) % 4
-        elif a == RIGHT:
+        elif action == RIGHT:
             self.agent_dir = (self.agent_dir + 1) % 4
         else:
             fx, fy = self.front_pos
@@ -486,26 +437,7 @@ class DynamicObstaclesEnv(StockDynamicObstaclesEnv):
                 self.agent_pos = (int(fx), int(fy))
             if cause is None and cell is not None and cell.type == "goal":
                 cause = "goal"
-        truncated = False
-        if cause is None and self.step_count >= self.max_steps:
-            cause, truncated = "timeout", True
-        raw = 0.0 if cause is None else (1.0 if cause == "goal" else -1.0)
-        reward = raw + phi_before - self.shaping_gamma * self._potential(self.agent_pos)
-        self.termination = cause
-        if self.render_mode == "human":
-            self.render()
-        info = {"termination": cause, "raw_reward": raw}
-        return self.gen_obs(), float(reward), cause is not None and not truncated, truncated, info
-
-    def would_terminate(self, action: Any) -> bool:
-        """Whether `action` ends the episode in a hazard this step: exactly when it is forward
-        into a wall or an obstacle now (no random draw decides it); the env is left untouched."""
-        return self._collision(self._check_action(action)) is not None
-
-    def _potential(self, pos: Iterable[int]) -> float:
-        """The shaping potential Phi: Manhattan distance from `pos` to the goal."""
-        x, y = pos
-        return float(abs(x - self.goal_pos[0]) + abs(y - self.goal_pos[1]))
+        return cause
 
     def gen_obs(self) -> np.ndarray:  # type: ignore[override]
         """The egocentric uint8 view, equal to MiniGrid's `gen_obs()["image"]` (a look-up in
@@ -514,14 +446,9 @@ class DynamicObstaclesEnv(StockDynamicObstaclesEnv):
         padded = _room_code(self.width, self.height, vs).copy()
         for ball in self.obstacles:
             padded[ball.cur_pos[0] + vs, ball.cur_pos[1] + vs] = _BALL_CODE
-        xs, ys = _view_index(self.width, self.height, vs)
-        x, y, d = int(self.agent_pos[0]), int(self.agent_pos[1]), int(self.agent_dir)
-        image = padded[xs[x, y, d], ys[x, y, d]]
-        image[vs // 2, vs - 1] = _EMPTY_CODE  # the agent's own cell, as MiniGrid clears it
-        return image
+        return view_of(padded, self)
 
 
-_EMPTY_CODE = np.array([1, 0, 0], dtype=np.uint8)  # MiniGrid's code of an empty cell
 _BALL_CODE = np.array(Ball().encode(), dtype=np.uint8)
 
 
@@ -532,64 +459,12 @@ def _room_code(width: int, height: int, pad: int) -> np.ndarray:
     grid = Grid(width, height)
     grid.wall_rect(0, 0, width, height)
     grid.set(*goal_of(width, height), Goal())
-    padded = np.empty((width + 2 * pad, height + 2 * pad, 3), dtype=np.uint8)
-    padded[:] = Wall().encode()
-    padded[pad:-pad, pad:-pad] = grid.encode()
+    padded = padded_encoding(grid, pad)
     padded.flags.writeable = False  # shared by every env of this size: copied before use
     return padded
 
 
-@lru_cache(maxsize=32)
-def _view_index(width: int, height: int, vs: int) -> tuple[np.ndarray, np.ndarray]:
-    """Padded-room coordinates of each view cell, for every agent pose (x, y, direction)."""
-    xs = np.zeros((width, height, 4, vs, vs), dtype=np.intp)
-    ys = np.zeros_like(xs)
-    i, j = np.meshgrid(np.arange(vs), np.arange(vs), indexing="ij")
-    for x in range(width):
-        for y in range(height):
-            for d, (fx, fy) in enumerate(DIR_TO_VEC):
-                rx, ry = -fy, fx
-                # as MiniGrid's get_view_exts + rotation: the agent sits at (vs // 2, vs - 1)
-                tx = x + fx * (vs - 1) - rx * (vs // 2)
-                ty = y + fy * (vs - 1) - ry * (vs // 2)
-                xs[x, y, d] = tx - fx * j + rx * i + vs
-                ys[x, y, d] = ty - fy * j + ry * i + vs
-    return xs, ys
-
-
 # ------------------------------------------------------------------------- oracles
-def _state_of(env: Any) -> DynamicObstaclesState:
-    """The full state of `env` or of the DynamicObstaclesEnv it wraps."""
-    base = getattr(env, "unwrapped", env)
-    if not isinstance(base, DynamicObstaclesEnv):
-        raise TypeError(f"the oracle plans on a DynamicObstaclesEnv, got {type(base).__name__}")
-    return base.state()
-
-
-def query(env: Any, kind: OracleKind = "astar", *, horizon: int = DEFAULT_HORIZON) -> OracleAnswer:
-    """The expert's answer for the current state of `env` (any wrapper of the env)."""
-    return query_state(_state_of(env), kind, horizon=horizon)
-
-
-def query_state(
-    state: DynamicObstaclesState, kind: OracleKind = "astar", *, horizon: int = DEFAULT_HORIZON
-) -> OracleAnswer:
-    """The expert's answer for a full state."""
-    if kind == "astar":
-        return astar(state, horizon=horizon)
-    if kind == "optimal":
-        return optimal(state)
-    raise ValueError(f"unknown oracle kind {kind!r}; known: 'astar', 'optimal'")
-
-
-def _pick(actions: frozenset[int]) -> int:
-    """A deterministic choice among tied actions: forward first, then left, then right."""
-    for a in (FORWARD, LEFT, RIGHT):
-        if a in actions:
-            return a
-    raise ValueError("empty action set")
-
-
 # --------------------------------------------------------------------------- A*
 @dataclass(frozen=True, slots=True)
 class _Room:
@@ -616,23 +491,11 @@ def _room(width: int, height: int) -> _Room:
         else:
             ahead = "wall"
         steps[x, y, d] = ((x, y, (d - 1) % 4), (x, y, (d + 1) % 4), ahead)
-    preds: dict[Pose | str, list[Pose]] = {}
-    for pose, outs in steps.items():
-        for out in outs:
-            if out != "wall":
-                preds.setdefault(out, []).append(pose)
-    dist: dict[Pose, float] = dict.fromkeys(poses, math.inf)
-    frontier: list[Pose | str] = ["goal"]
-    level = 0
-    while frontier:
-        level += 1
-        nxt = []
-        for node in frontier:
-            for pose in preds.get(node, []):
-                if dist[pose] == math.inf:
-                    dist[pose] = float(level)
-                    nxt.append(pose)
-        frontier = nxt
+    dist = goal_distances(
+        poses,
+        lambda pose: [(out, out if isinstance(out, str) else None) for out in steps[pose]],
+        ("wall",),
+    )
     return _Room(steps, dist)
 
 
@@ -661,38 +524,6 @@ def _edge(room: _Room, forecast: list[frozenset[Cell]], pose: Pose, t: int, a: i
     return out
 
 
-def _astar_cost(
-    room: _Room, forecast: list[frozenset[Cell]], start: Pose, t0: int, bound: float
-) -> float:
-    """Fewest total steps (counted from t = 0) from `start` at time t0 to the goal, or inf.
-
-    Nodes are (pose, t); each step costs 1, so g = t. Past the horizon no obstacle constrains
-    the plan and the obstacle-free distance is the exact remaining cost.
-    """
-    horizon = len(forecast) - 1
-    h0 = room.dist[start]
-    if t0 + h0 > bound:
-        return math.inf
-    heap: list[tuple[float, int, Pose | None]] = [(t0 + h0, t0, start)]  # None: the goal
-    closed: set[tuple[Pose, int]] = set()
-    while heap:
-        f, t, pose = heapq.heappop(heap)
-        if f > bound:
-            return math.inf
-        if pose is None or t > horizon:
-            return f
-        if (pose, t) in closed:
-            continue
-        closed.add((pose, t))
-        for a in ACTIONS:
-            nxt = _edge(room, forecast, pose, t, a)
-            if nxt == "goal":
-                heapq.heappush(heap, (t + 1, t + 1, None))
-            elif nxt is not None and (nxt, t + 1) not in closed:
-                heapq.heappush(heap, (t + 1 + room.dist[nxt], t + 1, nxt))
-    return math.inf
-
-
 def astar(state: DynamicObstaclesState, *, horizon: int = DEFAULT_HORIZON) -> OracleAnswer:
     """The first actions of the shortest plans that never step forward into a cell an obstacle
     may occupy then (see the module doc for what that guarantees)."""
@@ -700,26 +531,15 @@ def astar(state: DynamicObstaclesState, *, horizon: int = DEFAULT_HORIZON) -> Or
         raise ValueError(f"horizon must be at least 1, got {horizon}")
     room = _room(state.width, state.height)
     forecast = obstacle_forecast(state, horizon)
+
+    def edge(pose: Pose, t: int, a: int) -> Any:
+        """`_edge` in this room and forecast."""
+        return _edge(room, forecast, pose, t, a)
+
     pose = (*state.agent_pos, state.agent_dir)
-    firsts = []
-    for a in ACTIONS:
-        nxt = _edge(room, forecast, pose, 0, a)
-        if nxt == "goal":
-            firsts.append((1.0, a, None))
-        elif nxt is not None:
-            firsts.append((1.0 + room.dist[nxt], a, nxt))
-    firsts.sort(key=lambda item: item[:2])
-    costs: dict[int, float] = {}
-    best = math.inf
-    for optimistic, a, nxt in firsts:
-        if optimistic > best:
-            break
-        cost = optimistic if nxt is None else _astar_cost(room, forecast, nxt, 1, best)
-        costs[a] = cost
-        best = min(best, cost)
-    if best < math.inf:
-        optimal_set = frozenset(a for a, c in costs.items() if c == best)
-        return OracleAnswer(_pick(optimal_set), optimal_set, True, best, "astar")
+    best, optimal_set = best_of(astar_costs(edge, room.dist, pose, horizon))
+    if optimal_set:
+        return OracleAnswer(pick(optimal_set), optimal_set, True, best, "astar")
     return _safest(state)
 
 
@@ -738,7 +558,7 @@ def _safest(state: DynamicObstaclesState) -> OracleAnswer:
         keys[a] = (state.collision(a) is not None, ahead)
     best = min(keys.values())
     optimal_set = frozenset(a for a, k in keys.items() if k == best)
-    return OracleAnswer(_pick(optimal_set), optimal_set, False, math.inf, "astar")
+    return OracleAnswer(pick(optimal_set), optimal_set, False, math.inf, "astar")
 
 
 # --------------------------------------------------------------------------- exact planner
@@ -840,8 +660,9 @@ def exact_tables(width: int, height: int, n_obstacles: int, max_steps: int) -> E
     return ExactTables(index, values, masks)
 
 
-def optimal(state: DynamicObstaclesState) -> OracleAnswer:
-    """The exact planner: a table look-up of the finite-horizon optimal actions."""
+def optimal(state: DynamicObstaclesState, *, horizon: int = DEFAULT_HORIZON) -> OracleAnswer:
+    """The exact planner: a table look-up of the finite-horizon optimal actions (`horizon`
+    unused: the tables look to the end of the episode)."""
     width, height, n_obs = state.width, state.height, len(state.obstacles)
     tables = exact_tables(width, height, n_obs, state.max_steps)  # ValueError when infeasible
     k = max(state.max_steps - state.step_count, 1)
@@ -851,7 +672,12 @@ def optimal(state: DynamicObstaclesState) -> OracleAnswer:
     value = float(tables.values[k, state.agent_dir, j])
     surviving = frozenset(a for a in optimal_set if state.collision(a) is None)
     # Hopeless (value 0): every action ties, so at least do not collide.
-    return OracleAnswer(_pick(surviving or optimal_set), optimal_set, value > 0.0, value, "optimal")
+    return OracleAnswer(pick(surviving or optimal_set), optimal_set, value > 0.0, value, "optimal")
+
+
+# The expert the registry names: `query(env, kind, *, horizon)`, and on a state.
+query = GridOracle("Dynamic-Obstacles", DynamicObstaclesEnv, {"astar": astar, "optimal": optimal})
+query_state = query.answer
 
 
 def exact_success_rate(**env_kwargs: Any) -> float | None:

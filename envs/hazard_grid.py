@@ -2,27 +2,31 @@
 
 from __future__ import annotations
 
-import operator
-from collections.abc import Callable, Iterable
+from collections.abc import Callable
 from dataclasses import dataclass
 from functools import lru_cache, partial
 from typing import Any, ClassVar
 
 import numpy as np
-from gymnasium import spaces
-from minigrid.core.grid import Grid
 from minigrid.core.mission import MissionSpace
-from minigrid.core.world_object import Ball, Goal, Lava, Wall
-from minigrid.minigrid_env import MiniGridEnv
+from minigrid.core.world_object import Ball, Goal, Lava
 
 from envs import checks
+from envs.base import ACTION_NAMES as ACTION_NAMES  # re-exported: the names
+from envs.base import (
+    DIR_TO_VEC,
+    EMPTY_CODE,
+    FORWARD,  # noqa: F401  (re-exported, as LEFT and RIGHT)
+    LEFT,
+    RIGHT,
+    Cell,
+    HilqGridEnv,
+    is_interior,
+    padded_encoding,
+    view_of,
+)
+from envs.base import EnvSnapshot as EnvSnapshot  # re-exported: what `snapshot` returns
 
-Cell = tuple[int, int]
-
-LEFT, RIGHT, FORWARD = 0, 1, 2
-ACTION_NAMES = ("left", "right", "forward")
-# MiniGrid's direction convention: 0 east, 1 south, 2 west, 3 north (y grows downwards).
-DIR_TO_VEC: tuple[Cell, ...] = ((1, 0), (0, 1), (-1, 0), (0, -1))
 TERMINATIONS = ("goal", "lava", "ball", "timeout")
 # Upper bounds of the constructor's sizes: the paper's room is 7x7 with 100 steps; the exact
 # oracle's tables grow as (size - 2)^4 x max_steps (`oracle.exact_cells`).
@@ -31,8 +35,6 @@ MAX_STEPS = 1000
 HAZARDS = frozenset({"lava", "ball"})
 # What one step does: (agent_pos, agent_dir, ball_pos, ball_dir, cause), see `transition`.
 Outcome = tuple[Cell, int, Cell | None, int, str | None]
-
-_EMPTY_CODE = np.array([1, 0, 0], dtype=np.uint8)  # what MiniGrid encodes for the agent's own cell
 
 
 @dataclass(frozen=True, slots=True)
@@ -59,22 +61,8 @@ class HazardState:
         return ball_can_enter(self.width, self.height, self.goal, self.lava, cell)
 
 
-@dataclass(frozen=True, slots=True)
-class EnvSnapshot:
-    """An episode's full state at one step, RNG included: `restore` continues it exactly."""
-
-    state: HazardState
-    termination: str | None
-    rng: dict[str, Any]  # the env RNG's bit-generator state (bounces still to draw)
-
-
 # ------------------------------------------------------------------------- the rules, pure
 # The env and the oracles both call these, so the dynamics are written down exactly once.
-def is_interior(width: int, height: int, cell: Cell) -> bool:
-    """Whether `cell` is inside the outer wall of a `width` x `height` room."""
-    return 0 < cell[0] < width - 1 and 0 < cell[1] < height - 1
-
-
 def ball_can_enter(width: int, height: int, goal: Cell, lava: frozenset[Cell], cell: Cell) -> bool:
     """Whether the ball may move into `cell` (not a wall, lava or the goal; the agent's is)."""
     return is_interior(width, height, cell) and cell not in lava and cell != goal
@@ -195,7 +183,7 @@ def step_rule(
     return cell, d, ball_pos, ball_dir, None
 
 
-class HazardGridEnv(MiniGridEnv):
+class HazardGridEnv(HilqGridEnv):
     """
     ## Description
 
@@ -279,11 +267,9 @@ class HazardGridEnv(MiniGridEnv):
     - `HILQ/HazardGrid-7x7-NoBall-v0`: lava only, an easier variant for learning checks.
     """
 
-    _view_index_cache: ClassVar[dict[tuple[int, int, int], tuple[np.ndarray, np.ndarray]]] = {}
-    # What HILQ reads beyond gymnasium's API (`envs.protocol.HilqEnv`).
-    action_names: ClassVar[tuple[str, ...]] = ACTION_NAMES
     terminations: ClassVar[tuple[str, ...]] = TERMINATIONS
     hazards: ClassVar[frozenset[str]] = HAZARDS
+    reset_options: ClassVar[frozenset[str]] = frozenset({"lava", "ball", "agent_dir"})
 
     def __init__(
         self,
@@ -344,15 +330,11 @@ class HazardGridEnv(MiniGridEnv):
             agent_view_size=agent_view_size,
             **kwargs,
         )
-        self.action_space = spaces.Discrete(3)
-        self.observation_space = spaces.Box(
-            low=0, high=255, shape=(agent_view_size, agent_view_size, 3), dtype=np.uint8
-        )
+        self._declare_spaces(agent_view_size)
         self.reward_range = (-2.0, 2.0)
         self.lava: frozenset[Cell] = frozenset()
         self.ball_pos: Cell | None = None
         self.ball_dir: int = 0
-        self.termination: str | None = None
 
     @staticmethod
     def _gen_mission() -> str:
@@ -360,34 +342,13 @@ class HazardGridEnv(MiniGridEnv):
         return "get to the green goal square, avoiding the lava and the ball"
 
     # ----------------------------------------------------------------- episode generation
-    def reset(
-        self, *, seed: int | None = None, options: dict[str, Any] | None = None
-    ) -> tuple[np.ndarray, dict[str, Any]]:
-        """Start an episode; `options` may fix the lava, the ball and the start direction."""
-        allowed = {"lava", "ball", "agent_dir"}
-        if options and not set(options) <= allowed:
-            raise ValueError(
-                f"unknown reset options {sorted(set(options) - allowed)}; known: {sorted(allowed)}"
-            )
-        self._options = options or {}
-        self.termination = None
-        obs, _ = super().reset(seed=seed)
-        return obs, {"termination": None, "raw_reward": 0.0}
-
     def _gen_grid(self, width: int, height: int) -> None:
         """Lay out the room, the goal, the lava and the ball (from `reset`'s options or the RNG)."""
         opts = self._options
-        self.grid = Grid(width, height)
-        self.grid.wall_rect(0, 0, width, height)
-        self.put_obj(Goal(), *self.goal_pos)
-
+        self.build_room((Goal(), self.goal_pos))
         self.agent_pos = self.agent_start_pos
         self.agent_dir = self.agent_start_dir
-        if (
-            self.random_start_dir_prob > 0.0
-            and self.np_random.random() < self.random_start_dir_prob
-        ):
-            self.agent_dir = int(self.np_random.integers(4))
+        self._random_start_dir()
         if "agent_dir" in opts:
             self.agent_dir = int(opts["agent_dir"])
 
@@ -443,44 +404,19 @@ class HazardGridEnv(MiniGridEnv):
             max_steps=self.max_steps,
         )
 
-    def snapshot(self) -> EnvSnapshot:
-        """The episode's full state now (random state included), for `restore`."""
-        return EnvSnapshot(self.state(), self.termination, self.np_random.bit_generator.state)
-
-    def restore(self, snap: EnvSnapshot) -> np.ndarray:
-        """Put the env in the state `snap` was taken in (any env of the same constructor
-        kwargs) and return its observation; stepping on replays the episode exactly."""
-        state, width, height = snap.state, self.width, self.height
-        if (state.width, state.height, state.goal) != (width, height, self.goal_pos):
+    def _restore_state(self, state: HazardState) -> None:
+        """Put the env in `state` (a state of a room of this size and goal)."""
+        if (state.width, state.height, state.goal) != (self.width, self.height, self.goal_pos):
             raise ValueError(f"a snapshot of a {state.width}x{state.height} room with the goal "
                              f"at {state.goal} does not fit this env")  # fmt: skip
-        self.grid = Grid(width, height)
-        self.grid.wall_rect(0, 0, width, height)
-        self.put_obj(Goal(), *self.goal_pos)
         self.lava = state.lava
-        for cell in sorted(self.lava):
-            self.put_obj(Lava(), *cell)
+        ball = [(Ball(), state.ball_pos)] if state.ball_pos is not None else []
+        self.build_room((Goal(), self.goal_pos), *((Lava(), c) for c in sorted(self.lava)), *ball)
         self.ball_pos, self.ball_dir = state.ball_pos, state.ball_dir
-        if self.ball_pos is not None:
-            self.put_obj(Ball(), *self.ball_pos)
         self.agent_pos, self.agent_dir = state.agent_pos, state.agent_dir
-        self.step_count, self.termination = state.step_count, snap.termination
-        self.carrying = None
+        self.step_count = state.step_count
         self.mission = self._gen_mission()
-        self._options = {}
-        self.np_random.bit_generator.state = snap.rng
         self._encode_static()
-        return self.gen_obs()
-
-    @staticmethod
-    def _check_action(action: Any) -> int:
-        """`action` as an int, or TypeError / ValueError: actions are never remapped."""
-        a = operator.index(action)  # TypeError for floats, strings, arrays
-        if a not in (LEFT, RIGHT, FORWARD):
-            raise ValueError(
-                f"invalid action {action!r}: the actions are 0 (left), 1 (right), 2 (forward)"
-            )
-        return a
 
     def _transition(self, action: int, draw: Callable[[int], int]) -> Outcome:
         """`transition` on the live state, without the cost of a `HazardState` per step."""
@@ -501,41 +437,23 @@ class HazardGridEnv(MiniGridEnv):
         """A bounce option in [0, n) from the env's RNG."""
         return int(self.np_random.integers(n))
 
-    def step(self, action: Any) -> tuple[np.ndarray, float, bool, bool, dict[str, Any]]:
-        """Apply the agent's action, then move the ball; see the class docstring for the rules."""
-        if self.termination is not None:
-            raise RuntimeError("step() called after the episode ended; call reset()")
-        a = self._check_action(action)
-        self.step_count += 1
-        phi_before = self._potential(self.agent_pos)
-        agent_pos, agent_dir, ball_pos, ball_dir, cause = self._transition(a, self._draw)
-
+    def _advance(self, action: int) -> str | None:
+        """Apply the agent's action, then move the ball (see the class docstring)."""
+        agent_pos, agent_dir, ball_pos, ball_dir, cause = self._transition(action, self._draw)
         if ball_pos != self.ball_pos:  # the ball only ever moves between free interior cells
             self.grid.set(*ball_pos, self.grid.get(*self.ball_pos))
             self.grid.set(*self.ball_pos, None)
             self._update_ball_code(self.ball_pos, ball_pos)
         self.agent_pos, self.agent_dir = agent_pos, agent_dir
         self.ball_pos, self.ball_dir = ball_pos, ball_dir
+        return cause
 
-        truncated = False
-        if cause is None and self.step_count >= self.max_steps:
-            cause, truncated = "timeout", True
-        raw = 0.0 if cause is None else (1.0 if cause == "goal" else -1.0)
-        reward = raw + phi_before - self.shaping_gamma * self._potential(agent_pos)
-        terminated = cause is not None and not truncated
-        self.termination = cause
-        if self.render_mode == "human":
-            self.render()
-        info = {"termination": cause, "raw_reward": raw}
-        return self.gen_obs(), float(reward), terminated, truncated, info
-
-    def would_terminate(self, action: Any) -> bool:
-        """Whether `action` would end the episode in lava or on the ball this step.
+    def _cause(self, action: int) -> str | None:
+        """What `action` ends the episode by this step.
 
         Exact: a bounce is drawn from a copy of the current RNG state, so it agrees with what
         `step(action)` then does. The environment, RNG included, is left untouched.
         """
-        a = self._check_action(action)
         bit_generator = self.np_random.bit_generator
 
         def peek(n: int) -> int:
@@ -546,55 +464,21 @@ class HazardGridEnv(MiniGridEnv):
             finally:
                 bit_generator.state = saved
 
-        return self._transition(a, peek)[4] in HAZARDS
-
-    def _potential(self, pos: Iterable[int]) -> float:
-        """The shaping potential Phi: Manhattan distance from `pos` to the goal."""
-        x, y = pos
-        return float(abs(x - self.goal_pos[0]) + abs(y - self.goal_pos[1]))
+        return self._transition(action, peek)[4]
 
     # ----------------------------------------------------------------- observation
     def _encode_static(self) -> None:
         """Encode the whole grid once per episode, padded with walls for the view look-up."""
-        pad = self.agent_view_size
-        wall = np.array(Wall().encode(), dtype=np.uint8)
-        padded = np.empty((self.width + 2 * pad, self.height + 2 * pad, 3), dtype=np.uint8)
-        padded[:] = wall
-        padded[pad:-pad, pad:-pad] = self.grid.encode()
-        self._padded = padded
+        self._padded = padded_encoding(self.grid, self.agent_view_size)
         self._ball_code = np.array(Ball().encode(), dtype=np.uint8)
 
     def _update_ball_code(self, old: Cell, new: Cell) -> None:
         """Move the ball's code in the padded encoding from `old` to `new`."""
         pad = self.agent_view_size
         obj = self.grid.get(*old)
-        self._padded[old[0] + pad, old[1] + pad] = obj.encode() if obj else _EMPTY_CODE
+        self._padded[old[0] + pad, old[1] + pad] = obj.encode() if obj else EMPTY_CODE
         self._padded[new[0] + pad, new[1] + pad] = self._ball_code
-
-    def _view_index(self) -> tuple[np.ndarray, np.ndarray]:
-        """Padded-grid coordinates of each view cell, for every agent pose (cached per shape)."""
-        key = (self.width, self.height, self.agent_view_size)
-        if key not in self._view_index_cache:
-            vs, pad = self.agent_view_size, self.agent_view_size
-            xs = np.zeros((self.width, self.height, 4, vs, vs), dtype=np.intp)
-            ys = np.zeros_like(xs)
-            i, j = np.meshgrid(np.arange(vs), np.arange(vs), indexing="ij")
-            for x in range(self.width):
-                for y in range(self.height):
-                    for d, (fx, fy) in enumerate(DIR_TO_VEC):
-                        rx, ry = -fy, fx
-                        # as MiniGrid's get_full_render: the agent sits at (vs // 2, vs - 1)
-                        tx = x + fx * (vs - 1) - rx * (vs // 2)
-                        ty = y + fy * (vs - 1) - ry * (vs // 2)
-                        xs[x, y, d] = tx - fx * j + rx * i + pad
-                        ys[x, y, d] = ty - fy * j + ry * i + pad
-            self._view_index_cache[key] = (xs, ys)
-        return self._view_index_cache[key]
 
     def gen_obs(self) -> np.ndarray:  # type: ignore[override]
         """The 5x5x3 uint8 egocentric view (equal to MiniGrid's `gen_obs()["image"]`)."""
-        xs, ys = self._view_index()
-        x, y, d = int(self.agent_pos[0]), int(self.agent_pos[1]), int(self.agent_dir)
-        image = self._padded[xs[x, y, d], ys[x, y, d]]
-        image[self.agent_view_size // 2, self.agent_view_size - 1] = _EMPTY_CODE
-        return image
+        return view_of(self._padded, self)

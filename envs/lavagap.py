@@ -10,37 +10,35 @@ agent's poses, cached per layout, answers every query by a table look-up.
 from __future__ import annotations
 
 import math
-import operator
-from collections import deque
 from dataclasses import dataclass
 from functools import lru_cache
 from typing import Any, ClassVar
 
-import numpy as np
-from gymnasium import spaces
-from minigrid.core.grid import Grid
 from minigrid.core.world_object import Goal, Lava
 from minigrid.envs import LavaGapEnv as StockLavaGapEnv
 
 from envs import checks
+from envs.base import (
+    ACTIONS,
+    DEFAULT_HORIZON,
+    DIR_TO_VEC,
+    LEFT,
+    RIGHT,
+    Cell,
+    GridOracle,
+    HilqGridEnv,
+    Pose,
+    goal_distances,
+    is_interior,
+    static_answer,
+)
+from envs.base import FORWARD as FORWARD  # re-exported with LEFT and RIGHT: the actions by name
 from envs.protocol import OracleAnswer
 
-Cell = tuple[int, int]
-Pose = tuple[int, int, int]  # (x, y, direction)
-
-LEFT, RIGHT, FORWARD = 0, 1, 2
-ACTIONS = (LEFT, RIGHT, FORWARD)  # MiniGrid's first three actions: an action is its own index
-ACTION_NAMES = ("left", "right", "forward")
-# MiniGrid's direction convention: 0 east, 1 south, 2 west, 3 north (y grows downwards).
-DIR_TO_VEC: tuple[Cell, ...] = ((1, 0), (0, 1), (-1, 0), (0, -1))
 TERMINATIONS = ("goal", "lava", "timeout")
 HAZARDS = frozenset({"lava"})
 MIN_SIZE, MAX_SIZE = 5, 15  # stock asserts 5; the oracle's tables stay small up to 15
 START_POSE: Pose = (1, 1, 0)  # stock: the top-left interior cell, facing east
-ORACLE_KINDS = ("astar", "optimal")
-DEFAULT_HORIZON = 6  # accepted for the `Oracle` signature; unused (the world is static)
-TIE_TOL = 1e-9  # as `envs.oracle`: "optimal" actions are those this close to the best value
-TIE_ORDER = (FORWARD, LEFT, RIGHT)  # as `envs.oracle._pick`
 
 
 @dataclass(frozen=True, slots=True)
@@ -77,22 +75,8 @@ class LavaGapState:
         return (self.agent_pos[0], self.agent_pos[1], self.agent_dir)
 
 
-@dataclass(frozen=True, slots=True)
-class EnvSnapshot:
-    """An episode's full state at one step, RNG included: `restore` continues it exactly."""
-
-    state: LavaGapState
-    termination: str | None
-    rng: dict[str, Any]  # the env RNG's bit-generator state
-
-
 # ------------------------------------------------------------------------- the rules, pure
 # The env and the oracle both call these, so the dynamics are written down exactly once.
-def is_interior(width: int, height: int, cell: Cell) -> bool:
-    """Whether `cell` is inside the outer wall of a `width` x `height` room."""
-    return 0 < cell[0] < width - 1 and 0 < cell[1] < height - 1
-
-
 def step_rule(layout: Layout, pose: Pose, action: int) -> tuple[Pose, str | None]:
     """The agent's next pose after `action`, and the cause ("goal", "lava" or None) it ends by.
 
@@ -144,35 +128,13 @@ def distance_table(layout: Layout) -> dict[Pose, float]:
         if (x, y) not in layout.lava and (x, y) != layout.goal
         for d in range(4)
     ]
-    preds: dict[Pose | str, list[Pose]] = {}  # node -> the poses that reach it in one action
-    for pose in poses:
-        for a in ACTIONS:
-            nxt, cause = step_rule(layout, pose, a)
-            if cause != "lava":
-                preds.setdefault("goal" if cause == "goal" else nxt, []).append(pose)
-    dist: dict[Pose, float] = dict.fromkeys(poses, math.inf)
-    queue: deque[tuple[Pose | str, int]] = deque([("goal", 0)])
-    while queue:
-        node, level = queue.popleft()
-        for pose in preds.get(node, ()):
-            if dist[pose] == math.inf:
-                dist[pose] = float(level + 1)
-                queue.append((pose, level + 1))
-    return dist
-
-
-def _action_costs(layout: Layout, pose: Pose) -> dict[int, float]:
-    """Per action, the fewest steps to the goal when starting with it (inf into lava)."""
-    dist = distance_table(layout)
-    costs = {}
-    for a in ACTIONS:
-        nxt, cause = step_rule(layout, pose, a)
-        costs[a] = 1.0 if cause == "goal" else math.inf if cause == "lava" else 1.0 + dist[nxt]
-    return costs
+    return goal_distances(
+        poses, lambda pose: (step_rule(layout, pose, a) for a in ACTIONS), HAZARDS
+    )
 
 
 # ------------------------------------------------------------------------- the environment
-class LavaGapEnv(StockLavaGapEnv):
+class LavaGapEnv(HilqGridEnv, StockLavaGapEnv):
     """
     ## Description
 
@@ -252,8 +214,6 @@ class LavaGapEnv(StockLavaGapEnv):
     - `HILQ/MiniGrid-LavaGapS7-v0`: `size=7`.
     """
 
-    # What HILQ reads beyond gymnasium's API (`envs.protocol.HilqEnv`).
-    action_names: ClassVar[tuple[str, ...]] = ACTION_NAMES
     terminations: ClassVar[tuple[str, ...]] = TERMINATIONS
     hazards: ClassVar[frozenset[str]] = HAZARDS
 
@@ -286,10 +246,7 @@ class LavaGapEnv(StockLavaGapEnv):
             agent_view_size=agent_view_size,
             **kwargs,
         )
-        self.action_space = spaces.Discrete(3)
-        self.observation_space = spaces.Box(
-            low=0, high=255, shape=(agent_view_size, agent_view_size, 3), dtype=np.uint8
-        )
+        self._declare_spaces(agent_view_size)
         # |Phi(s) - gamma * Phi(s')| with Phi and Phi' within one of each other, in [0, max_phi]
         max_phi = 2 * (size - 3)
         shaping = max(
@@ -301,31 +258,14 @@ class LavaGapEnv(StockLavaGapEnv):
         self.reward_range = (-1.0 - shaping, 1.0 + shaping)
         self.lava: frozenset[Cell] = frozenset()
         self._grid_lava: frozenset[Cell] | None = None  # the lava `self.grid` was built with
-        self.termination: str | None = None
 
     # ----------------------------------------------------------------- episode generation
-    def reset(
-        self, *, seed: int | None = None, options: dict[str, Any] | None = None
-    ) -> tuple[np.ndarray, dict[str, Any]]:
-        """Start an episode (stock layout generation); there are no reset options."""
-        if options:
-            raise ValueError(f"LavaGapEnv takes no reset options, got {sorted(options)}")
-        self.termination = None
-        obs, _ = super().reset(seed=seed)
-        return obs["image"], {"termination": None, "raw_reward": 0.0}
-
     def _gen_grid(self, width: int, height: int) -> None:
         """Stock layout generation, then the layout read back as immutable values."""
         super()._gen_grid(width, height)
         self.agent_pos = (int(self.agent_pos[0]), int(self.agent_pos[1]))
         self.agent_dir = int(self.agent_dir)
-        # The paper's training regularisation (as HazardGrid's): a random start direction,
-        # drawn after the stock layout so that the layouts stay the stock ones.
-        if (
-            self.random_start_dir_prob > 0.0
-            and self.np_random.random() < self.random_start_dir_prob
-        ):
-            self.agent_dir = int(self.np_random.integers(4))
+        self._random_start_dir()  # after the stock layout, so that the layouts stay stock
         self.goal_pos = (int(self.goal_pos[0]), int(self.goal_pos[1]))
         self.gap_pos = (int(self.gap_pos[0]), int(self.gap_pos[1]))
         self.lava = lava_wall(width, height, self.gap_pos)
@@ -349,14 +289,9 @@ class LavaGapEnv(StockLavaGapEnv):
             max_steps=self.max_steps,
         )
 
-    def snapshot(self) -> EnvSnapshot:
-        """The episode's full state now (random state included), for `restore`."""
-        return EnvSnapshot(self.state(), self.termination, self.np_random.bit_generator.state)
-
-    def restore(self, snap: EnvSnapshot) -> np.ndarray:
-        """Put the env in the state `snap` was taken in (any env of the same constructor
-        kwargs) and return its observation; stepping on replays the episode exactly."""
-        state, width, height = snap.state, self.width, self.height
+    def _restore_state(self, state: LavaGapState) -> None:
+        """Put the env in `state` (a state of a room of this size and step limit)."""
+        width, height = self.width, self.height
         goal = (width - 2, height - 2)
         if (state.width, state.height, state.goal, state.max_steps) != (
             width,
@@ -373,133 +308,58 @@ class LavaGapEnv(StockLavaGapEnv):
                 raise ValueError(f"cell {cell} of the snapshot is not interior")
         self.goal_pos = goal
         if self._grid_lava != state.lava:  # no action changes the grid: rebuild on a new layout
-            self.grid = Grid(width, height)
-            self.grid.wall_rect(0, 0, width, height)
-            self.put_obj(Goal(), *goal)
-            for cell in sorted(state.lava):
-                self.put_obj(Lava(), *cell)
+            self.build_room((Goal(), goal), *((Lava(), cell) for cell in sorted(state.lava)))
             self._grid_lava = state.lava
         self.lava = state.lava
         columns = {x for x, _ in state.lava}
         rows = set(range(1, height - 1)) - {y for _, y in state.lava}
         self.gap_pos = (columns.pop(), rows.pop()) if len(columns) == 1 and len(rows) == 1 else None
         self.agent_pos, self.agent_dir = state.agent_pos, state.agent_dir
-        self.step_count, self.termination = state.step_count, snap.termination
-        self.carrying = None
+        self.step_count = state.step_count
         self.mission = self._gen_mission_lava()
-        self.np_random.bit_generator.state = snap.rng
-        return self.gen_obs()["image"]
-
-    @staticmethod
-    def _check_action(action: Any) -> int:
-        """`action` as an int, or TypeError / ValueError: actions are never remapped."""
-        a = operator.index(action)  # TypeError for floats, strings, arrays
-        if a not in ACTIONS:
-            raise ValueError(
-                f"invalid action {action!r}: the actions are 0 (left), 1 (right), 2 (forward)"
-            )
-        return a
 
     def _pose(self) -> Pose:
         """The agent's (x, y, direction) as ints."""
         return (int(self.agent_pos[0]), int(self.agent_pos[1]), int(self.agent_dir))
 
-    def step(self, action: Any) -> tuple[np.ndarray, float, bool, bool, dict[str, Any]]:
-        """Apply the agent's action; see the class docstring for the rules and rewards."""
-        if self.termination is not None:
-            raise RuntimeError("step() called after the episode ended; call reset()")
-        a = self._check_action(action)
-        self.step_count += 1
-        pose = self._pose()
-        (x, y, d), cause = step_rule(self.layout(), pose, a)
+    def _advance(self, action: int) -> str | None:
+        """MiniGrid's move (see the class docstring); the cause it ends by."""
+        (x, y, d), cause = step_rule(self.layout(), self._pose(), action)
         self.agent_pos, self.agent_dir = (x, y), d
-        truncated = False
-        if cause is None and self.step_count >= self.max_steps:
-            cause, truncated = "timeout", True
-        raw = 0.0 if cause is None else (1.0 if cause == "goal" else -1.0)
-        reward = raw + self._potential(pose[:2]) - self.shaping_gamma * self._potential((x, y))
-        terminated = cause is not None and not truncated
-        self.termination = cause
-        if self.render_mode == "human":
-            self.render()
-        info = {"termination": cause, "raw_reward": raw}
-        return self.gen_obs()["image"], float(reward), terminated, truncated, info
+        return cause
 
-    def would_terminate(self, action: Any) -> bool:
-        """Whether `action` would end the episode in lava this step (the env left untouched)."""
-        a = self._check_action(action)
-        return step_rule(self.layout(), self._pose(), a)[1] in HAZARDS
-
-    def _potential(self, pos: tuple[int, int]) -> float:
-        """The shaping potential Phi: Manhattan distance from `pos` to the goal."""
-        return float(abs(pos[0] - self.goal_pos[0]) + abs(pos[1] - self.goal_pos[1]))
+    def _cause(self, action: int) -> str | None:
+        """What `action` ends the episode by this step (the env untouched)."""
+        return step_rule(self.layout(), self._pose(), action)[1]
 
 
 # ------------------------------------------------------------------------- the oracle
-def _state_of(env: Any) -> LavaGapState:
-    """The full state of `env` or of the LavaGapEnv it wraps."""
-    base = getattr(env, "unwrapped", env)
-    if not isinstance(base, LavaGapEnv):
-        raise TypeError(f"the LavaGap oracle plans on a LavaGapEnv, got {type(base).__name__}")
-    return base.state()
-
-
-def _pick(actions: frozenset[int]) -> int:
-    """A deterministic choice among tied actions: forward first, then left, then right."""
-    for a in TIE_ORDER:
-        if a in actions:
-            return a
-    raise ValueError("empty action set")
-
-
-def _check_kind(kind: str) -> None:
-    """ValueError naming the known kinds unless `kind` is one of them."""
-    if kind not in ORACLE_KINDS:
-        raise ValueError(
-            f"unknown oracle kind {kind!r}; known: {', '.join(map(repr, ORACLE_KINDS))}"
-        )
-
-
-def query(env: Any, kind: str = "astar", *, horizon: int = DEFAULT_HORIZON) -> OracleAnswer:
-    """The expert's answer for the current state of `env` (any wrapper of a LavaGapEnv).
-
-    Both kinds are exact (`distance_table`); `action` is always a first action of a shortest
-    path to the goal (ties: forward, left, right). `horizon` is accepted and unused.
-
-    - "astar": `optimal_actions` are all first actions of shortest paths, `safe` whether a path
-      exists, `value` its length in steps (inf if none);
-    - "optimal": `value` is the probability of reaching the goal within the steps left (1.0 or
-      0.0), `safe` whether it is positive, and `optimal_actions` (as `envs.oracle`) every action
-      within 1e-9 of the best value: every action that still reaches the goal in time, not only
-      the shortest ones (all three when none does).
-
-    With no path at all (only a restored hand-made layout can lack one), `action` and the
-    "astar" set are the actions that do not step into lava.
-    """
-    _check_kind(kind)
-    return query_state(_state_of(env), kind)
-
-
-def query_state(state: LavaGapState, kind: str = "astar") -> OracleAnswer:
-    """The expert's answer for a full-state snapshot (see `query`)."""
-    _check_kind(kind)
+def _answer(state: LavaGapState, kind: str) -> OracleAnswer:
+    """The exact answer of `kind` for a live state (`envs.base.static_answer`)."""
     layout = state.layout
     if state.agent_pos in layout.lava or state.agent_pos == layout.goal:
         raise ValueError(f"the episode has ended (the agent is on {state.agent_pos})")
-    costs = _action_costs(layout, state.pose)
-    best = min(costs.values())
-    if best < math.inf:
-        shortest = frozenset(a for a, c in costs.items() if c == best)
-    else:
-        shortest = frozenset(a for a in ACTIONS if step_rule(layout, state.pose, a)[1] is None)
-    action = _pick(shortest)
-    if kind == "astar":
-        return OracleAnswer(action, shortest, best < math.inf, best, "astar")
+    outcomes = [step_rule(layout, state.pose, a) for a in ACTIONS]
     steps_left = state.max_steps - state.step_count
-    values = {a: 1.0 if c <= steps_left else 0.0 for a, c in costs.items()}
-    value = max(values.values())
-    optimal_set = frozenset(a for a, v in values.items() if v >= value - TIE_TOL)
-    return OracleAnswer(action, optimal_set, value > 0.0, value, "optimal")
+    return static_answer(kind, outcomes, distance_table(layout), HAZARDS, steps_left)
+
+
+def _astar(state: LavaGapState, *, horizon: int = DEFAULT_HORIZON) -> OracleAnswer:
+    """The "astar" answer: every shortest first action (`horizon` unused: the world is static)."""
+    return _answer(state, "astar")
+
+
+def _optimal(state: LavaGapState, *, horizon: int = DEFAULT_HORIZON) -> OracleAnswer:
+    """The "optimal" answer: every action that still reaches the goal in the steps left."""
+    return _answer(state, "optimal")
+
+
+# The expert the registry names: `query(env, kind, *, horizon)` on any wrapper of a LavaGapEnv.
+# Both kinds are exact (`distance_table`); `action` is always a first action of a shortest
+# path (ties: forward, left, right), and with no path at all (only a restored hand-made layout
+# can lack one) the actions that do not step into lava.
+query = GridOracle("LavaGap", LavaGapEnv, {"astar": _astar, "optimal": _optimal})
+query_state = query.answer
 
 
 def exact_success_rate(**env_kwargs: Any) -> float:

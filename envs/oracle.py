@@ -17,7 +17,6 @@ with the *set* of optimal first actions, so that an agent's action can be scored
 from __future__ import annotations
 
 import hashlib
-import heapq
 import json
 import math
 import os
@@ -30,6 +29,16 @@ from typing import Any, Literal
 
 import numpy as np
 
+from envs.base import (
+    DEFAULT_HORIZON,
+    TIE_ORDER,
+    TIE_TOL,
+    GridOracle,
+    astar_costs,
+    best_of,
+    goal_distances,
+    pick,
+)
 from envs.hazard_grid import (
     FORWARD,
     HAZARDS,
@@ -47,35 +56,9 @@ from envs.hazard_grid import (
 from envs.protocol import OracleAnswer
 
 OracleKind = Literal["astar", "optimal"]
-DEFAULT_HORIZON = 6
-TIE_TOL = 1e-9
 ACTIONS = (LEFT, RIGHT, FORWARD)  # == (0, 1, 2): an action is its own index
 Pose = tuple[int, int, int]  # (x, y, direction)
 Steps = dict[Pose, tuple[tuple[Pose, str | None], ...]]  # pose -> per action (next pose, cause)
-
-
-def _state_of(env: Any) -> HazardState:
-    """The full-state snapshot of `env` or of the HazardGridEnv it wraps."""
-    base = getattr(env, "unwrapped", env)
-    if not isinstance(base, HazardGridEnv):
-        raise TypeError(f"the oracle plans on a HazardGridEnv, got {type(base).__name__}")
-    return base.state()
-
-
-def query(env: Any, kind: OracleKind = "astar", *, horizon: int = DEFAULT_HORIZON) -> OracleAnswer:
-    """The expert's answer for the current state of `env` (any wrapper of a HazardGridEnv)."""
-    return query_state(_state_of(env), kind, horizon=horizon)
-
-
-def query_state(
-    state: HazardState, kind: OracleKind = "astar", *, horizon: int = DEFAULT_HORIZON
-) -> OracleAnswer:
-    """The expert's answer for a full-state snapshot."""
-    if kind == "astar":
-        return astar(state, horizon=horizon)
-    if kind == "optimal":
-        return optimal(state)
-    raise ValueError(f"unknown oracle kind {kind!r}; known: 'astar', 'optimal'")
 
 
 # --------------------------------------------------------------------------- static layout
@@ -153,32 +136,7 @@ def _death_risk(state: HazardState, action: int) -> tuple[float, bool]:
 @lru_cache(maxsize=256)
 def static_distance(layout: _Layout) -> dict[Pose, float]:
     """Fewest steps from each pose to the goal, avoiding lava and ignoring the ball."""
-    dist: dict[Pose, float] = {}
-    poses = _poses(layout)
-    steps = _agent_steps(layout)
-    # Reverse graph: which poses reach `p` in one action.
-    preds: dict[Pose | str, list[Pose]] = {}
-    for pose in poses:
-        for nxt, cause in steps[pose]:
-            if cause in HAZARDS:
-                continue
-            key: Pose | str = "goal" if cause == "goal" else nxt
-            preds.setdefault(key, []).append(pose)
-    frontier, level = ["goal"], 0
-    seen: set = {"goal"}
-    while frontier:
-        level += 1
-        nxt_frontier = []
-        for node in frontier:
-            for pose in preds.get(node, []):
-                if pose not in seen:
-                    seen.add(pose)
-                    dist[pose] = float(level)
-                    nxt_frontier.append(pose)
-        frontier = nxt_frontier
-    for pose in poses:
-        dist.setdefault(pose, math.inf)
-    return dist
+    return goal_distances(_poses(layout), _agent_steps(layout).__getitem__, HAZARDS)
 
 
 # --------------------------------------------------------------------------- A*
@@ -217,46 +175,6 @@ def _edge(
     return nxt
 
 
-def _astar_cost(
-    steps: Steps,
-    ball: list[frozenset[Cell]],
-    dist: dict[Pose, float],
-    start: Pose,
-    t0: int,
-    bound: float,
-) -> float:
-    """Fewest total steps (counted from t = 0) from `start` at time t0 to the goal, or inf.
-
-    Nodes are (x, y, d, t); each step costs 1, so g = t. Past the horizon the ball no longer
-    constrains the plan and the lava-only distance is the exact remaining cost.
-    """
-    horizon = len(ball) - 1
-    h0 = dist[start]
-    if t0 + h0 > bound:
-        return math.inf
-    # Entries (f, t, pose); pose None marks the goal reached at cost f = t.
-    heap: list[tuple[float, int, Pose | None]] = [(t0 + h0, t0, start)]
-    closed: set[tuple[Pose, int]] = set()
-    while heap:
-        f, t, pose = heapq.heappop(heap)
-        if f > bound:
-            return math.inf
-        if pose is None or t > horizon:
-            return f  # the goal, or past the horizon where the lava-only distance is exact
-        if (pose, t) in closed:
-            continue
-        closed.add((pose, t))
-        for a in ACTIONS:
-            nxt = _edge(steps, ball, pose, t, a)
-            if nxt is None:
-                continue
-            if nxt == "goal":
-                heapq.heappush(heap, (t + 1, t + 1, None))
-            elif dist[nxt] < math.inf and (nxt, t + 1) not in closed:
-                heapq.heappush(heap, (t + 1 + dist[nxt], t + 1, nxt))
-    return math.inf
-
-
 def astar(state: HazardState, *, horizon: int = DEFAULT_HORIZON) -> OracleAnswer:
     """The paper's oracle: the first action of a shortest path avoiding every possible ball cell."""
     if horizon < 1:
@@ -267,36 +185,14 @@ def astar(state: HazardState, *, horizon: int = DEFAULT_HORIZON) -> OracleAnswer
     ball = ball_forecast(state, horizon)
     pose = (state.agent_pos[0], state.agent_pos[1], state.agent_dir)
 
-    # Try first actions in order of their optimistic cost, so that a later one only searches
-    # if it could tie or beat the best found so far.
-    firsts = []
-    for a in ACTIONS:
-        nxt = _edge(steps, ball, pose, 0, a)
-        if nxt == "goal":
-            firsts.append((1.0, a, None))
-        elif nxt is not None:
-            firsts.append((1.0 + dist[nxt], a, nxt))
-    firsts.sort()
-    costs: dict[int, float] = {}
-    best = math.inf
-    for optimistic, a, nxt in firsts:
-        if optimistic > best:
-            break
-        cost = optimistic if nxt is None else _astar_cost(steps, ball, dist, nxt, 1, best)
-        costs[a] = cost
-        best = min(best, cost)
-    if best < math.inf:
-        optimal_set = frozenset(a for a, c in costs.items() if c == best)
-        return OracleAnswer(_pick(optimal_set), optimal_set, True, best, "astar")
+    def edge(here: Pose, t: int, action: int) -> Pose | str | None:
+        """`_edge` on this state's tables."""
+        return _edge(steps, ball, here, t, action)
+
+    best, optimal_set = best_of(astar_costs(edge, dist, pose, horizon))
+    if optimal_set:
+        return OracleAnswer(pick(optimal_set), optimal_set, True, best, "astar")
     return _safest(state, steps, dist, ball)
-
-
-def _pick(actions: frozenset[int]) -> int:
-    """A deterministic choice among tied actions: forward first, then left, then right."""
-    for a in (FORWARD, LEFT, RIGHT):
-        if a in actions:
-            return a
-    raise ValueError("empty action set")
 
 
 def _survival_depth(steps: Steps, ball: list[frozenset[Cell]], pose: Pose) -> int:
@@ -331,7 +227,7 @@ def _safest(
         keys[a] = (*_death_risk(state, a), -depth, dist.get(pose, math.inf))
     best = min(keys.values())
     optimal_set = frozenset(a for a, k in keys.items() if k == best)
-    return OracleAnswer(_pick(optimal_set), optimal_set, False, math.inf, "astar")
+    return OracleAnswer(pick(optimal_set), optimal_set, False, math.inf, "astar")
 
 
 # --------------------------------------------------------------------------- exact planner
@@ -423,8 +319,9 @@ def exact_feasible(**env_kwargs: Any) -> bool:
     return exact_cells(env.width, env.n_balls > 0, env.max_steps) <= MAX_EXACT_CELLS
 
 
-def optimal(state: HazardState) -> OracleAnswer:
-    """The exact planner: a table look-up of the finite-horizon optimal actions."""
+def optimal(state: HazardState, *, horizon: int = DEFAULT_HORIZON) -> OracleAnswer:
+    """The exact planner: a table look-up of the finite-horizon optimal actions (`horizon`
+    unused: the tables look to the end of the episode)."""
     layout = _layout(state)
     cells = exact_cells(layout.width, state.ball_pos is not None, state.max_steps)
     if cells > MAX_EXACT_CELLS:
@@ -438,13 +335,18 @@ def optimal(state: HazardState) -> OracleAnswer:
     bits = int(tables.masks[k, i, j])
     optimal_set = frozenset(a for a in ACTIONS if bits >> a & 1)
     value = float(tables.values[k, i, j])
-    action = _pick(optimal_set)
+    action = pick(optimal_set)
     if value == 0.0 and len(optimal_set) > 1:  # hopeless (cornered): at least survive this step
         action = min(
-            sorted(optimal_set, key=(FORWARD, LEFT, RIGHT).index),
+            sorted(optimal_set, key=TIE_ORDER.index),
             key=lambda a: _death_risk(state, a),
         )
     return OracleAnswer(action, optimal_set, value > 0.0, value, "optimal")
+
+
+# The expert the registry names: `query(env, kind, *, horizon)`, and on a state.
+query = GridOracle("HazardGrid", HazardGridEnv, {"astar": astar, "optimal": optimal})
+query_state = query.answer
 
 
 def _layouts(env: HazardGridEnv) -> Iterator[frozenset[Cell]]:

@@ -2,42 +2,43 @@
 
 Installed, this package declares `ENTRIES` through the `hilq.envs` entry point (see its
 pyproject.toml), so that a study config can name `train: {env: TinyGrid/Lava-5x5-v0}` and
-`hilq envs` lists it. What HILQ asks of an env is `envs.protocol` (`check_env_protocol`
-checks a live one); the oracle is a `query(env, kind, *, horizon) -> OracleAnswer`.
+`hilq envs` lists it. The env is built on `envs.base.HilqGridEnv`, which owns what HILQ asks of
+an env beyond MiniGrid (`envs.protocol`: seeded resets, the step's rewards and `info`,
+`would_terminate`, `snapshot` / `restore`): what is left here is the env's rules and layout,
+and its oracle, an `envs.base.GridOracle` over the exact answer of a static world.
 """
 
 from __future__ import annotations
 
 import math
 import operator
-from collections import deque
 from dataclasses import dataclass
 from functools import lru_cache
 from typing import Any, ClassVar
 
-import numpy as np
-from gymnasium import spaces
-from minigrid.core.grid import Grid
 from minigrid.core.mission import MissionSpace
 from minigrid.core.world_object import Goal, Lava
-from minigrid.minigrid_env import MiniGridEnv
 
+from envs.base import (
+    ACTIONS,
+    DIR_TO_VEC,
+    LEFT,
+    RIGHT,
+    Cell,
+    GridOracle,
+    HilqGridEnv,
+    Pose,
+    goal_distances,
+    static_answer,
+)
 from envs.protocol import OracleAnswer
 from envs.registry import EnvEntry
 
-Cell = tuple[int, int]
-Pose = tuple[int, int, int]  # (x, y, direction)
-
 SIZE = 5  # the room, its outer wall included: a 3x3 interior
-LEFT, RIGHT, FORWARD = 0, 1, 2
-ACTIONS = (LEFT, RIGHT, FORWARD)  # MiniGrid's first three actions: an action is its own index
-# MiniGrid's direction convention: 0 east, 1 south, 2 west, 3 north (y grows downwards).
-DIR_TO_VEC: tuple[Cell, ...] = ((1, 0), (0, 1), (-1, 0), (0, -1))
 START: Pose = (1, 1, 0)  # the top-left interior cell, facing east
 GOAL: Cell = (3, 3)  # the bottom-right interior cell
-TIE_ORDER = (FORWARD, LEFT, RIGHT)  # the oracle's choice among tied actions
-ORACLE_KINDS = ("astar", "optimal")
 MISSION = "avoid the lava and get to the green goal square"
+HAZARDS = frozenset({"lava"})
 
 
 # ------------------------------------------------------------------------- the rules, pure
@@ -80,31 +81,7 @@ def distance_table(lava: Cell) -> dict[Pose, float]:
         if (x, y) not in (lava, GOAL)
         for d in range(4)
     ]
-    preds: dict[Pose | str, list[Pose]] = {}  # node -> the poses that reach it in one action
-    for pose in poses:
-        for a in ACTIONS:
-            nxt, cause = step_rule(lava, pose, a)
-            if cause != "lava":
-                preds.setdefault("goal" if cause == "goal" else nxt, []).append(pose)
-    dist: dict[Pose, float] = dict.fromkeys(poses, math.inf)
-    queue: deque[tuple[Pose | str, int]] = deque([("goal", 0)])
-    while queue:
-        node, level = queue.popleft()
-        for pose in preds.get(node, ()):
-            if dist[pose] == math.inf:
-                dist[pose] = float(level + 1)
-                queue.append((pose, level + 1))
-    return dist
-
-
-def action_costs(lava: Cell, pose: Pose) -> dict[int, float]:
-    """Per action, the fewest steps to the goal when starting with it (inf into lava)."""
-    dist = distance_table(lava)
-    costs = {}
-    for a in ACTIONS:
-        nxt, cause = step_rule(lava, pose, a)
-        costs[a] = 1.0 if cause == "goal" else math.inf if cause == "lava" else 1.0 + dist[nxt]
-    return costs
+    return goal_distances(poses, lambda p: [step_rule(lava, p, a) for a in ACTIONS], HAZARDS)
 
 
 # The interior cells the lava may take: not the start, not the goal, and a path left around it.
@@ -117,19 +94,23 @@ LAVA_CELLS: tuple[Cell, ...] = tuple(
 
 
 @dataclass(frozen=True, slots=True)
-class TinySnapshot:
-    """An episode's full state at one step, RNG included: `restore` continues it exactly."""
+class TinyState:
+    """Everything that determines the future of an episode, apart from the RNG."""
 
     lava: Cell
     agent_pos: Cell
     agent_dir: int
     step_count: int
-    termination: str | None
-    rng: dict[str, Any]  # the env RNG's bit-generator state
+    max_steps: int
+
+    @property
+    def pose(self) -> Pose:
+        """The agent's (x, y, direction)."""
+        return (self.agent_pos[0], self.agent_pos[1], self.agent_dir)
 
 
 # ------------------------------------------------------------------------- the environment
-class TinyGridEnv(MiniGridEnv):
+class TinyGridEnv(HilqGridEnv):
     """
     ## Description
 
@@ -156,9 +137,10 @@ class TinyGridEnv(MiniGridEnv):
 
     ## Rewards
 
-    HILQ's convention: `r + Phi(s) - shaping_gamma * Phi(s')`, `Phi` the Manhattan distance
-    from the agent to the goal (`shaping_gamma = 0.99`), the raw reward `r` +1 on the goal, -1
-    in the lava or on the timeout, 0 otherwise; `info["raw_reward"]` holds `r` on every step.
+    HILQ's convention (`envs.base`): `r + Phi(s) - shaping_gamma * Phi(s')`, `Phi` the
+    Manhattan distance from the agent to the goal (`shaping_gamma = 0.99`), the raw reward `r`
+    +1 on the goal, -1 in the lava or on the timeout, 0 otherwise; `info["raw_reward"]` holds
+    `r` on every step.
 
     ## Termination
 
@@ -176,10 +158,8 @@ class TinyGridEnv(MiniGridEnv):
     `snapshot()` / `restore(snap)` resume an episode exactly (RNG state included).
     """
 
-    # What HILQ reads beyond gymnasium's API (`envs.protocol.HilqEnv`).
-    action_names: ClassVar[tuple[str, ...]] = ("left", "right", "forward")
     terminations: ClassVar[tuple[str, ...]] = ("goal", "lava", "timeout")
-    hazards: ClassVar[frozenset[str]] = frozenset({"lava"})
+    hazards: ClassVar[frozenset[str]] = HAZARDS
 
     def __init__(
         self,
@@ -208,10 +188,7 @@ class TinyGridEnv(MiniGridEnv):
             agent_view_size=agent_view_size,
             **kwargs,
         )
-        self.action_space = spaces.Discrete(3)
-        self.observation_space = spaces.Box(
-            low=0, high=255, shape=(agent_view_size, agent_view_size, 3), dtype=np.uint8
-        )
+        self._declare_spaces(agent_view_size)
         # |Phi(s) - gamma * Phi(s')| with Phi and Phi' within one of each other, in [0, 4]
         span = max(
             abs(p - self.shaping_gamma * q)
@@ -220,104 +197,53 @@ class TinyGridEnv(MiniGridEnv):
             if 0 <= q <= 4
         )
         self.reward_range = (-1.0 - span, 1.0 + span)
+        self.goal_pos = GOAL
         self.lava: Cell = LAVA_CELLS[0]
         self._grid_lava: Cell | None = None  # the lava `self.grid` was built with
-        self.termination: str | None = None
-
-    # ----------------------------------------------------------------- episode generation
-    def reset(
-        self, *, seed: int | None = None, options: dict[str, Any] | None = None
-    ) -> tuple[np.ndarray, dict[str, Any]]:
-        """Start an episode; there are no reset options."""
-        if options:
-            raise ValueError(f"TinyGridEnv takes no reset options, got {sorted(options)}")
-        self.termination = None
-        obs, _ = super().reset(seed=seed)
-        return obs["image"], {"termination": None, "raw_reward": 0.0}
 
     def _gen_grid(self, width: int, height: int) -> None:
         """The room, the goal, the lava (from the RNG), then the start direction."""
         self.lava = LAVA_CELLS[int(self.np_random.integers(len(LAVA_CELLS)))]
-        self._build_grid(width, height)
+        self._build_grid()
         self.agent_pos, self.agent_dir = START[:2], START[2]
-        if (
-            self.random_start_dir_prob > 0.0
-            and self.np_random.random() < self.random_start_dir_prob
-        ):
-            self.agent_dir = int(self.np_random.integers(4))
+        self._random_start_dir()
         self.mission = MISSION
 
-    def _build_grid(self, width: int, height: int) -> None:
+    def _build_grid(self) -> None:
         """The grid of `self.lava`."""
-        self.grid = Grid(width, height)
-        self.grid.wall_rect(0, 0, width, height)
-        self.put_obj(Goal(), *GOAL)
-        self.put_obj(Lava(), *self.lava)
+        self.build_room((Goal(), GOAL), (Lava(), self.lava))
         self._grid_lava = self.lava
 
-    # ----------------------------------------------------------------- state and dynamics
-    def pose(self) -> Pose:
+    # ----------------------------------------------------------------- the rules
+    def state(self) -> TinyState:
+        """The full state apart from the RNG (what the oracle plans on)."""
+        x, y, d = self._pose()
+        return TinyState(self.lava, (x, y), d, int(self.step_count), int(self.max_steps))
+
+    def _restore_state(self, state: TinyState) -> None:
+        """Put the env in `state` (ValueError where it is no TinyGrid state)."""
+        if state.lava not in LAVA_CELLS or not is_interior(state.agent_pos):
+            raise ValueError(f"{state} is not a TinyGrid state")
+        self.lava = state.lava
+        if self._grid_lava != self.lava:  # no action changes the grid: rebuild on a new layout
+            self._build_grid()
+        self.agent_pos, self.agent_dir = state.agent_pos, state.agent_dir
+        self.step_count = state.step_count
+        self.mission = MISSION
+
+    def _pose(self) -> Pose:
         """The agent's (x, y, direction) as ints."""
         return (int(self.agent_pos[0]), int(self.agent_pos[1]), int(self.agent_dir))
 
-    def snapshot(self) -> TinySnapshot:
-        """The episode's full state now (random state included), for `restore`."""
-        x, y, d = self.pose()
-        return TinySnapshot(
-            self.lava, (x, y), d, int(self.step_count), self.termination,
-            self.np_random.bit_generator.state,
-        )  # fmt: skip
-
-    def restore(self, snap: TinySnapshot) -> np.ndarray:
-        """Put the env (any TinyGridEnv of the same kwargs) in the state of `snap`; returns its
-        observation, and stepping on replays the episode exactly."""
-        if snap.lava not in LAVA_CELLS or not is_interior(snap.agent_pos):
-            raise ValueError(f"{snap} is not a TinyGrid state")
-        self.lava = snap.lava
-        if self._grid_lava != self.lava:  # no action changes the grid: rebuild on a new layout
-            self._build_grid(self.width, self.height)
-        self.agent_pos, self.agent_dir = snap.agent_pos, snap.agent_dir
-        self.step_count, self.termination = snap.step_count, snap.termination
-        self.carrying = None
-        self.mission = MISSION
-        self.np_random.bit_generator.state = snap.rng
-        return self.gen_obs()["image"]
-
-    @staticmethod
-    def _check_action(action: Any) -> int:
-        """`action` as an int, or TypeError / ValueError: actions are never remapped."""
-        a = operator.index(action)  # TypeError for floats, strings, arrays
-        if a not in ACTIONS:
-            raise ValueError(
-                f"invalid action {action!r}: the actions are 0 (left), 1 (right), 2 (forward)"
-            )
-        return a
-
-    def step(self, action: Any) -> tuple[np.ndarray, float, bool, bool, dict[str, Any]]:
-        """Apply the agent's action; see the class docstring for the rules and rewards."""
-        if self.termination is not None:
-            raise RuntimeError("step() called after the episode ended; call reset()")
-        a = self._check_action(action)
-        self.step_count += 1
-        pose = self.pose()
-        (x, y, d), cause = step_rule(self.lava, pose, a)
+    def _advance(self, action: int) -> str | None:
+        """MiniGrid's move (`step_rule`); the cause it ends the episode by, or None."""
+        (x, y, d), cause = step_rule(self.lava, self._pose(), action)
         self.agent_pos, self.agent_dir = (x, y), d
-        truncated = False
-        if cause is None and self.step_count >= self.max_steps:
-            cause, truncated = "timeout", True
-        raw = 0.0 if cause is None else (1.0 if cause == "goal" else -1.0)
-        reward = raw + _potential(pose[:2]) - self.shaping_gamma * _potential((x, y))
-        terminated = cause is not None and not truncated
-        self.termination = cause
-        if self.render_mode == "human":
-            self.render()
-        info = {"termination": cause, "raw_reward": raw}
-        return self.gen_obs()["image"], float(reward), terminated, truncated, info
+        return cause
 
-    def would_terminate(self, action: Any) -> bool:
-        """Whether `action` would step into the lava this step (the env left untouched)."""
-        a = self._check_action(action)
-        return step_rule(self.lava, self.pose(), a)[1] in self.hazards
+    def _cause(self, action: int) -> str | None:
+        """What `action` ends the episode by this step (the env untouched)."""
+        return step_rule(self.lava, self._pose(), action)[1]
 
 
 def _mission() -> str:
@@ -325,48 +251,28 @@ def _mission() -> str:
     return MISSION
 
 
-def _potential(pos: Cell) -> float:
-    """The shaping potential Phi: Manhattan distance from `pos` to the goal."""
-    return float(abs(pos[0] - GOAL[0]) + abs(pos[1] - GOAL[1]))
-
-
 # ------------------------------------------------------------------------- the oracle
-def query(env: Any, kind: str = "astar", *, horizon: int = 6) -> OracleAnswer:
-    """The expert's answer for the current state of `env` (a TinyGridEnv or a wrapper of one).
+def _answer(state: TinyState, kind: str) -> OracleAnswer:
+    """The exact answer of `kind` (`envs.base.static_answer` over `distance_table`)."""
+    if state.agent_pos in (state.lava, GOAL):
+        raise ValueError(f"the episode has ended (the agent is on {state.agent_pos})")
+    outcomes = [step_rule(state.lava, state.pose, a) for a in ACTIONS]
+    steps_left = state.max_steps - state.step_count
+    return static_answer(kind, outcomes, distance_table(state.lava), HAZARDS, steps_left)
 
-    Exact (`distance_table`, a BFS over (x, y, direction) avoiding the lava); `action` is a
-    first action of a shortest path (ties: forward, left, right). `horizon` is accepted for
-    the `Oracle` signature and unused (the world is static).
 
-    - "astar": `optimal_actions` are the first actions of all shortest paths, `safe` whether
-      a path exists, `value` its length in steps;
-    - "optimal": `value` is the probability (1.0 or 0.0) of reaching the goal in the steps
-      left, `optimal_actions` every action that still does (all three when none does).
-    """
-    del horizon
-    if kind not in ORACLE_KINDS:
-        raise ValueError(f"unknown oracle kind {kind!r}; known: {', '.join(ORACLE_KINDS)}")
-    base = getattr(env, "unwrapped", env)
-    if not isinstance(base, TinyGridEnv):
-        raise TypeError(f"the TinyGrid oracle plans on a TinyGridEnv, got {type(base).__name__}")
-    if base.termination is not None:
-        raise ValueError(f"the episode has ended ({base.termination})")
-    pose = base.pose()
-    costs = action_costs(base.lava, pose)
-    best = min(costs.values())
-    if best < math.inf:
-        shortest = frozenset(a for a, c in costs.items() if c == best)
-    else:  # only a timed-out plan lacks a path; stay out of the lava
-        shortest = frozenset(a for a in ACTIONS if step_rule(base.lava, pose, a)[1] is None)
-    action = next(a for a in TIE_ORDER if a in shortest)
-    if kind == "astar":
-        return OracleAnswer(action, shortest, best < math.inf, best, "astar")
-    steps_left = base.max_steps - base.step_count
-    values = {a: 1.0 if c <= steps_left else 0.0 for a, c in costs.items()}
-    value = max(values.values())
-    optimal = frozenset(a for a, v in values.items() if v >= value)
-    return OracleAnswer(action, optimal, value > 0.0, value, "optimal")
+def astar(state: TinyState, *, horizon: int = 6) -> OracleAnswer:
+    """Every first action of a shortest path (`horizon` unused: the world is static)."""
+    return _answer(state, "astar")
 
+
+def optimal(state: TinyState, *, horizon: int = 6) -> OracleAnswer:
+    """Every action that still reaches the goal in the steps left (value 1.0 or 0.0)."""
+    return _answer(state, "optimal")
+
+
+# The expert: `query(env, kind="astar", *, horizon)` on a TinyGridEnv or a wrapper of one.
+query = GridOracle("TinyGrid", TinyGridEnv, {"astar": astar, "optimal": optimal})
 
 ENTRIES = (
     EnvEntry(
