@@ -80,9 +80,9 @@ class HilqGridEnv(MiniGridEnv):
     goal_pos: Cell
 
     def _declare_spaces(self, agent_view_size: int) -> None:
-        """`Discrete` actions (one per name) and the uint8 egocentric view (after MiniGrid's
-        constructor, which declares its own); no episode has ended yet."""
-        self.action_space = spaces.Discrete(len(self.action_names))
+        """MiniGrid's first three actions (what the rules move by) and the uint8 egocentric
+        view (after MiniGrid's constructor, which declares its own); no episode ended yet."""
+        self.action_space = spaces.Discrete(len(ACTIONS))
         self.observation_space = spaces.Box(
             low=0, high=255, shape=(agent_view_size, agent_view_size, 3), dtype=np.uint8
         )
@@ -158,7 +158,7 @@ class HilqGridEnv(MiniGridEnv):
     def _check_action(self, action: Any) -> int:
         """`action` as an int, or TypeError / ValueError: actions are never remapped."""
         a = operator.index(action)  # TypeError for floats, strings, arrays
-        if not 0 <= a < len(self.action_names):
+        if not 0 <= a < self.action_space.n:
             named = ", ".join(f"{k} ({name})" for k, name in enumerate(self.action_names))
             raise ValueError(f"invalid action {action!r}: the actions are {named}")
         return a

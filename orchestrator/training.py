@@ -40,7 +40,10 @@ from orchestrator.interrupts import Interrupted, tune_fit
 from orchestrator.paths import CHECKPOINTS_FILE, CURVES_FILE
 from orchestrator.progress import meter
 
-ENV_NAME = "hilq_hazard_grid"
+# Trials' envs are registered with RLlib under the env's own id (`register_env`); this name,
+# which every trial's env had before, stays registered so that an experiment made then resumes.
+LEGACY_ENV_NAME = "hilq_hazard_grid"
+ENV_NAME = LEGACY_ENV_NAME  # kept for the callers that register it themselves
 TRIAL_KEY = "hilq_trial"  # in env_config: which trial this is
 STEPS_KEY = "env_runners/num_env_steps_sampled_lifetime"
 
@@ -82,6 +85,15 @@ def make_env(env_config: Mapping[str, Any]):
     """RLlib's env creator: the trial's env spec (its id and kwargs, the trial name stripped)."""
     kwargs = {k: v for k, v in dict(env_config).items() if k not in (TRIAL_KEY, ENV_ID_KEY)}
     return EnvSpec.of(kwargs, env_id=env_id_of(env_config)).make()
+
+
+def register_env(env_id: str) -> str:
+    """`make_env` registered with RLlib under `env_id` and the legacy name; returns the id."""
+    from ray import tune
+
+    for name in (env_id, LEGACY_ENV_NAME):
+        tune.register_env(name, make_env)
+    return env_id
 
 
 def env_config_for(cfg: TrainConfig, spec: TrialSpec) -> dict[str, Any]:
@@ -130,7 +142,7 @@ def build_ppo_config(cfg: TrainConfig, spec: TrialSpec):
     ppo = cfg.ppo
     return (
         PPOConfig()
-        .environment(ENV_NAME, env_config=env_config_for(cfg, spec))
+        .environment(register_env(cfg.env), env_config=env_config_for(cfg, spec))
         .env_runners(
             num_env_runners=cfg.num_env_runners,
             num_envs_per_env_runner=cfg.num_envs_per_env_runner,
@@ -325,7 +337,7 @@ def run_training(
     if cfg.compute_dtype == "auto":
         dtype = resolve_compute_dtype("auto")
         progress(f"train: compute_dtype auto -> {dtype} on this CPU (each trial resolves its own)")
-    tune.register_env(ENV_NAME, make_env)
+    register_env(cfg.env)
     experiment = storage / name
     space = space if space is not None else param_space(cfg, specs)
     trainable = _resolve_trainable()

@@ -2,8 +2,9 @@
 
 - `GET /`: the page (`page/index.html`; its script and style under `/static/`, no CDN assets).
 - `GET /api/state`: the session's state (`ConsoleSession.state`).
-- `POST /api/answer` `{"query": id, "action": "left" | "right" | "forward"}`: 200, or 409 when
-  the query is not the pending one (answered already, or never asked); 422 for a bad body;
+- `POST /api/answer` `{"query": id, "action": name}` (one of the env's `action_names`, which
+  `state["actions"]` lists): 200, or 409 when the query is not the pending one (answered
+  already, or never asked); 422 for a bad body or an action the env does not name;
   403 from another site's page (its `Origin` is not this server's).
 - `WS /ws`: the server sends `{"type": "state", ...}` on connect and on every change; the page
   sends `{"type": "answer", "query": id, "action": ...}` and gets `{"type": "error", ...}` back
@@ -16,7 +17,6 @@ import asyncio
 import json
 from collections.abc import Mapping
 from pathlib import Path
-from typing import Literal
 from urllib.parse import urlsplit
 
 from fastapi import FastAPI, HTTPException, Request, WebSocket, WebSocketDisconnect
@@ -35,7 +35,7 @@ class Answer(BaseModel):
     model_config = ConfigDict(extra="forbid")
 
     query: int = Field(ge=1, description="the pending query's id")
-    action: Literal["left", "right", "forward"]
+    action: str = Field(description="one of the env's action names (the state's `actions`)")
 
 
 def _refusal(session: ConsoleSession, text: str) -> str | None:
@@ -52,7 +52,7 @@ def _refusal(session: ConsoleSession, text: str) -> str | None:
         return "bad answer: " + "; ".join(e["msg"] for e in err.errors())
     try:
         session.answer(answer.query, answer.action)
-    except StaleAnswer as err:
+    except (StaleAnswer, ValueError) as err:  # not pending, or an action the env lacks
         return str(err)
     return None
 
@@ -93,6 +93,8 @@ def create_app(session: ConsoleSession) -> FastAPI:
             session.answer(body.query, body.action)
         except StaleAnswer as err:
             raise HTTPException(status_code=409, detail=str(err)) from None
+        except ValueError as err:  # an action the env does not name
+            raise HTTPException(status_code=422, detail=str(err)) from None
         return {"accepted": True}
 
     @app.websocket("/ws")

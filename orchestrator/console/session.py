@@ -23,7 +23,7 @@ import sys
 import threading
 import time
 import traceback
-from collections.abc import Callable
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
@@ -32,12 +32,14 @@ from core import results
 from core.arms import HUMAN_PREFIX, Arm
 from core.atomic import atomic_write
 from core.rollout import ExpertAnswer, ExpertRequest, run_episodes
-from envs.hazard_grid import ACTION_NAMES
+from envs.base import ACTION_NAMES
 from estimators import method_spec
 from orchestrator.console.manifest import TWIN_SUFFIX, fingerprint
 from orchestrator.files import MAX_RECORD_BYTES, read_json
 from orchestrator.paths import StudyError, StudyPaths
 
+# The action names of MiniGrid's three moves (every built-in env's); a session's page shows
+# and takes its own env's `action_names` (`HumanExpert.actions`).
 ACTIONS: dict[str, int] = {name: k for k, name in enumerate(ACTION_NAMES)}
 SPLIT = "console"
 DEFAULT_SEED_START = 2_000_000  # above the shipped configs' test seeds (1,000,000 + 1000)
@@ -69,8 +71,9 @@ class PendingQuery:
 class HumanExpert:
     """The rollout loop's `Expert`, answered from the page: `act` blocks until `answer` comes."""
 
-    def __init__(self, on_change: Callable[[], None]):
+    def __init__(self, on_change: Callable[[], None], action_names: Sequence[str] = ACTION_NAMES):
         self._on_change = on_change
+        self.actions: dict[str, int] = {name: k for k, name in enumerate(action_names)}
         self._cond = threading.Condition()
         self._ids = itertools.count(1)
         self._pending: PendingQuery | None = None
@@ -112,14 +115,14 @@ class HumanExpert:
 
     def answer(self, query_id: int, action: str) -> None:
         """The person's answer to query `query_id`; raise StaleAnswer unless it is pending."""
-        if action not in ACTIONS:
-            raise ValueError(f"unknown action {action!r}; one of {list(ACTIONS)}")
+        if action not in self.actions:
+            raise ValueError(f"unknown action {action!r}; one of {list(self.actions)}")
         with self._cond:
             pending = self._pending
             if pending is None or pending.id != query_id:
                 now = "no query is pending" if pending is None else f"query {pending.id} is"
                 raise StaleAnswer(f"query {query_id} is not pending ({now})")
-            self._answer = (query_id, ACTIONS[action], time.monotonic())
+            self._answer = (query_id, self.actions[action], time.monotonic())
             self._pending = None
             self._cond.notify_all()
         self._on_change()
@@ -220,7 +223,7 @@ class ConsoleSession:
         self.artifacts = study.artifacts()
         self._lock = threading.Lock()
         self._subscribers: list[Callable[[], None]] = []
-        self.expert = HumanExpert(self._publish)
+        self.expert = HumanExpert(self._publish, cfg.env_spec.make().action_names)
         self.status, self.message = "loading", "loading the agent and the estimator"
         self.episode, self.last_episode = 0, None
         self.on_finish: Callable[[], None] | None = None
@@ -337,7 +340,7 @@ class ConsoleSession:
                 "episode_queries": episode_queries,
                 "query": query,
                 "last_episode": self.last_episode,
-                "actions": list(ACTIONS),
+                "actions": list(self.expert.actions),  # the page's buttons, in order
             }
 
     def answer(self, query_id: int, action: str) -> None:

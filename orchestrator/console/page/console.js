@@ -3,15 +3,15 @@
 
 (() => {
   const RETRY_MS = 1000;
-  const ACTIONS = ["left", "right", "forward"];
-  const KEYS = {
-    ArrowLeft: "left",
-    ArrowRight: "right",
-    ArrowUp: "forward",
-    a: "left",
-    d: "right",
-    w: "forward",
+  // How the page shows an action it knows by name (MiniGrid's moves); any other name an env
+  // declares gets a button of its own name and the key of its number (1, 2, ...).
+  const KNOWN = {
+    left: { label: "Turn left", arrow: "←", before: true, keys: ["ArrowLeft", "a"], rank: 0 },
+    forward: { label: "Forward", arrow: "↑", before: true, keys: ["ArrowUp", "w"], rank: 1 },
+    right: { label: "Turn right", arrow: "→", before: false, keys: ["ArrowRight", "d"], rank: 2 },
   };
+  let ACTIONS = ["left", "right", "forward"]; // the env's action names (the state's `actions`)
+  let KEYS = {};
   const TERMINATIONS = {
     goal: "reached the goal",
     lava: "walked into lava",
@@ -27,7 +27,7 @@
   };
 
   const $ = (id) => document.getElementById(id);
-  const buttons = Object.fromEntries(ACTIONS.map((a) => [a, $(`btn-${a}`)]));
+  let buttons = {};
 
   let state = null; // the last state the server sent
   let socket = null;
@@ -206,9 +206,43 @@
     el.hidden = false;
   }
 
+  // The buttons, keys and legend of the env's actions (the page's defaults are MiniGrid's).
+  function setActions(names) {
+    if (!Array.isArray(names) || names.join("\n") === Object.keys(buttons).join("\n")) return;
+    ACTIONS = names.slice();
+    KEYS = {};
+    const group = $("buttons");
+    const shown = ACTIONS.map((name, i) => ({ name, i, known: KNOWN[name] }));
+    shown.sort((a, b) => (a.known?.rank ?? 3 + a.i) - (b.known?.rank ?? 3 + b.i));
+    const legend = [];
+    const made = {};
+    for (const { name, i, known } of shown) {
+      let b = $(`btn-${name}`);
+      if (!b) {
+        b = document.createElement("button");
+        b.id = `btn-${name}`;
+        b.type = "button";
+        b.dataset.action = name;
+        b.disabled = true;
+        b.textContent = known ? known.label : name;
+        b.addEventListener("click", () => answer(name));
+      }
+      group.append(b); // in display order
+      const keys = known ? known.keys : [String(i + 1)];
+      for (const k of keys) KEYS[k] = name;
+      b.setAttribute("aria-keyshortcuts", keys.map((k) => (k.length === 1 ? k.toUpperCase() : k)).join(" "));
+      legend.push(`${keys.map((k) => (k.length === 1 ? k.toUpperCase() : known.arrow)).join(" / ")} ${known ? known.label.toLowerCase() : name}`);
+      made[name] = b;
+    }
+    for (const old of Object.keys(buttons)) if (!(old in made)) buttons[old].remove();
+    buttons = made;
+    setText("legend", `Keys: ${legend.join(", ")}.`);
+  }
+
   function render(next) {
     const previous = pendingQuery();
     state = next;
+    setActions(state.actions);
     const q = pendingQuery();
     if (answeredId !== null && (q === null || q.id !== answeredId)) answeredId = null;
     if (!previous || !q || previous.id !== q.id) showError("");
@@ -284,9 +318,10 @@
     }
   }
 
-  for (const [action, b] of Object.entries(buttons)) {
-    b.addEventListener("click", () => answer(action));
+  for (const b of document.querySelectorAll("#buttons button")) {
+    b.addEventListener("click", () => answer(b.dataset.action));
   }
+  setActions(ACTIONS);
 
   document.addEventListener("keydown", (ev) => {
     if (ev.ctrlKey || ev.altKey || ev.metaKey) return;
