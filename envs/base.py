@@ -24,7 +24,7 @@ import heapq
 import math
 import operator
 from collections import deque
-from collections.abc import Callable, Iterable, Mapping, Sequence
+from collections.abc import Callable, Container, Iterable, Mapping, Sequence
 from dataclasses import dataclass
 from functools import lru_cache
 from typing import Any, ClassVar
@@ -63,6 +63,28 @@ class EnvSnapshot:
 def is_interior(width: int, height: int, cell: Cell) -> bool:
     """Whether `cell` is inside the outer wall of a `width` x `height` room."""
     return 0 < cell[0] < width - 1 and 0 < cell[1] < height - 1
+
+
+def static_move(
+    width: int, height: int, goal: Cell, lava: Container[Cell], pose: Pose, action: int
+) -> tuple[Pose, str | None]:
+    """MiniGrid's move in a room where only the agent moves: the next pose after `action`, and
+    the cause ("goal", "lava" or None) it ends by. A turn changes only the direction; `forward`
+    into the outer wall does nothing, into lava or the goal moves the agent there."""
+    x, y, d = pose
+    if action == LEFT:
+        return (x, y, (d - 1) % 4), None
+    if action == RIGHT:
+        return (x, y, (d + 1) % 4), None
+    dx, dy = DIR_TO_VEC[d]
+    cell = (x + dx, y + dy)
+    if not is_interior(width, height, cell):
+        return pose, None
+    if cell in lava:
+        return (*cell, d), "lava"
+    if cell == goal:
+        return (*cell, d), "goal"
+    return (*cell, d), None
 
 
 class HilqGridEnv(MiniGridEnv):
@@ -186,6 +208,10 @@ class HilqGridEnv(MiniGridEnv):
     def would_terminate(self, action: Any) -> bool:
         """Whether `action` would end the episode in a hazard this step (the env untouched)."""
         return self._cause(self._check_action(action)) in self.hazards
+
+    def _pose(self) -> Pose:
+        """The agent's (x, y, direction) as ints."""
+        return (int(self.agent_pos[0]), int(self.agent_pos[1]), int(self.agent_dir))
 
     def _potential(self, pos: Iterable[int]) -> float:
         """The shaping potential Phi: Manhattan distance from `pos` to the goal."""

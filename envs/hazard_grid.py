@@ -391,18 +391,11 @@ class HazardGridEnv(HilqGridEnv):
     # ----------------------------------------------------------------- state and dynamics
     def state(self) -> HazardState:
         """A snapshot of the full state (what the oracle plans on)."""
+        x, y, d = self._pose()
         return HazardState(
-            width=self.width,
-            height=self.height,
-            goal=self.goal_pos,
-            lava=self.lava,
-            agent_pos=(int(self.agent_pos[0]), int(self.agent_pos[1])),
-            agent_dir=int(self.agent_dir),
-            ball_pos=self.ball_pos,
-            ball_dir=self.ball_dir,
-            step_count=self.step_count,
-            max_steps=self.max_steps,
-        )
+            self.width, self.height, self.goal_pos, self.lava, (x, y), d,
+            self.ball_pos, self.ball_dir, self.step_count, self.max_steps,
+        )  # fmt: skip
 
     def _restore_state(self, state: HazardState) -> None:
         """Put the env in `state` (a state of a room of this size and goal)."""

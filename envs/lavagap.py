@@ -21,9 +21,6 @@ from envs import checks
 from envs.base import (
     ACTIONS,
     DEFAULT_HORIZON,
-    DIR_TO_VEC,
-    LEFT,
-    RIGHT,
     Cell,
     GridOracle,
     HilqGridEnv,
@@ -31,8 +28,11 @@ from envs.base import (
     goal_distances,
     is_interior,
     static_answer,
+    static_move,
 )
-from envs.base import FORWARD as FORWARD  # re-exported with LEFT and RIGHT: the actions by name
+from envs.base import FORWARD as FORWARD  # re-exported: the actions by name
+from envs.base import LEFT as LEFT
+from envs.base import RIGHT as RIGHT
 from envs.protocol import OracleAnswer
 
 TERMINATIONS = ("goal", "lava", "timeout")
@@ -83,20 +83,7 @@ def step_rule(layout: Layout, pose: Pose, action: int) -> tuple[Pose, str | None
     A turn changes only the direction; `forward` into the outer wall does nothing, into lava or
     the goal moves the agent there. The timeout is the env's (the step count is not an input).
     """
-    x, y, d = pose
-    if action == LEFT:
-        return (x, y, (d - 1) % 4), None
-    if action == RIGHT:
-        return (x, y, (d + 1) % 4), None
-    dx, dy = DIR_TO_VEC[d]
-    cell = (x + dx, y + dy)
-    if not is_interior(layout.width, layout.height, cell):
-        return pose, None
-    if cell in layout.lava:
-        return (*cell, d), "lava"
-    if cell == layout.goal:
-        return (*cell, d), "goal"
-    return (*cell, d), None
+    return static_move(layout.width, layout.height, layout.goal, layout.lava, pose, action)
 
 
 def lava_wall(width: int, height: int, gap: Cell) -> frozenset[Cell]:
@@ -283,8 +270,8 @@ class LavaGapEnv(HilqGridEnv, StockLavaGapEnv):
             height=self.height,
             goal=self.goal_pos,
             lava=self.lava,
-            agent_pos=(int(self.agent_pos[0]), int(self.agent_pos[1])),
-            agent_dir=int(self.agent_dir),
+            agent_pos=self._pose()[:2],
+            agent_dir=self._pose()[2],
             step_count=int(self.step_count),
             max_steps=self.max_steps,
         )
@@ -317,10 +304,6 @@ class LavaGapEnv(HilqGridEnv, StockLavaGapEnv):
         self.agent_pos, self.agent_dir = state.agent_pos, state.agent_dir
         self.step_count = state.step_count
         self.mission = self._gen_mission_lava()
-
-    def _pose(self) -> Pose:
-        """The agent's (x, y, direction) as ints."""
-        return (int(self.agent_pos[0]), int(self.agent_pos[1]), int(self.agent_dir))
 
     def _advance(self, action: int) -> str | None:
         """MiniGrid's move (see the class docstring); the cause it ends by."""

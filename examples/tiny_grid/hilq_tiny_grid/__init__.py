@@ -21,15 +21,13 @@ from minigrid.core.world_object import Goal, Lava
 
 from envs.base import (
     ACTIONS,
-    DIR_TO_VEC,
-    LEFT,
-    RIGHT,
     Cell,
     GridOracle,
     HilqGridEnv,
     Pose,
     goal_distances,
     static_answer,
+    static_move,
 )
 from envs.protocol import OracleAnswer
 from envs.registry import EnvEntry
@@ -54,20 +52,7 @@ def step_rule(lava: Cell, pose: Pose, action: int) -> tuple[Pose, str | None]:
     A turn changes only the direction; `forward` into the wall does nothing, into the lava or
     the goal moves the agent there. The timeout is the env's (the step count is not an input).
     """
-    x, y, d = pose
-    if action == LEFT:
-        return (x, y, (d - 1) % 4), None
-    if action == RIGHT:
-        return (x, y, (d + 1) % 4), None
-    dx, dy = DIR_TO_VEC[d]
-    cell = (x + dx, y + dy)
-    if not is_interior(cell):
-        return pose, None
-    if cell == lava:
-        return (*cell, d), "lava"
-    if cell == GOAL:
-        return (*cell, d), "goal"
-    return (*cell, d), None
+    return static_move(SIZE, SIZE, GOAL, (lava,), pose, action)
 
 
 @lru_cache(maxsize=16)
@@ -230,10 +215,6 @@ class TinyGridEnv(HilqGridEnv):
         self.agent_pos, self.agent_dir = state.agent_pos, state.agent_dir
         self.step_count = state.step_count
         self.mission = MISSION
-
-    def _pose(self) -> Pose:
-        """The agent's (x, y, direction) as ints."""
-        return (int(self.agent_pos[0]), int(self.agent_pos[1]), int(self.agent_dir))
 
     def _advance(self, action: int) -> str | None:
         """MiniGrid's move (`step_rule`); the cause it ends the episode by, or None."""
