@@ -5,13 +5,11 @@ from __future__ import annotations
 import math
 import pickle
 import time
-import warnings
 from functools import cache
 
 import gymnasium as gym
 import numpy as np
 import pytest
-from gymnasium.utils.env_checker import check_env
 from minigrid.envs import DynamicObstaclesEnv as StockEnv
 from minigrid.minigrid_env import MiniGridEnv
 
@@ -36,6 +34,12 @@ from envs.dynamic_obstacles import (
 from envs.hazard_grid import HazardGridEnv
 from envs.protocol import HilqEnv, check_env_protocol
 from envs.registry import env_entry, known_envs
+from tests.envs.helpers import (
+    assert_pickle_round_trip,
+    assert_traces_equal,
+    check_env_quietly,
+    rollout,
+)
 
 IDS = [i for i in known_envs() if "Dynamic-Obstacles" in i]
 FIVE = "HILQ/MiniGrid-Dynamic-Obstacles-5x5-v0"
@@ -55,24 +59,6 @@ def constructed(agent_pos, agent_dir, obstacles, env_id: str = FIVE, seed: int =
 
 def phi(pos, goal) -> float:
     return abs(pos[0] - goal[0]) + abs(pos[1] - goal[1])
-
-
-def rollout(env, seed: int, actions) -> list:
-    obs, info = env.reset(seed=seed)
-    trace = [(obs.copy(), info)]
-    for a in actions:
-        obs, r, term, trunc, info = env.step(a)
-        trace.append((obs.copy(), r, term, trunc, info, env.state()))
-        if term or trunc:
-            break
-    return trace
-
-
-def assert_traces_equal(a, b):
-    assert len(a) == len(b)
-    for x, y in zip(a, b, strict=True):
-        np.testing.assert_array_equal(x[0], y[0])
-        assert x[1:] == y[1:]
 
 
 def visited_states(env_id: str, n_episodes: int, seed: int = 0):
@@ -112,10 +98,7 @@ def astar_episodes(env_id: str, n: int) -> tuple[list[str], int]:
 @pytest.mark.parametrize("env_id", IDS)
 def test_check_env_on_every_registered_id(env_id):
     env = make(env_id)
-    with warnings.catch_warnings(record=True) as caught:
-        warnings.simplefilter("always")
-        check_env(env, skip_render_check=True)
-    assert [str(w.message) for w in caught] == []
+    check_env_quietly(env)
     assert env.observation_space == gym.spaces.Box(0, 255, (5, 5, 3), np.uint8)
     assert env.action_space == gym.spaces.Discrete(3)
 
@@ -198,7 +181,9 @@ def test_gen_obs_equals_minigrids_image_in_every_pose(env_id, view):
 def test_seeded_rollout_is_deterministic():
     actions = np.random.default_rng(7).choice(3, size=100, p=[0.4, 0.4, 0.2]).tolist()
     for seed in range(15):
-        assert_traces_equal(rollout(make(), seed, actions), rollout(make(), seed, actions))
+        assert_traces_equal(
+            rollout(make(), seed, actions, True), rollout(make(), seed, actions, True)
+        )
     env, starts = make(), set()
     for seed in range(15):  # and different seeds, different episodes
         env.reset(seed=seed)
@@ -211,18 +196,7 @@ def test_pickle_round_trip_mid_episode():
     env.reset(seed=3)
     for a in (LEFT, LEFT, RIGHT):
         env.step(a)
-    clone = pickle.loads(pickle.dumps(env))
-    assert clone.state() == env.state()
-    rng = np.random.default_rng(0)
-    for _ in range(60):
-        a = int(rng.choice(3, p=[0.4, 0.4, 0.2]))
-        o1, r1, t1, tr1, i1 = env.step(a)
-        o2, r2, t2, tr2, i2 = clone.step(a)
-        np.testing.assert_array_equal(o1, o2)
-        assert (r1, t1, tr1, i1) == (r2, t2, tr2, i2)
-        assert clone.state() == env.state()
-        if t1 or tr1:
-            break
+    assert_pickle_round_trip(env, [0.4, 0.4, 0.2])
 
 
 @pytest.mark.parametrize("env_id", [FIVE, "HILQ/MiniGrid-Dynamic-Obstacles-Random-5x5-v0", SIX])

@@ -2,16 +2,18 @@
 
 from __future__ import annotations
 
-import pickle
-import warnings
-
 import gymnasium as gym
 import numpy as np
 import pytest
-from gymnasium.utils.env_checker import check_env
 
 import envs
 from envs import FORWARD, LEFT, RIGHT, HazardGridEnv
+from tests.envs.helpers import (
+    assert_pickle_round_trip,
+    assert_traces_equal,
+    check_env_quietly,
+    rollout,
+)
 
 CENTRAL = {(x, y) for x in (2, 3, 4) for y in (2, 3, 4)}
 
@@ -20,31 +22,10 @@ def phi(pos, goal=(3, 5)) -> float:
     return abs(pos[0] - goal[0]) + abs(pos[1] - goal[1])
 
 
-def rollout(env, seed: int, actions) -> list:
-    obs, info = env.reset(seed=seed)
-    trace = [(obs.copy(), info)]
-    for a in actions:
-        obs, r, term, trunc, info = env.step(a)
-        trace.append((obs.copy(), r, term, trunc, info))
-        if term or trunc:
-            break
-    return trace
-
-
-def assert_traces_equal(a, b):
-    assert len(a) == len(b)
-    for x, y in zip(a, b, strict=True):
-        np.testing.assert_array_equal(x[0], y[0])
-        assert x[1:] == y[1:]
-
-
 @pytest.mark.parametrize("env_id", sorted(envs.REGISTERED))
 def test_check_env_on_every_registered_id(env_id):
     env = gym.make(env_id)
-    with warnings.catch_warnings(record=True) as caught:
-        warnings.simplefilter("always")
-        check_env(env.unwrapped, skip_render_check=True)
-    assert [str(w.message) for w in caught] == []
+    check_env_quietly(env.unwrapped)
     assert env.observation_space == gym.spaces.Box(0, 255, (5, 5, 3), np.uint8)
     assert env.action_space == gym.spaces.Discrete(3)
 
@@ -71,17 +52,7 @@ def test_pickle_round_trip_mid_episode():
     env.reset(seed=3)
     for a in (LEFT, FORWARD, RIGHT):
         env.step(a)
-    clone = pickle.loads(pickle.dumps(env))
-    assert clone.state() == env.state()
-    rng = np.random.default_rng(0)
-    for _ in range(50):
-        a = int(rng.integers(3))
-        o1, r1, t1, tr1, i1 = env.step(a)
-        o2, r2, t2, tr2, i2 = clone.step(a)
-        np.testing.assert_array_equal(o1, o2)
-        assert (r1, t1, tr1, i1) == (r2, t2, tr2, i2)
-        if t1 or tr1:
-            break
+    assert_pickle_round_trip(env, [1 / 3, 1 / 3, 1 / 3], steps=50)
 
 
 @pytest.mark.parametrize("kwargs", [{}, {"random_start_dir_prob": 0.5}, {"n_balls": 0}])

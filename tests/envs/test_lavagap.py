@@ -7,7 +7,6 @@ from __future__ import annotations
 import dataclasses
 import math
 import pickle
-import warnings
 from collections import deque
 from functools import cache
 
@@ -15,7 +14,6 @@ import gymnasium as gym
 import minigrid.envs
 import numpy as np
 import pytest
-from gymnasium.utils.env_checker import check_env
 
 from envs.hazard_grid import HazardGridEnv
 from envs.lavagap import (
@@ -30,6 +28,7 @@ from envs.lavagap import (
 )
 from envs.protocol import HilqEnv, check_env_protocol
 from envs.registry import env_entry, known_envs
+from tests.envs.helpers import assert_traces_equal, check_env_quietly, rollout
 
 LAVAGAP_IDS = [i for i in known_envs() if "LavaGap" in i]
 SIZES = (5, 6, 7)
@@ -41,24 +40,6 @@ def pose_of(env) -> tuple[int, int, int]:
 
 def phi(pos, goal) -> float:
     return abs(pos[0] - goal[0]) + abs(pos[1] - goal[1])
-
-
-def rollout(env, seed: int, actions) -> list:
-    obs, info = env.reset(seed=seed)
-    trace = [(obs.copy(), info)]
-    for a in actions:
-        obs, r, term, trunc, info = env.step(a)
-        trace.append((obs.copy(), r, term, trunc, info))
-        if term or trunc:
-            break
-    return trace
-
-
-def assert_traces_equal(a, b):
-    assert len(a) == len(b)
-    for x, y in zip(a, b, strict=True):
-        np.testing.assert_array_equal(x[0], y[0])
-        assert x[1:] == y[1:]
 
 
 def step_alike(envs, action):
@@ -125,10 +106,7 @@ def solve(size: int, gap: tuple[int, int]):
 @pytest.mark.parametrize("env_id", LAVAGAP_IDS)
 def test_check_env_on_every_registered_lavagap_id(env_id):
     env = env_entry(env_id).make()
-    with warnings.catch_warnings(record=True) as caught:
-        warnings.simplefilter("always")
-        check_env(env, skip_render_check=True)
-    assert [str(w.message) for w in caught] == []
+    check_env_quietly(env)
     assert isinstance(env, LavaGapEnv) and env.width == env_entry(env_id).kwargs["size"]
     assert env.observation_space == gym.spaces.Box(0, 255, (5, 5, 3), np.uint8)
     assert env.action_space == gym.spaces.Discrete(3)
