@@ -138,6 +138,21 @@ def _tau_text(tau: float) -> str:
     return f"{tau:.4g}" if math.isfinite(tau) else ("inf" if tau > 0 else "-inf")
 
 
+def _check_seeds(spans: dict[str, tuple[int, int]], seed_start: int, episodes: int) -> None:
+    """ConsoleError unless the console's seeds lie in range, clear of the study's `spans`."""
+    from orchestrator.config import SEED_LIMIT
+
+    span = (seed_start, seed_start + episodes)
+    if seed_start < 0 or span[1] > SEED_LIMIT:
+        raise ConsoleError(f"console seeds {span} must lie in [0, {SEED_LIMIT})")
+    for name, (a0, a1) in spans.items():
+        if a0 < span[1] and span[0] < a1:
+            raise ConsoleError(
+                f"console seeds [{span[0]}, {span[1]}) overlap the study's {name} seeds "
+                f"[{a0}, {a1}): choose another --seed-start"
+            )
+
+
 class ConsoleSession:
     """One person's run of `episodes` console episodes of one method, on a worker thread."""
 
@@ -152,7 +167,6 @@ class ConsoleSession:
         arm_id: str | None = None,
         progress: Callable[[str], None] = print,
     ):
-        from orchestrator.config import SEED_LIMIT
         from orchestrator.report import read_study_config
         from orchestrator.study import Study
         from orchestrator.thresholds import load_selected
@@ -188,15 +202,7 @@ class ConsoleSession:
             )
         if tau is None:
             tau = float(load_selected(paths.selected)[method]["tau"])
-        span = (seed_start, seed_start + episodes)
-        if seed_start < 0 or span[1] > SEED_LIMIT:
-            raise ConsoleError(f"console seeds {span} must lie in [0, {SEED_LIMIT})")
-        for name, (a0, a1) in cfg.seed_spans().items():
-            if a0 < span[1] and span[0] < a1:
-                raise ConsoleError(
-                    f"console seeds [{span[0]}, {span[1]}) overlap the study's {name} seeds "
-                    f"[{a0}, {a1}): choose another --seed-start"
-                )
+        _check_seeds(cfg.seed_spans(), seed_start, episodes)
         arm_id = arm_id or f"{HUMAN_PREFIX}{method}"
         try:
             arm = dataclasses.replace(template.at(arm_id, tau), expert="human")
