@@ -419,73 +419,113 @@ def _methods(args: argparse.Namespace) -> int:
 
 
 def _status(args: argparse.Namespace) -> int:
-    from orchestrator.lock import describe, holder_alive, read_holder
-    from orchestrator.paths import DONE_FILE, STAGES, StudyError, StudyPaths
-    from orchestrator.report import check_help_shards, check_shards, read_marker, read_study_config
+    """`hilq status`: whether the study runs, each stage's state, and every bad or lost shard."""
+    from orchestrator.paths import StudyPaths
+    from orchestrator.report import check_help_shards, check_shards, read_study_config
 
     root = Path(args.study_dir).expanduser().resolve()
     cfg = read_study_config(root)
     paths = StudyPaths(root)
-    holder = read_holder(root)
-    alive = None if holder is None else holder_alive(holder)
-    if holder is not None and alive is not False:
-        where = "" if alive else " (on another host: cannot check that it still runs)"
-        print(f"study {cfg.study} in {root}: running, {describe(holder)}{where}")
-        unfinished = "running or not finished"
-    else:
-        print(f"study {cfg.study} in {root}: not running")
-        unfinished = "interrupted: rerun `hilq run` to resume"
+    unfinished = _print_running(root, cfg.study)
     # Every shard is read and validated, so a stage whose data went bad is not just "done".
     checks = {
         "thresholds": ("validation", check_shards(paths.validation_data)),
         "evaluate": ("evaluation", check_shards(paths.test_data)),
         "hindsight": ("hindsight (help)", check_help_shards(paths.help_data)),
     }
-    corrupt = 0
-    missing: dict[str, list[Path]] = {}  # a finished stage -> the shard files it lost
     current = None  # a sequential study's current round: its replicates
     if cfg.replicates.until_decided is not None:
         from orchestrator import rounds
 
         current = rounds.read(root, cfg.replicates).replicates
+    missing: dict[str, list[Path]] = {}  # a finished stage -> the shard files it lost
+    bad_markers = _print_stages(root, cfg, checks, current, unfinished, missing)
+    if current is not None:
+        _print_rounds(root, cfg)
+    console = ("console (human expert)", check_shards(paths.console_data))
+    corrupt = bad_markers + _print_shard_checks([*checks.values(), console])
+    _print_missing(root, corrupt, missing)
+    if corrupt or any(missing.values()):
+        return EXIT_USAGE
+    return 0
+
+
+def _print_running(root: Path, study: str) -> str:
+    """Print whether the study runs now; return what a started, unfinished stage is then."""
+    from orchestrator.lock import describe, holder_alive, read_holder
+
+    holder = read_holder(root)
+    alive = None if holder is None else holder_alive(holder)
+    if holder is not None and alive is not False:
+        where = "" if alive else " (on another host: cannot check that it still runs)"
+        print(f"study {study} in {root}: running, {describe(holder)}{where}")
+        return "running or not finished"
+    print(f"study {study} in {root}: not running")
+    return "interrupted: rerun `hilq run` to resume"
+
+
+def _print_stages(
+    root: Path,
+    cfg: Any,
+    checks: dict[str, tuple[str, Any]],
+    current: int | None,
+    unfinished: str,
+    missing: dict[str, list[Path]],
+) -> int:
+    """Print one line per stage (done, started or pending), filling `missing` with each finished
+    stage's lost shard files; return how many stage markers are corrupt."""
+    from orchestrator.paths import DONE_FILE, STAGES, StudyError, StudyPaths
+    from orchestrator.report import read_marker
+
+    paths = StudyPaths(root)
+    corrupt = 0
     for stage in STAGES:
         marker = paths.stage(stage) / DONE_FILE
-        if marker.exists():
-            try:
-                info = read_marker(marker)
-            except StudyError as err:
-                print(f"  {stage:10s} {err}")
-                corrupt += 1
-                continue
-            wall = info.get("wall_s")
-            wall = wall if isinstance(wall, int | float) else float("nan")
-            n_bad = len(checks[stage][1].bad) if stage in checks else 0
-            if stage in REWRITE:
-                missing[stage] = _missing_files(root, cfg, stage)
-            n_gone = len(missing.get(stage, []))
-            problems = [f"{n_bad} corrupt shard(s)"] if n_bad else []
-            problems += [f"{n_gone} missing shard file(s)"] if n_gone else []
-            warn = f", but {' and '.join(problems)} (below)" if problems else ""
-            reps = info.get("replicates") if current is not None else None
-            if isinstance(reps, int) and reps != current:  # done for an earlier round only
-                print(f"  {stage:10s} started  (a round of {current} replicates; done for "
-                      f"{reps}: {unfinished})")  # fmt: skip
-                continue
-            at = f", {reps} replicates" if isinstance(reps, int) else ""
-            print(f"  {stage:10s} done     ({wall:.0f} s{at}){warn}")
-        elif paths.stage(stage).exists():
-            print(f"  {stage:10s} started  ({unfinished})")
-        else:
-            print(f"  {stage:10s} pending")
-    if current is not None:
-        state = rounds.read(root, cfg.replicates)
-        looks = ", ".join(f"{k.replicates} ({k.decided}/{k.claims} decided)" for k in state.looks)
-        print(
-            f"  rounds     {state.replicates} replicates now; looks at {looks or 'none yet'}; "
-            f"{state.stopped or 'not stopped'} (planned: {rounds.schedule(cfg.replicates)})"
-        )
-    console = ("console (human expert)", check_shards(paths.console_data))
-    for label, check in [*checks.values(), console]:
+        if not marker.exists():
+            state = f"started  ({unfinished})" if paths.stage(stage).exists() else "pending"
+            print(f"  {stage:10s} {state}")
+            continue
+        try:
+            info = read_marker(marker)
+        except StudyError as err:
+            print(f"  {stage:10s} {err}")
+            corrupt += 1
+            continue
+        wall = info.get("wall_s")
+        wall = wall if isinstance(wall, int | float) else float("nan")
+        n_bad = len(checks[stage][1].bad) if stage in checks else 0
+        if stage in REWRITE:
+            missing[stage] = _missing_files(root, cfg, stage)
+        n_gone = len(missing.get(stage, []))
+        problems = [f"{n_bad} corrupt shard(s)"] if n_bad else []
+        problems += [f"{n_gone} missing shard file(s)"] if n_gone else []
+        warn = f", but {' and '.join(problems)} (below)" if problems else ""
+        reps = info.get("replicates") if current is not None else None
+        if isinstance(reps, int) and reps != current:  # done for an earlier round only
+            print(f"  {stage:10s} started  (a round of {current} replicates; done for "
+                  f"{reps}: {unfinished})")  # fmt: skip
+            continue
+        at = f", {reps} replicates" if isinstance(reps, int) else ""
+        print(f"  {stage:10s} done     ({wall:.0f} s{at}){warn}")
+    return corrupt
+
+
+def _print_rounds(root: Path, cfg: Any) -> None:
+    """Print a sequential study's rounds: its replicates now, its looks and why it stopped."""
+    from orchestrator import rounds
+
+    state = rounds.read(root, cfg.replicates)
+    looks = ", ".join(f"{k.replicates} ({k.decided}/{k.claims} decided)" for k in state.looks)
+    print(
+        f"  rounds     {state.replicates} replicates now; looks at {looks or 'none yet'}; "
+        f"{state.stopped or 'not stopped'} (planned: {rounds.schedule(cfg.replicates)})"
+    )
+
+
+def _print_shard_checks(checks: Sequence[tuple[str, Any]]) -> int:
+    """Print each dataset's shard counts and its corrupt shards; return how many are corrupt."""
+    corrupt = 0
+    for label, check in checks:
         if not check.total:
             continue
         counts = " + ".join(f"{n} {kind}" for kind, n in check.found.items())
@@ -494,6 +534,11 @@ def _status(args: argparse.Namespace) -> int:
         for problem in check.bad:
             print(f"    corrupt: {problem}")
         corrupt += len(check.bad)
+    return corrupt
+
+
+def _print_missing(root: Path, corrupt: int, missing: dict[str, list[Path]]) -> None:
+    """Print each stage's missing shard files, then (on stderr) what is wrong and how to mend it."""
     for stage, gone in missing.items():
         if gone:
             print(f"  {stage} stage: {len(gone)} shard file(s) missing (each arm and shard has "
@@ -509,9 +554,6 @@ def _status(args: argparse.Namespace) -> int:
                 f"above: {_rewrite_hint(root, stage)}",
                 file=sys.stderr,
             )
-    if corrupt or any(missing.values()):
-        return EXIT_USAGE
-    return 0
 
 
 def _envs(args: argparse.Namespace) -> int:
@@ -628,6 +670,18 @@ VERBOSE_HELP = (
 )
 
 
+def _add_run_options(parser: argparse.ArgumentParser, storage: str, stages: str) -> None:
+    """The options `hilq run` and `hilq suite` share: --address, --storage and --stages."""
+    from orchestrator.paths import STAGES
+    from orchestrator.stages import stage_name
+
+    parser.add_argument("--address", help="Ray cluster address ('auto', host:port); default local")
+    parser.add_argument("--storage", help=storage)
+    parser.add_argument(
+        "--stages", nargs="+", type=stage_name, choices=STAGES, metavar="STAGE", help=stages
+    )
+
+
 def build_parser() -> argparse.ArgumentParser:
     """The argument parser of `hilq`."""
     from orchestrator.paths import STAGES
@@ -641,15 +695,12 @@ def build_parser() -> argparse.ArgumentParser:
 
     run = sub.add_parser("run", help="run (or resume) a study end to end")
     run.add_argument("config", help="study YAML, e.g. tune_configs/local.yaml")
-    run.add_argument("--address", help="Ray cluster address ('auto', host:port); default local")
-    run.add_argument(
-        "--storage",
-        help="override the config's storage folder (on a cluster: a shared POSIX path, e.g. NFS)",
+    _add_run_options(
+        run,
+        storage="override the config's storage folder (on a cluster: a shared POSIX path, e.g. "
+        "NFS)",
+        stages=f"run only these stages ({', '.join(STAGES)})",
     )
-    run.add_argument(
-        "--stages", nargs="+", type=stage_name, choices=STAGES, metavar="STAGE",
-        help=f"run only these stages ({', '.join(STAGES)})",
-    )  # fmt: skip
     run.add_argument(
         "--fresh",
         action="store_true",
@@ -673,12 +724,11 @@ def build_parser() -> argparse.ArgumentParser:
         "training env and test conditions.",
     )
     suite.add_argument("suite", help="suite YAML, e.g. tune_configs/suites/local.yaml")
-    suite.add_argument("--address", help="Ray cluster address ('auto', host:port); default local")
-    suite.add_argument("--storage", help="override the suite's storage folder (every study's)")
-    suite.add_argument(
-        "--stages", nargs="+", type=stage_name, choices=STAGES, metavar="STAGE",
-        help="run only these stages of each study (the suite's report needs every report)",
-    )  # fmt: skip
+    _add_run_options(
+        suite,
+        storage="override the suite's storage folder (every study's)",
+        stages="run only these stages of each study (the suite's report needs every report)",
+    )
     suite.add_argument(
         "--report-only",
         action="store_true",
