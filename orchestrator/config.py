@@ -615,22 +615,24 @@ CLAIM_KEYS: tuple[str, ...] = (
 )
 
 
+# An equivalence margin, a fraction: a metric's and a named claim's alike.
+Margin = Annotated[float, Field(gt=0, le=1)]
+
+
 class EquivalenceMargins(_Strict):
     """Each claim's equivalence margin m, as a fraction (0.01 = 1 point): a claim whose
     directional test leaves it inconclusive reads **equivalent** when two one-sided tests put
     its effect inside (-m, +m) (the 90% interval inside the margins, Holm over the claims).
     A claim's margin is its metric's, unless `claims` names the claim."""
 
-    success_rate: float = Field(
-        0.01, gt=0, le=1, description="margin of the success claims (0.01: 1 point)"
+    success_rate: Margin = Field(0.01, description="margin of the success claims (0.01: 1 point)")
+    querying_accuracy: Margin = Field(
+        0.05, description="margin of the querying-accuracy claims (0.05: 5 points)"
     )
-    querying_accuracy: float = Field(
-        0.05, gt=0, le=1, description="margin of the querying-accuracy claims (0.05: 5 points)"
+    terminal_avoidance: Margin = Field(
+        0.01, description="margin of the terminal-state avoidance claims (1 point)"
     )
-    terminal_avoidance: float = Field(
-        0.01, gt=0, le=1, description="margin of the terminal-state avoidance claims (1 point)"
-    )
-    claims: dict[str, Annotated[float, Field(gt=0, le=1)]] = Field(
+    claims: dict[str, Margin] = Field(
         default_factory=dict,
         description="per-claim margins by claim key (the `key` column of claims.parquet, e.g. "
         "success_over_alone: 0.02), over their metric's",
@@ -723,6 +725,23 @@ class _StudyConfigBase(_Strict):
 
     @model_validator(mode="after")
     def _consistent(self) -> _StudyConfigBase:
+        """The checks across sections, in the order a reader fixes them (the first fails)."""
+        self._fits_bounded()
+        self._methods_consistent()
+        self._replicates_consistent()
+        self._evaluation_consistent()
+        self._sizes_bounded()
+        for name in self.evaluation.conditions:
+            self._check_condition(name)
+        self._seeds_consistent()
+        return self
+
+    def _tuned(self) -> list[str]:
+        """The methods with a tuned threshold: every one but random."""
+        return [m for m in self.methods if m != "random"]
+
+    def _fits_bounded(self) -> None:
+        """Each fit's rollout data fits in memory."""
         for fit in fit_specs():
             if self.fit_config(fit).data_steps > MAX_DATA_STEPS:
                 raise ValueError(
@@ -730,7 +749,10 @@ class _StudyConfigBase(_Strict):
                     "held in memory, about 2 KiB a step, 4 GiB at the bound (the paper uses "
                     "50_000)"
                 )
-        tuned = [m for m in self.methods if m != "random"]
+
+    def _methods_consistent(self) -> None:
+        """Every tuned method has a grid, random matches one, and the ensembles have members."""
+        tuned = self._tuned()
         missing = [m for m in tuned if m not in self.thresholds.grids]
         if missing:
             raise ValueError(f"thresholds.grids has no tau grid for {missing}")
@@ -745,6 +767,9 @@ class _StudyConfigBase(_Strict):
         _check_estimator_configs(self.estimators)
         if any(method_spec(m).uses_members for m in self.methods) and self.train.members < 2:
             raise ValueError("the ensemble methods need train.members >= 2")
+
+    def _replicates_consistent(self) -> None:
+        """The replicates' agents are ones the study trains, their seeds within bounds."""
         rep = self.replicates
         if rep.mode == "rotation" and rep.count > self.train.members + 1 and not rep.until_decided:
             raise ValueError(
@@ -766,9 +791,13 @@ class _StudyConfigBase(_Strict):
             raise ValueError("independent replicates use train.seed + r: past the seed limit")
         if rep.ensemble_with_actor and "ensemble" not in self.methods:
             raise ValueError("replicates.ensemble_with_actor needs `ensemble` in methods")
+
+    def _evaluation_consistent(self) -> None:
+        """The hand-over arms name tuned methods; hindsight replays episodes evaluate plays."""
         chosen = self.evaluation.handover_methods
         if chosen is not None:
-            allowed = tuned + ([ENSEMBLE_WITH_ACTOR] if rep.ensemble_with_actor else [])
+            extra = [ENSEMBLE_WITH_ACTOR] if self.replicates.ensemble_with_actor else []
+            allowed = self._tuned() + extra
             stray = [m for m in chosen if m not in allowed]
             if stray:
                 raise ValueError(
@@ -788,9 +817,9 @@ class _StudyConfigBase(_Strict):
                 "hindsight replays hand over for a fixed number of steps: evaluation.handover "
                 "must be a `steps` rule (until_safe reads a method's score)"
             )
-        self._sizes_bounded()
-        for name in self.evaluation.conditions:
-            self._check_condition(name)
+
+    def _seeds_consistent(self) -> None:
+        """Confirmatory test seeds are fresh, and the seed ranges are bounded and disjoint."""
         spans = self.seed_spans()
         t0, t1 = spans["test"]
         if self.seeds.test_role == "confirmatory":
@@ -813,7 +842,6 @@ class _StudyConfigBase(_Strict):
                 (a0, a1), (b0, b1) = spans[a], spans[b]
                 if a0 < b1 and b0 < a1:
                     raise ValueError(f"seed ranges {a} {spans[a]} and {b} {spans[b]} overlap")
-        return self
 
     def _sizes_bounded(self) -> None:
         """Products of sizes that the sections bound one by one (memory and Tune grids)."""

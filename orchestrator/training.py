@@ -328,38 +328,9 @@ def run_training(
     tune.register_env(ENV_NAME, make_env)
     experiment = storage / name
     space = space if space is not None else param_space(cfg, specs)
-    trainable = _resolve_trainable()
-    from orchestrator.tune_progress import MeterCallback, bind
+    tuner = _tuner(cfg, storage, name, space, progress)
+    from orchestrator.tune_progress import bind
 
-    if tune.Tuner.can_restore(str(experiment)):
-        progress(f"train: resuming the Tune experiment in {experiment}")
-        tuner = tune.Tuner.restore(
-            str(experiment), trainable=trainable, param_space=space, resume_errored=True
-        )
-    else:
-        tuner = tune.Tuner(
-            trainable,
-            param_space=space,
-            tune_config=tune.TuneConfig(
-                num_samples=1,
-                trial_name_creator=trial_name,
-                trial_dirname_creator=trial_name,
-            ),
-            run_config=tune.RunConfig(
-                name=name,
-                storage_path=str(storage),
-                stop={STEPS_KEY: cfg.env_steps},
-                checkpoint_config=tune.CheckpointConfig(
-                    checkpoint_frequency=cfg.checkpoint_every,
-                    checkpoint_at_end=True,
-                    num_to_keep=cfg.keep_checkpoints,
-                ),
-                failure_config=tune.FailureConfig(max_failures=cfg.max_failures),
-                progress_reporter=progress_table(),
-                callbacks=[MeterCallback(name)],
-                verbose=1,
-            ),
-        )
     total = cfg.env_steps * len(specs)
     with (
         meter(progress, "train", total, "env steps") as steps,
@@ -367,6 +338,56 @@ def run_training(
         legacy_tune_output(),
     ):
         results = tune_fit(tuner)
+    _check_finished(cfg, results, experiment)
+    return _save_checkpoints(specs, results, experiment)
+
+
+def _tuner(
+    cfg: TrainConfig,
+    storage: Path,
+    name: str,
+    space: dict[str, Any],
+    progress: Callable[[str], None],
+) -> Any:
+    """The Tune experiment `storage/name`: restored where an interrupted run left it, else new."""
+    from ray import tune
+
+    from orchestrator.tune_progress import MeterCallback
+
+    experiment = storage / name
+    trainable = _resolve_trainable()
+    if tune.Tuner.can_restore(str(experiment)):
+        progress(f"train: resuming the Tune experiment in {experiment}")
+        return tune.Tuner.restore(
+            str(experiment), trainable=trainable, param_space=space, resume_errored=True
+        )
+    return tune.Tuner(
+        trainable,
+        param_space=space,
+        tune_config=tune.TuneConfig(
+            num_samples=1,
+            trial_name_creator=trial_name,
+            trial_dirname_creator=trial_name,
+        ),
+        run_config=tune.RunConfig(
+            name=name,
+            storage_path=str(storage),
+            stop={STEPS_KEY: cfg.env_steps},
+            checkpoint_config=tune.CheckpointConfig(
+                checkpoint_frequency=cfg.checkpoint_every,
+                checkpoint_at_end=True,
+                num_to_keep=cfg.keep_checkpoints,
+            ),
+            failure_config=tune.FailureConfig(max_failures=cfg.max_failures),
+            progress_reporter=progress_table(),
+            callbacks=[MeterCallback(name)],
+            verbose=1,
+        ),
+    )
+
+
+def _check_finished(cfg: TrainConfig, results: Any, experiment: Path) -> None:
+    """Refuse failed trials, and trials short of their budget (an interrupted run)."""
     failed = [_trial_of(r) for r in results if r.error is not None]
     if failed:
         raise TrainingError(
@@ -378,6 +399,10 @@ def run_training(
             f"training stopped before its budget of {cfg.env_steps} env steps "
             f"({', '.join(sorted(short))}); the Tune experiment in {experiment} resumes"
         )
+
+
+def _save_checkpoints(specs: list[TrialSpec], results: Any, experiment: Path) -> dict[str, Path]:
+    """Write the trials' checkpoints (in `specs`' order) and learning curves; return the former."""
     checkpoints: dict[str, Path] = {}
     curves = []
     for result in results:
