@@ -454,6 +454,35 @@ def run_thresholds(
     if not tuned and not randoms:
         raise ThresholdError("no methods to select thresholds for")
     lookup = {t.id: grids.get(t.id) or grids.get(t.method or "") for t in tuned}
+    pilot = _pilot(tuned, lookup, rule, band, run, scores, expert)
+    grid = _grid(tuned, lookup, rule, band, run, pilot)
+    selected, checks = _select(tuned, grid, rule, band, target, alpha, pilot.reward_per_step)
+    grid, checks = _match_randoms(randoms, selected, grid, checks, run)
+    if checks:
+        grid = pd.concat([grid, run(checks, "check")], ignore_index=True)
+    return grid, selected
+
+
+@dataclass(frozen=True)
+class _Pilot:
+    """What the pilot phase found: its rows, each auto name's scores, the expert's arm."""
+
+    rows: pd.DataFrame
+    piloted: dict[str, tuple[np.ndarray, int]]  # auto name -> (scores, episodes)
+    expert: GridPoint | None  # the cost rule's oracle-alone point
+    reward_per_step: float  # the expert's return per step (0 without the cost rule)
+
+
+def _pilot(
+    tuned: Sequence[Arm],
+    lookup: dict[str, list[float] | str | None],
+    rule: str,
+    band: tuple[float, float],
+    run: RunPhase,
+    scores: Callable[[str], tuple[np.ndarray, int]] | None,
+    expert: Arm | None,
+) -> _Pilot:
+    """Run the auto-grid names at tau inf and the cost rule's expert; fill in their grids."""
     auto = [p for t in tuned if lookup[t.id] == AUTO for p in points(t.id, "pilot", t, [math.inf])]
     if rule == "cost" and expert is None:
         raise ThresholdError("the cost rule needs the oracle-alone arm (its return per step)")
@@ -469,6 +498,18 @@ def run_thresholds(
     c = 0.0
     if experts:
         c = expert_reward_per_step(pilots[pilots.arm == experts[0].arm.id].iloc[0])
+    return _Pilot(pilots, piloted, experts[0] if experts else None, c)
+
+
+def _grid(
+    tuned: Sequence[Arm],
+    lookup: dict[str, list[float] | str | None],
+    rule: str,
+    band: tuple[float, float],
+    run: RunPhase,
+    pilot: _Pilot,
+) -> pd.DataFrame:
+    """Run every name's tau grid, then (band rules) the taus that refine it around the band."""
     grid_points = []
     for template in tuned:
         taus = lookup[template.id]
@@ -476,18 +517,32 @@ def run_thresholds(
             raise ThresholdError(f"no tau grid for {template.id!r}")
         grid_points += points(template.id, "grid", template, taus)
     grid = run(grid_points, "grid") if grid_points else pd.DataFrame(columns=list(GRID_COLUMNS))
-    if experts:  # the expert's row stays in the grid table, as the cost rule's evidence
-        grid = pd.concat([pilots[pilots.arm == experts[0].arm.id], grid], ignore_index=True)
+    if pilot.expert is not None:  # its row stays in the grid table, as the cost rule's evidence
+        rows = pilot.rows
+        grid = pd.concat([rows[rows.arm == pilot.expert.arm.id], grid], ignore_index=True)
     if rule in BAND_RULES and grid_points:
         extra = []
         for t in tuned:
             table = grid[grid.name == t.id]
             taus = refine_taus(table, band)
-            if not taus and t.id in piloted:
-                taus = extend_taus(table, *piloted[t.id], band)
+            if not taus and t.id in pilot.piloted:
+                taus = extend_taus(table, *pilot.piloted[t.id], band)
             extra += points(t.id, "refine", t, taus)
         if extra:
             grid = pd.concat([grid, run(extra, "refine")], ignore_index=True)
+    return grid
+
+
+def _select(
+    tuned: Sequence[Arm],
+    grid: pd.DataFrame,
+    rule: str,
+    band: tuple[float, float],
+    target: float,
+    alpha: float,
+    c: float,
+) -> tuple[dict[str, dict[str, Any]], list[GridPoint]]:
+    """Each name's chosen (arm, tau), and the check points of taus the grid did not run."""
     selected: dict[str, dict[str, Any]] = {}
     checks = []
     for t in tuned:
@@ -503,6 +558,18 @@ def run_thresholds(
             else:
                 checks += points(t.id, "check", t, [tau])
                 selected[t.id] = {"arm": checks[-1].arm.id, "tau": tau}
+    return selected, checks
+
+
+def _match_randoms(
+    randoms: Sequence[tuple[Arm, str]],
+    selected: dict[str, dict[str, Any]],
+    grid: pd.DataFrame,
+    checks: list[GridPoint],
+    run: RunPhase,
+) -> tuple[pd.DataFrame, list[GridPoint]]:
+    """Select each random arm's tau (its paired name's query rate); return the grid (with any
+    checks that calibration needed run first) and the checks still to run."""
     pending = [(r, m) for r, m in randoms]
     unknown = [m for _, m in pending if m not in selected]
     if unknown:
@@ -517,6 +584,4 @@ def run_thresholds(
         tau_random = calibrate_random(matched.iloc[0])
         checks += points(random_arm.id, "check", random_arm, [tau_random])
         selected[random_arm.id] = {"arm": checks[-1].arm.id, "tau": tau_random}
-    if checks:
-        grid = pd.concat([grid, run(checks, "check")], ignore_index=True)
-    return grid, selected
+    return grid, checks
