@@ -26,7 +26,7 @@ import traceback
 from collections.abc import Callable
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 from core import results
 from core.arms import HUMAN_PREFIX, Arm
@@ -37,6 +37,10 @@ from estimators import method_spec
 from orchestrator.console.manifest import TWIN_SUFFIX, fingerprint
 from orchestrator.files import MAX_RECORD_BYTES, read_json
 from orchestrator.paths import StudyError, StudyPaths
+
+if TYPE_CHECKING:  # imported where used: the study module imports the whole orchestrator
+    from orchestrator.config import StudyConfig
+    from orchestrator.study import Study
 
 ACTIONS: dict[str, int] = {name: k for k, name in enumerate(ACTION_NAMES)}
 SPLIT = "console"
@@ -135,6 +139,60 @@ def _tau_text(tau: float) -> str:
     return f"{tau:.4g}" if math.isfinite(tau) else ("inf" if tau > 0 else "-inf")
 
 
+def _playable_method(study: Study, method: str | None) -> str:
+    """The method (or tuned arm name) the person plays: `method`, else the first one not random."""
+    methods = list(study.cfg.methods)
+    # Any arm name of replicate 0 that picks its own tau: a method, the ensemble with its
+    # actor, either under a hand-over rule (`risk+safe`: the person keeps control until
+    # safe, as the oracle does in the test arms).
+    playable = list(dict.fromkeys([*methods, *study.tuned_names()]))
+    method = method or next((m for m in methods if m != "random"), methods[0])
+    if method not in playable:
+        raise ConsoleError(
+            f"method {method!r} is not one of the study's methods or tuned arms {playable}"
+        )
+    return method
+
+
+def _needed_stages(
+    paths: StudyPaths, template: Arm, method: str, tau: float | None
+) -> tuple[list[str], float]:
+    """The stages the arm reads (all done, else ConsoleError) and its tau (given, else the
+    study's chosen one)."""
+    from orchestrator.thresholds import load_selected
+
+    fitted = method_spec(template.method).fit is not None  # it reads a stage-2 file
+    needs = ["train", *(["fit"] if fitted else [])]
+    if tau is None:
+        needs.append("thresholds")
+    elif math.isnan(tau):
+        raise ConsoleError("tau must be a number or +-inf")
+    missing = [s for s in needs if not paths.done(s)]
+    if missing:
+        why = "" if tau is not None else " (it picks tau; or give --tau)"
+        raise ConsoleError(
+            f"{paths.root}: stage(s) {missing} not done{why}: `hilq run` finishes them"
+        )
+    if tau is None:
+        tau = float(load_selected(paths.selected)[method]["tau"])
+    return needs, tau
+
+
+def _check_console_seeds(cfg: StudyConfig, seed_start: int, episodes: int) -> None:
+    """The console's seeds lie below the seed limit and outside every seed range of the study."""
+    from orchestrator.config import SEED_LIMIT
+
+    span = (seed_start, seed_start + episodes)
+    if seed_start < 0 or span[1] > SEED_LIMIT:
+        raise ConsoleError(f"console seeds {span} must lie in [0, {SEED_LIMIT})")
+    for name, (a0, a1) in cfg.seed_spans().items():
+        if a0 < span[1] and span[0] < a1:
+            raise ConsoleError(
+                f"console seeds [{span[0]}, {span[1]}) overlap the study's {name} seeds "
+                f"[{a0}, {a1}): choose another --seed-start"
+            )
+
+
 class ConsoleSession:
     """One person's run of `episodes` console episodes of one method, on a worker thread."""
 
@@ -149,51 +207,19 @@ class ConsoleSession:
         arm_id: str | None = None,
         progress: Callable[[str], None] = print,
     ):
-        from orchestrator.config import SEED_LIMIT
         from orchestrator.report import read_study_config
         from orchestrator.study import Study
-        from orchestrator.thresholds import load_selected
 
         self.root, self.progress = Path(root).resolve(), progress
         self.cfg = cfg = read_study_config(self.root)
         self.paths = paths = StudyPaths(self.root)
         study = Study(cfg, self.root, progress)
-        methods = list(cfg.methods)
-        # Any arm name of replicate 0 that picks its own tau: a method, the ensemble with its
-        # actor, either under a hand-over rule (`risk+safe`: the person keeps control until
-        # safe, as the oracle does in the test arms).
-        playable = list(dict.fromkeys([*methods, *study.tuned_names()]))
-        method = method or next((m for m in methods if m != "random"), methods[0])
-        if method not in playable:
-            raise ConsoleError(
-                f"method {method!r} is not one of the study's methods or tuned arms {playable}"
-            )
+        method = _playable_method(study, method)
         if episodes < 1:
             raise ConsoleError(f"episodes must be at least 1, got {episodes}")
         template = study.method_arm(study.replicates()[0], method)
-        fitted = method_spec(template.method).fit is not None  # it reads a stage-2 file
-        needs = ["train", *(["fit"] if fitted else [])]
-        if tau is None:
-            needs.append("thresholds")
-        elif math.isnan(tau):
-            raise ConsoleError("tau must be a number or +-inf")
-        missing = [s for s in needs if not paths.done(s)]
-        if missing:
-            why = "" if tau is not None else " (it picks tau; or give --tau)"
-            raise ConsoleError(
-                f"{self.root}: stage(s) {missing} not done{why}: `hilq run` finishes them"
-            )
-        if tau is None:
-            tau = float(load_selected(paths.selected)[method]["tau"])
-        span = (seed_start, seed_start + episodes)
-        if seed_start < 0 or span[1] > SEED_LIMIT:
-            raise ConsoleError(f"console seeds {span} must lie in [0, {SEED_LIMIT})")
-        for name, (a0, a1) in cfg.seed_spans().items():
-            if a0 < span[1] and span[0] < a1:
-                raise ConsoleError(
-                    f"console seeds [{span[0]}, {span[1]}) overlap the study's {name} seeds "
-                    f"[{a0}, {a1}): choose another --seed-start"
-                )
+        needs, tau = _needed_stages(paths, template, method, tau)
+        _check_console_seeds(cfg, seed_start, episodes)
         arm_id = arm_id or f"{HUMAN_PREFIX}{method}"
         try:
             arm = dataclasses.replace(template.at(arm_id, tau), expert="human")
