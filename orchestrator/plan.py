@@ -8,11 +8,12 @@ import math
 import os
 from dataclasses import dataclass
 from pathlib import Path
+from typing import Any
 
 import pandas as pd
 
 from core import metrics, planning
-from orchestrator.config import StudyConfig
+from orchestrator.config import StudyConfig, TrainConfig
 from orchestrator.paths import DONE_FILE, StudyError, StudyPaths
 
 CLAIMS_FILE = "claims.parquet"
@@ -151,34 +152,14 @@ def plan_lines(
     from orchestrator.study import Study
 
     cfg, frame, path = read_claims(root)
-    rep = cfg.replicates
     study = Study(cfg, root, lambda _: None)  # a sequential study: what its rounds trained
     current = study.n_replicates
     train = study.train_config(current)
     node_cpus = node_cpus or cfg.num_cpus or os.cpu_count() or 1
-    costs = study_costs(root, cfg, node_cpus)
-    m = len(frame)
-    level = levels(frame, alpha, step)
-    which = (
-        f"alpha / m = {alpha:g} / {m} (Holm's first step: the worst case)"
-        if step == "worst"
-        else "the Holm step each claim's current p sits at"
+    sizing = _Sizing(
+        cfg.replicates.mode, train, current, study_costs(root, cfg, node_cpus), nodes, target
     )
-    unreg = f", {train.unregularized} unregularised" if train.unregularized else ""
-    lines = [
-        f"hilq plan: study {cfg.study} ({path}): {current} replicate(s) by {rep.mode}, "
-        f"{train.members + 1} regularised agents{unreg} trained",
-        f"Replicates for {target:.0%} power to decide each claim (supported or refuted; "
-        f"equivalent on the equivalence lines) by the report's test, two-sided at {alpha:g} "
-        f"within the family of {m} claims: each at {which}.",
-        "Model: the claim's variance parts as this study measured them; the replicate part "
-        "shrinks as 1/R (t with R - 1 df), the shared test episodes' part does not.",
-        f"Cost per agent: {_hours(costs.hours_per_agent)} h, {costs.source}; here "
-        f"{costs.parallel_here} trial(s) at a time, plus the later stages' "
-        f"{_hours(costs.later_hours_per_replicate)} h per replicate; {nodes} node(s) x "
-        f"{costs.per_node} trial(s) at a time (training only).",
-        "",
-    ]
+    lines = _intro(cfg, path, sizing, alpha, len(frame), step)
     header = (
         "Claim",
         "Effect",
@@ -192,50 +173,98 @@ def plan_lines(
     )
     rows: list[tuple[str, ...]] = []
     notes: list[str] = []
-    for r, a in zip(frame.itertuples(index=False), level, strict=True):
-        _, _, metric = str(r.stat).partition(":")
-        r0 = int(r.n_replicates)
-        parts = planning.Parts.of(r.var_replicates, r.var_shared, r.var_episodes, r0)
-        plans = [
-            ("observed " + _pts(metric, r.value), r.value, False),
-            ("paper " + _pts(metric, r.paper_effect), r.paper_effect, False),
-        ]
-        if math.isfinite(r.value) and abs(r.value) < r.equivalence_margin:
-            plans.append(
-                (f"equivalent ±{_pts(metric, r.equivalence_margin, False)}", r.value, True)
-            )
-        for k, (label, effect, equivalence) in enumerate(plans):
-            if r.reason:
-                need = planning.Need(None, math.nan, f"not planned: {r.reason}")
-            elif equivalence:
-                need = planning.replicates_for_equivalence(
-                    parts, effect, r.equivalence_margin, a, target
-                )
-            else:
-                need = planning.replicates_needed(parts, effect - r.null, a, target)
-            name = str(r.claim) if k == 0 else ""
-            if need.replicates is None:
-                rows.append((name, label, str(r0), "never" if "not reachable" in need.reason
-                             or "null" in need.reason else "n/a", "", "", "", "", ""))  # fmt: skip
-                sd = _pts(metric, math.sqrt(parts.shared), signed=False)
-                why = need.reason + (f" (shared sd {sd})" if "not reachable" in need.reason else "")
-                notes.append(f"- {r.claim}, {label}: {why}")
-                continue
-            reg, unr = planning.agents_to_train(
-                rep.mode, train.members, train.unregularized, current, need.replicates
-            )
-            agents = reg + unr
-            h = costs.hours_per_agent
-            later = max(need.replicates - current, 0) * costs.later_hours_per_replicate
-            here = planning.wall_hours(agents, h, costs.parallel_here) + later
-            cluster = planning.wall_hours(agents, h, nodes * costs.per_node)
-            rows.append(
-                (name, label, str(r0), str(need.replicates), f"{need.power:.0%}", str(agents),
-                 _hours(agents * h), _hours(here), _hours(cluster))
-            )  # fmt: skip
+    for r, a in zip(frame.itertuples(index=False), levels(frame, alpha, step), strict=True):
+        _claim_rows(r, a, sizing, rows, notes)
     widths = [max(len(x[i]) for x in (header, *rows)) for i in range(len(header))]
     for row in (header, *rows):
         lines.append("  ".join(c.ljust(w) for c, w in zip(row, widths, strict=True)).rstrip())
     if notes:
         lines += ["", "Why not:", *notes]
     return lines
+
+
+@dataclass(frozen=True)
+class _Sizing:
+    """What turns a claim's replicates into agents and hours: the study's training, its cost."""
+
+    mode: str  # replicates.mode: rotation or independent
+    train: TrainConfig  # the training of the replicates there are now
+    current: int  # replicates now
+    costs: Costs
+    nodes: int  # cluster nodes
+    target: float  # the power to plan for
+
+
+def _intro(
+    cfg: StudyConfig, path: Path, sizing: _Sizing, alpha: float, m: int, step: str
+) -> list[str]:
+    """The plan's header: the study, the test each claim is planned for, the model, the costs."""
+    train, costs = sizing.train, sizing.costs
+    which = (
+        f"alpha / m = {alpha:g} / {m} (Holm's first step: the worst case)"
+        if step == "worst"
+        else "the Holm step each claim's current p sits at"
+    )
+    unreg = f", {train.unregularized} unregularised" if train.unregularized else ""
+    return [
+        f"hilq plan: study {cfg.study} ({path}): {sizing.current} replicate(s) by {sizing.mode}, "
+        f"{train.members + 1} regularised agents{unreg} trained",
+        f"Replicates for {sizing.target:.0%} power to decide each claim (supported or refuted; "
+        f"equivalent on the equivalence lines) by the report's test, two-sided at {alpha:g} "
+        f"within the family of {m} claims: each at {which}.",
+        "Model: the claim's variance parts as this study measured them; the replicate part "
+        "shrinks as 1/R (t with R - 1 df), the shared test episodes' part does not.",
+        f"Cost per agent: {_hours(costs.hours_per_agent)} h, {costs.source}; here "
+        f"{costs.parallel_here} trial(s) at a time, plus the later stages' "
+        f"{_hours(costs.later_hours_per_replicate)} h per replicate; {sizing.nodes} node(s) x "
+        f"{costs.per_node} trial(s) at a time (training only).",
+        "",
+    ]
+
+
+def _claim_rows(
+    r: Any, a: float, sizing: _Sizing, rows: list[tuple[str, ...]], notes: list[str]
+) -> None:
+    """Append claim `r`'s rows (observed and paper effect, equivalence where it applies) at
+    level `a`, and a note for each effect that no number of replicates decides."""
+    _, _, metric = str(r.stat).partition(":")
+    r0 = int(r.n_replicates)
+    parts = planning.Parts.of(r.var_replicates, r.var_shared, r.var_episodes, r0)
+    plans = [
+        ("observed " + _pts(metric, r.value), r.value, False),
+        ("paper " + _pts(metric, r.paper_effect), r.paper_effect, False),
+    ]
+    if math.isfinite(r.value) and abs(r.value) < r.equivalence_margin:
+        plans.append((f"equivalent ±{_pts(metric, r.equivalence_margin, False)}", r.value, True))
+    for k, (label, effect, equivalence) in enumerate(plans):
+        if r.reason:
+            need = planning.Need(None, math.nan, f"not planned: {r.reason}")
+        elif equivalence:
+            need = planning.replicates_for_equivalence(
+                parts, effect, r.equivalence_margin, a, sizing.target
+            )
+        else:
+            need = planning.replicates_needed(parts, effect - r.null, a, sizing.target)
+        name = str(r.claim) if k == 0 else ""
+        if need.replicates is None:
+            rows.append((name, label, str(r0), "never" if "not reachable" in need.reason
+                         or "null" in need.reason else "n/a", "", "", "", "", ""))  # fmt: skip
+            sd = _pts(metric, math.sqrt(parts.shared), signed=False)
+            why = need.reason + (f" (shared sd {sd})" if "not reachable" in need.reason else "")
+            notes.append(f"- {r.claim}, {label}: {why}")
+            continue
+        rows.append((name, label, str(r0), *_cost_cells(need.replicates, need.power, sizing)))
+
+
+def _cost_cells(n: int, power: float, sizing: _Sizing) -> tuple[str, ...]:
+    """`n` replicates needed, their power, the agents to train and their hours (agent-hours,
+    here, on the cluster)."""
+    train, costs, current = sizing.train, sizing.costs, sizing.current
+    reg, unr = planning.agents_to_train(sizing.mode, train.members, train.unregularized, current, n)
+    agents = reg + unr
+    h = costs.hours_per_agent
+    later = max(n - current, 0) * costs.later_hours_per_replicate
+    here = planning.wall_hours(agents, h, costs.parallel_here) + later
+    cluster = planning.wall_hours(agents, h, sizing.nodes * costs.per_node)
+    return (str(n), f"{power:.0%}", str(agents), _hours(agents * h),
+            _hours(here), _hours(cluster))  # fmt: skip
