@@ -75,6 +75,9 @@ def seeded_policy(seed: int) -> Policy:
     return Policy(PPOGRUNet())
 
 
+Rows = dict[str, list[tuple[float, float]]]  # row name -> (median, min) s per batch size
+
+
 def main() -> None:
     """Print the per-step table, the ratios, and the stage-2 figures."""
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
@@ -87,10 +90,18 @@ def main() -> None:
 
     base = seeded_policy(1000)
     members = [seeded_policy(k) for k in range(args.members)]
-    params = initial_params(EpinetNetworkConfig(), seed=0)
     print(f"per evaluation step (median / min over {args.repeats} blocks), K = {args.members}")
     print(f"{'':32s}{'batch 1':>22s}{'batch 64':>22s}")
-    rows: dict[str, list[tuple[float, float]]] = {}
+    rows, compile_s = time_scores(base, members, args.repeats)
+    print_scores(rows, compile_s)
+    time_stage2(base, args.steps, args.epochs)
+
+
+def time_scores(base: Policy, members: list[Policy], repeats: int) -> tuple[Rows, dict[int, float]]:
+    """Per-step seconds of the base policy and each estimator at batch 1 and 64, and the
+    epinet's first call (its compile) at each."""
+    params = initial_params(EpinetNetworkConfig(), seed=0)
+    rows: Rows = {}
     compile_s: dict[int, float] = {}
     for batch in (1, 64):
         inner = 200 if batch == 1 else 50
@@ -99,7 +110,7 @@ def main() -> None:
         out = base.step(obs, state)
         context = StepContext.first_steps(np.arange(batch))
         rows.setdefault("base policy step (baseline)", []).append(
-            per_call(lambda: base.step(obs, state), args.repeats, inner)  # noqa: B023
+            per_call(lambda: base.step(obs, state), repeats, inner)  # noqa: B023
         )
         estimators = {
             "ensemble, batched": EnsembleEstimator(members, EnsembleConfig(batched=True)),
@@ -117,10 +128,15 @@ def main() -> None:
             rows.setdefault(name, []).append(
                 per_call(
                     lambda est=est: est.score(obs, out, context),  # noqa: B023
-                    args.repeats,
+                    repeats,
                     inner,
                 )
             )
+    return rows, compile_s
+
+
+def print_scores(rows: Rows, compile_s: dict[int, float]) -> None:
+    """Print the per-step table, each estimator's ratio to the base policy, and the epinet's."""
     for name, cells in rows.items():
         text = "".join(f"{1e3 * med:10.3f} / {1e3 * low:6.3f} ms" for med, low in cells)
         print(f"{name:32s}{text}")
@@ -143,19 +159,22 @@ def main() -> None:
         f" {compile_s[64]:.2f} s at batch 64"
     )
 
+
+def time_stage2(base: Policy, steps: int, epochs: int) -> None:
+    """Time and print stage 2 at this scale: the base policy's rollout, then the epinet fit."""
     t0 = time.perf_counter()
-    seeds = range(args.steps)  # every episode lasts at least one step
-    data = collect_features(base, args.steps, seeds, LoopConfig(batch_size=32), EnvSpec())
+    seeds = range(steps)  # every episode lasts at least one step
+    data = collect_features(base, steps, seeds, LoopConfig(batch_size=32), EnvSpec())
     rollout_s = time.perf_counter() - t0
     print(
-        f"epinet data: {args.steps} rollout steps of the base policy (32 envs) in {rollout_s:.1f} s"
-        f" ({args.steps / rollout_s:.0f} steps/s, {len(np.unique(data.episode_seed))} episodes)"
+        f"epinet data: {steps} rollout steps of the base policy (32 envs) in {rollout_s:.1f} s"
+        f" ({steps / rollout_s:.0f} steps/s, {len(np.unique(data.episode_seed))} episodes)"
     )
-    train = EpinetTrainConfig(epochs=args.epochs)
+    train = EpinetTrainConfig(epochs=epochs)
     result = fit(data.features, data.entropy, EpinetNetworkConfig(), train)
-    n_updates = args.epochs * (args.steps // train.batch_size)
+    n_updates = epochs * (steps // train.batch_size)
     print(
-        f"epinet fit: {args.steps} samples x {args.epochs} epochs (batch {train.batch_size},"
+        f"epinet fit: {steps} samples x {epochs} epochs (batch {train.batch_size},"
         f" {n_updates} updates) in {result.wall_s:.1f} s (target <= 120 s),"
         f" {1e3 * result.wall_s / n_updates:.2f} ms/update incl. compile;"
         f" loss {result.loss_history[0]:.4f} -> {result.loss_history[-1]:.4f}"
