@@ -5,7 +5,7 @@ from __future__ import annotations
 import json
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any
+from typing import Any, overload
 
 from core.atomic import atomic_write
 from core.fits import fit_specs
@@ -32,6 +32,27 @@ def refuse_suite_folder(root: Path) -> None:
             f"{root} is the folder of suite {Path(root).name!r} (it holds {SUITE_FILE}): a study "
             "cannot share it; give the study (or the suite) another name"
         )
+
+
+class StageFile:
+    """A file (or, named "", the folder) of one stage, declared once on `StudyPaths`: read on a
+    study's paths it is that path (through `StudyPaths.stage`, so a renamed stage's old folder
+    too)."""
+
+    def __init__(self, stage: str, name: str, holds: str) -> None:
+        self.stage, self.name = stage, name
+        self.__doc__ = f"{stage.capitalize()} stage: {holds}."
+
+    @overload
+    def __get__(self, paths: None, owner: type) -> StageFile: ...
+    @overload
+    def __get__(self, paths: StudyPaths, owner: type) -> Path: ...
+    def __get__(self, paths: StudyPaths | None, owner: type) -> Path | StageFile:
+        """The path in `paths`' study folder (the declaration itself, read on the class)."""
+        if paths is None:
+            return self
+        folder = paths.stage(self.stage)
+        return folder / self.name if self.name else folder
 
 
 @dataclass(frozen=True)
@@ -77,15 +98,8 @@ class StudyPaths:
         """The resolved config of the study."""
         return self.root / CONFIG_FILE
 
-    @property
-    def checkpoints(self) -> Path:
-        """Train stage: trial name -> checkpoint (JSON)."""
-        return self.stage("train") / CHECKPOINTS_FILE
-
-    @property
-    def learning_curves(self) -> Path:
-        """Train stage: per-iteration metrics of every trial."""
-        return self.stage("train") / CURVES_FILE
+    checkpoints = StageFile("train", CHECKPOINTS_FILE, "trial name -> checkpoint (JSON)")
+    learning_curves = StageFile("train", CURVES_FILE, "per-iteration metrics of every trial")
 
     def fit_params(self, fit: str, agent: str) -> Path:
         """Fit stage: one agent's parameter file of fit `fit` (`<agent><suffix>`)."""
@@ -99,30 +113,13 @@ class StudyPaths:
         """Fit stage: one agent's learned risk estimator (classifier and its epinet)."""
         return self.fit_params("risk", agent)
 
-    @property
-    def validation_data(self) -> Path:
-        """Thresholds stage: the validation `steps`/`episodes` datasets."""
-        return self.stage("thresholds") / "data"
-
-    @property
-    def threshold_grid(self) -> Path:
-        """Thresholds stage: every validation arm's row (and which ones were chosen)."""
-        return self.stage("thresholds") / "thresholds.parquet"
-
-    @property
-    def selected(self) -> Path:
-        """Thresholds stage: the chosen arm of each method (JSON)."""
-        return self.stage("thresholds") / "selected.json"
-
-    @property
-    def test_data(self) -> Path:
-        """Evaluate stage: the test `steps`/`episodes` datasets."""
-        return self.stage("evaluate")
-
-    @property
-    def help_data(self) -> Path:
-        """Hindsight stage: the `help` dataset (`core.help_data`)."""
-        return self.stage("hindsight")
+    validation_data = StageFile("thresholds", "data", "the validation `steps`/`episodes` datasets")
+    threshold_grid = StageFile(
+        "thresholds", "thresholds.parquet", "every validation arm's row (and which were chosen)"
+    )
+    selected = StageFile("thresholds", "selected.json", "the chosen arm of each method (JSON)")
+    test_data = StageFile("evaluate", "", "the test `steps`/`episodes` datasets")
+    help_data = StageFile("hindsight", "", "the `help` dataset (`core.help_data`)")
 
     @property
     def console_data(self) -> Path:
@@ -139,12 +136,5 @@ class StudyPaths:
         """Each `hilq run`'s full output (Ray, Tune, RLlib), one `run-<time>.log` a run."""
         return self.root / "logs"
 
-    @property
-    def report_md(self) -> Path:
-        """Report stage: the report."""
-        return self.stage("report") / "report.md"
-
-    @property
-    def metrics(self) -> Path:
-        """Report stage: every metric of every arm, with CIs."""
-        return self.stage("report") / "metrics.parquet"
+    report_md = StageFile("report", "report.md", "the report")
+    metrics = StageFile("report", "metrics.parquet", "every metric of every arm, with CIs")
