@@ -454,13 +454,26 @@ def run_thresholds(
     if not tuned and not randoms:
         raise ThresholdError("no methods to select thresholds for")
     lookup = {t.id: grids.get(t.id) or grids.get(t.method or "") for t in tuned}
-    pilot = _pilot(tuned, lookup, rule, band, run, scores, expert)
-    grid = _grid(tuned, lookup, rule, band, run, pilot)
-    selected, checks = _select(tuned, grid, rule, band, target, alpha, pilot.reward_per_step)
+    search = _Search(tuned, lookup, rule, band, run)
+    pilot = _pilot(search, scores, expert)
+    grid = _grid(search, pilot)
+    selected, checks = _select(search, grid, target, alpha, pilot.reward_per_step)
     grid, checks = _match_randoms(randoms, selected, grid, checks, run)
     if checks:
         grid = pd.concat([grid, run(checks, "check")], ignore_index=True)
     return grid, selected
+
+
+@dataclass(frozen=True)
+class _Search:
+    """What every phase of one search reads: the tuned names' template arms and tau grids (the
+    pilot fills in the auto ones), the selection rule, the band and the phase runner."""
+
+    tuned: Sequence[Arm]
+    lookup: dict[str, list[float] | str | None]  # name -> its taus
+    rule: str
+    band: tuple[float, float]
+    run: RunPhase
 
 
 @dataclass(frozen=True)
@@ -474,15 +487,10 @@ class _Pilot:
 
 
 def _pilot(
-    tuned: Sequence[Arm],
-    lookup: dict[str, list[float] | str | None],
-    rule: str,
-    band: tuple[float, float],
-    run: RunPhase,
-    scores: Callable[[str], tuple[np.ndarray, int]] | None,
-    expert: Arm | None,
+    search: _Search, scores: Callable[[str], tuple[np.ndarray, int]] | None, expert: Arm | None
 ) -> _Pilot:
     """Run the auto-grid names at tau inf and the cost rule's expert; fill in their grids."""
+    tuned, lookup, rule, band = search.tuned, search.lookup, search.rule, search.band
     auto = [p for t in tuned if lookup[t.id] == AUTO for p in points(t.id, "pilot", t, [math.inf])]
     if rule == "cost" and expert is None:
         raise ThresholdError("the cost rule needs the oracle-alone arm (its return per step)")
@@ -492,7 +500,7 @@ def _pilot(
     if auto or experts:
         if auto and scores is None:
             raise ThresholdError(f"auto tau grids for {[p.name for p in auto]} need pilot scores")
-        pilots = run([*auto, *experts], "pilot")
+        pilots = search.run([*auto, *experts], "pilot")
         piloted = {p.name: scores(p.arm.id) for p in auto if scores}
         lookup.update({name: auto_grid(*pilot, band) for name, pilot in piloted.items()})
     c = 0.0
@@ -501,22 +509,18 @@ def _pilot(
     return _Pilot(pilots, piloted, experts[0] if experts else None, c)
 
 
-def _grid(
-    tuned: Sequence[Arm],
-    lookup: dict[str, list[float] | str | None],
-    rule: str,
-    band: tuple[float, float],
-    run: RunPhase,
-    pilot: _Pilot,
-) -> pd.DataFrame:
+def _grid(search: _Search, pilot: _Pilot) -> pd.DataFrame:
     """Run every name's tau grid, then (band rules) the taus that refine it around the band."""
+    tuned, lookup, rule, band = search.tuned, search.lookup, search.rule, search.band
     grid_points = []
     for template in tuned:
         taus = lookup[template.id]
         if not taus or taus == AUTO:
             raise ThresholdError(f"no tau grid for {template.id!r}")
         grid_points += points(template.id, "grid", template, taus)
-    grid = run(grid_points, "grid") if grid_points else pd.DataFrame(columns=list(GRID_COLUMNS))
+    grid = (
+        search.run(grid_points, "grid") if grid_points else pd.DataFrame(columns=list(GRID_COLUMNS))
+    )
     if pilot.expert is not None:  # its row stays in the grid table, as the cost rule's evidence
         rows = pilot.rows
         grid = pd.concat([rows[rows.arm == pilot.expert.arm.id], grid], ignore_index=True)
@@ -529,23 +533,18 @@ def _grid(
                 taus = extend_taus(table, *pilot.piloted[t.id], band)
             extra += points(t.id, "refine", t, taus)
         if extra:
-            grid = pd.concat([grid, run(extra, "refine")], ignore_index=True)
+            grid = pd.concat([grid, search.run(extra, "refine")], ignore_index=True)
     return grid
 
 
 def _select(
-    tuned: Sequence[Arm],
-    grid: pd.DataFrame,
-    rule: str,
-    band: tuple[float, float],
-    target: float,
-    alpha: float,
-    c: float,
+    search: _Search, grid: pd.DataFrame, target: float, alpha: float, c: float
 ) -> tuple[dict[str, dict[str, Any]], list[GridPoint]]:
     """Each name's chosen (arm, tau), and the check points of taus the grid did not run."""
+    rule, band = search.rule, search.band
     selected: dict[str, dict[str, Any]] = {}
     checks = []
-    for t in tuned:
+    for t in search.tuned:
         table = grid[grid.name == t.id]
         if rule in BAND_RULES or rule == "cost":
             row = select_cost(table, alpha, c) if rule == "cost" else BAND_RULES[rule](table, band)
