@@ -152,19 +152,27 @@ def build_healthy(root: Path, cfg=None) -> Path:
     return root
 
 
-@pytest.fixture(scope="module")
-def healthy(tmp_path_factory) -> Path:
-    """A study with every stage done, validation and test shards, and a good report."""
-    return build_healthy(tmp_path_factory.mktemp("store") / "smoke")
+def damage_fixtures() -> tuple[Callable[..., Path], Callable[..., Path]]:
+    """The fixtures of a module that damages a healthy study: `healthy` (built once a module)
+    and `study` (a private copy of it, for one test to damage)."""
+
+    @pytest.fixture(scope="module")
+    def healthy(tmp_path_factory) -> Path:
+        """A study with every stage done, validation and test shards, and a good report."""
+        return build_healthy(tmp_path_factory.mktemp("store") / "smoke")
+
+    @pytest.fixture
+    def study(healthy, tmp_path, monkeypatch) -> Path:
+        """A private copy of the healthy study, for one test to damage."""
+        monkeypatch.setattr("envs.oracle.exact_success_rate", lambda **_: 0.96)
+        root = tmp_path / "smoke"
+        shutil.copytree(healthy, root)
+        return root
+
+    return healthy, study
 
 
-@pytest.fixture
-def study(healthy, tmp_path, monkeypatch) -> Path:
-    """A private copy of the healthy study, for one test to damage."""
-    monkeypatch.setattr("envs.oracle.exact_success_rate", lambda **_: 0.96)
-    root = tmp_path / "smoke"
-    shutil.copytree(healthy, root)
-    return root
+healthy, study = damage_fixtures()
 
 
 def test_the_healthy_study_reports_and_its_status_is_clean(study, capsys):

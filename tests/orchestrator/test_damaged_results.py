@@ -22,24 +22,10 @@ from core import results
 from orchestrator.cli import load_config, main
 from orchestrator.paths import StudyPaths
 from orchestrator.study import Study
-from tests.orchestrator.test_corrupt_data import SMOKE, build_healthy, first_shard, snapshot
+from tests.orchestrator.test_corrupt_data import SMOKE, damage_fixtures, first_shard, snapshot
 
 ROOT = Path(__file__).resolve().parents[2]
-
-
-@pytest.fixture(scope="module")
-def healthy(tmp_path_factory) -> Path:
-    """`test_corrupt_data`'s healthy study: every stage done, shards and a good report."""
-    return build_healthy(tmp_path_factory.mktemp("store") / "smoke")
-
-
-@pytest.fixture
-def study(healthy, tmp_path, monkeypatch) -> Path:
-    """A private copy of the healthy study, for one test to damage."""
-    monkeypatch.setattr("envs.oracle.exact_success_rate", lambda **_: 0.96)
-    root = tmp_path / "smoke"
-    shutil.copytree(healthy, root)
-    return root
+healthy, study = damage_fixtures()  # test_corrupt_data's healthy study, and a copy per test
 
 
 def test_status_and_report_name_a_deleted_steps_shard(study, capsys):
