@@ -670,6 +670,35 @@ VERBOSE_HELP = (
 )
 
 
+# The commands whose --help says more than their one-line summary: (summary, description).
+DESCRIBED = {
+    "suite": (
+        "run (or resume) a suite of studies, then its claims-by-condition report",
+        "Run each study of a suite file in order (each resumes as `hilq run` does), then write "
+        "STORAGE/<suite>/report.md: the paper's claims in every study's training env and test "
+        "conditions.",
+    ),
+    "plan": (
+        "how many replicates each claim of a finished study needs, and their cost",
+        "Read STUDY_DIR/report/claims.parquet (each claim's variance parts) and print, per "
+        "claim, the replicates for the given power to decide it at the observed effect and at "
+        "the paper's, the agents to train and their hours here and on a cluster of N nodes.",
+    ),
+    "console": (
+        "a person is the expert: answer the agent's queries in a local browser page",
+        "Serve a page where a person answers the study's agent whenever it queries (at the "
+        "study's chosen tau). Rows go to STUDY_DIR/console/ (arm human-<method>); `hilq report` "
+        "adds a human-expert table.",
+    ),
+}
+
+
+def _command(sub: Any, name: str) -> argparse.ArgumentParser:
+    """The sub-parser of command `name`, with its summary and description from DESCRIBED."""
+    summary, description = DESCRIBED[name]
+    return sub.add_parser(name, help=summary, description=description)
+
+
 def _add_run_options(parser: argparse.ArgumentParser, storage: str, stages: str) -> None:
     """The options `hilq run` and `hilq suite` share: --address, --storage and --stages."""
     from orchestrator.paths import STAGES
@@ -716,13 +745,7 @@ def build_parser() -> argparse.ArgumentParser:
     run.add_argument("--verbose", action="store_true", help=VERBOSE_HELP)
     run.set_defaults(func=_run)
 
-    suite = sub.add_parser(
-        "suite",
-        help="run (or resume) a suite of studies, then its claims-by-condition report",
-        description="Run each study of a suite file in order (each resumes as `hilq run` "
-        "does), then write STORAGE/<suite>/report.md: the paper's claims in every study's "
-        "training env and test conditions.",
-    )
+    suite = _command(sub, "suite")
     suite.add_argument("suite", help="suite YAML, e.g. tune_configs/suites/local.yaml")
     _add_run_options(
         suite,
@@ -748,14 +771,7 @@ def build_parser() -> argparse.ArgumentParser:
     report.add_argument("study_dir")
     report.set_defaults(func=_report)
 
-    plan = sub.add_parser(
-        "plan",
-        help="how many replicates each claim of a finished study needs, and their cost",
-        description="Read STUDY_DIR/report/claims.parquet (each claim's variance parts) and "
-        "print, per claim, the replicates for the given power to decide it at the observed "
-        "effect and at the paper's, the agents to train and their hours here and on a "
-        "cluster of N nodes.",
-    )
+    plan = _command(sub, "plan")
     plan.add_argument("study_dir", help="a study folder whose report stage is done")
     plan.add_argument("--nodes", type=_int_at_least(1), default=1, help="cluster nodes (default 1)")
     plan.add_argument(
@@ -798,13 +814,7 @@ def build_parser() -> argparse.ArgumentParser:
 
     from orchestrator.console.session import DEFAULT_SEED_START
 
-    console = sub.add_parser(
-        "console",
-        help="a person is the expert: answer the agent's queries in a local browser page",
-        description="Serve a page where a person answers the study's agent whenever it queries "
-        "(at the study's chosen tau). Rows go to STUDY_DIR/console/ (arm human-<method>); "
-        "`hilq report` adds a human-expert table.",
-    )
+    console = _command(sub, "console")
     console.add_argument("study_dir", help="a study folder whose train/thresholds stages are done")
     console.add_argument("--method", help="the estimator that decides when to ask, or any tuned "
                          "arm such as risk+safe (its hand-over rule too; default: the study's "
