@@ -59,6 +59,7 @@ class EnvEntry:
     # exact_feasible(**kwargs) -> whether the "optimal" oracle can solve these kwargs
     # (None: always)
     exact_feasible: str | Callable[..., bool] | None = None
+    oracle_name: str = "oracle"  # what the report calls the expert, e.g. "A* oracle"
 
     def constructor(self) -> Callable[..., HilqEnv]:
         """The env's constructor (`ProtocolError` where its "module:attribute" fails to load,
@@ -100,26 +101,29 @@ _HAZARD_ORACLE = "envs.oracle:query"
 _HAZARD_EXACT = "envs.oracle:exact_success_rate"
 _HAZARD_FEASIBLE = "envs.oracle:exact_feasible"
 _DYNAMIC = "envs.dynamic_obstacles"
+_ASTAR = "A* oracle"  # HazardGrid's and Dynamic-Obstacles' expert: A* with the balls forecast
 BUILTIN: tuple[EnvEntry, ...] = (
     EnvEntry(
         DEFAULT_ENV_ID, _HAZARD_GRID, _HAZARD_ORACLE, {}, _HAZARD_EXACT, "the paper's room",
-        _HAZARD_FEASIBLE,
+        _HAZARD_FEASIBLE, _ASTAR,
     ),
     EnvEntry(
         "HILQ/HazardGrid-7x7-RandomDir-v0", _HAZARD_GRID, _HAZARD_ORACLE,
         {"random_start_dir_prob": 0.1}, _HAZARD_EXACT,
         "random start direction in 10% of episodes (the paper's training regularisation)",
-        _HAZARD_FEASIBLE,
+        _HAZARD_FEASIBLE, _ASTAR,
     ),
     EnvEntry(
         "HILQ/HazardGrid-7x7-NoBall-v0", _HAZARD_GRID, _HAZARD_ORACLE, {"n_balls": 0},
         _HAZARD_EXACT, "lava only, an easier variant for learning checks", _HAZARD_FEASIBLE,
+        _ASTAR,
     ),
     *(
         EnvEntry(
             f"HILQ/MiniGrid-LavaGapS{size}-v0", "envs.lavagap:LavaGapEnv", "envs.lavagap:query",
             {"size": size}, "envs.lavagap:exact_success_rate",
             f"stock MiniGrid LavaGapS{size}: a lava wall with one gap (static; exact oracle)",
+            oracle_name="shortest-path oracle",
         )
         for size in (5, 6, 7)
     ),
@@ -128,7 +132,7 @@ BUILTIN: tuple[EnvEntry, ...] = (
             f"HILQ/MiniGrid-Dynamic-Obstacles-{name}-v0", f"{_DYNAMIC}:DynamicObstaclesEnv",
             f"{_DYNAMIC}:query", kwargs, f"{_DYNAMIC}:exact_success_rate",
             f"stock MiniGrid Dynamic-Obstacles-{name}: balls that move at random (A* forecast)",
-            f"{_DYNAMIC}:exact_feasible",
+            f"{_DYNAMIC}:exact_feasible", _ASTAR,
         )
         for name, kwargs in (
             ("5x5", {"size": 5, "n_obstacles": 2}),

@@ -19,7 +19,7 @@ from pydantic import Field, field_validator
 
 from core import replicated
 from core.atomic import atomic_write
-from orchestrator import report_replicates as rr
+from core.claims import CLAIM_COLUMNS
 from orchestrator.config import StudyConfig, _Strict, short_text
 from orchestrator.lock import lock_path
 from orchestrator.paths import (
@@ -153,7 +153,7 @@ def study_claims(root: Path) -> tuple[StudyConfig, pd.DataFrame]:
     else:  # a study without conditions: its claims are training env's alone
         frame = _read_claims(report / "claims.parquet", root)
         frame = frame.assign(condition=conditions.TRAINING)
-    missing = [c for c in ("condition", *rr.CLAIM_COLUMNS) if c not in frame.columns]
+    missing = [c for c in ("condition", *CLAIM_COLUMNS) if c not in frame.columns]
     if missing:
         raise StudyError(f"{report}: claims lack the columns {missing} (an older report?)")
     wanted = [conditions.TRAINING, *cfg.evaluation.conditions]
@@ -163,7 +163,7 @@ def study_claims(root: Path) -> tuple[StudyConfig, pd.DataFrame]:
             f"{report / FILE}: no claims of condition(s) {absent} of study {cfg.study}: "
             f"`hilq report {root}` writes them again from the study's rows"
         )
-    return cfg, frame[["condition", *rr.CLAIM_COLUMNS]]
+    return cfg, frame[["condition", *CLAIM_COLUMNS]]
 
 
 def column_name(study: str, condition: str) -> str:
@@ -224,7 +224,7 @@ def write_suite_report(suite: Suite, base: Path) -> Path:
     }
     atomic_write(folder / SUITE_FILE, json.dumps(resolved, indent=2, sort_keys=True) + "\n")
     out = ReportWriter(folder)
-    saved = frame[["study", "env", "condition", *rr.CLAIM_COLUMNS]]
+    saved = frame[["study", "env", "condition", *CLAIM_COLUMNS]]
     out.table(FILE, saved)
     lines = [
         f"# HILQ suite `{suite.cfg.suite}`: the paper's claims by environment and condition",

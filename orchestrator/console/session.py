@@ -31,12 +31,13 @@ from typing import Any
 from core import results
 from core.arms import HUMAN_PREFIX, Arm
 from core.atomic import atomic_write
+from core.human import TWIN_SUFFIX
 from core.rollout import ExpertAnswer, ExpertRequest, run_episodes
 from envs.hazard_grid import ACTION_NAMES
 from estimators import method_spec
-from orchestrator.console.manifest import TWIN_SUFFIX, fingerprint
 from orchestrator.files import MAX_RECORD_BYTES, read_json
 from orchestrator.paths import StudyError, StudyPaths
+from orchestrator.report.human_data import fingerprint
 
 ACTIONS: dict[str, int] = {name: k for k, name in enumerate(ACTION_NAMES)}
 SPLIT = "console"

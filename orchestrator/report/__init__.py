@@ -10,7 +10,9 @@ The study's data is read once (`data.load`, every input before any write); each 
 `writer.ReportWriter`, into a staging folder swapped in once complete (`writer.staged`), so a
 report that fails (corrupt or foreign data: `StudyDataError`, naming the file) leaves the
 previous one as it was. Adding a section: one module in `sections/` with
-`render(data: StudyData, out: ReportWriter) -> list[str]`, and one line in `SECTIONS`.
+`render(data: StudyData, out: ReportWriter) -> list[str]`, and one line in `SECTIONS`. The
+statistics the sections print are `core`'s (`core.pooled`, `core.claims`, `core.human`,
+`core.ceiling`, `core.metrics`): a section formats, it does not compute.
 """
 
 from __future__ import annotations
@@ -52,6 +54,7 @@ from orchestrator.report.sections import (
     human,
     payoff,
     ranking,
+    replicates,
     rescue,
     table1,
     table2,
@@ -64,6 +67,7 @@ SECTIONS: tuple[ModuleType, ...] = (
     header,
     conditions,  # nothing for a study without test conditions
     claims,
+    replicates,  # the pooled tables after the claims
     payoff,
     ceiling,
     table1,

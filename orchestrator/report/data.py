@@ -15,9 +15,9 @@ from typing import Any
 import pandas as pd
 import pyarrow as pa
 
-from core import help_data, metrics, replicated, results
+from core import help_data, metrics, pooled, replicated, results
+from envs.registry import DEFAULT_ENV_ID
 from envs.spec import EnvSpec
-from orchestrator import report_replicates as rr
 from orchestrator.config import StudyConfig, error_lines, short_text
 from orchestrator.files import (
     MAX_RECORD_BYTES,
@@ -26,6 +26,7 @@ from orchestrator.files import (
     read_json,
 )
 from orchestrator.paths import DONE_FILE, StudyError, StudyPaths
+from orchestrator.report.human_data import read_console_data
 
 MAX_CONFIG_ERRORS = 10  # a foreign config.json fails on every field: the first few say enough
 # What the report reads from the two optional tables (a foreign file lacks some).
@@ -315,12 +316,6 @@ def read_validation_per_episode(root: Path, arm_ids: list[str]) -> pd.DataFrame:
     return out.assign(episode_id=-1 - out["episode_id"])
 
 
-def chosen_validation_arms(carry_arms: dict[int, dict[str, str]]) -> list[str]:
-    """The validation arms a carry-over compares with the test (`rr.carry_over_arms`' map)."""
-    return sorted({a for m in carry_arms.values() for k, a in m.items()
-                   if k.startswith(rr.VALIDATION_PREFIX)})  # fmt: skip
-
-
 @dataclass(frozen=True)
 class StudyData:
     """Everything the report's sections read, read once by `load`."""
@@ -335,7 +330,7 @@ class StudyData:
     curves: pd.DataFrame | None  # train/ learning curves, likewise
     present: set[str]  # the arm ids with test rows
     methods: list[str]  # the config's methods with test rows, in its order
-    arms: dict[int, dict[str, str]]  # rr.arm_map: replicate -> name -> arm id
+    arms: dict[int, dict[str, str]]  # core.pooled.arm_map: replicate -> name -> arm id
     per_ep: pd.DataFrame  # replicated.per_episode of the test rows (both pooled sections)
     validation: pd.DataFrame | None  # per-episode rows of the carried-over validation arms
     console: tuple[pd.DataFrame, pd.DataFrame] | None  # `hilq console` steps and episodes
@@ -352,12 +347,16 @@ class StudyData:
         """The env the test rows played in."""
         return self.cfg.env_spec if self.env_spec is None else self.env_spec
 
+    @property
+    def paper_env(self) -> bool:
+        """Whether the agents were trained in the paper's env, so that the paper's own figures
+        may stand beside these (its Table 1 and Table 2 are HazardGrid's)."""
+        return self.cfg.train.env == DEFAULT_ENV_ID
+
 
 def load(root: Path, cfg: StudyConfig) -> StudyData:
     """Read and check every input of the report (any problem a StudyDataError naming the file):
     the test rows of training's env, and of each test condition (`evaluation.conditions`)."""
-    from orchestrator.console import report_section as rs
-
     conds = list(cfg.evaluation.conditions)
     paths = StudyPaths(root)
     tables = {c: read_test_data(root, cfg, results.condition_split(c)) for c in [None, *conds]}
@@ -365,7 +364,7 @@ def load(root: Path, cfg: StudyConfig) -> StudyData:
     curves = read_optional_table(paths.learning_curves, CURVE_COLUMNS)
     main, *others = [_load_split(root, cfg, tables[c], grid, curves, c) for c in tables]
     try:
-        console = rs.read_console_data(root, cfg.study)
+        console = read_console_data(root, cfg.study)
         help_rows = help_data.read_help(paths.help_data)
     except results.ResultsError as err:
         raise StudyDataError(str(err)) from err
@@ -391,11 +390,11 @@ def _load_split(
     steps, episodes = tables[0].to_pandas(), tables[1].to_pandas()
     summary = compute_metrics(steps, episodes, cfg)
     present = set(summary["arm"])
-    arms = rr.arm_map(sorted(present))
-    carried, carry_arms = rr.carry_over_arms(grid, arms)
+    arms = pooled.arm_map(sorted(present))
+    carried, carry_arms = pooled.carry_over_arms(grid, arms)
     validation = None
     if carried:
-        validation = read_validation_per_episode(root, chosen_validation_arms(carry_arms))
+        validation = read_validation_per_episode(root, pooled.chosen_validation_arms(carry_arms))
     return StudyData(
         root=root,
         cfg=cfg,

@@ -11,10 +11,9 @@ import pytest
 
 from core import results
 from core.arms import split_replicate
+from core.pooled import arm_map, payoff_names, won_lost
 from orchestrator.config import StudyConfig
 from orchestrator.paths import StudyError, StudyPaths
-from orchestrator.report_payoff import payoff_names, won_lost
-from orchestrator.report_replicates import arm_map
 from orchestrator.study import Study, check_folder
 from orchestrator.thresholds import ThresholdError, select_success
 

@@ -11,10 +11,11 @@ import pandas as pd
 import pytest
 
 from core import planning, replicated
+from core.claims import claims
+from core.pooled import Pooled
 from orchestrator import cli
-from orchestrator.config import StudyConfig
+from orchestrator.config import EquivalenceMargins, StudyConfig
 from orchestrator.report.sections.claims import PAPER
-from orchestrator.report_replicates import Pooled, claims
 
 GRIDS = {"ensemble": "auto", "epinet": "auto", "entropy": "auto"}
 
@@ -51,7 +52,9 @@ def study_folder(root: Path, mode: str = "rotation") -> Path:
             pooled_row("epinet_unregularized-agent_unregularized:success_rate", 0.005, 2.5e-5),
         ]
     )
-    table = claims(Pooled(rows), ["random", "ensemble", "epinet"], PAPER, 2000)
+    table = claims(
+        Pooled(rows), ["random", "ensemble", "epinet"], PAPER, 2000, EquivalenceMargins()
+    )
     report = root / "report"
     report.mkdir()
     table.to_parquet(report / "claims.parquet")
@@ -135,8 +138,6 @@ def test_plan_refuses_bad_options(tmp_path, bad):
 def test_the_equivalence_margins_are_a_validated_config_section():
     from pydantic import ValidationError
 
-    from orchestrator.config import EquivalenceMargins
-
     cfg = StudyConfig(study="p", thresholds={"grids": GRIDS})
     margins = cfg.report.equivalence
     assert (margins.success_rate, margins.querying_accuracy, margins.terminal_avoidance) == (
@@ -164,8 +165,8 @@ def test_the_equivalence_margins_are_a_validated_config_section():
 
 
 def test_every_claim_has_one_of_the_config_s_keys():
+    from core.claims import paper_claims
     from orchestrator.config import CLAIM_KEYS
-    from orchestrator.report_replicates import paper_claims
 
     keys = [c.key for c in paper_claims(["random", "ensemble", "epinet"], PAPER)]
     assert keys == list(CLAIM_KEYS)

@@ -12,8 +12,9 @@ import pytest
 
 from core import metrics, replicated, results
 from core.arms import Arm, replicate_arm, split_replicate
-from orchestrator.config import StudyConfig
-from orchestrator.report_replicates import arm_map, claims, paper_claims
+from core.claims import claims, paper_claims
+from core.pooled import arm_map
+from orchestrator.config import EquivalenceMargins, StudyConfig
 from orchestrator.study import Study, first_affected_stage, identity
 from orchestrator.thresholds import ThresholdError, run_thresholds, select_lcb, wilson_low
 from orchestrator.training import trial_specs
@@ -332,9 +333,11 @@ def test_claims_have_verdicts_that_follow_their_tests():
             stat("epinet-ensemble:success_rate", 0.001),  # the weakest comparison decides
         ]
     )
-    from orchestrator.report_replicates import Pooled
+    from core.pooled import Pooled
 
-    out = claims(Pooled(rows), ["random", "ensemble", "epinet"], {}, 2000).set_index("claim")
+    out = claims(
+        Pooled(rows), ["random", "ensemble", "epinet"], {}, 2000, EquivalenceMargins()
+    ).set_index("claim")
     assert out.loc["Querying accuracy: Epinet > Deep ensemble", "verdict"] == "supported"
     assert out.loc["Querying accuracy: Deep ensemble > Random", "verdict"] == "refuted"
     # No difference, and a 90% CI of +-2 points inside the 5-point margin: equivalent.
@@ -343,8 +346,6 @@ def test_claims_have_verdicts_that_follow_their_tests():
     assert highest.stat == "epinet-ensemble:success_rate" and highest.verdict == "inconclusive"
     assert not out.loc["Querying accuracy: Epinet > Deep ensemble", "provisional"]
     # A 1-point margin for that claim alone (a per-claim override): no longer equivalent.
-    from orchestrator.config import EquivalenceMargins
-
     strict = EquivalenceMargins(claims={"accuracy_epinet_random": 0.01})
     out = claims(Pooled(rows), ["random", "ensemble", "epinet"], {}, 2000, strict)
     row = out.set_index("claim").loc["Querying accuracy: Epinet > Random"]
@@ -365,15 +366,9 @@ def interval_row(key: str, value: float, spread: float, r: int = 6) -> dict:
 
 
 def test_claims_say_what_they_rule_out():
-    from orchestrator.report.common import table
-    from orchestrator.report.sections.claims import PAPER
-    from orchestrator.report_replicates import (
-        CLAIM_COLUMNS,
-        PAPER_QUERIES_EFFECT_UNREGULARISED,
-        Pooled,
-        claims_table,
-        rules_out,
-    )
+    from core.claims import CLAIM_COLUMNS, PAPER_QUERIES_EFFECT_UNREGULARISED
+    from core.pooled import Pooled
+    from orchestrator.report.sections.claims import PAPER, claims_table, rules_out
 
     rows = pd.DataFrame(
         [
@@ -383,7 +378,7 @@ def test_claims_say_what_they_rule_out():
             interval_row("epinet-ensemble:querying_accuracy", 0.15, 2.5e-3, r=3),
         ]
     )
-    out = claims(Pooled(rows), ["ensemble", "epinet"], PAPER, 2000)
+    out = claims(Pooled(rows), ["ensemble", "epinet"], PAPER, 2000, EquivalenceMargins())
     assert list(out.columns) == list(CLAIM_COLUMNS)
     by = out.set_index("key")
     hurt = by.loc["table2_unregularised_hurt"]
@@ -409,5 +404,5 @@ def test_claims_say_what_they_rule_out():
     # The printed table carries the three cells.
     size, allowed, equivalence = rules_out(hurt)
     assert size == "**refuted**" and allowed.endswith(" pts") and "90% CI" in equivalence
-    text = claims_table(out, table, {})
+    text = claims_table(out, {})
     assert "**equivalent**" in text and "The paper's size" in text and "**refuted**" in text

@@ -6,8 +6,8 @@ import pandas as pd
 
 from core import metrics
 from core.arms import AGENT_ALONE
-from orchestrator.report_payoff import PAPER_BAND, goal_lines, payoff_figure
-from orchestrator.report_replicates import Pooled
+from core.pooled import Pooled
+from orchestrator.report.sections.payoff import PAPER_BAND, goal_lines, payoff_figure
 
 
 def pooled(queries: float) -> Pooled:
@@ -55,7 +55,7 @@ def test_the_figure_shades_the_study_s_query_band(tmp_path):
 
 
 def test_help_value_is_paired_with_its_rivals_under_the_same_hand_over_rule():
-    from orchestrator.report_payoff import help_value_pairs
+    from core.pooled import help_value_pairs
 
     names = ["entropy", "risk_hazard", "help_value", "entropy+safe", "help_value+safe", "risk"]
     assert help_value_pairs(names) == [

@@ -218,7 +218,9 @@ def test_a_study_stopped_in_its_second_round_resumes_with_nothing_trained_or_wri
 
 
 def test_sequential_claims_spend_the_error_over_the_looks_and_say_where_they_were_decided():
-    from orchestrator.report_replicates import Looks, Pooled, claims
+    from core.claims import Looks, claims
+    from core.pooled import Pooled
+    from orchestrator.config import EquivalenceMargins
 
     methods = ["random", "ensemble", "epinet"]
     strong, moderate = "epinet-ensemble:querying_accuracy", "ensemble-random:querying_accuracy"
@@ -232,9 +234,9 @@ def test_sequential_claims_spend_the_error_over_the_looks_and_say_where_they_wer
         ]))  # fmt: skip
 
     first = look(3, 4e-5)
-    fixed = claims(first, methods, {}, 2000).set_index("claim")
+    fixed = claims(first, methods, {}, 2000, EquivalenceMargins()).set_index("claim")
     design = Looks((first,), (3,), 12, "obrien_fleming", False)
-    seq = claims(first, methods, {}, 2000, looks=design).set_index("claim")
+    seq = claims(first, methods, {}, 2000, EquivalenceMargins(), looks=design).set_index("claim")
     a = "Querying accuracy: Epinet > Deep ensemble"
     b = "Querying accuracy: Deep ensemble > Random"
     c = "Querying accuracy: Epinet > Random"
@@ -247,7 +249,7 @@ def test_sequential_claims_spend_the_error_over_the_looks_and_say_where_they_wer
     assert seq.loc[b, "nominal_level"] < 1e-5 and np.isnan(seq.loc[b, "decided_at"])
     second, later = look(5, 1e-4), look(7, 1e-5)  # b: p ~ 0.004 at 5, tiny at 7
     design = Looks((first, second, later), (3, 5, 7), 12, "obrien_fleming", False)
-    seq = claims(later, methods, {}, 2000, looks=design).set_index("claim")
+    seq = claims(later, methods, {}, 2000, EquivalenceMargins(), looks=design).set_index("claim")
     assert seq.loc[a, "verdict"] == "supported" and seq.loc[a, "decided_at"] == 5
     assert seq.loc[b, "verdict"] == "supported" and seq.loc[b, "decided_at"] == 7
     assert seq.loc[b, "p_value"] < seq.loc[b, "nominal_level"]

@@ -10,7 +10,7 @@ import pandas as pd
 import pytest
 import yaml
 
-from orchestrator import report_replicates as rr
+from core.claims import CLAIM_COLUMNS
 from orchestrator import suite as suite_mod
 from orchestrator.cli import ConfigError, load_suite
 from tests.orchestrator.helpers import hilq
@@ -171,7 +171,7 @@ def test_a_suite_runs_its_studies_and_reports_each_study_s_claims(tmp_path):
     storage = tmp_path / "results"
     folder = storage / "suite_t"
     table = pd.read_parquet(folder / suite_mod.FILE)
-    assert list(table.columns) == ["study", "env", "condition", *rr.CLAIM_COLUMNS]
+    assert list(table.columns) == ["study", "env", "condition", *CLAIM_COLUMNS]
     for study, conditions in (("sa", {"train", "more_lava"}), ("sb", {"train", "s7"})):
         own = pd.read_parquet(storage / study / "report" / suite_mod.FILE)
         mine = table[table.study == study].drop(columns=["study", "env"]).reset_index(drop=True)

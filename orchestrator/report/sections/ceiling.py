@@ -13,11 +13,11 @@ from dataclasses import dataclass
 import numpy as np
 import pandas as pd
 
-from core import ceiling, metrics
+from core import ceiling, metrics, pooled
 from core.arms import AGENT_ALONE, HANDOVER_SEP
-from orchestrator import report_payoff as rp
-from orchestrator.report.common import REPLICATE_LABELS, table
+from orchestrator.report.common import labels, table
 from orchestrator.report.data import StudyData, StudyDataError
+from orchestrator.report.plots import arm_styles, legend_beside
 from orchestrator.report.writer import ReportWriter
 
 CEILING_COLUMNS = (
@@ -115,14 +115,14 @@ def _spread(values: pd.Series, fmt) -> str:
     return f"{fmt(v.mean())} ({fmt(v.min())} to {fmt(v.max())})"
 
 
-def ceiling_table(reps: list[ReplicateCeiling]) -> str:
+def ceiling_table(reps: list[ReplicateCeiling], names_of: dict[str, str]) -> str:
     """One row per name: its operating point and its share of the ceiling, over replicates."""
     frame = pd.concat([r.rows for r in reps], ignore_index=True)
     rows = []
     for name, g in frame.groupby("name", sort=False):
         base, _, rule = str(name).partition(HANDOVER_SEP)
         rows.append([
-            REPLICATE_LABELS.get(base, base), rule or "default", _spread(g["success"], _points),
+            names_of.get(base, base), rule or "default", _spread(g["success"], _points),
             _spread(g["switches"], lambda v: f"{v:.3f}"),
             _spread(g["ceiling_at_switches"], _points),
             _spread(g["share_at_switches"], _share),
@@ -138,7 +138,7 @@ def ceiling_table(reps: list[ReplicateCeiling]) -> str:
     return table(header, rows)
 
 
-def ceiling_figure(reps: list[ReplicateCeiling], save) -> None:
+def ceiling_figure(reps: list[ReplicateCeiling], names_of: dict[str, str], save) -> None:
     """`ceiling.png`: success against switches and against expert steps per episode, each
     replicate's ceiling as a line and each method's test arm as a point."""
     import matplotlib
@@ -157,7 +157,7 @@ def ceiling_figure(reps: list[ReplicateCeiling], save) -> None:
             label = "ceiling (one switch per episode)" if rep is reps[0] and ax is axes[0] else None
             ax.plot(budgets[key], curves[key](rep.rescues, budgets[key]), color="0.3", lw=1,
                     label=label)  # fmt: skip
-    styles = rp.arm_styles(frame["name"], REPLICATE_LABELS)
+    styles = arm_styles(frame["name"], names_of)
     for name, g in frame.groupby("name", sort=False):
         st = styles[str(name)]
         for ax, key in zip(axes, budgets, strict=True):
@@ -166,7 +166,7 @@ def ceiling_figure(reps: list[ReplicateCeiling], save) -> None:
     axes[0].set_xlabel("switches (queries) per episode")
     axes[1].set_xlabel("expert steps per episode")
     axes[0].set_ylabel("success rate (test; a point per replicate)")
-    rp.legend_beside(fig)
+    legend_beside(fig)
     save(fig)
 
 
@@ -174,13 +174,14 @@ def render(data: StudyData, out: ReportWriter) -> list[str]:
     """The ceiling table and figure, and `ceiling.parquet`; nothing without hindsight rows."""
     if data.help is None:
         return []
-    names = rp.payoff_names(data.arms, data.cfg.methods)
+    names = pooled.payoff_names(data.arms, data.cfg.methods)
     names += ["random"] if "random" in data.cfg.methods else []
     reps = replicate_ceilings(data, names)
     if not reps:
         return []
     out.table("ceiling.parquet", pd.concat([r.rows for r in reps], ignore_index=True))
-    ceiling_figure(reps, lambda fig: out.figure("ceiling.png", fig))
+    names_of = labels(data.env)
+    ceiling_figure(reps, names_of, lambda fig: out.figure("ceiling.png", fig))
     n = sorted({r.rescues.n for r in reps})
     rescuable = ", ".join(f"{100 * r.rescues.rescuable / r.rescues.n:.1f}%" for r in reps)
     alone = ", ".join(_points(r.rescues.base) for r in reps)
@@ -201,6 +202,6 @@ def render(data: StudyData, out: ReportWriter) -> list[str]:
         "max); no interval: the share divides two differences measured on the same episodes. "
         "Numbers in `ceiling.parquet`.",
         "",
-        ceiling_table(reps),
+        ceiling_table(reps, names_of),
         "",
     ]

@@ -1,29 +1,29 @@
-"""The paper's claims, Table 1 and Table 2 pooled over replicates, per-replicate rows, paired
-differences and threshold carry-over; `pooled.parquet` and `claims.parquet` hold their numbers."""
+"""The paper's claims, tested on the pooled statistics (`core.claims`), and a sequential study's
+looks; `claims.parquet` (and `looks.parquet`) hold their numbers. The pooled tables after it
+are the `replicates` section's."""
 
 from __future__ import annotations
 
 import dataclasses
 from dataclasses import dataclass
 
+import numpy as np
 import pandas as pd
 
-from core import metrics, replicated
-from core.arms import AGENT_ALONE
-from orchestrator import report_replicates as rr
+from core import claims as core_claims
+from core import metrics, pooled, replicated
 from orchestrator import rounds
-from orchestrator.report.common import PAPER_TABLE1, PAPER_TABLE2, REPLICATE_LABELS, table
-from orchestrator.report.data import StudyData, chosen_validation_arms
+from orchestrator.report.common import PAPER_TABLE1, labels, p_text, table, verdict_text
+from orchestrator.report.data import StudyData
 from orchestrator.report.writer import ReportWriter
 
-
-def summary_agent(summary: pd.DataFrame, arms: dict[str, str]) -> str:
-    """The acting agent of one replicate's arms (its agent-alone arm's `agent`)."""
-    hit = summary[summary["arm"] == arms.get(AGENT_ALONE, "")]
-    return str(hit["agent"].iloc[0]) if len(hit) else "?"
-
-
 PAPER = {f"{m}:{k}": v for m, row in PAPER_TABLE1.items() for k, v in row.items()}
+# What a study needs for any claim of the paper (`core.claims.paper_claims`).
+NO_CLAIMS = (
+    "No claim of the paper can be tested with this study's methods: they need `epinet`, or "
+    "two of `random`, `ensemble` and `epinet` (querying accuracy and terminal-state avoidance "
+    "compare those pairs; the success claims are epinet's)."
+)
 
 
 @dataclass(frozen=True)
@@ -31,35 +31,35 @@ class Claims:
     """The pooled statistics of one test condition's rows and the claims read off them."""
 
     names: list[str]  # the replicated names with test rows (methods, then ensemble_with_actor)
-    pairs: list[tuple[str, str]]  # the paired differences
-    pooled: rr.Pooled
-    claims: pd.DataFrame  # rr.claims: one row per claim of the paper
-    looks: rr.Looks | None = None  # a sequential study's looks (the pooled numbers at each)
+    pairs: list[tuple[str, str, str]]  # the paired differences
+    pooled: pooled.Pooled
+    claims: pd.DataFrame  # core.claims.claims: one row per claim of the paper
+    looks: core_claims.Looks | None = None  # a sequential study's looks (the numbers at each)
 
 
 def claims_of(data: StudyData) -> Claims:
-    """The claims of `data`'s test rows (`rr` computes them; once per report)."""
+    """The claims of `data`'s test rows (`core.claims` computes them; once per report)."""
     if "claims" in data.memo:
         return data.memo["claims"]
     cfg, arms = data.cfg, data.arms
-    names = rr.names_in(arms, cfg.methods)
-    pairs = rr.difference_pairs([m for m in cfg.methods if m in names], names)
-    n, seed = cfg.report.bootstrap, cfg.report.seed
-    wanted = [*names, *rr.reference_names(arms)]
+    names = pooled.names_in(arms, cfg.methods)
+    pairs = pooled.difference_pairs([m for m in cfg.methods if m in names], names)
+    n, seed, margins = cfg.report.bootstrap, cfg.report.seed, cfg.report.equivalence
+    wanted = [*names, *pooled.reference_names(arms)]
     looks = study_looks(data)
     if looks is None:
-        pooled = rr.pooled_statistics(data.per_ep, arms, wanted, pairs, n, seed)
-        found = rr.claims(pooled, names, PAPER, n, cfg.report.equivalence)
+        at = pooled.pooled_statistics(data.per_ep, arms, wanted, pairs, n, seed)
+        found = core_claims.claims(at, names, PAPER, n, margins)
     else:  # a sequential study: every look's numbers from the rows, the error spent over them
-        at = rr.pooled_looks(data.per_ep, arms, wanted, pairs, n, seed, looks.replicates)
-        looks = dataclasses.replace(looks, pooled=tuple(at))
-        pooled = at[-1]
-        found = rr.claims(pooled, names, PAPER, n, cfg.report.equivalence, looks)
-    data.memo["claims"] = Claims(names, pairs, pooled, found, looks)
+        each = pooled.pooled_looks(data.per_ep, arms, wanted, pairs, n, seed, looks.replicates)
+        looks = dataclasses.replace(looks, pooled=tuple(each))
+        at = each[-1]
+        found = core_claims.claims(at, names, PAPER, n, margins, looks)
+    data.memo["claims"] = Claims(names, pairs, at, found, looks)
     return data.memo["claims"]
 
 
-def study_looks(data: StudyData) -> rr.Looks | None:
+def study_looks(data: StudyData) -> core_claims.Looks | None:
     """A sequential study's looks up to its current replicates (None for a fixed design):
     the latest is final at `max` or once training passed the agent-hour budget."""
     rep = data.cfg.replicates
@@ -70,7 +70,105 @@ def study_looks(data: StudyData) -> rr.Looks | None:
     looks = (*(r for r in rounds.schedule(rep) if r < n), n)
     budget = until.max_agent_hours
     final = n >= until.max or (budget is not None and rounds.agent_hours(data.root) >= budget)
-    return rr.Looks((), looks, until.max, until.spending, final)
+    return core_claims.Looks((), looks, until.max, until.spending, final)
+
+
+def rules_out(r: object) -> tuple[str, str, str]:
+    """A claim's (paper's size, largest effect allowed, equivalence) cells."""
+    _, _, metric = str(r.stat).partition(":")
+
+    def pts(x: float, signed: bool = True) -> str:
+        return metrics.format_value(metric, x, points=True, signed=signed, decimals=2)
+
+    if r.reason or not np.isfinite(r.paper_effect) or not np.isfinite(r.ci_low):
+        size = "n/a"
+    else:
+        size = "**refuted**" if r.paper_size_refuted else "within our CI"
+    allowed = f"{pts(r.largest_allowed)} pts" if np.isfinite(r.largest_allowed) else "n/a"
+    margin = f"±{pts(r.equivalence_margin, signed=False)} pts"
+    if r.reason or not np.isfinite(r.ci90_low):
+        equivalence = f"{margin}: n/a"
+    else:
+        interval = f"[{pts(r.ci90_low)}, {pts(r.ci90_high)}]"
+        p = f"{p_text(r.p_equivalence)} ({p_text(r.p_equivalence_holm)})"
+        equivalence = f"{margin}: 90% CI {interval}, p {p}"
+    return size, allowed, equivalence
+
+
+def claims_table(frame: pd.DataFrame, labels: dict[str, str]) -> str:
+    """The claims as markdown; a claim over several comparisons names the one that decided."""
+    rows = []
+    for r in frame.itertuples(index=False):
+        pair, _, metric = r.stat.partition(":")
+        a, _, b = pair.partition("-")
+        shown = metrics.format_interval(
+            metric,
+            r.value,
+            r.ci_low,
+            r.ci_high,
+            points=True,
+            signed=True,
+            decimals=2,
+            suffix=" pts",
+        )
+        if r.n_comparisons > 1:
+            shown += f" (decided by {labels.get(a, a)} - {labels.get(b, b)})"
+        sequential_row = np.isfinite(r.nominal_level) or np.isfinite(r.decided_at)
+        if sequential_row:  # the threshold its look's spent error sets, where it was decided
+            p_cell = f"{p_text(r.p_value)} (< {p_text(r.nominal_level)})"
+            at = f" (decided at {r.decided_at:.0f})" if np.isfinite(r.decided_at) else ""
+        else:
+            p_cell, at = f"{p_text(r.p_value)} ({p_text(r.p_holm)})", ""
+        rows.append(
+            [
+                r.claim,
+                r.paper,
+                shown,
+                p_cell,
+                f"{r.n_replicates}{at}",
+                verdict_text(r.verdict, bool(r.provisional), r.reason),
+                *rules_out(r),
+            ]
+        )
+    sequential_table = bool(
+        len(frame) and (frame["nominal_level"].notna() | frame["decided_at"].notna()).any()
+    )
+    header = [
+        "Claim of the paper",
+        "Paper",
+        "Ours: paired difference (95% CI)",
+        "p (its look's threshold)" if sequential_table else "p (Holm over the claims)",
+        "Replicates",
+        "Verdict",
+        "The paper's size",
+        "Largest effect allowed",
+        "Equivalence margin: TOST (Holm)",
+    ]
+    return table(header, rows)
+
+
+def looks_table(rows: pd.DataFrame, claims_frame: pd.DataFrame) -> str:
+    """The claims' 95% intervals at each look (points), and where each was decided."""
+    reps = sorted(set(rows["replicates"]))
+    header = ["Claim", *[f"R = {r}" for r in reps], "Verdict"]
+    body = []
+    for c in claims_frame.itertuples(index=False):
+        cells = []
+        metric = c.stat.partition(":")[2]
+        for r in reps:
+            hit = rows[(rows["key"] == c.key) & (rows["replicates"] == r)]
+            if hit.empty:
+                cells.append("n/a")
+                continue
+            h = hit.iloc[0]
+            cells.append(
+                metrics.format_interval(
+                    metric, h.value, h.ci_low, h.ci_high, points=True, signed=True, decimals=2
+                )
+            )
+        at = f" at R = {c.decided_at:.0f}" if np.isfinite(c.decided_at) else ""
+        body.append([c.claim, *cells, f"{c.verdict}{at}"])
+    return table(header, body)
 
 
 def looks_section(data: StudyData, found: Claims, out: ReportWriter) -> list[str]:
@@ -81,7 +179,9 @@ def looks_section(data: StudyData, found: Claims, out: ReportWriter) -> list[str
         return []
     cfg = data.cfg
     until = cfg.replicates.until_decided
-    rows = rr.look_rows(looks, found.names, PAPER, cfg.report.bootstrap)
+    rows = core_claims.look_rows(
+        looks, found.names, PAPER, cfg.report.bootstrap, cfg.report.equivalence
+    )
     out.table("looks.parquet", rows)
     state = rounds.read(data.root, cfg.replicates)
     stopped = state.stopped or ("this is the last look" if looks.final else "the study goes on")
@@ -100,53 +200,24 @@ def looks_section(data: StudyData, found: Claims, out: ReportWriter) -> list[str
         "table shows the latest interval. Each look's numbers are recomputed from the rows "
         "of its first R replicates (`looks.parquet`).",
         "",
-        rr.looks_table(rows, found.claims, table),
+        looks_table(rows, found.claims),
         "",
     ]
 
 
 def render(data: StudyData, out: ReportWriter) -> list[str]:
-    """The claims section and the pooled tables after it."""
-    cfg, summary, grid, arms, per_ep = data.cfg, data.summary, data.grid, data.arms, data.per_ep
+    """The claims section (one sentence where no claim is testable), then the looks."""
     found = claims_of(data)
-    names, pairs, pooled, claims = found.names, found.pairs, found.pooled, found.claims
-    n, seed, paper = cfg.report.bootstrap, cfg.report.seed, PAPER
-    metric = rr.RULE_METRIC[cfg.thresholds.rule]
-    carried, carry_arms = rr.carry_over_arms(grid, arms)
-    carry, lacking = None, []
-    if carried and data.validation is not None:  # load read them for exactly these arms
-        validation = data.validation
-        lacking = sorted(set(chosen_validation_arms(carry_arms)) - set(validation["arm"]))
-        if not lacking:
-            both = pd.concat([per_ep, validation], ignore_index=True)
-            stat = rr.carry_over_stat(carried, metric)
-            rows = replicated.hierarchical(both, carry_arms, stat, n_resamples=n, seed=seed)
-            carry = rows.iloc[0]  # the one statistic
-    saved = pooled.rows if carry is None else pd.concat([pooled.rows, carry.to_frame().T])
-    out.table("pooled.parquet", saved)
-    out.table("claims.parquet", claims)
-    labels = REPLICATE_LABELS
-    reps = ", ".join(f"{r}: `{summary_agent(summary, m)}`" for r, m in arms.items())
-    if lacking:
-        carry_text = f"No carry-over: the chosen arms {lacking} have no validation rows."
-    elif carry is None:
-        carry_text = "(no thresholds stage output)"
-    else:
-        percent = metrics.metric_def(metric).unit == metrics.PERCENT  # a difference in points
-        carry_text = (
-            f"Mean (validation - test) {metric.replace('_', ' ')} over the "
-            f"{len(carried)} tuned arms of each replicate ({', '.join(carried)}), the metric "
-            f"rule `{cfg.thresholds.rule}` chose tau by: "
-            f"{rr.ci_text(metric, carry, signed=percent)}"
-            f"{' points' if percent else ''} (95% CI, "
-            f"{rr.p_clause(carry.p_value)}; the validation and test episodes resampled apart). "
-            "Positive: validation promised more than the test gave (the winner's curse of "
-            "picking the best tau on the validation episodes)."
-        )
+    out.table("claims.parquet", found.claims)
+    if found.claims.empty:
+        return ["## The paper's claims", "", NO_CLAIMS, "", *looks_section(data, found, out)]
+    n = data.cfg.report.bootstrap
+    reps = ", ".join(f"{r}: `{pooled.acting_agent(data.summary, m)}`" for r, m in data.arms.items())
     return [
         "## The paper's claims",
         "",
-        f"{len(arms)} replicate(s) (acting agent {reps}; `{cfg.replicates.mode}`). Each claim "
+        f"{len(data.arms)} replicate(s) (acting agent {reps}; `{data.cfg.replicates.mode}`). "
+        "Each claim "
         "is a paired difference on the same test episodes within a replicate, averaged over "
         "the replicates. Its 95% CI adds two parts in quadrature: the spread of the replicate "
         "values (Student's t, R - 1 degrees of freedom) and the part of the episode error all "
@@ -168,44 +239,7 @@ def render(data: StudyData, out: ReportWriter) -> list[str]:
         "in `claims.parquet`, `pooled.parquet`; `hilq plan` reads the first to say how many "
         "replicates each claim needs.",
         "",
-        rr.claims_table(claims, table, labels),
+        claims_table(found.claims, labels(data.env)),
         "",
         *looks_section(data, found, out),
-        "## Table 1 over replicates (test split)",
-        "",
-        "Mean over replicates of each replicate's figure [95% CI, as above].",
-        "",
-        rr.pooled_table1(pooled, [*names, *rr.reference_names(arms)], labels, paper, table),
-        "",
-        rr.DEGENERATE_NOTE,
-        "",
-        "Querying accuracy per replicate:",
-        "",
-        rr.per_replicate_table(
-            summary, arms, [*names, AGENT_ALONE], metrics.QUERYING_ACCURACY, labels, table
-        ),
-        "",
-        "Success rate per replicate:",
-        "",
-        rr.per_replicate_table(
-            summary, arms, [*names, AGENT_ALONE], metrics.SUCCESS_RATE, labels, table
-        ),
-        "",
-        "## Table 2 over replicates (test split)",
-        "",
-        "Each replicate's unregularised agent is its own training run (`train.unregularized`).",
-        "",
-        rr.table2_pooled(pooled, PAPER_TABLE2, table),
-        "",
-        "## Paired differences (test split, points)",
-        "",
-        rr.differences_table(pooled, pairs, labels, table),
-        "",
-        "## Do the chosen thresholds carry over?",
-        "",
-        f"Rule `{cfg.thresholds.rule}`, {cfg.thresholds.episodes} validation episodes per tau. "
-        + carry_text,
-        "",
-        rr.carry_over_table(grid, summary, labels, table, metric),
-        "",
     ]

@@ -5,26 +5,26 @@ from __future__ import annotations
 
 import pandas as pd
 
+from core import claims as core_claims
 from core import metrics, replicated, results
-from orchestrator import report_replicates as rr
 from orchestrator.report.common import table
 from orchestrator.report.data import StudyData
-from orchestrator.report.sections import claims, header, table1, table2
+from orchestrator.report.sections import claims, header, replicates, table1, table2
 from orchestrator.report.writer import ReportWriter
 
 TRAINING = results.TRAINING_CONDITION  # the column of training's own env (no condition is it)
 # A condition's report: what its test rows alone decide (the thresholds, the learning curves,
 # hindsight and the console are training's env's, in the main report).
-SUB_SECTIONS = (header, claims, table1, table2)
+SUB_SECTIONS = (header, claims, replicates, table1, table2)
 FILE = "claims_by_condition.parquet"
 NO_CLAIMS = "No claim of the paper can be tested with this study's methods."
 
 
 def by_condition(found: dict[str, claims.Claims]) -> pd.DataFrame:
-    """One row per (condition, claim): `rr.claims`' columns and the condition's name."""
+    """One row per (condition, claim): `core.claims.claims`' columns and the condition's name."""
     frames = [c.claims.assign(condition=name) for name, c in found.items()]
     frame = pd.concat(frames, ignore_index=True)
-    return frame[["condition", *rr.CLAIM_COLUMNS]]
+    return frame[["condition", *core_claims.CLAIM_COLUMNS]]
 
 
 def cell(row: pd.Series) -> str:

@@ -5,10 +5,10 @@ from __future__ import annotations
 import numpy as np
 import pandas as pd
 
-from orchestrator.report.common import METHOD_LABELS
+from orchestrator.report.common import labels
 from orchestrator.report.data import StudyData
+from orchestrator.report.plots import arm_styles, first_replicate, legend_beside
 from orchestrator.report.writer import ReportWriter
-from orchestrator.report_payoff import arm_styles, first_replicate, legend_beside
 
 
 def write_figures(
@@ -17,6 +17,7 @@ def write_figures(
     grid: pd.DataFrame | None,
     curves: pd.DataFrame | None,
     methods: list[str],
+    names_of: dict[str, str],
 ) -> list[str]:
     """Uncertainty histograms, success/avoidance vs query rate, learning curves (PNG)."""
     import matplotlib
@@ -31,7 +32,7 @@ def write_figures(
             s = steps.loc[steps["arm"] == m, "score"].to_numpy()
             s = s[np.isfinite(s)]
             ax.hist(s, bins=10, color="tab:blue")
-            ax.set_title(f"{METHOD_LABELS.get(m, m)} (n={len(s)})")
+            ax.set_title(f"{names_of.get(m, m)} (n={len(s)})")
             ax.set_xlabel("uncertainty score")
         axes[0][0].set_ylabel("steps")
         fig.tight_layout()
@@ -39,7 +40,7 @@ def write_figures(
 
     if grid is not None:
         rows = first_replicate(grid[grid["phase"].isin(["grid", "refine"])])
-        styles = arm_styles(rows["name"], METHOD_LABELS)
+        styles = arm_styles(rows["name"], names_of)
         fig, axes = plt.subplots(1, 2, figsize=(12, 3.8))
         for m, g in rows.groupby("name"):
             g, st = g.sort_values("queries_per_episode"), styles[str(m)]
@@ -70,6 +71,7 @@ def write_figures(
 
 def render(data: StudyData, out: ReportWriter) -> list[str]:
     """This section's figures, then those earlier sections wrote (the pay-off figure), linked."""
-    made = write_figures(out, data.steps, data.grid, data.curves, data.methods)
+    names_of = labels(data.env, with_actor=False)
+    made = write_figures(out, data.steps, data.grid, data.curves, data.methods, names_of)
     earlier = [name for name in out.figures if name not in made]
     return ["## Figures", "", *[f"![{name}]({name})" for name in [*made, *earlier]], ""]

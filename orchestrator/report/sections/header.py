@@ -2,8 +2,8 @@
 
 from __future__ import annotations
 
+from core.pooled import with_replicate_columns
 from envs.registry import DEFAULT_ENV_ID
-from orchestrator import report_replicates as rr
 from orchestrator.report.data import StudyData
 from orchestrator.report.writer import ReportWriter
 
@@ -37,7 +37,7 @@ def brackets(n_resamples: int) -> str:
 def render(data: StudyData, out: ReportWriter) -> list[str]:
     """The title, the test episodes and expert, and the bootstrap behind the brackets."""
     cfg, summary = data.cfg, data.summary
-    out.table(data.paths.metrics.name, rr.with_replicate_columns(summary))
+    out.table(data.paths.metrics.name, with_replicate_columns(summary))
     n_test = int(summary.loc[summary.metric == "success_rate", "n_episodes"].max())
     handover = cfg.evaluation.loop().handover_rule().label()
     env = []  # the paper's HazardGrid goes unnamed (the reports of studies before env ids)

@@ -5,12 +5,12 @@ from __future__ import annotations
 import pandas as pd
 
 from core import metrics
-from orchestrator.report.common import METHOD_LABELS, by_arm, cell, table
+from orchestrator.report.common import by_arm, cell, labels, table
 from orchestrator.report.data import StudyData
 from orchestrator.report.writer import ReportWriter
 
 
-def ranking_table(summary: pd.DataFrame, methods: list[str]) -> str:
+def ranking_table(summary: pd.DataFrame, methods: list[str], names_of: dict[str, str]) -> str:
     """Threshold-free quality of each score: AUROC / AUPRC for two labels."""
     by = by_arm(summary)
     names = (
@@ -20,7 +20,7 @@ def ranking_table(summary: pd.DataFrame, methods: list[str]) -> str:
         metrics.AUPRC_WOULD_TERMINATE,
     )
     rows = [
-        [METHOD_LABELS.get(m, m), *[cell(by[(m, n)]) if (m, n) in by else "n/a" for n in names]]
+        [names_of.get(m, m), *[cell(by[(m, n)]) if (m, n) in by else "n/a" for n in names]]
         for m in methods
     ]
     return table(["Method", *[metrics.metric_def(n).label for n in names]], rows)
@@ -34,6 +34,6 @@ def render(data: StudyData, out: ReportWriter) -> list[str]:
         "Over all test steps, queried or not (shadow labels: the oracle's optimal set and "
         "`would_terminate` of the intended action).",
         "",
-        ranking_table(data.summary, data.methods),
+        ranking_table(data.summary, data.methods, labels(data.env, with_actor=False)),
         "",
     ]

@@ -5,19 +5,19 @@ from __future__ import annotations
 import pandas as pd
 
 from core import metrics
-from orchestrator.report.common import METHOD_LABELS, table
+from orchestrator.report.common import labels, table
 from orchestrator.report.data import StudyData
 from orchestrator.report.writer import ReportWriter
 
 
-def thresholds_table(grid: pd.DataFrame | None) -> str:
+def thresholds_table(grid: pd.DataFrame | None, names_of: dict[str, str]) -> str:
     """The chosen tau of each method with its validation query rate and accuracy."""
     if grid is None:
         return "(no thresholds stage output)"
     chosen = grid[grid["selected"]]
     rows = [
         [
-            METHOD_LABELS.get(r.name, r.name),
+            names_of.get(r.name, r.name),
             f"{r.tau:.4g}",
             r.arm,
             metrics.format_value(metrics.QUERIES_PER_EPISODE, r.queries_per_episode),
@@ -37,6 +37,6 @@ def render(data: StudyData, out: ReportWriter) -> list[str]:
         "",
         f"Rule: `{data.cfg.thresholds.rule}`.",
         "",
-        thresholds_table(data.grid),
+        thresholds_table(data.grid, labels(data.env, with_actor=False)),
         "",
     ]
