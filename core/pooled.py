@@ -108,30 +108,19 @@ def pooled_statistics(
     n_resamples: int,
     seed: int,
     metric_names: Sequence[str] = METRICS,
-) -> Pooled:
-    """Pooled rates (`metric_names`) of `names` and differences `pairs`, each over the
-    replicates that have all of its arms."""
-    return _pooled([
-        replicated.hierarchical(per_ep, present, stats, n_resamples=n_resamples, seed=seed)
-        for stats, present in _stats_present(arms, names, pairs, metric_names)
-    ])  # fmt: skip
-
-
-def pooled_looks(
-    per_ep: pd.DataFrame,
-    arms: Arms,
-    names: list[str],
-    pairs: list[tuple[str, str, str]],
-    n_resamples: int,
-    seed: int,
-    looks: Sequence[int],
-    metric_names: Sequence[str] = METRICS,
+    looks: Sequence[int] | None = None,
 ) -> list[Pooled]:
-    """`pooled_statistics` of the first looks[k] replicates for each k, one bootstrap per
-    statistic for all looks (`core.replicated.hierarchical_looks`): the numbers each look's
-    report gave, recomputed from the rows."""
-    frames: list[list[pd.DataFrame]] = [[] for _ in looks]
+    """Pooled rates (`metric_names`) of `names` and differences `pairs`, each over the
+    replicates that have all of its arms: one `Pooled` of every replicate (`looks` None), or
+    one per look, of the first looks[k] replicates, one bootstrap per statistic for all looks
+    (`core.replicated.hierarchical_looks`): the numbers each look's report gave."""
+    frames: list[list[pd.DataFrame]] = [[] for _ in range(1 if looks is None else len(looks))]
     for stats, present in _stats_present(arms, names, pairs, metric_names):
+        if looks is None:
+            frames[0].append(replicated.hierarchical(
+                per_ep, present, stats, n_resamples=n_resamples, seed=seed
+            ))  # fmt: skip
+            continue
         counts = [sum(1 for r in present if r < n) for n in looks]
         wanted = sorted({c for c in counts if c > 0})
         if not wanted:
@@ -140,9 +129,7 @@ def pooled_looks(
             per_ep, present, stats, wanted, n_resamples=n_resamples, seed=seed
         )
         by_count = dict(zip(wanted, rows, strict=True))
-        for k, c in enumerate(counts):
-            if c:
-                frames[k].append(by_count[c])
+        frames = [[*f, by_count[c]] if c else f for f, c in zip(frames, counts, strict=True)]
     return [_pooled(f) for f in frames]
 
 

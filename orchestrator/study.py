@@ -1,4 +1,5 @@
-"""A whole study in five resumable stages: train -> fit -> thresholds -> evaluate -> report.
+"""A whole study in six resumable stages (`orchestrator.stages`): train -> fit -> thresholds ->
+evaluate -> hindsight -> report; hindsight does nothing with `hindsight.episodes: 0`.
 
 Every stage writes under `<storage>/<study>/<stage>/` and marks completion (`_DONE`, with its
 wall time) only after its outputs are fully written, so rerunning the same command after an

@@ -143,6 +143,9 @@ def test_a_condition_s_report_is_recomputed_from_its_own_rows(minimal):
     main = (root / "report" / "report.md").read_text()
     assert "## The paper's claims by test condition" in main
     assert conditions.NO_CLAIMS in main  # random and entropy: no claim of the paper
+    # The claims section says so in one sentence too, with no empty table under it.
+    section = main.split("## The paper's claims\n")[1].split("\n## ")[0]
+    assert section.strip() == conditions.NO_CLAIMS and "| Claim of the paper" not in main
     assert "`more_lava`: `HILQ/HazardGrid-7x7-v0` (n_lava=4)" in main
 
 

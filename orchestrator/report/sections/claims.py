@@ -48,10 +48,12 @@ def claims_of(data: StudyData) -> Claims:
     wanted = [*names, *pooled.reference_names(arms)]
     looks = study_looks(data)
     if looks is None:
-        at = pooled.pooled_statistics(data.per_ep, arms, wanted, pairs, n, seed)
+        (at,) = pooled.pooled_statistics(data.per_ep, arms, wanted, pairs, n, seed)
         found = core_claims.claims(at, names, PAPER, n, margins)
     else:  # a sequential study: every look's numbers from the rows, the error spent over them
-        each = pooled.pooled_looks(data.per_ep, arms, wanted, pairs, n, seed, looks.replicates)
+        each = pooled.pooled_statistics(
+            data.per_ep, arms, wanted, pairs, n, seed, looks=looks.replicates
+        )
         looks = dataclasses.replace(looks, pooled=tuple(each))
         at = each[-1]
         found = core_claims.claims(at, names, PAPER, n, margins, looks)

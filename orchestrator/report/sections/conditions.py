@@ -17,7 +17,7 @@ TRAINING = results.TRAINING_CONDITION  # the column of training's own env (no co
 # hindsight and the console are training's env's, in the main report).
 SUB_SECTIONS = (header, claims, replicates, table1, table2)
 FILE = "claims_by_condition.parquet"
-NO_CLAIMS = "No claim of the paper can be tested with this study's methods."
+NO_CLAIMS = claims.NO_CLAIMS  # and which methods they need
 
 
 def by_condition(found: dict[str, claims.Claims]) -> pd.DataFrame:

@@ -226,7 +226,7 @@ def render(data: StudyData, out: ReportWriter) -> list[str]:
     n, seed = cfg.report.bootstrap, cfg.report.seed
     rivals = core_pooled.help_value_pairs(names)
     pairs = core_pooled.payoff_pairs(names) + rivals
-    pooled = core_pooled.pooled_statistics(
+    (pooled,) = core_pooled.pooled_statistics(
         per_ep, arms, names, pairs, n, seed, core_pooled.PAYOFF_METRICS
     )
     c, net = core_pooled.net_return_pooled(per_ep, arms, [*names, AGENT_ALONE], n, seed)
