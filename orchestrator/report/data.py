@@ -48,6 +48,45 @@ class StudyDataError(StudyError):
     """A study file that is corrupt or foreign (the message names the file and the reason)."""
 
 
+# How each JSON file the report reads says what is wrong with it, by problem ({path}, {detail}).
+CONFIG_ERRORS = {
+    "large": "{detail}",  # FileTooLargeError's message names the file
+    "unreadable": "{path}: cannot be read: {detail}",
+    "empty": "{path}: corrupt study config (not JSON: empty file)",
+    "not_json": "{path}: corrupt study config (not JSON: {detail})",
+    "not_object": "{path}: corrupt study config (not a JSON object)",
+}
+MARKER_ERRORS = {
+    "large": "corrupt marker: {detail}",
+    "unreadable": "corrupt marker: {path} ({detail})",
+    "empty": "corrupt marker: {path} (empty file)",
+    "not_json": "corrupt marker: {path} (not JSON: {detail})",
+    "not_object": "corrupt marker: {path} (not a JSON object)",
+}
+
+
+def read_json_object(path: Path, limit: int, what: str, errors: dict[str, str]) -> dict[str, Any]:
+    """A JSON object file of at most `limit` bytes; any problem a StudyDataError worded by
+    `errors` (CONFIG_ERRORS, MARKER_ERRORS)."""
+
+    def fail(problem: str, detail: object = "") -> StudyDataError:
+        return StudyDataError(errors[problem].format(path=path, detail=detail))
+
+    try:
+        info = read_json(path, limit, what)
+    except FileTooLargeError as err:
+        raise fail("large", err) from err
+    except OSError as err:
+        raise fail("unreadable", err.strerror or err) from err
+    except (ValueError, RecursionError) as err:  # JSONDecodeError and UnicodeDecodeError
+        if not path.stat().st_size:
+            raise fail("empty") from err
+        raise fail("not_json", short_text(str(err))) from err
+    if not isinstance(info, dict):
+        raise fail("not_object")
+    return info
+
+
 def read_study_config(root: Path) -> StudyConfig:
     """The config saved in a study folder; a missing, corrupt or foreign one names the file."""
     from pydantic import ValidationError
@@ -55,17 +94,7 @@ def read_study_config(root: Path) -> StudyConfig:
     path = StudyPaths(root).config
     if not path.exists():
         raise StudyError(f"{root} is not a study folder (no {path.name})")
-    try:
-        data = read_json(path, MAX_SAVED_CONFIG_BYTES, "saved study config")
-    except FileTooLargeError as err:
-        raise StudyDataError(str(err)) from err
-    except OSError as err:
-        raise StudyDataError(f"{path}: cannot be read: {err.strerror or err}") from err
-    except (ValueError, RecursionError) as err:  # JSONDecodeError and UnicodeDecodeError
-        why = "empty file" if not path.stat().st_size else short_text(str(err))
-        raise StudyDataError(f"{path}: corrupt study config (not JSON: {why})") from err
-    if not isinstance(data, dict):
-        raise StudyDataError(f"{path}: corrupt study config (not a JSON object)")
+    data = read_json_object(path, MAX_SAVED_CONFIG_BYTES, "saved study config", CONFIG_ERRORS)
     try:
         return StudyConfig.model_validate(data)
     except ValidationError as err:
@@ -75,18 +104,7 @@ def read_study_config(root: Path) -> StudyConfig:
 
 def read_marker(path: Path) -> dict[str, Any]:
     """A stage's `_DONE` marker; an unreadable one is "corrupt marker: <path> (<why>)"."""
-    try:
-        info = read_json(path, MAX_RECORD_BYTES, "stage marker")
-    except FileTooLargeError as err:
-        raise StudyDataError(f"corrupt marker: {err}") from err
-    except OSError as err:
-        raise StudyDataError(f"corrupt marker: {path} ({err.strerror or err})") from err
-    except (ValueError, RecursionError) as err:  # JSONDecodeError and UnicodeDecodeError
-        why = "empty file" if not path.stat().st_size else f"not JSON: {short_text(str(err))}"
-        raise StudyDataError(f"corrupt marker: {path} ({why})") from err
-    if not isinstance(info, dict):
-        raise StudyDataError(f"corrupt marker: {path} (not a JSON object)")
-    return info
+    return read_json_object(path, MAX_RECORD_BYTES, "stage marker", MARKER_ERRORS)
 
 
 @dataclass
