@@ -600,7 +600,7 @@ class HindsightStage(_Strict):
     )
 
 
-# The keys of the paper's claims that `report_replicates.paper_claims` tests (the `key` column
+# The keys of the paper's claims that `core.claims.paper_claims` tests (the `key` column
 # of claims.parquet; `report.equivalence.claims` names claims by them), in the table's order.
 CLAIM_KEYS: tuple[str, ...] = (
     *(
