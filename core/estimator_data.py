@@ -1,25 +1,26 @@
-"""Estimators' training data, collected through the one rollout loop, and the stage-2 fits.
+"""The study's side of a stage-2 fit: `StudyFitData`, `estimators.fit_data.FitData` over the one
+rollout loop, handed to each fit in its `FitJob`.
 
-The epinets: the frozen agent plays alone (tau = +inf, no estimator) on its own episode seeds,
-exactly as in a test episode; a `FeatureRecorder` keeps the GRU features and action entropies
-of the first `n_steps` steps (in lock-step order), then ends the run.
+Agent alone (`agent_alone`): the frozen agent plays alone (tau = +inf, no estimator) on the
+fit's episode seeds, exactly as in a test episode; a `FeatureRecorder` keeps what the policy
+computed at the first `n_steps` steps (in lock-step order), then ends the run.
 
-`help_value` learns what help is worth: the agent plays alone on its own seeds and each of its
-steps is replayed with the expert in control (`core.hindsight`); a step is labelled a rescue
-(help turns the failure into a success) or a harm (the reverse), by its own replay.
+In the loop (`in_loop`): the agent plays with a random query at a small per-step rate (the
+expert takes over per the study's hand-over rule and the GRU resets after it, as in a test
+episode), so the states that follow a hand-over are in the data; the recorded steps come with
+the loop's own rows of the same steps (its shadow columns label them).
 
-The risk estimator learns the agent's mistakes inside the loop: the agent plays with a random
-query at a small per-step rate (the expert takes over per the study's hand-over rule and the
-GRU resets after it, as in a test episode), so the states that follow a hand-over are in the
-data; each recorded step is labelled from the loop's own shadow columns (`risk_labels`).
+Hindsight (`hindsight`): the agent plays alone on its seeds and each of its steps is replayed
+with the expert in control (`core.hindsight`); the help table's rows come with the recorded
+inputs and are kept beside the fit's file (`core.help_data`, split `fit`).
+
+The `collect_*` and `fit_*` functions are the fits by their old signatures (tests, benchmarks).
 """
 
 from __future__ import annotations
 
 import dataclasses
 import math
-import time
-from collections.abc import Iterable
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -30,37 +31,33 @@ from core import help_data
 from core.atomic import atomic_write
 from core.hindsight import DEFAULT_CHUNK, fold_replays, help_replays
 from core.results import shard_name
-from core.rollout import LoopConfig, LoopResult, StepBatch, add_stats, run_episodes
-from envs.hazard_grid import HAZARDS
+from core.rollout import LoopConfig, StepBatch, add_stats, run_episodes
 from envs.spec import EnvSpec
 from estimators.base import EstimatorError
-from estimators.epinet import EpinetStageConfig, FitResult, encode_params, fit
-from estimators.help_value import HELP_TARGETS, HelpStageConfig
-from estimators.risk import (
-    TARGETS,
-    RiskData,
-    RiskFitResult,
-    RiskStageConfig,
-    encode_risk_params,
-    fit_risk,
-)
+from estimators.epinet import EpinetStageConfig, FitResult
+from estimators.epinet.fit import fit_stage as fit_epinet_stage
+from estimators.fit_data import AgentSteps, HindsightSteps, LoopSteps
+from estimators.help_value import HelpStageConfig
+from estimators.help_value.fit import fit_stage as fit_help_value_stage
+from estimators.risk import RiskData, RiskFitResult, RiskStageConfig
+from estimators.risk.fit import fit_stage as fit_risk_network_stage
+from estimators.risk.fit import risk_data
 from estimators.simple import RandomConfig, RandomEstimator
 
+FeatureData = AgentSteps  # its name before fits asked through `estimators.fit_data`
+HELP_GUESS_LENGTH = 16  # steps per episode, before the first chunk tells
 
-@dataclass(frozen=True, eq=False)
-class FeatureData:
-    """Per recorded step: what the policy computed (the epinet's input and target)."""
 
-    features: np.ndarray  # float32 [N, H]: the GRU output h_t
-    entropy: np.ndarray  # float32 [N]: H(pi_t) in nats
-    obs: np.ndarray  # uint8 [N, 5, 5, 3]
-    episode_seed: np.ndarray  # int64 [N]
-    t: np.ndarray  # int64 [N]: the step within its episode (0: a fresh GRU state)
-    logits: np.ndarray  # float32 [N, A]: the policy's action logits
-    intended: np.ndarray  # int64 [N]: the action the agent sampled (intended)
+def _step_columns(batch: StepBatch, rows: np.ndarray) -> tuple[np.ndarray, ...]:
+    """The `AgentSteps` columns of a lock step's `rows`."""
+    out, ctx = batch.out, batch.context
+    return (out.features[rows], out.entropy[rows].astype(np.float32), batch.obs[rows],
+            ctx.episode_seed[rows], ctx.t[rows], out.logits[rows], ctx.intended[rows])  # fmt: skip
 
-    def __len__(self) -> int:
-        return int(self.entropy.shape[0])
+
+def _concat(parts: list[tuple[np.ndarray, ...]]) -> list[np.ndarray]:
+    """Recorded lock steps' columns, concatenated column by column."""
+    return [np.concatenate(c) for c in zip(*parts, strict=True)]
 
 
 @dataclass
@@ -87,18 +84,7 @@ class FeatureRecorder:
                 self._open[b] = (seed, n + 1)
         else:
             rows = np.flatnonzero(batch.active)[: self.n_steps - self._count]
-        out, ctx = batch.out, batch.context
-        self._parts.append(
-            (
-                out.features[rows],
-                out.entropy[rows].astype(np.float32),
-                batch.obs[rows],
-                ctx.episode_seed[rows],
-                ctx.t[rows],
-                out.logits[rows],
-                ctx.intended[rows],
-            )
-        )
+        self._parts.append(_step_columns(batch, rows))
         if not self.whole_episodes:
             self._count += rows.size
         return self._count >= self.n_steps
@@ -118,7 +104,7 @@ class FeatureRecorder:
                 self._open[b] = (seed, 0)
         return done
 
-    def data(self) -> FeatureData:
+    def data(self) -> AgentSteps:
         """Everything recorded, in lock-step order."""
         # A run that ended by itself finished every episode it had open.
         count = self._count + sum(n for _, n in self._open.values())
@@ -127,20 +113,35 @@ class FeatureRecorder:
                 f"the rollout ended after {count} of {self.n_steps} steps: give it more "
                 "episode seeds"
             )
-        columns = [np.concatenate(c) for c in zip(*self._parts, strict=True)]
-        return FeatureData(*columns)
+        return AgentSteps(*_concat(self._parts))
 
 
-def _check_feature_dim(policy: Policy, feature_dim: int, fit: str) -> None:
-    """A fit's network reads the policy's GRU output: their sizes must agree."""
-    hidden = policy.config.gru_hidden
-    if feature_dim != hidden:
-        raise EstimatorError(f"{fit} feature_dim {feature_dim} != the policy's GRU size {hidden}")
+@dataclass
+class _StepInputs:
+    """A `Recorder` keeping every active row's `AgentSteps` columns, never stopping the run."""
+
+    parts: list[tuple[np.ndarray, ...]] = field(default_factory=list)
+
+    def on_step(self, batch: StepBatch) -> bool:
+        """Keep this lock step's active rows."""
+        self.parts.append(_step_columns(batch, np.flatnonzero(batch.active)))
+        return False
+
+    def data(self) -> AgentSteps:
+        """Everything recorded, sorted by (seed, t)."""
+        steps = AgentSteps(*_concat(self.parts))
+        order = np.lexsort((steps.t, steps.episode_seed))
+        return AgentSteps(*(c[order] for c in _astuple(steps)))
+
+
+def _astuple(steps: AgentSteps) -> tuple[np.ndarray, ...]:
+    """An `AgentSteps`' columns in field order (no copies)."""
+    return tuple(getattr(steps, f.name) for f in dataclasses.fields(steps))
 
 
 def collect_features(
     policy: Policy, n_steps: int, seeds: range, loop: LoopConfig, env_spec: EnvSpec
-) -> FeatureData:
+) -> AgentSteps:
     """The frozen `policy` alone on episodes `seeds` until `n_steps` steps are recorded.
 
     Every episode lasts at least one step, so `len(seeds) >= n_steps` always suffices.
@@ -148,6 +149,121 @@ def collect_features(
     recorder = FeatureRecorder(n_steps)
     run_episodes(policy, None, list(seeds), np.inf, loop, env_spec, recorders=[recorder])
     return recorder.data()
+
+
+@dataclass(frozen=True, eq=False)
+class StudyFitData:
+    """`estimators.fit_data.FitData` for one fit of one acting agent, over the rollout loop."""
+
+    policy: Policy  # the frozen acting agent
+    loop: LoopConfig  # the study's evaluation loop (expert, hand-over, GRU reset)
+    env_spec: EnvSpec  # the study's env
+    first_seed: int  # the fit's first episode seed
+    out_path: Path  # where `publish` writes the parameter file
+    agent: str = "agent"  # the acting agent's name (the help rows' partition)
+    rows_root: Path | None = None  # where `hindsight` keeps the help rows (None: nowhere)
+
+    @property
+    def feature_dim(self) -> int:
+        """The size of the policy's GRU output."""
+        return int(self.policy.config.gru_hidden)
+
+    @property
+    def hazards(self) -> frozenset[str]:
+        """The env's terminal failures (as the env declares them)."""
+        return frozenset(self.env_spec.entry.constructor().hazards)
+
+    @property
+    def env(self) -> dict:
+        """The env's description, for the params file's metadata."""
+        return self.env_spec.describe()
+
+    def _loop(self, sample_seed: int) -> LoopConfig:
+        """The evaluation's loop with the fit's own action sampling."""
+        return self.loop.model_copy(update={"sample_seed": sample_seed})
+
+    def agent_alone(self, n_steps: int, sample_seed: int) -> AgentSteps:
+        """The first `n_steps` steps of the agent alone (the expert and hand-over play no part;
+        the batch size changes no row)."""
+        loop = LoopConfig(batch_size=self.loop.batch_size, sample_seed=sample_seed)
+        seeds = range(self.first_seed, self.first_seed + n_steps)
+        return collect_features(self.policy, n_steps, seeds, loop, self.env_spec)
+
+    def in_loop(
+        self, n_steps: int, query_prob: float, query_seed: int, sample_seed: int
+    ) -> LoopSteps:
+        """At least `n_steps` steps (whole episodes) in the loop, querying at random."""
+        recorder = FeatureRecorder(n_steps, whole_episodes=True)
+        seeds = list(range(self.first_seed, self.first_seed + n_steps))
+        querying = RandomEstimator(RandomConfig(seed=query_seed))
+        tau = 1.0 - query_prob  # random scores are U[0, 1)
+        result = run_episodes(self.policy, querying, seeds, tau, self._loop(sample_seed),
+                              self.env_spec, recorders=[recorder])  # fmt: skip
+        rec = recorder.data()
+        # The loop leaves out the episodes the stop cut short and sorts its rows by (episode,
+        # t), here (seed, t): the recorded rows of the finished ones, so sorted, are its rows.
+        # The data keep the recorder's order (lock step, then slot), in which the fit has
+        # always drawn its minibatches.
+        rows = np.flatnonzero(np.isin(rec.episode_seed, result.episodes["seed"]))
+        order = np.lexsort((rec.t[rows], rec.episode_seed[rows]))
+        if not (
+            np.array_equal(rec.episode_seed[rows][order], result.steps["seed"])
+            and np.array_equal(rec.t[rows][order], result.steps["t"])
+        ):
+            raise EstimatorError("the recorded steps do not line up with the loop's rows")
+        inverse = np.empty_like(order)
+        inverse[order] = np.arange(len(order))
+        # the loop's rows in the data's order
+        result = result.take(inverse, np.arange(result.n_episodes))
+        inputs = AgentSteps(*(c[rows] for c in _astuple(rec)))
+        return LoopSteps(inputs, result.steps, result.episodes)
+
+    def hindsight(self, n_steps: int, sample_seed: int) -> HindsightSteps:
+        """At least `n_steps` agent-alone states (whole episodes), each replayed with help."""
+        first_seed, loop = self.first_seed, self._loop(sample_seed)
+        seed, have, stats = first_seed, 0, {}
+        inputs, tables = [], []
+        while have < n_steps:
+            # Episodes enough for the states still wanted, at the mean length so far (a guess
+            # of HELP_GUESS_LENGTH steps before any): the overshoot is about one episode.
+            length = have / (seed - first_seed) if seed > first_seed else HELP_GUESS_LENGTH
+            n = max(1, min(DEFAULT_CHUNK, math.ceil((n_steps - have) / length)))
+            recorder = _StepInputs()
+            first = seed - first_seed  # episode ids count from the first seed
+            part, cost = help_replays(self.policy, list(range(seed, seed + n)), loop,
+                                      self.env_spec, episode_ids=list(range(first, first + n)),
+                                      recorders=[recorder])  # fmt: skip
+            add_stats(stats, cost)
+            table = fold_replays(part)
+            order = np.lexsort((table["t"], table["seed"]))
+            tables.append({k: v[order] for k, v in table.items()})
+            inputs.append(_astuple(recorder.data()))
+            have += len(table["t"])
+            seed += n
+        table = {k: np.concatenate([t[k] for t in tables]) for k in tables[0]}
+        steps = AgentSteps(*_concat(inputs))
+        if not (
+            np.array_equal(steps.episode_seed, table["seed"])
+            and np.array_equal(steps.t, table["t"])
+        ):
+            raise EstimatorError("the recorded steps do not line up with the hindsight rows")
+        if self.rows_root is not None:
+            name = shard_name(int(table["seed"].min()), int(table["seed"].max()))
+            help_data.write_shard(self.rows_root, self.agent, "fit", name, table)
+        return HindsightSteps(steps, table, int(stats.get("env_steps", 0)))
+
+    def publish(self, body: bytes) -> Path:
+        """Write the parameter file atomically."""
+        return atomic_write(self.out_path, body)
+
+
+def collect_risk_data(
+    policy: Policy, stage: RiskStageConfig, first_seed: int, loop: LoopConfig, env_spec: EnvSpec
+) -> tuple[RiskData, LoopSteps]:
+    """The risk fit's labelled data on `loop` (its own sampling seed) and the loop's rows."""
+    data = StudyFitData(policy, loop, env_spec, first_seed, Path())
+    steps = data.in_loop(stage.data_steps, stage.query_prob, stage.seed, loop.sample_seed)
+    return risk_data(steps, stage.hazard_k, data.hazards), steps
 
 
 def fit_epinet(
@@ -158,82 +274,8 @@ def fit_epinet(
     loop: LoopConfig,
     env_spec: EnvSpec,
 ) -> FitResult:
-    """Collect `stage.data_steps` steps from episode seed `first_seed` on, fit, and publish."""
-    _check_feature_dim(policy, stage.network.feature_dim, "epinet")
-    seeds = range(first_seed, first_seed + stage.data_steps)
-    t0 = time.perf_counter()
-    data = collect_features(policy, stage.data_steps, seeds, loop, env_spec)
-    collect_s = time.perf_counter() - t0
-    result = fit(data.features, data.entropy, stage.network, stage.fit_config())
-    params = result.params.with_meta(
-        data_steps=stage.data_steps,
-        episode_seeds=[int(data.episode_seed.min()), int(data.episode_seed.max())],
-        env=env_spec.describe(),
-        collect_wall_s=collect_s,
-        fit_wall_s=result.wall_s,
-    )
-    atomic_write(out_path, encode_params(params))
-    return FitResult(params=params, loss_history=result.loss_history, wall_s=result.wall_s)
-
-
-def risk_labels(
-    steps: dict[str, np.ndarray],
-    episodes: dict[str, np.ndarray],
-    hazard_k: int,
-    hazards: Iterable[str] = HAZARDS,
-) -> np.ndarray:
-    """bool [N, len(TARGETS)] for the loop's step rows: the intended action was not optimal;
-    it would have terminated the episode; the episode ended in a hazard within `hazard_k`
-    steps of this one (this step included)."""
-    ends = {e: i for i, e in enumerate(episodes["episode_id"].tolist())}
-    where = np.array([ends[e] for e in steps["episode_id"].tolist()], dtype=np.int64)
-    length = episodes["length"][where].astype(np.int64)
-    # The terminations the `hazard` target counts (np.isin takes a sequence, not a set).
-    hazard_end = np.isin(episodes["termination"].astype(str), sorted(hazards))[where]
-    columns = {
-        "not_optimal": ~steps["agent_action_optimal"].astype(bool),
-        "terminate": steps["agent_would_terminate"].astype(bool),
-        "hazard": hazard_end & (steps["t"].astype(np.int64) >= length - hazard_k),
-    }
-    return np.stack([columns[t] for t in TARGETS], axis=1)
-
-
-def collect_risk_data(
-    policy: Policy, stage: RiskStageConfig, first_seed: int, loop: LoopConfig, env_spec: EnvSpec
-) -> tuple[RiskData, LoopResult]:
-    """At least `stage.data_steps` labelled steps (whole episodes) of `policy` in the loop,
-    querying at random with probability `stage.query_prob` per step."""
-    recorder = FeatureRecorder(stage.data_steps, whole_episodes=True)
-    seeds = list(range(first_seed, first_seed + stage.data_steps))
-    querying = RandomEstimator(RandomConfig(seed=stage.seed))
-    tau = 1.0 - stage.query_prob  # random scores are U[0, 1)
-    result = run_episodes(policy, querying, seeds, tau, loop, env_spec, recorders=[recorder])
-    rec = recorder.data()
-    # The loop leaves out the episodes the stop cut short and sorts its rows by (episode, t),
-    # here (seed, t): the recorded rows of the finished ones, so sorted, are its rows. The
-    # data keep the recorder's order (lock step, then slot), in which the fit has always
-    # drawn its minibatches.
-    rows = np.flatnonzero(np.isin(rec.episode_seed, result.episodes["seed"]))
-    order = np.lexsort((rec.t[rows], rec.episode_seed[rows]))
-    if not (
-        np.array_equal(rec.episode_seed[rows][order], result.steps["seed"])
-        and np.array_equal(rec.t[rows][order], result.steps["t"])
-    ):
-        raise EstimatorError("the recorded steps do not line up with the loop's rows")
-    inverse = np.empty_like(order)
-    inverse[order] = np.arange(len(order))
-    # the loop's rows in the data's order (what the caller lines up with the data)
-    result = result.take(inverse, np.arange(result.n_episodes))
-    hazards = env_spec.entry.constructor().hazards  # the env's terminal failures
-    labels = risk_labels(result.steps, result.episodes, stage.hazard_k, hazards)
-    data = RiskData(
-        features=rec.features[rows],
-        logits=rec.logits[rows],
-        intended=rec.intended[rows],
-        labels=labels,
-        episode_seed=rec.episode_seed[rows],
-    )
-    return data, result
+    """The epinet fit from episode seed `first_seed` on, published at `out_path`."""
+    return fit_epinet_stage(StudyFitData(policy, loop, env_spec, first_seed, Path(out_path)), stage)
 
 
 def fit_risk_stage(
@@ -244,101 +286,9 @@ def fit_risk_stage(
     loop: LoopConfig,
     env_spec: EnvSpec,
 ) -> RiskFitResult:
-    """Collect labelled in-loop steps from episode seed `first_seed` on, fit, and publish."""
-    _check_feature_dim(policy, stage.network.feature_dim, "risk")
-    t0 = time.perf_counter()
-    data, result = collect_risk_data(policy, stage, first_seed, loop, env_spec)
-    collect_s = time.perf_counter() - t0
-    fitted = fit_risk(data, stage.network, stage.fit_config())
-    return _publish(
-        out_path, fitted, data, env_spec, collect_s,
-        episodes=int(result.n_episodes),
-        queries_per_episode=float(result.steps["queried"].sum() / max(result.n_episodes, 1)),
-        hazard_k=stage.hazard_k,
-    )  # fmt: skip
-
-
-def _publish(
-    out_path: str | Path,
-    fitted: RiskFitResult,
-    data: RiskData,
-    env_spec: EnvSpec,
-    collect_s: float,
-    **meta: object,
-) -> RiskFitResult:
-    """Write a fitted risk network (risk or help targets) with its data's metadata."""
-    positives = {t: float(data.labels[:, k].mean()) for k, t in enumerate(data.targets)}
-    params = fitted.params.with_meta(
-        data_steps=len(data),
-        positive_share=positives,
-        episode_seeds=[int(data.episode_seed.min()), int(data.episode_seed.max())],
-        env=env_spec.describe(),
-        collect_wall_s=collect_s,
-        fit_wall_s=fitted.wall_s,
-        holdout=fitted.holdout,
-        **meta,
-    )
-    atomic_write(out_path, encode_risk_params(params))
-    return dataclasses.replace(fitted, params=params)
-
-
-HELP_GUESS_LENGTH = 16  # steps per episode, before the first chunk tells
-
-
-@dataclass
-class _StepInputs:
-    """A `Recorder` keeping every active row's estimator inputs, keyed by (seed, t)."""
-
-    parts: list[tuple[np.ndarray, ...]] = field(default_factory=list)
-
-    def on_step(self, batch: StepBatch) -> bool:
-        """Keep this lock step's active rows; never stop the run."""
-        rows = np.flatnonzero(batch.active)
-        ctx, out = batch.context, batch.out
-        self.parts.append((ctx.episode_seed[rows], ctx.t[rows], out.features[rows],
-                           out.logits[rows], ctx.intended[rows]))  # fmt: skip
-        return False
-
-    def columns(self) -> tuple[np.ndarray, ...]:
-        """(seed, t, features, logits, intended), sorted by (seed, t)."""
-        cols = [np.concatenate(c) for c in zip(*self.parts, strict=True)]
-        order = np.lexsort((cols[1], cols[0]))
-        return tuple(c[order] for c in cols)
-
-
-def collect_help_data(
-    policy: Policy, stage: HelpStageConfig, first_seed: int, loop: LoopConfig, env_spec: EnvSpec
-) -> tuple[RiskData, dict[str, np.ndarray], dict[str, int]]:
-    """At least `stage.data_steps` states (whole episodes) of `policy` alone from episode seed
-    `first_seed` on, each labelled by its hindsight replay (rescue, harm); the help table the
-    labels come from, and what was run."""
-    seed, have, stats = first_seed, 0, {}
-    inputs, tables = [], []
-    while have < stage.data_steps:
-        # Episodes enough for the states still wanted, at the mean length so far (a guess of
-        # HELP_GUESS_LENGTH steps before any): the overshoot is about one episode.
-        length = have / (seed - first_seed) if seed > first_seed else HELP_GUESS_LENGTH
-        n = max(1, min(DEFAULT_CHUNK, math.ceil((stage.data_steps - have) / length)))
-        recorder = _StepInputs()
-        first = seed - first_seed  # episode ids count from the first seed
-        part, cost = help_replays(policy, list(range(seed, seed + n)), loop, env_spec,
-                                  episode_ids=list(range(first, first + n)),
-                                  recorders=[recorder])  # fmt: skip
-        add_stats(stats, cost)
-        table = fold_replays(part)
-        order = np.lexsort((table["t"], table["seed"]))
-        tables.append({k: v[order] for k, v in table.items()})
-        inputs.append(recorder.columns())
-        have += len(table["t"])
-        seed += n
-    table = {k: np.concatenate([t[k] for t in tables]) for k in tables[0]}
-    seeds, t, features, logits, intended = (np.concatenate(c) for c in zip(*inputs, strict=True))
-    if not (np.array_equal(seeds, table["seed"]) and np.array_equal(t, table["t"])):
-        raise EstimatorError("the recorded steps do not line up with the hindsight rows")
-    alone, helped = table["alone_success"], table["help_success"]
-    labels = np.stack([helped & ~alone, ~helped & alone], axis=1)  # HELP_TARGETS' order
-    data = RiskData(features, logits, intended, labels, seeds, targets=HELP_TARGETS)
-    return data, table, stats
+    """The risk fit from episode seed `first_seed` on, published at `out_path`."""
+    data = StudyFitData(policy, loop, env_spec, first_seed, Path(out_path))
+    return fit_risk_network_stage(data, stage)
 
 
 def fit_help_stage(
@@ -351,19 +301,8 @@ def fit_help_stage(
     rows_root: str | Path | None = None,
     agent: str = "agent",
 ) -> RiskFitResult:
-    """Collect hindsight-labelled states from episode seed `first_seed` on, fit, and publish
-    (and, with `rows_root`, the help rows the labels come from: `core.help_data`, split
-    `fit`)."""
-    _check_feature_dim(policy, stage.network.feature_dim, "help")
-    t0 = time.perf_counter()
-    data, table, stats = collect_help_data(policy, stage, first_seed, loop, env_spec)
-    collect_s = time.perf_counter() - t0
-    if rows_root is not None:
-        name = shard_name(int(table["seed"].min()), int(table["seed"].max()))
-        help_data.write_shard(rows_root, agent, "fit", name, table)
-    fitted = fit_risk(data, stage.network, stage.fit_config())
-    return _publish(
-        out_path, fitted, data, env_spec, collect_s,
-        episodes=int(np.unique(data.episode_seed).size),
-        replay_env_steps=int(stats.get("env_steps", 0)),
-    )  # fmt: skip
+    """The help fit from episode seed `first_seed` on, published at `out_path` (and, with
+    `rows_root`, the help rows its labels come from)."""
+    rows = None if rows_root is None else Path(rows_root)
+    data = StudyFitData(policy, loop, env_spec, first_seed, Path(out_path), agent, rows)
+    return fit_help_value_stage(data, stage)

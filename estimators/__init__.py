@@ -1,7 +1,9 @@
 """Uncertainty estimators: one score per environment per step, higher means more uncertain.
 
-Build one by name: `build_estimator("ensemble", {"batched": True}, StageOutputs(...))`; score
-with `estimator.score(obs, step_out, StepContext(...))` (the rollout loop in `core` does).
+A method is declared once, as a `MethodSpec`; one with a stage-2 fit declares a `FitSpec` whose
+run reads its data through `FitJob.data` (`estimators.fit_data.FitData`). Build one by name:
+`build_estimator("ensemble", {"batched": True}, StageOutputs(...))`; score with
+`estimator.score(obs, step_out, StepContext(...))` (the rollout loop in `core` does).
 """
 
 from estimators.base import (
@@ -12,6 +14,7 @@ from estimators.base import (
     EstimatorError,
     FitJob,
     FitSpec,
+    MethodSpec,
     PluginError,
     StageOutputs,
     StepContext,
@@ -26,9 +29,9 @@ from estimators.ensemble import (
     logit_variance,
 )
 from estimators.epinet import EpinetConfig, EpinetEstimator
+from estimators.fit_data import AgentSteps, FitData, HindsightSteps, LoopSteps
 from estimators.registry import (
     REGISTRY,
-    MethodSpec,
     build_estimator,
     known_methods,
     load_plugins,
@@ -43,6 +46,7 @@ from estimators.simple import EntropyConfig, EntropyEstimator, RandomConfig, Ran
 
 __all__ = [
     "REGISTRY",
+    "AgentSteps",
     "ArtifactError",
     "BaseEstimator",
     "EnsembleConfig",
@@ -54,8 +58,11 @@ __all__ = [
     "Estimator",
     "EstimatorConfig",
     "EstimatorError",
+    "FitData",
     "FitJob",
     "FitSpec",
+    "HindsightSteps",
+    "LoopSteps",
     "MethodSpec",
     "PluginError",
     "RandomConfig",

@@ -20,13 +20,16 @@ import types
 from collections.abc import Callable, Mapping, Sequence
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any, Protocol, Self, runtime_checkable
+from typing import TYPE_CHECKING, Any, Protocol, Self, runtime_checkable
 
 import numpy as np
 from pydantic import BaseModel, ConfigDict, ValidationError, field_validator
 
 from agents import Policy, StepOut
 from agents.network import NetworkConfig
+
+if TYPE_CHECKING:
+    from estimators.fit_data import FitData
 
 
 class EstimatorError(ValueError):
@@ -127,6 +130,7 @@ class FitJob:
     first_seed: int  # the first episode seed of its data
     loop: Any  # the study's evaluation loop (`core.rollout.LoopConfig`): expert, hand-over
     env_spec: Any  # the study's env (`envs.spec.EnvSpec`)
+    data: FitData  # what the fit may ask for, and where it publishes (`estimators.fit_data`)
 
 
 @dataclass(frozen=True)
@@ -408,3 +412,30 @@ class BaseEstimator(abc.ABC):
 
     def __repr__(self) -> str:
         return f"{type(self).__name__}(name={self.name!r}, batch_size={self._batch_size})"
+
+
+Builder = Callable[[Any, StageOutputs], Estimator]
+
+
+@dataclass(frozen=True)
+class MethodSpec:
+    """A method, declared once: what the registry, the stages and the report derive from it."""
+
+    name: str
+    config_type: type[EstimatorConfig]
+    build: Builder
+    label: str = ""  # how the report names it (default: the name)
+    fit: str | FitSpec | None = None  # the stage-2 fit it reads (a spec, or another's fit name)
+    uses_members: bool = False  # it reads the ensemble members' checkpoints
+    reads_intended: bool = False  # its score reads the agent's intended action (report marks it)
+    summary: str = ""
+
+    @property
+    def fit_name(self) -> str | None:
+        """The name of the fit it reads, if any."""
+        return self.fit.name if isinstance(self.fit, FitSpec) else self.fit
+
+    @property
+    def title(self) -> str:
+        """Its label, or its name."""
+        return self.label or self.name

@@ -2,9 +2,11 @@
 
 A file holds every parameter array under `<part>|<module>|<name>`, plus `__format__`,
 `__version__`, the network config (`__config__`, JSON) and the fit metadata (`__meta__`, JSON).
-`NpzFormat.encode` gives the file's bytes (the study publishes them with
-`core.atomic.atomic_write`); `NpzFormat.load` checks the format, the version, and every
+`NpzFormat.encode_params` gives a params object's file bytes (a fit publishes them with
+`FitJob.data.publish`); `NpzFormat.load_params` checks the format, the version, and every
 parameter's name, shape and dtype against what the config implies, naming the file on error.
+The params object is a dataclass with `config`, `meta` and one field per part (`EpinetParams`,
+`RiskParams`): each method declares its format once, as an `NpzFormat` beside its network.
 """
 
 from __future__ import annotations
@@ -22,6 +24,7 @@ import numpy as np
 from estimators.base import ArtifactError, EstimatorConfig, EstimatorError
 
 C = TypeVar("C", bound=EstimatorConfig)
+P = TypeVar("P")  # the params object: fields `config`, `meta` and one per part
 Params = Mapping[str, Mapping[str, Any]]  # module -> name -> array (or anything with .shape)
 SEP = "|"
 
@@ -35,8 +38,9 @@ class Decoded(NamedTuple, Generic[C]):
 
 
 @dataclass(frozen=True)
-class NpzFormat(Generic[C]):
-    """One parameter file format: name, version, parts, config type and expected shapes."""
+class NpzFormat(Generic[C, P]):
+    """One parameter file format: name, version, parts, config type, expected shapes and the
+    params object it reads into."""
 
     name: str  # stored as __format__, e.g. "hilq-risk"
     version: int
@@ -44,7 +48,18 @@ class NpzFormat(Generic[C]):
     config_type: type[C]
     expected_shapes: Callable[[C], Mapping[str, Params]]  # part -> the config's parameters
     label: str  # names the file kind in messages, e.g. "risk"
+    params_type: Callable[..., P]  # P(config=..., <part>=..., meta=...)
     error: type[ArtifactError] = ArtifactError
+
+    def encode_params(self, params: P) -> bytes:
+        """The `.npz` bytes of a params object (deterministic for the same parameters)."""
+        parts = {part: getattr(params, part) for part in self.parts}
+        return self.encode(params.config, parts, params.meta)  # type: ignore[attr-defined]
+
+    def load_params(self, path: str | Path) -> P:
+        """Read a file of `encode_params` bytes; a clear `self.error` naming it otherwise."""
+        config, parts, meta = self.load(path)
+        return self.params_type(config=config, **parts, meta=meta)
 
     def encode(self, config: C, parts: Mapping[str, Params], meta: Mapping[str, Any]) -> bytes:
         """The `.npz` bytes (deterministic for the same parameters and metadata)."""

@@ -17,8 +17,7 @@ study's artefacts. An unknown name raises `UnknownMethodError` listing the known
 
 from __future__ import annotations
 
-from collections.abc import Callable, Mapping
-from dataclasses import dataclass
+from collections.abc import Mapping
 from typing import Any
 
 from envs.plugins import EntryPointGroup
@@ -29,42 +28,18 @@ from estimators.base import (
     EstimatorConfig,
     EstimatorError,
     FitSpec,
+    MethodSpec,
     PluginError,
     StageOutputs,
     UnknownMethodError,
 )
 from estimators.ensemble import EnsembleConfig, EnsembleEstimator
-from estimators.epinet import EpinetConfig, EpinetEstimator, EpinetMeanConfig, EpinetRefConfig
-from estimators.help_value import HelpValueConfig, HelpValueEstimator
-from estimators.risk import RiskConfig, RiskEpinetEstimator, RiskEstimator, RiskHazardConfig
+from estimators.epinet.spec import METHODS as EPINET_METHODS
+from estimators.help_value.spec import METHODS as HELP_VALUE_METHODS
+from estimators.risk.spec import METHODS as RISK_METHODS
 from estimators.simple import EntropyConfig, EntropyEstimator, RandomConfig, RandomEstimator
 
-Builder = Callable[[Any, StageOutputs], Estimator]
 ENTRY_POINT_GROUP = "hilq.methods"
-
-
-@dataclass(frozen=True)
-class MethodSpec:
-    """A method, declared once: what the registry, the stages and the report derive from it."""
-
-    name: str
-    config_type: type[EstimatorConfig]
-    build: Builder
-    label: str = ""  # how the report names it (default: the name)
-    fit: str | FitSpec | None = None  # the stage-2 fit it reads (a built-in's name, or a spec)
-    uses_members: bool = False  # it reads the ensemble members' checkpoints
-    reads_intended: bool = False  # its score reads the agent's intended action (report marks it)
-    summary: str = ""
-
-    @property
-    def fit_name(self) -> str | None:
-        """The name of the fit it reads, if any."""
-        return self.fit.name if isinstance(self.fit, FitSpec) else self.fit
-
-    @property
-    def title(self) -> str:
-        """Its label, or its name."""
-        return self.label or self.name
 
 
 REGISTRY: dict[str, MethodSpec] = {}
@@ -118,14 +93,24 @@ def method_spec(name: str) -> MethodSpec:
         ) from None
 
 
-def plugin_fits() -> dict[str, FitSpec]:
-    """The fits that methods declare with a `FitSpec` of their own (plugins), by name."""
+def declared_fits() -> dict[str, FitSpec]:
+    """Every fit that a method declares with a `FitSpec` (built-ins first, then plugins'), by
+    name, in declaration order; two different specs of one name raise."""
     fits: dict[str, FitSpec] = {}
     for spec in methods().values():
         if isinstance(spec.fit, FitSpec):
             if fits.setdefault(spec.fit.name, spec.fit) is not spec.fit:
                 raise EstimatorError(f"two different fits are named {spec.fit.name!r}")
     return fits
+
+
+def plugin_fits() -> dict[str, FitSpec]:
+    """The fits that plugin methods declare, by name."""
+    return {
+        spec.fit.name: spec.fit
+        for name, spec in methods().items()
+        if name in ORIGINS and isinstance(spec.fit, FitSpec)
+    }
 
 
 def make_config(name: str, config: EstimatorConfig | Mapping[str, Any] | None = None) -> Any:
@@ -199,77 +184,7 @@ register(
         summary="variance of K members' log-softmax outputs",
     )
 )
-register(
-    MethodSpec(
-        "epinet",
-        EpinetConfig,
-        EpinetEstimator.from_stage_outputs,
-        label="Epinet",
-        fit="epinet",
-        summary="std of the epinet's output over M indices (paper 3.5)",
-    )
-)
-register(
-    MethodSpec(
-        "epinet_ref",
-        EpinetRefConfig,
-        lambda cfg, out: EpinetEstimator.from_reference_outputs(cfg, out, "epinet_ref"),
-        label="Epinet (ENN reference, std)",
-        fit="epinet_ref",
-        summary="std over M = 32 indices of an epinet trained as ENN trains it",
-    )
-)
-register(
-    MethodSpec(
-        "epinet_mean",
-        EpinetMeanConfig,
-        lambda cfg, out: EpinetEstimator.from_reference_outputs(cfg, out, "epinet_mean"),
-        label="Epinet (ENN reference, mean)",
-        fit="epinet_ref",
-        summary="the mean output (predicted entropy) of that reference epinet",
-    )
-)
-register(
-    MethodSpec(
-        "risk",
-        RiskConfig,
-        RiskEstimator.from_stage_outputs,
-        label="Learned risk",
-        fit="risk",
-        reads_intended=True,
-        summary="a classifier's probability that the intended action is a mistake",
-    )
-)
-register(
-    MethodSpec(
-        "risk_epinet",
-        RiskConfig,
-        RiskEpinetEstimator.from_stage_outputs,
-        label="Learned risk + epinet",
-        fit="risk",
-        reads_intended=True,
-        summary="that probability averaged over M indices of an epinet on the classifier",
-    )
-)
-register(
-    MethodSpec(
-        "risk_hazard",
-        RiskHazardConfig,
-        RiskEstimator.from_stage_outputs,
-        label="Learned risk (hazard within k)",
-        fit="risk",
-        reads_intended=True,
-        summary="the classifier's probability that the episode ends in a hazard within k steps",
-    )
-)
-register(
-    MethodSpec(
-        "help_value",
-        HelpValueConfig,
-        HelpValueEstimator.from_stage_outputs,
-        label="Learned value of help",
-        fit="help",
-        reads_intended=True,
-        summary="P(help rescues a lost episode) - P(help loses a won one), from hindsight replays",
-    )
-)
+# A method with a fit is one package, shaped as a plugin is: its `spec` declares its methods.
+for package_methods in (EPINET_METHODS, RISK_METHODS, HELP_VALUE_METHODS):
+    for spec in package_methods:
+        register(spec)

@@ -37,8 +37,8 @@ from core.arms import (
     unregularized_agent,
 )
 from core.atomic import atomic_write, remove_stale_temporaries
-from core.fits import fit_specs, fits_of
-from estimators import FitJob, method_spec
+from core.fits import fit_job, fit_specs, fits_of
+from estimators import method_spec
 from orchestrator import rounds, stages
 from orchestrator.config import StudyConfig, TrainConfig
 from orchestrator.files import MAX_RECORD_BYTES, MAX_SAVED_CONFIG_BYTES, read_json, read_text
@@ -493,7 +493,7 @@ class Study:
                 if agent not in policies:  # one policy per agent, for all of its fits
                     policies.clear()
                     policies[agent] = Policy.from_checkpoint(ckpts[agent])
-                job = FitJob(
+                job = fit_job(
                     agent, policies[agent], path, self.cfg.fit_config(fit),
                     getattr(self.cfg.seeds, spec.seeds), loop, self.cfg.env_spec,
                 )  # fmt: skip

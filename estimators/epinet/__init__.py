@@ -16,19 +16,15 @@ from estimators.epinet.config import (
 )
 from estimators.epinet.estimator import EpinetEstimator, default_name
 from estimators.epinet.network import (
+    EPINET_NPZ,
     EpinetParams,
+    ParamsFileError,
     index_mean,
     index_std,
     init_params,
     initial_params,
     make_epinet,
     predict,
-)
-from estimators.epinet.params_io import (
-    FORMAT_VERSION,
-    ParamsFileError,
-    encode_params,
-    load_params,
 )
 from estimators.epinet.train import (
     FitResult,
@@ -39,7 +35,12 @@ from estimators.epinet.train import (
 )
 from estimators.index_bank import draw_index_bank
 
+FORMAT_VERSION = EPINET_NPZ.version
+encode_params = EPINET_NPZ.encode_params  # the file's bytes (publish with `FitData.publish`)
+load_params = EPINET_NPZ.load_params  # a clear `ParamsFileError` naming the file otherwise
+
 __all__ = [
+    "EPINET_NPZ",
     "FORMAT_VERSION",
     "EpinetConfig",
     "EpinetEstimator",

@@ -25,8 +25,14 @@ from estimators.epinet.config import (
     EpinetRefConfig,
     Statistic,
 )
-from estimators.epinet.network import EpinetParams, index_mean, index_std, make_epinet, predict
-from estimators.epinet.params_io import load_params
+from estimators.epinet.network import (
+    EPINET_NPZ,
+    EpinetParams,
+    index_mean,
+    index_std,
+    make_epinet,
+    predict,
+)
 from estimators.index_bank import IndexBank
 
 _STATISTICS = {"std": index_std, "mean": index_mean}
@@ -89,7 +95,7 @@ class EpinetEstimator(BaseEstimator):
         if outputs is None or outputs.epinet_params is None:
             method = name or default_name(config or EpinetConfig())
             raise ArtifactError(f"method {method!r} needs StageOutputs.epinet_params (a .npz file)")
-        return cls(load_params(outputs.epinet_params), config, name)
+        return cls(EPINET_NPZ.load_params(outputs.epinet_params), config, name)
 
     @classmethod
     def from_reference_outputs(
@@ -104,7 +110,7 @@ class EpinetEstimator(BaseEstimator):
                 f"method {name!r} needs StageOutputs.epinet_ref_params (the .npz file of the "
                 "reference epinet fit), which is not set"
             )
-        return cls(load_params(path), config, name)
+        return cls(EPINET_NPZ.load_params(path), config, name)
 
     def predict(self, features: np.ndarray, z: np.ndarray) -> np.ndarray:
         """Epinet outputs float32 [M, B] for features [B, F] and indices z [M, index_dim]."""

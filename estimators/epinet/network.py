@@ -23,8 +23,10 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from estimators.base import ArtifactError
 from estimators.epinet.config import EpinetNetworkConfig
 from estimators.host_init import host_init
+from estimators.params_npz import NpzFormat
 
 PRIOR_MODULE = "prior_epinet"  # parameters under this module are frozen
 
@@ -170,3 +172,22 @@ def index_std(outputs: jax.Array) -> jax.Array:
 def index_mean(outputs: jax.Array) -> jax.Array:
     """Mean over the index axis 0 of outputs [M, B] -> [B]."""
     return jnp.mean(outputs, axis=0)
+
+
+class ParamsFileError(ArtifactError):
+    """An epinet parameter file is missing, of another format or version, or does not fit."""
+
+
+# Every parameter lies under `train|<module>|<name>` or `prior|<module>|<name>`.
+EPINET_NPZ: NpzFormat[EpinetNetworkConfig, EpinetParams] = NpzFormat(
+    name="hilq-epinet",
+    version=1,
+    parts=("train", "prior"),
+    config_type=EpinetNetworkConfig,
+    expected_shapes=lambda config: dict(
+        zip(("train", "prior"), split_params(param_shapes(config)), strict=True)
+    ),
+    label="epinet",
+    params_type=EpinetParams,
+    error=ParamsFileError,
+)

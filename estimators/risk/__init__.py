@@ -12,22 +12,23 @@ from estimators.risk.config import (
 from estimators.risk.data import TARGETS, RiskData, Target
 from estimators.risk.estimator import RiskEpinetEstimator, RiskEstimator
 from estimators.risk.network import (
+    RISK_NPZ,
     RiskParams,
+    RiskParamsFileError,
     init_params,
     initial_params,
     make_risk_network,
     predict,
 )
-from estimators.risk.params_io import (
-    FORMAT_VERSION,
-    RiskParamsFileError,
-    encode_risk_params,
-    load_risk_params,
-)
 from estimators.risk.train import RiskFitResult, fit_risk
+
+FORMAT_VERSION = RISK_NPZ.version
+encode_risk_params = RISK_NPZ.encode_params  # the file's bytes (publish with `FitData.publish`)
+load_risk_params = RISK_NPZ.load_params  # a clear `RiskParamsFileError` naming the file otherwise
 
 __all__ = [
     "FORMAT_VERSION",
+    "RISK_NPZ",
     "TARGETS",
     "RiskConfig",
     "RiskData",

@@ -22,8 +22,7 @@ from estimators.base import (
 )
 from estimators.index_bank import IndexBank
 from estimators.risk.config import RiskConfig, RiskHazardConfig, RiskNetworkConfig
-from estimators.risk.network import RiskParams, classify, make_risk_network, predict
-from estimators.risk.params_io import load_risk_params
+from estimators.risk.network import RISK_NPZ, RiskParams, classify, make_risk_network, predict
 
 
 @functools.lru_cache(maxsize=16)
@@ -71,7 +70,7 @@ class _RiskBase(BaseEstimator):
             raise ArtifactError(
                 f"method {cls.name!r} needs StageOutputs.{legacy} (the {cls.fit!r} fit's .npz file)"
             )
-        return cls(load_risk_params(path), config)
+        return cls(RISK_NPZ.load_params(path), config)
 
     def _check_inputs(
         self, features: np.ndarray, logits: np.ndarray, intended: np.ndarray

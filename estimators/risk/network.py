@@ -21,7 +21,9 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from estimators.base import ArtifactError
 from estimators.host_init import host_init
+from estimators.params_npz import NpzFormat
 from estimators.risk.config import RiskNetworkConfig
 
 CLASSIFIER_MODULES = ("classifier_torso", "classifier_head")
@@ -227,3 +229,22 @@ def init_params(config: RiskNetworkConfig, seed: int = 0) -> tuple[hk.Params, hk
 def initial_params(config: RiskNetworkConfig, seed: int = 0) -> RiskParams:
     """Freshly initialised parameters (see `init_params`)."""
     return RiskParams(config, *init_params(config, seed))
+
+
+class RiskParamsFileError(ArtifactError):
+    """A risk parameter file is missing, of another format or version, or does not fit."""
+
+
+# Every parameter lies under `classifier|<module>|<name>`, `epinet|...` or `prior|...`.
+RISK_NPZ: NpzFormat[RiskNetworkConfig, RiskParams] = NpzFormat(
+    name="hilq-risk",
+    version=1,
+    parts=("classifier", "epinet", "prior"),
+    config_type=RiskNetworkConfig,
+    expected_shapes=lambda config: dict(
+        zip(("classifier", "epinet", "prior"), param_shapes(config), strict=True)
+    ),
+    label="risk",
+    params_type=RiskParams,
+    error=RiskParamsFileError,
+)
