@@ -1,7 +1,7 @@
 """Stage-2 fits: those the methods declare (`MethodSpec.fit`, built-in and plugin alike), and the
 `FitJob` a fit runs with, its data (`core.estimator_data.StudyFitData`) included.
 
-A `FitSpec` (estimators.base) names the parameter file a fit writes per acting agent, its config
+A `FitSpec` (`estimators.spec`) names the parameter file a fit writes per acting agent, its config
 section, its seed field and the other study sections its data depends on; the study derives its
 config sections, seed ranges, file names, invalidation and artefact mapping from these specs.
 """

@@ -12,9 +12,6 @@ from estimators.base import (
     Estimator,
     EstimatorConfig,
     EstimatorError,
-    FitJob,
-    FitSpec,
-    MethodSpec,
     PluginError,
     StageOutputs,
     StepContext,
@@ -43,6 +40,7 @@ from estimators.registry import (
 )
 from estimators.risk import RiskConfig, RiskEpinetEstimator, RiskEstimator
 from estimators.simple import EntropyConfig, EntropyEstimator, RandomConfig, RandomEstimator
+from estimators.spec import FitJob, FitSpec, MethodSpec
 
 __all__ = [
     "REGISTRY",

@@ -27,8 +27,6 @@ from estimators.base import (
     Estimator,
     EstimatorConfig,
     EstimatorError,
-    FitSpec,
-    MethodSpec,
     PluginError,
     StageOutputs,
     UnknownMethodError,
@@ -38,6 +36,7 @@ from estimators.epinet.spec import METHODS as EPINET_METHODS
 from estimators.help_value.spec import METHODS as HELP_VALUE_METHODS
 from estimators.risk.spec import METHODS as RISK_METHODS
 from estimators.simple import EntropyConfig, EntropyEstimator, RandomConfig, RandomEstimator
+from estimators.spec import FitSpec, MethodSpec
 
 ENTRY_POINT_GROUP = "hilq.methods"
 

@@ -16,6 +16,9 @@ FORBIDDEN = {
     "core": {"orchestrator", "ray"},
 }
 FORBIDDEN_MODULES = {"agents": ("ray.tune",)}  # agents build on RLlib, never on Tune
+# A method's fit asks for its data through `estimators.fit_data`: neither a built-in method nor
+# a plugin imports core (or the orchestrator), not even inside a function.
+FIT_OWNERS = ("estimators", "examples")
 
 
 def imported_modules(path: Path) -> set[str]:
@@ -99,3 +102,17 @@ def test_no_module_imports_itself_through_others(package):
     graph = internal_imports(package)
     assert len(graph) >= 3
     assert find_cycle(graph) is None, " -> ".join(find_cycle(graph) or [])
+
+
+@pytest.mark.parametrize("package", FIT_OWNERS)
+def test_no_method_imports_core_or_the_orchestrator(package):
+    files = sorted((ROOT / package).rglob("*.py"))
+    assert len(files) >= 2
+    for path in files:
+        roots = {name.split(".")[0] for name in imported_modules(path)}
+        assert not roots & {"core", "orchestrator"}, f"{path.relative_to(ROOT)} imports {roots}"
+
+
+def test_the_example_plugins_are_covered():
+    plugins = {p.parent.parent.name for p in (ROOT / "examples").glob("*/*/__init__.py")}
+    assert {"knn_novelty", "tiny_grid"} <= plugins

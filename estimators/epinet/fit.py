@@ -5,11 +5,11 @@ from __future__ import annotations
 import time
 from typing import Any
 
-from estimators.base import FitJob
 from estimators.epinet.config import EpinetStageConfig
 from estimators.epinet.network import EPINET_NPZ
 from estimators.epinet.train import FitResult, fit
 from estimators.fit_data import FitData, check_feature_dim, seed_range
+from estimators.spec import FitJob
 
 
 def fit_stage(data: FitData, stage: EpinetStageConfig) -> FitResult:

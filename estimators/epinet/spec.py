@@ -2,7 +2,6 @@
 
 from __future__ import annotations
 
-from estimators.base import FitSpec, MethodSpec
 from estimators.epinet.config import (
     EpinetConfig,
     EpinetMeanConfig,
@@ -12,6 +11,7 @@ from estimators.epinet.config import (
 )
 from estimators.epinet.estimator import EpinetEstimator
 from estimators.epinet.fit import run_epinet
+from estimators.spec import FitSpec, MethodSpec
 
 EPINET_FIT = FitSpec(
     "epinet",

@@ -13,12 +13,12 @@ from typing import Any
 
 import numpy as np
 
-from estimators.base import FitJob
 from estimators.fit_data import FitData, check_feature_dim
 from estimators.help_value.config import HELP_TARGETS, HelpStageConfig
 from estimators.risk.data import RiskData
 from estimators.risk.fit import publish, summary
 from estimators.risk.train import RiskFitResult, fit_risk
+from estimators.spec import FitJob
 
 
 def fit_stage(data: FitData, stage: HelpStageConfig) -> RiskFitResult:

@@ -2,10 +2,10 @@
 
 from __future__ import annotations
 
-from estimators.base import FitSpec, MethodSpec
 from estimators.help_value.config import HelpStageConfig, HelpValueConfig
 from estimators.help_value.estimator import HelpValueEstimator
 from estimators.help_value.fit import run_help
+from estimators.spec import FitSpec, MethodSpec
 
 HELP_FIT = FitSpec(
     "help",

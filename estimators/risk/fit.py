@@ -15,12 +15,12 @@ from typing import Any
 
 import numpy as np
 
-from estimators.base import FitJob
 from estimators.fit_data import FitData, LoopSteps, check_feature_dim, seed_range
 from estimators.risk.config import RiskStageConfig
 from estimators.risk.data import TARGETS, RiskData
 from estimators.risk.network import RISK_NPZ
 from estimators.risk.train import RiskFitResult, fit_risk
+from estimators.spec import FitJob
 
 
 def risk_labels(

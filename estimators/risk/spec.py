@@ -2,10 +2,10 @@
 
 from __future__ import annotations
 
-from estimators.base import FitSpec, MethodSpec
 from estimators.risk.config import RiskConfig, RiskHazardConfig, RiskStageConfig
 from estimators.risk.estimator import RiskEpinetEstimator, RiskEstimator
 from estimators.risk.fit import run_risk
+from estimators.spec import FitSpec, MethodSpec
 
 RISK_FIT = FitSpec(
     "risk",

@@ -49,14 +49,8 @@ class KnnConfig(EstimatorConfig):
 
 def fit_bank(job: FitJob) -> dict[str, Any]:
     """Record the agent alone on the fit's seeds and publish its standardised features."""
-    from core.atomic import atomic_write
-    from core.estimator_data import collect_features
-    from core.rollout import LoopConfig
-
     t0, cfg = time.perf_counter(), job.config
-    loop = LoopConfig(batch_size=job.loop.batch_size, sample_seed=cfg.seed)
-    seeds = range(job.first_seed, job.first_seed + cfg.data_steps)
-    data = collect_features(job.policy, cfg.data_steps, seeds, loop, job.env_spec)
+    data = job.data.agent_alone(cfg.data_steps, sample_seed=cfg.seed)
     features = np.asarray(data.features, dtype=np.float32)
     mean = features.mean(axis=0)
     std = features.std(axis=0) + 1e-6
@@ -71,7 +65,7 @@ def fit_bank(job: FitJob) -> dict[str, Any]:
         std=std,
         bank=(features - mean) / std,
     )
-    atomic_write(job.out_path, buffer.getvalue())
+    job.data.publish(buffer.getvalue())
     wall = time.perf_counter() - t0
     return {
         "points": len(features),
