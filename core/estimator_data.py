@@ -14,7 +14,8 @@ Hindsight (`hindsight`): the agent plays alone on its seeds and each of its step
 with the expert in control (`core.hindsight`); the help table's rows come with the recorded
 inputs and are kept beside the fit's file (`core.help_data`, split `fit`).
 
-The `collect_*` and `fit_*` functions are the fits by their old signatures (tests, benchmarks).
+`collect_features`, `collect_risk_data`, `fit_epinet` and `fit_risk_stage` are the epinet's and
+the risk fit's data and fits by their signatures before `FitData` (tests, benchmarks).
 """
 
 from __future__ import annotations
@@ -35,13 +36,11 @@ from core.rollout import LoopConfig, StepBatch, add_stats, run_episodes
 from envs.spec import EnvSpec
 from estimators.base import EstimatorError
 from estimators.epinet import EpinetStageConfig, FitResult
-from estimators.epinet.fit import fit_stage as fit_epinet_stage
+from estimators.epinet.stage import fit_stage as fit_epinet_stage
 from estimators.fit_data import AgentSteps, HindsightSteps, LoopSteps
-from estimators.help_value import HelpStageConfig
-from estimators.help_value.fit import fit_stage as fit_help_value_stage
 from estimators.risk import RiskData, RiskFitResult, RiskStageConfig
-from estimators.risk.fit import fit_stage as fit_risk_network_stage
-from estimators.risk.fit import risk_data
+from estimators.risk.stage import fit_stage as fit_risk_network_stage
+from estimators.risk.stage import risk_data
 from estimators.simple import RandomConfig, RandomEstimator
 
 FeatureData = AgentSteps  # its name before fits asked through `estimators.fit_data`
@@ -289,20 +288,3 @@ def fit_risk_stage(
     """The risk fit from episode seed `first_seed` on, published at `out_path`."""
     data = StudyFitData(policy, loop, env_spec, first_seed, Path(out_path))
     return fit_risk_network_stage(data, stage)
-
-
-def fit_help_stage(
-    policy: Policy,
-    out_path: str | Path,
-    stage: HelpStageConfig,
-    first_seed: int,
-    loop: LoopConfig,
-    env_spec: EnvSpec,
-    rows_root: str | Path | None = None,
-    agent: str = "agent",
-) -> RiskFitResult:
-    """The help fit from episode seed `first_seed` on, published at `out_path` (and, with
-    `rows_root`, the help rows its labels come from)."""
-    rows = None if rows_root is None else Path(rows_root)
-    data = StudyFitData(policy, loop, env_spec, first_seed, Path(out_path), agent, rows)
-    return fit_help_value_stage(data, stage)

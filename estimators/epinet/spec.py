@@ -10,7 +10,7 @@ from estimators.epinet.config import (
     EpinetStageConfig,
 )
 from estimators.epinet.estimator import EpinetEstimator
-from estimators.epinet.fit import run_epinet
+from estimators.epinet.stage import run_epinet
 from estimators.spec import FitSpec, MethodSpec
 
 EPINET_FIT = FitSpec(

@@ -4,7 +4,7 @@ from __future__ import annotations
 
 from estimators.help_value.config import HelpStageConfig, HelpValueConfig
 from estimators.help_value.estimator import HelpValueEstimator
-from estimators.help_value.fit import run_help
+from estimators.help_value.stage import run_help
 from estimators.spec import FitSpec, MethodSpec
 
 HELP_FIT = FitSpec(

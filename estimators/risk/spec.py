@@ -4,7 +4,7 @@ from __future__ import annotations
 
 from estimators.risk.config import RiskConfig, RiskHazardConfig, RiskStageConfig
 from estimators.risk.estimator import RiskEpinetEstimator, RiskEstimator
-from estimators.risk.fit import run_risk
+from estimators.risk.stage import run_risk
 from estimators.spec import FitSpec, MethodSpec
 
 RISK_FIT = FitSpec(

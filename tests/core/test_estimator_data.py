@@ -171,13 +171,15 @@ HELP_STAGE = {
 
 def test_help_data_are_the_agents_states_labelled_by_their_own_replays(policy, tmp_path):
     from core import help_data
-    from core.estimator_data import fit_help_stage
+    from core.estimator_data import StudyFitData
     from estimators.help_value import HELP_TARGETS, HelpStageConfig
+    from estimators.help_value.stage import fit_stage
 
     stage = HelpStageConfig.from_dict(HELP_STAGE)
     loop = LoopConfig(batch_size=16, sample_seed=stage.seed, handover_steps=2)
     out = tmp_path / "agent.help.npz"
-    result = fit_help_stage(policy, out, stage, 60_000, loop, EnvSpec(), tmp_path / "rows", "a")
+    data = StudyFitData(policy, loop, EnvSpec(), 60_000, out, "a", tmp_path / "rows")
+    result = fit_stage(data, stage)
     assert out.exists() and set(result.holdout) >= {"auroc_rescue", "auroc_harm"}
     table = help_data.read_help(tmp_path / "rows")
     assert table is not None and set(table["split"]) == {"fit"} and set(table["agent"]) == {"a"}

@@ -16,7 +16,7 @@ import numpy as np
 from estimators.fit_data import FitData, check_feature_dim
 from estimators.help_value.config import HELP_TARGETS, HelpStageConfig
 from estimators.risk.data import RiskData
-from estimators.risk.fit import publish, summary
+from estimators.risk.stage import publish, summary
 from estimators.risk.train import RiskFitResult, fit_risk
 from estimators.spec import FitJob
 
