@@ -193,6 +193,46 @@ def _check_fits(data: RiskData, config: RiskNetworkConfig) -> None:
         )
 
 
+def _train(
+    network: RiskNetworkConfig,
+    tc: RiskTrainConfig,
+    init: tuple[hk.Params, hk.Params, hk.Params],
+    arrays: tuple[jax.Array, jax.Array, jax.Array, jax.Array],
+    pos_weight: jax.Array,
+    record: Callable[[str, int, jax.Array], None],
+) -> tuple[hk.Params, hk.Params]:
+    """Both phases from `init` (classifier, epinet, prior): the fitted (classifier, epinet)."""
+    classifier, epinet, prior = init
+    n = arrays[0].shape[0]
+    root = jax.random.PRNGKey(tc.seed)
+    # Only what the compiled epochs depend on is static: another epoch count reuses them, and
+    # so does another seed whose split keeps the training set's size.
+    optim = (float(tc.learning_rate), float(tc.weight_decay))
+    n_batches = n // tc.batch_size
+    opt_state = _optimizer(*optim).init(classifier)
+    static = (network, *optim, tc.batch_size, n_batches)
+    phase_key = jax.random.fold_in(root, 0)
+    for epoch in range(tc.epochs):
+        key = jax.random.fold_in(phase_key, epoch)
+        classifier, opt_state, loss = _classifier_epoch(
+            *static, classifier, opt_state, arrays, pos_weight, key
+        )
+        record("classifier", epoch, loss)
+    if tc.epinet_epochs:
+        base = _classify(network, classifier, *arrays[:3])
+        epinet_data = (base.logits, base.epinet_input, arrays[3])
+        opt_state = _optimizer(*optim).init(epinet)
+        static = (network, *optim, tc.batch_size, tc.index_samples, n_batches)
+        phase_key = jax.random.fold_in(root, 1)
+        for epoch in range(tc.epinet_epochs):
+            key = jax.random.fold_in(phase_key, epoch)
+            epinet, opt_state, loss = _epinet_epoch(
+                *static, epinet, opt_state, prior, epinet_data, pos_weight, key
+            )
+            record("epinet", epoch, loss)
+    return classifier, epinet
+
+
 def fit_risk(
     data: RiskData,
     network: RiskNetworkConfig,
@@ -228,7 +268,6 @@ def fit_risk(
         jnp.asarray(fit_data.intended.astype(np.int32)),
         jnp.asarray(fit_data.labels.astype(np.float32)),
     )
-    root = jax.random.PRNGKey(tc.seed)
     epochs = dict(zip(PHASES, (tc.epochs, tc.epinet_epochs), strict=True))
     history = {phase: np.empty(count, np.float64) for phase, count in epochs.items()}
 
@@ -240,31 +279,9 @@ def fit_risk(
         if on_epoch is not None:
             on_epoch(phase, epoch, history[phase][epoch])
 
-    # Only what the compiled epochs depend on is static: another epoch count reuses them, and
-    # so does another seed whose split keeps the training set's size.
-    optim = (float(tc.learning_rate), float(tc.weight_decay))
-    n_batches = n // tc.batch_size
-    opt_state = _optimizer(*optim).init(classifier)
-    static = (network, *optim, tc.batch_size, n_batches)
-    phase_key = jax.random.fold_in(root, 0)
-    for epoch in range(tc.epochs):
-        key = jax.random.fold_in(phase_key, epoch)
-        classifier, opt_state, loss = _classifier_epoch(
-            *static, classifier, opt_state, arrays, pos_weight, key
-        )
-        record("classifier", epoch, loss)
-    if tc.epinet_epochs:
-        base = _classify(network, classifier, *arrays[:3])
-        epinet_data = (base.logits, base.epinet_input, arrays[3])
-        opt_state = _optimizer(*optim).init(epinet)
-        static = (network, *optim, tc.batch_size, tc.index_samples, n_batches)
-        phase_key = jax.random.fold_in(root, 1)
-        for epoch in range(tc.epinet_epochs):
-            key = jax.random.fold_in(phase_key, epoch)
-            epinet, opt_state, loss = _epinet_epoch(
-                *static, epinet, opt_state, prior, epinet_data, pos_weight, key
-            )
-            record("epinet", epoch, loss)
+    classifier, epinet = _train(
+        network, tc, (classifier, epinet, prior), arrays, pos_weight, record
+    )
     params = RiskParams(network, *(_to_numpy(p) for p in (classifier, epinet, prior)))
     holdout = holdout_metrics(params, held, tc.seed)
     params = params.with_meta(
