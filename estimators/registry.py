@@ -17,6 +17,7 @@ study's artefacts. An unknown name raises `UnknownMethodError` listing the known
 
 from __future__ import annotations
 
+import functools
 from collections.abc import Mapping
 from typing import Any
 
@@ -163,26 +164,26 @@ register(
         summary="the base policy's action entropy",
     )
 )
+
+
+def _ensemble(name: str, space: str, label: str, summary: str) -> MethodSpec:
+    """An ensemble method: the variance of the members' outputs in `space`."""
+    build = functools.partial(EnsembleEstimator.from_stage_outputs, space=space)
+    return MethodSpec(name, EnsembleConfig, build, label, uses_members=True, summary=summary)
+
+
 register(
-    MethodSpec(
-        "ensemble",
-        EnsembleConfig,
-        lambda cfg, out: EnsembleEstimator.from_stage_outputs(cfg, out, space="logits"),
-        label="Deep ensemble",
-        uses_members=True,
-        summary="variance of K members' logits (paper eq. 3)",
-    )
+    _ensemble("ensemble", "logits", "Deep ensemble", "variance of K members' logits (paper eq. 3)")
 )
 register(
-    MethodSpec(
+    _ensemble(
         "ensemble_logprob",
-        EnsembleConfig,
-        lambda cfg, out: EnsembleEstimator.from_stage_outputs(cfg, out, space="logprob"),
-        label="Ensemble (log-softmax)",
-        uses_members=True,
-        summary="variance of K members' log-softmax outputs",
+        "logprob",
+        "Ensemble (log-softmax)",
+        "variance of K members' log-softmax outputs",
     )
 )
+
 # A method with a fit is one package, shaped as a plugin is: its `spec` declares its methods.
 for package_methods in (EPINET_METHODS, RISK_METHODS, HELP_VALUE_METHODS):
     for spec in package_methods:

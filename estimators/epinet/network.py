@@ -78,15 +78,10 @@ class IndexedMLP(hk.Module):
         if z.shape[-1] != self.index_dim:
             raise ValueError(f"index z must end in {self.index_dim}, got {z.shape}")
         first = self.hiddens[0] if self.hiddens else self.index_dim
-        # The split first layer, initialised as one layer of fan-in I + D would be.
-        w_init = hk.initializers.TruncatedNormal(1.0 / np.sqrt(x.shape[-1] + self.index_dim))
-        out = hk.Linear(first, w_init=w_init, name="x_in")(x)
-        out = out + hk.Linear(first, with_bias=False, w_init=w_init, name="z_in")(z)
+        out = split_first_layer(x, z, first)
         if not self.hiddens:
             return _dot_last(out, z)
-        for k, size in enumerate(self.hiddens[1:], start=1):
-            out = hk.Linear(size, name=f"linear_{k}")(jax.nn.relu(out))
-        out = jax.nn.relu(out)
+        out = hidden_layers(out, self.hiddens)
         last = self.hiddens[-1]
         w_out = hk.get_parameter(
             "w_out",
@@ -97,6 +92,21 @@ class IndexedMLP(hk.Module):
         b_out = hk.get_parameter("b_out", [self.index_dim], out.dtype, init=jnp.zeros)
         # [..., B] + [..., B | 1]: the output layer folded into the index.
         return _dot_last(out, z @ w_out.T) + z @ b_out
+
+
+def split_first_layer(x: jax.Array, z: jax.Array, size: int) -> jax.Array:
+    """The first layer on concat(x, z), split into x @ W_x + z @ W_z and initialised as one
+    layer of fan-in I + D would be (inside an `hk.Module`: its parameters `x_in`, `z_in`)."""
+    w_init = hk.initializers.TruncatedNormal(1.0 / np.sqrt(x.shape[-1] + z.shape[-1]))
+    out = hk.Linear(size, w_init=w_init, name="x_in")(x)
+    return out + hk.Linear(size, with_bias=False, w_init=w_init, name="z_in")(z)
+
+
+def hidden_layers(out: jax.Array, hiddens: Sequence[int]) -> jax.Array:
+    """The layers after the first (`linear_<k>`), each on the ReLU of the last; ReLU'd."""
+    for k, size in enumerate(hiddens[1:], start=1):
+        out = hk.Linear(size, name=f"linear_{k}")(jax.nn.relu(out))
+    return jax.nn.relu(out)
 
 
 def _dot_last(u: jax.Array, v: jax.Array) -> jax.Array:

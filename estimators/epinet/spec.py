@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import functools
+
 from estimators.epinet.config import (
     EpinetConfig,
     EpinetMeanConfig,
@@ -31,6 +33,14 @@ EPINET_REF_FIT = FitSpec(
     suffix=".reference.npz",
     summary="the epinet of `epinet_ref` / `epinet_mean`, trained as ENN trains it",
 )
+
+
+def _reference(name: str, config: type[EpinetConfig], label: str, summary: str) -> MethodSpec:
+    """A method on the reference epinet's file (`epinet_ref`'s fit), scored by `name`."""
+    build = functools.partial(EpinetEstimator.from_reference_outputs, name=name)
+    return MethodSpec(name, config, build, label, fit=EPINET_REF_FIT, summary=summary)
+
+
 METHODS = (
     MethodSpec(
         "epinet",
@@ -40,20 +50,8 @@ METHODS = (
         fit=EPINET_FIT,
         summary="std of the epinet's output over M indices (paper 3.5)",
     ),
-    MethodSpec(
-        "epinet_ref",
-        EpinetRefConfig,
-        lambda cfg, out: EpinetEstimator.from_reference_outputs(cfg, out, "epinet_ref"),
-        label="Epinet (ENN reference, std)",
-        fit=EPINET_REF_FIT,
-        summary="std over M = 32 indices of an epinet trained as ENN trains it",
-    ),
-    MethodSpec(
-        "epinet_mean",
-        EpinetMeanConfig,
-        lambda cfg, out: EpinetEstimator.from_reference_outputs(cfg, out, "epinet_mean"),
-        label="Epinet (ENN reference, mean)",
-        fit=EPINET_REF_FIT,
-        summary="the mean output (predicted entropy) of that reference epinet",
-    ),
-)
+    _reference("epinet_ref", EpinetRefConfig, "Epinet (ENN reference, std)",
+               "std over M = 32 indices of an epinet trained as ENN trains it"),
+    _reference("epinet_mean", EpinetMeanConfig, "Epinet (ENN reference, mean)",
+               "the mean output (predicted entropy) of that reference epinet"),
+)  # fmt: skip

@@ -22,6 +22,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from estimators.base import ArtifactError
+from estimators.epinet.network import hidden_layers, split_first_layer
 from estimators.host_init import host_init
 from estimators.params_npz import NpzFormat
 from estimators.risk.config import RiskNetworkConfig
@@ -94,16 +95,11 @@ class IndexedHeads(hk.Module):
             raise ValueError(f"index z must be [..., B | 1, {self.index_dim}], got {z.shape}")
         heads, dim = self.n_heads, self.index_dim
         first = self.hiddens[0] if self.hiddens else heads * dim
-        # The split first layer, initialised as one layer of fan-in E + D would be.
-        w_init = hk.initializers.TruncatedNormal(1.0 / np.sqrt(e.shape[-1] + dim))
-        out = hk.Linear(first, w_init=w_init, name="x_in")(e)
-        out = out + hk.Linear(first, with_bias=False, w_init=w_init, name="z_in")(z)
+        out = split_first_layer(e, z, first)
         if not self.hiddens:
             out = out.reshape(*out.shape[:-1], heads, dim)
             return jnp.sum(out * z[..., None, :], axis=-1)
-        for k, size in enumerate(self.hiddens[1:], start=1):
-            out = hk.Linear(size, name=f"linear_{k}")(jax.nn.relu(out))
-        out = jax.nn.relu(out)
+        out = hidden_layers(out, self.hiddens)
         last = self.hiddens[-1]
         w_out = hk.get_parameter(
             "w_out",
