@@ -35,13 +35,11 @@ from estimators.epinet.train import (
 )
 from estimators.index_bank import draw_index_bank
 
-FORMAT_VERSION = EPINET_NPZ.version
-encode_params = EPINET_NPZ.encode_params  # the file's bytes (publish with `FitData.publish`)
-load_params = EPINET_NPZ.load_params  # a clear `ParamsFileError` naming the file otherwise
+# The file's bytes (publish them with `FitData.publish`), and the checked reading of a file.
+encode_params, load_params = EPINET_NPZ.encode_params, EPINET_NPZ.load_params
 
 __all__ = [
     "EPINET_NPZ",
-    "FORMAT_VERSION",
     "EpinetConfig",
     "EpinetEstimator",
     "EpinetMeanConfig",

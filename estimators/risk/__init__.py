@@ -22,12 +22,9 @@ from estimators.risk.network import (
 )
 from estimators.risk.train import RiskFitResult, fit_risk
 
-FORMAT_VERSION = RISK_NPZ.version
-encode_risk_params = RISK_NPZ.encode_params  # the file's bytes (publish with `FitData.publish`)
-load_risk_params = RISK_NPZ.load_params  # a clear `RiskParamsFileError` naming the file otherwise
+encode_risk_params, load_risk_params = RISK_NPZ.encode_params, RISK_NPZ.load_params  # as epinet's
 
 __all__ = [
-    "FORMAT_VERSION",
     "RISK_NPZ",
     "TARGETS",
     "RiskConfig",
