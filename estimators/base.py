@@ -15,9 +15,8 @@ the inputs passed since `reset`; any random draw derives from (config seed, epis
 from __future__ import annotations
 
 import abc
-import re
 import types
-from collections.abc import Callable, Mapping, Sequence
+from collections.abc import Mapping, Sequence
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any, Protocol, Self, runtime_checkable
@@ -25,7 +24,7 @@ from typing import Any, Protocol, Self, runtime_checkable
 import numpy as np
 from pydantic import BaseModel, ConfigDict, ValidationError, field_validator
 
-from agents import Policy, StepOut
+from agents import StepOut
 from agents.network import NetworkConfig
 
 
@@ -114,42 +113,6 @@ class StageOutputs:
     def risk_params(self) -> Path | None:
         """The risk network's `.npz` parameter file."""
         return self.params.get("risk")
-
-
-@dataclass(frozen=True)
-class FitJob:
-    """One fit of one acting agent: what a `FitSpec.run` gets."""
-
-    agent: str  # the acting agent's name
-    policy: Policy  # its frozen policy
-    out_path: Path  # where to publish the parameter file (atomically)
-    config: Any  # the fit's validated config section
-    first_seed: int  # the first episode seed of its data
-    loop: Any  # the study's evaluation loop (`core.rollout.LoopConfig`): expert, hand-over
-    env_spec: Any  # the study's env (`envs.spec.EnvSpec`)
-
-
-@dataclass(frozen=True)
-class FitSpec:
-    """A stage-2 fit, declared once: per acting agent it writes one parameter file from its own
-    config section and episode seeds; methods that read it name it (`MethodSpec.fit`)."""
-
-    name: str  # the artefact's name: a `StageOutputs.params` key and the config section
-    config_type: type[BaseModel]  # the section's model; it has `data_steps` (and its own seed)
-    run: Callable[[FitJob], dict[str, Any]]  # fit, publish `job.out_path`, return a summary
-    seeds: str = ""  # the `seeds.<field>` of its first episode seed (default `<name>_data`)
-    first_seed: int = 0  # that field's default (fits may share a field: the longest one counts)
-    suffix: str = ""  # file name `<agent><suffix>` (default `.<name>.npz`)
-    reads: tuple[str, ...] = ()  # other study sections its data depends on ("evaluation")
-    summary: str = ""  # one line for the config's description
-
-    def __post_init__(self) -> None:
-        if not re.fullmatch(r"[a-z][a-z0-9_]{0,31}", self.name):
-            raise EstimatorError(f"fit name {self.name!r}: lower-case letters, digits and _")
-        object.__setattr__(self, "seeds", self.seeds or f"{self.name}_data")
-        object.__setattr__(self, "suffix", self.suffix or f".{self.name}.npz")
-        if "data_steps" not in self.config_type.model_fields:
-            raise EstimatorError(f"fit {self.name!r}: its config needs a `data_steps` field")
 
 
 @dataclass(frozen=True)

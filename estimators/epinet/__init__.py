@@ -16,19 +16,15 @@ from estimators.epinet.config import (
 )
 from estimators.epinet.estimator import EpinetEstimator, default_name
 from estimators.epinet.network import (
+    EPINET_NPZ,
     EpinetParams,
+    ParamsFileError,
     index_mean,
     index_std,
     init_params,
     initial_params,
     make_epinet,
     predict,
-)
-from estimators.epinet.params_io import (
-    FORMAT_VERSION,
-    ParamsFileError,
-    encode_params,
-    load_params,
 )
 from estimators.epinet.train import (
     FitResult,
@@ -39,8 +35,11 @@ from estimators.epinet.train import (
 )
 from estimators.index_bank import draw_index_bank
 
+# The file's bytes (publish them with `FitData.publish`), and the checked reading of a file.
+encode_params, load_params = EPINET_NPZ.encode_params, EPINET_NPZ.load_params
+
 __all__ = [
-    "FORMAT_VERSION",
+    "EPINET_NPZ",
     "EpinetConfig",
     "EpinetEstimator",
     "EpinetMeanConfig",
