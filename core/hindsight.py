@@ -25,14 +25,13 @@ import numpy as np
 
 from agents.policy import Policy
 from core.rollout import (
+    LockStep,
     LoopConfig,
     LoopResult,
     Recorder,
     Resume,
-    _run,
-    _Slot,
-    _Watch,
     add_stats,
+    run_episodes,
 )
 from envs.spec import EnvSpec
 from estimators.base import BaseEstimator, StepContext
@@ -94,15 +93,18 @@ class QueryAt(BaseEstimator):
 
 
 class _EveryStep:
-    """The agent-alone pass's watcher: the episode's state before each of its steps."""
+    """The agent-alone pass's `Replay`: the episode's state before each of its steps."""
+
+    scorers: tuple[()] = ()  # nothing is scored beside the pass (every score is 0)
 
     def __init__(self, policy: Policy):
         self.policy = policy
         self.resumes: list[Resume] = []
         self.asks: list[tuple[int, int]] = []  # per kept state: (the alone episode id, t)
 
-    def __call__(self, slots: list[_Slot], step: _Watch) -> None:
-        for b, slot in enumerate(slots):
+    def see(self, step: LockStep) -> None:
+        """Keep a `Resume` of every running episode before this step."""
+        for b, slot in enumerate(step.slots):
             if not slot.active:
                 continue
             rng = step.rng_states[b]
@@ -148,14 +150,11 @@ def help_replays(
     steps replayed with a query there; and what was run (`LoopResult.stats`, summed)."""
     check_loop(loop)
     watcher = _EveryStep(policy)
-    alone = _run(
-        policy, None, seeds, float("inf"), loop, env_spec, episode_ids, recorders, None, (),
-        watch=watcher,
-    )  # fmt: skip
+    alone = run_episodes(policy, None, seeds, float("inf"), loop, env_spec,
+                         episode_ids=episode_ids, recorders=recorders, replay=watcher)  # fmt: skip
     stats = dict(alone.stats)
-    replays = _run(
-        policy, QueryAt(), [], QUERY_TAU, loop, env_spec, None, (), None, watcher.resumes,
-    )  # fmt: skip
+    replays = run_episodes(policy, QueryAt(), [], QUERY_TAU, loop, env_spec,
+                           resumes=watcher.resumes)  # fmt: skip
     add_stats(stats, replays.stats)
     return HelpReplays(alone, replays, watcher.asks), stats
 

@@ -34,14 +34,15 @@ from agents.policy import Policy
 from core.rollout import (
     EPISODE_DTYPES,
     STEP_DTYPES,
+    Episode,
+    HandoverRule,
+    LockStep,
     LoopConfig,
     LoopResult,
     Resume,
-    _run,
-    _Slot,
-    _Watch,
     add_stats,
     run_episodes,
+    run_loop,
 )
 from envs.spec import EnvSpec
 
@@ -124,10 +125,8 @@ def _play_shared(
 ) -> None:
     """The agent-alone pass, then each play's suffixes; rows into `out` (by play id)."""
     finder = _FirstQueries(policy, scorers, scorer_of, [p.tau for p in shared])
-    alone = _run(
-        policy, None, seeds, float("inf"), loop, env_spec, episode_ids, (), None, (),
-        scorers=scorers, watch=finder,
-    )  # fmt: skip
+    alone = run_episodes(policy, None, seeds, float("inf"), loop, env_spec,
+                         episode_ids=episode_ids, replay=finder)  # fmt: skip
     add_stats(stats, alone.stats)
     stats["shared_episodes"] += alone.n_episodes
     # The suffixes of the plays that share an estimator (and the GRU reset) run as one batch,
@@ -137,16 +136,13 @@ def _play_shared(
         batches.setdefault((id(p.estimator), p.loop.handover_reset), []).append(i)
     suffixes: dict[int, LoopResult | None] = {}
     for members in batches.values():
-        tagged = [(r, j) for j, i in enumerate(members) for r in finder.resumes(i)]
-        if not tagged:
+        episodes = [Episode(r, j) for j, i in enumerate(members) for r in finder.resumes(i)]
+        if not episodes:
             suffixes.update(dict.fromkeys(members))
             continue
         first = shared[members[0]]
-        variants = [(shared[i].tau, shared[i].loop.handover_rule()) for i in members]
-        run = _run(
-            policy, first.estimator, [], float("inf"), first.loop, env_spec, None, (), None, (),
-            variants=variants, tagged=tagged,
-        )  # fmt: skip
+        rules = [_rule(shared[i]) for i in members]
+        run = run_loop(policy, first.estimator, episodes, rules, first.loop, env_spec)
         add_stats(stats, run.stats)
         stats["suffix_episodes"] += run.n_episodes
         for j, i in enumerate(members):
@@ -157,15 +153,23 @@ def _play_shared(
         out[id(p)] = _splice(alone, scores, finder.first[i], suffixes[i])
 
 
+def _rule(play: Play) -> HandoverRule:
+    """A play's hand-over rule under its tau."""
+    return HandoverRule(play.loop.handover_rule(), play.tau, play.loop.handover_reset)
+
+
 def _variant_rows(run: LoopResult, k: int) -> LoopResult:
-    """The rows of variant `k` of a batched suffix run (the `variant` column dropped)."""
+    """The rows of variant `k` of a batched suffix run (the `variant` column dropped; a run of
+    one play's suffixes has none)."""
+    if "variant" not in run.steps:
+        return run.take(slice(None), slice(None))
     rows = run.take(run.steps["variant"] == k, run.episodes["variant"] == k)
     del rows.steps["variant"], rows.episodes["variant"]
     return rows
 
 
 class _FirstQueries:
-    """The shared pass's watcher: per play, each episode's first step above its tau, and the
+    """The shared pass's `Replay`: per play, each episode's first step above its tau, and the
     episode's state before that step."""
 
     def __init__(
@@ -183,7 +187,9 @@ class _FirstQueries:
         self.episode: np.ndarray | None = None  # per slot: the episode its `asked` row is for
         self.asked: np.ndarray | None = None  # [plays, slots]: queried already this episode
 
-    def __call__(self, slots: list[_Slot], step: _Watch) -> None:
+    def see(self, step: LockStep) -> None:
+        """Note the plays whose first query is this step, and the episodes' state before it."""
+        slots = step.slots
         n = len(slots)
         episode = np.array([s.episode_id if s.active else -1 for s in slots])
         if self.asked is None or self.episode is None:

@@ -612,50 +612,57 @@ def hierarchical_looks(
             idx = reps[0].terms[s][0]
             ratios = np.array([pairs[i][0][idx] for i in range(n_reps)])
             dens = np.array([pairs[i][1][idx] for i in range(n_reps)]).mean(axis=0)
-            values = per_rep[:n_reps, s]
-            scored = _scored(terms)
-            iv = combine(
-                values,
-                None if draws is None else draws[:, :n_reps, s],
-                confidence,
-                floor=0.0 if scored else episode_floor(terms, dens),
-            )
-            low, high = stat_range(terms)
-            denominator = float(dens[0]) if scored else math.nan
-            ci_low, ci_high = iv.ci_low, iv.ci_high
-            reaches = np.isfinite(ci_low) and (ci_low <= low or ci_high >= high)
-            if scored and reaches and np.isfinite(denominator):
-                # Where the symmetric interval reaches the bound, its union with the score
-                # interval of the same width: the score edge holds where the estimate's
-                # variance is understated near the bound (few failures by chance), the
-                # symmetric one where the variance does not shrink like a binomial's towards
-                # the bound (agent spread, shared hard episodes).
-                lo, hi = score_interval(iv.value, iv.ci_high - iv.value, denominator, confidence)
-                ci_low, ci_high = min(ci_low, lo), max(ci_high, hi)
-            parts = (iv.var_replicates, iv.var_shared, iv.var_episodes, n_reps)
-            records.append(
-                {
-                    "stat": key,
-                    "value": iv.value,
-                    "ci_low": max(ci_low, low) if np.isfinite(ci_low) else ci_low,
-                    "ci_high": min(ci_high, high) if np.isfinite(ci_high) else ci_high,
-                    "p_value": p_value(iv.value, *parts, denominator=denominator),
-                    "var_replicates": iv.var_replicates,
-                    "var_shared": iv.var_shared,
-                    "var_episodes": iv.var_episodes,
-                    "undefined_resamples": iv.undefined_resamples,
-                    "n_replicates": n_reps,
-                    "per_replicate": [float(v) for v in values],
-                    "n_episodes": n_total,
-                    "denominator": denominator,
-                    "degenerate": degenerate(terms, ratios, values),
-                }
-            )
+            shared = None if draws is None else draws[:, :n_reps, s]
+            record = _look_record(terms, per_rep[:n_reps, s], shared, ratios, dens, confidence)
+            records.append({"stat": key, **record, "n_episodes": n_total})
         frame = pd.DataFrame.from_records(records, columns=list(HIERARCHICAL_COLUMNS))
         floats = ("value", "ci_low", "ci_high", "p_value", "var_replicates", "var_shared")
         floats += ("var_episodes", "denominator")
         out.append(frame.astype(dict.fromkeys(floats, "float64")))
     return out
+
+
+def _look_record(
+    terms: tuple[Term, ...],
+    values: np.ndarray,
+    draws: np.ndarray | None,
+    ratios: np.ndarray,
+    dens: np.ndarray,
+    confidence: float,
+) -> dict[str, Any]:
+    """One statistic's row at one look (but its key and episode count): the interval of its
+    per-replicate `values` from the shared `draws`, joined with the score interval where it
+    reaches the statistic's bound, clipped to its range, and the p-value against 0."""
+    scored = _scored(terms)
+    iv = combine(values, draws, confidence, floor=0.0 if scored else episode_floor(terms, dens))
+    low, high = stat_range(terms)
+    denominator = float(dens[0]) if scored else math.nan
+    ci_low, ci_high = iv.ci_low, iv.ci_high
+    reaches = np.isfinite(ci_low) and (ci_low <= low or ci_high >= high)
+    if scored and reaches and np.isfinite(denominator):
+        # Where the symmetric interval reaches the bound, its union with the score interval
+        # of the same width: the score edge holds where the estimate's variance is
+        # understated near the bound (few failures by chance), the symmetric one where the
+        # variance does not shrink like a binomial's towards the bound (agent spread, shared
+        # hard episodes).
+        lo, hi = score_interval(iv.value, iv.ci_high - iv.value, denominator, confidence)
+        ci_low, ci_high = min(ci_low, lo), max(ci_high, hi)
+    n_reps = len(values)
+    parts = (iv.var_replicates, iv.var_shared, iv.var_episodes, n_reps)
+    return {
+        "value": iv.value,
+        "ci_low": max(ci_low, low) if np.isfinite(ci_low) else ci_low,
+        "ci_high": min(ci_high, high) if np.isfinite(ci_high) else ci_high,
+        "p_value": p_value(iv.value, *parts, denominator=denominator),
+        "var_replicates": iv.var_replicates,
+        "var_shared": iv.var_shared,
+        "var_episodes": iv.var_episodes,
+        "undefined_resamples": iv.undefined_resamples,
+        "n_replicates": n_reps,
+        "per_replicate": [float(v) for v in values],
+        "denominator": denominator,
+        "degenerate": degenerate(terms, ratios, values),
+    }
 
 
 def pooled_stats(names: Iterable[str], metrics: Iterable[str]) -> dict[str, tuple[Term, ...]]:

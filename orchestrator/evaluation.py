@@ -12,7 +12,6 @@ the same rows as running every shard in full (`share_prefixes: false`).
 
 from __future__ import annotations
 
-import collections
 import json
 import os
 import time
@@ -30,6 +29,7 @@ from core.replay import Play, prefix_key, run_shared
 from core.rollout import LoopConfig, LoopResult, add_stats, run_episodes
 from envs.spec import EnvSpec
 from estimators.base import StageOutputs
+from orchestrator.dispatch import dispatch
 from orchestrator.progress import meter
 
 
@@ -352,48 +352,28 @@ def evaluate(
         EvalWorker
     )
     actors = [Actor.remote(*worker_args) for _ in range(max(1, min(num_actors, len(todo))))]
-    queue, idle = collections.deque(todo), list(range(len(actors)))
-    pending: dict[Any, tuple[list[Shard], int]] = {}  # task -> (shard group, actor slot)
-    attempts: collections.Counter[tuple[str, str]] = collections.Counter()
-    t0, done_eps, failures = time.perf_counter(), 0, []
-    stats: dict[str, int] = {}
+    t0, stats = time.perf_counter(), dict[str, int]()
     episodes = meter(progress, "evaluate", total, "episodes")
-    while queue or pending:
-        while queue and idle:
-            group, slot = queue.popleft(), idle.pop()
-            pending[actors[slot].run_and_write.remote(group)] = (group, slot)
-        (ready,), _ = ray.wait(list(pending), num_returns=1)
-        group, slot = pending.pop(ready)
-        idle.append(slot)
-        try:
-            summary = ray.get(ready)
-        except ray.exceptions.RayError as err:
-            where = f"{','.join(s.arm.id for s in group)}/{group[0].name}"
-            key = (where, group[0].name)
-            attempts[key] += 1
-            reason = str(err).splitlines()[0]
-            if attempts[key] > max_retries:
-                failures.append(f"{where}: {reason}")
-                continue
-            progress(f"evaluate: {where} failed ({reason}); retrying")
-            # Its actor died, or is unreachable with its node: a new actor, placed on a live
-            # node, takes the slot (waiting for the old one's restart could fail again).
-            ray.kill(actors[slot], no_restart=True)
-            actors[slot] = Actor.remote(*worker_args)
-            queue.append(group)
-            continue
-        done_eps += summary["episodes"]
+    done = {"episodes": 0}
+
+    def finished(_group: list[Shard], summary: dict[str, Any]) -> None:
+        done["episodes"] += summary["episodes"]
         add_stats(stats, summary.get("stats", {}))
         if on_shard is not None:
             on_shard(summary)
-        rate = done_eps / max(time.perf_counter() - t0, 1e-9)
-        arms = summary["arm"] if len(summary["arm"]) <= 60 else f"{summary['arm'][:57]}..."
-        episodes.update(
-            done_eps,
-            note=f"evaluate: {done_eps}/{total} episodes ({rate:.1f} episodes/s), "
-            f"last {summary.get('shards', 1)} shard(s) {arms}: {summary.get('success', 0)}/"
-            f"{summary['episodes']} successes (node {summary.get('node', '?')})",
-        )
+        episodes.update(done["episodes"], note=_progress_note(summary, done["episodes"], total, t0))
+
+    def replace_actor(group: list[Shard], slot: int, reason: str) -> None:
+        progress(f"evaluate: {_where(group)} failed ({reason}); retrying")
+        # Its actor died, or is unreachable with its node: a new actor, placed on a live
+        # node, takes the slot (waiting for the old one's restart could fail again).
+        ray.kill(actors[slot], no_restart=True)
+        actors[slot] = Actor.remote(*worker_args)
+
+    failures = dispatch(
+        todo, lambda group, slot: actors[slot].run_and_write.remote(group), finished, _where,
+        slots=len(actors), retries=max_retries, on_retry=replace_actor,
+    )  # fmt: skip
     episodes.close()
     for actor in actors:
         ray.kill(actor)
@@ -401,8 +381,24 @@ def evaluate(
         raise EvaluationError(f"{len(failures)} evaluation shard(s) failed: {failures[0]}")
     return {
         "shards": len(pending_shards),
-        "episodes": done_eps,
+        "episodes": done["episodes"],
         "skipped": skipped,
         "seconds": time.perf_counter() - t0,
         "stats": stats,
     }
+
+
+def _where(group: Sequence[Shard]) -> str:
+    """A shard group's name in messages: its arms and its first seed range."""
+    return f"{','.join(s.arm.id for s in group)}/{group[0].name}"
+
+
+def _progress_note(summary: Mapping[str, Any], done: int, total: int, t0: float) -> str:
+    """The progress line after a finished task."""
+    rate = done / max(time.perf_counter() - t0, 1e-9)
+    arms = summary["arm"] if len(summary["arm"]) <= 60 else f"{summary['arm'][:57]}..."
+    return (
+        f"evaluate: {done}/{total} episodes ({rate:.1f} episodes/s), "
+        f"last {summary.get('shards', 1)} shard(s) {arms}: {summary.get('success', 0)}/"
+        f"{summary['episodes']} successes (node {summary.get('node', '?')})"
+    )

@@ -17,6 +17,7 @@ from typing import Any
 from core import help_data
 from core.rollout import LoopConfig, add_stats
 from envs.spec import EnvSpec
+from orchestrator.dispatch import dispatch
 from orchestrator.evaluation import SeedRange
 from orchestrator.progress import meter
 
@@ -97,35 +98,34 @@ def run_hindsight(
     if not todo:
         return {"shards": 0, "episodes": 0, "replays": 0, "seconds": 0.0, "stats": {}}
     task = ray.remote(num_cpus=1, max_retries=max_retries)(run_shard)
-    pending = {task.remote(checkpoints[s.agent], s, loop, env_spec, str(root)): s for s in todo}
-    t0, episodes, replays, stats = time.perf_counter(), 0, 0, {}
+    t0, stats = time.perf_counter(), dict[str, int]()
+    done = {"episodes": 0, "replays": 0}
     total = sum(s.n_episodes for s in todo)
-    failures = []
     counter = meter(progress, "hindsight", total, "episodes")
-    while pending:
-        (ready,), _ = ray.wait(list(pending), num_returns=1)
-        shard = pending.pop(ready)
-        try:
-            summary = ray.get(ready)
-        except ray.exceptions.RayError as err:
-            failures.append(f"{shard.agent}/{shard.name}: {str(err).splitlines()[0]}")
-            continue
-        episodes += summary["episodes"]
-        replays += summary["replays"]
+
+    def finished(shard: HelpShard, summary: dict[str, Any]) -> None:
+        done["episodes"] += summary["episodes"]
+        done["replays"] += summary["replays"]
         add_stats(stats, summary["stats"])
         counter.update(
-            episodes,
-            note=f"hindsight: {episodes}/{total} episodes ({replays} replays), last "
-            f"{shard.agent}/{shard.name}: {summary['replays']} replays, {summary['rescues']} "
-            f"rescue a failure ({summary['seconds']:.0f} s)",
+            done["episodes"],
+            note=f"hindsight: {done['episodes']}/{total} episodes ({done['replays']} replays), "
+            f"last {shard.agent}/{shard.name}: {summary['replays']} replays, "
+            f"{summary['rescues']} rescue a failure ({summary['seconds']:.0f} s)",
         )
+
+    # Ray retries a task whose worker died (`max_retries`); a failure here is for good.
+    failures = dispatch(
+        todo, lambda s, _slot: task.remote(checkpoints[s.agent], s, loop, env_spec, str(root)),
+        finished, lambda s: f"{s.agent}/{s.name}", slots=len(todo),
+    )  # fmt: skip
     counter.close()
     if failures:
         raise HindsightError(f"{len(failures)} hindsight shard(s) failed: {failures[0]}")
     return {
         "shards": len(todo),
-        "episodes": episodes,
-        "replays": replays,
+        "episodes": done["episodes"],
+        "replays": done["replays"],
         "seconds": time.perf_counter() - t0,
         "stats": stats,
     }
