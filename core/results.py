@@ -27,6 +27,7 @@ import pyarrow.compute as pc
 import pyarrow.parquet as pq
 
 from core.atomic import atomic_write
+from core.rows import EPISODE_DTYPES, STEP_DTYPES
 from envs.registry import all_terminations
 
 Kind = Literal["steps", "episodes"]
@@ -89,32 +90,26 @@ _KEY_FIELDS = [
     ("episode_id", pa.int64()),
     ("seed", pa.int64()),
 ]
-_STEPS_FIELDS = [
-    *_KEY_FIELDS,
-    ("t", pa.int32()),
-    ("score", pa.float64()),
-    ("queried", pa.bool_()),
-    ("agent_action", pa.int8()),
-    ("oracle_action", pa.int8()),
-    ("agent_action_optimal", pa.bool_()),
-    ("agent_would_terminate", pa.bool_()),
-    ("executed_action", pa.int8()),
-    ("expert_acting", pa.bool_()),  # the executed action is the expert's (a query or handover)
-    ("answer_latency_s", pa.float64()),  # a person's time to answer; null where no person did
-    ("reward", pa.float64()),  # shaped, as the env returns it
-    ("raw_reward", pa.float64()),  # unshaped: +1 goal, -1 hazard or timeout, else 0
-    ("terminated", pa.bool_()),
-    ("truncated", pa.bool_()),
-]
-_EPISODES_FIELDS = [
-    *_KEY_FIELDS,
-    ("length", pa.int32()),
-    ("return", pa.float64()),
-    ("success", pa.bool_()),
-    ("n_queries", pa.int32()),
-    ("terminal_avoided", pa.bool_()),
-    ("termination", pa.string()),
-]
+# The loop's row columns (`core.rows`, declared once there), after the key, as Arrow types.
+_ARROW_OF = {
+    np.dtype(np.int64): pa.int64(),
+    np.dtype(np.int32): pa.int32(),
+    np.dtype(np.int8): pa.int8(),
+    np.dtype(np.float64): pa.float64(),
+    np.dtype(np.bool_): pa.bool_(),
+    np.dtype(object): pa.string(),  # the episode's termination
+}
+
+
+def _row_fields(dtypes: Mapping[str, Any]) -> list[tuple[str, pa.DataType]]:
+    """The key columns, then the loop's own columns of one dataset."""
+    keys = {name for name, _ in _KEY_FIELDS}
+    own = [(n, _ARROW_OF[np.dtype(d)]) for n, d in dtypes.items() if n not in keys]
+    return [*_KEY_FIELDS, *own]
+
+
+_STEPS_FIELDS = _row_fields(STEP_DTYPES)
+_EPISODES_FIELDS = _row_fields(EPISODE_DTYPES)
 
 
 def _version_tag(kind: str) -> bytes:
