@@ -221,9 +221,10 @@ def render(data: StudyData, out: ReportWriter) -> list[str]:
         f"{len(data.arms)} replicate(s) (acting agent {reps}; `{data.cfg.replicates.mode}`). "
         "Each claim is a paired difference on the same test episodes within a replicate, "
         "averaged over the replicates. Its 95% CI adds two parts in quadrature: the spread of "
-        "the replicate values (Student's t, R - 1 degrees of freedom) and the part of the episode error all "
-        "replicates share (they ran the same test seeds: the covariance of two replicates' "
-        f"values under a bootstrap that resamples the episodes once for all of them; {n} "
+        "the replicate values (Student's t, R - 1 degrees of freedom) and the part of the "
+        "episode error all replicates share (they ran the same test seeds: the covariance of "
+        "two replicates' values under a bootstrap that resamples the episodes once for all "
+        f"of them; {n} "
         "resamples; normal quantile). p is the claim's two-sided p on that interval (p < 0.05 "
         'exactly when the CI excludes the null); a claim over several comparisons ("the '
         'highest") is supported only if each comparison is, and refuted if one is refuted '
