@@ -329,7 +329,6 @@ def run_training(
     passes its own, built the same way with more keys following the trial name. `replicates`
     is the number of independent replicates (each trains its own agents).
     """
-    from ray import tune
 
     storage = Path(storage).resolve()
     specs = specs if specs is not None else trial_specs(cfg, replicates)
