@@ -263,5 +263,6 @@ ENTRIES = (
         {},
         None,
         "a 5x5 room with one lava tile (the env plugin example)",
+        oracle_name="shortest-path oracle",
     ),
 )
