@@ -5,7 +5,7 @@ from __future__ import annotations
 
 import pickle
 import warnings
-from collections.abc import Iterable
+from collections.abc import Callable, Iterable, Iterator
 from typing import Any
 
 import numpy as np
@@ -59,6 +59,14 @@ def check_env_quietly(env: Any) -> None:
     assert [str(w.message) for w in caught] == []
 
 
+def mid_episode(env: Any, seed: int, actions: Iterable[int]) -> Any:
+    """`env` reset with `seed` and stepped through `actions` (every one, whatever they return)."""
+    env.reset(seed=seed)
+    for a in actions:
+        env.step(a)
+    return env
+
+
 def play_prefix(env: Any, actions: Iterable[int]) -> bool:
     """Step `env` through `actions`; whether the episode is still running after them."""
     for a in actions:
@@ -66,3 +74,49 @@ def play_prefix(env: Any, actions: Iterable[int]) -> bool:
         if term or trunc:
             return False
     return True
+
+
+Moves = Callable[[int, int, int, int], Iterator[tuple[int, Any]]]
+
+
+def layered_search(
+    moves: Moves, start: tuple[int, int, int], last_t: int
+) -> tuple[dict[int, float], dict[int, tuple[set, int]]]:
+    """Exhaustive space-time search from pose `start`, `moves(x, y, d, t)` yielding (action, next
+    pose or "goal") at step t: per first action, the step count to the goal (layers t < last_t),
+    and for those that do not reach it, their last frontier and its t."""
+    arrival: dict[int, float] = {}
+    unreached: dict[int, tuple[set, int]] = {}
+    for first, nxt in moves(*start, 0):
+        if nxt == "goal":
+            arrival[first] = 1.0
+            continue
+        frontier, t = {nxt}, 1
+        while frontier and t < last_t and first not in arrival:
+            new = set()
+            for pose in frontier:
+                for _, out in moves(*pose, t):
+                    if out == "goal":
+                        arrival[first] = t + 1.0
+                    else:
+                        new.add(out)
+            frontier, t = new, t + 1
+        if first not in arrival:
+            unreached[first] = (frontier, t)
+    return arrival, unreached
+
+
+def mixed_policy_states(
+    env: Any, seeds: Iterable[int], expert: Callable[[Any], int], share: float, rng_seed: int
+) -> Iterator[Any]:
+    """`env` at every step of the episodes of `seeds`, played by `expert(env)` with probability
+    `share` and by uniformly random actions otherwise (drawn from `default_rng(rng_seed)`)."""
+    rng = np.random.default_rng(rng_seed)
+    for seed in seeds:
+        env.reset(seed=seed)
+        while True:
+            yield env
+            a = expert(env) if rng.random() < share else int(rng.integers(3))
+            _, _, term, trunc, _ = env.step(a)
+            if term or trunc:
+                break

@@ -38,6 +38,10 @@ from tests.envs.helpers import (
     assert_pickle_round_trip,
     assert_traces_equal,
     check_env_quietly,
+    layered_search,
+    mid_episode,
+    mixed_policy_states,
+    play_prefix,
     rollout,
 )
 
@@ -63,16 +67,8 @@ def phi(pos, goal) -> float:
 
 def visited_states(env_id: str, n_episodes: int, seed: int = 0):
     """States of episodes played by a mix of the A* (60%) and random actions (40%)."""
-    rng = np.random.default_rng(seed)
-    env = make(env_id)
-    for ep in range(n_episodes):
-        env.reset(seed=seed * 1000 + ep)
-        while True:
-            yield env
-            a = query(env).action if rng.random() < 0.6 else int(rng.integers(3))
-            _, _, term, trunc, _ = env.step(a)
-            if term or trunc:
-                break
+    seeds = range(seed * 1000, seed * 1000 + n_episodes)
+    return mixed_policy_states(make(env_id), seeds, lambda e: query(e).action, 0.6, seed)
 
 
 @cache
@@ -192,10 +188,7 @@ def test_seeded_rollout_is_deterministic():
 
 
 def test_pickle_round_trip_mid_episode():
-    env = make("HILQ/MiniGrid-Dynamic-Obstacles-Random-5x5-v0")
-    env.reset(seed=3)
-    for a in (LEFT, LEFT, RIGHT):
-        env.step(a)
+    env = mid_episode(make("HILQ/MiniGrid-Dynamic-Obstacles-Random-5x5-v0"), 3, (LEFT, LEFT, RIGHT))
     assert_pickle_round_trip(env, [0.4, 0.4, 0.2])
 
 
@@ -208,13 +201,7 @@ def test_snapshot_restore_continues_the_episode_exactly(env_id):
         env = make(env_id)
         env.reset(seed=seed)
         k = int(rng.integers(0, 8))
-        alive = True
-        for a in actions[:k]:
-            _, _, term, trunc, _ = env.step(a)
-            alive = not (term or trunc)
-            if not alive:
-                break
-        if not alive:
+        if not play_prefix(env, actions[:k]):
             continue
         snap = env.snapshot()
         assert isinstance(snap.state.obstacles, tuple) and len(pickle.dumps(snap)) < 2000
@@ -484,23 +471,9 @@ def astar_reference(state: DynamicObstaclesState, horizon: int) -> dict[int, flo
             if t > horizon or front not in forecasts[t]:
                 yield FORWARD, (*front, d)
 
-    arrival = {}
-    for first, nxt in moves(*state.agent_pos, state.agent_dir, 0):
-        if nxt == "goal":
-            arrival[first] = 1.0
-            continue
-        frontier, t = {nxt}, 1
-        while t <= horizon and first not in arrival:
-            new = set()
-            for pose in frontier:
-                for _, out in moves(*pose, t):
-                    if out == "goal":
-                        arrival[first] = t + 1.0
-                    else:
-                        new.add(out)
-            frontier, t = new, t + 1
-        if first not in arrival:  # past the horizon: the obstacle-free distance
-            arrival[first] = float(min(t + static[p] for p in frontier))
+    arrival, unreached = layered_search(moves, (*state.agent_pos, state.agent_dir), horizon + 1)
+    for first, (frontier, t) in unreached.items():  # past the horizon: the obstacle-free distance
+        arrival[first] = float(min(t + static[p] for p in frontier))
     return arrival
 
 

@@ -12,6 +12,7 @@ from tests.envs.helpers import (
     assert_pickle_round_trip,
     assert_traces_equal,
     check_env_quietly,
+    mid_episode,
     rollout,
 )
 
@@ -48,10 +49,7 @@ def test_seeded_rollout_is_deterministic():
 
 
 def test_pickle_round_trip_mid_episode():
-    env = HazardGridEnv(random_start_dir_prob=0.5)
-    env.reset(seed=3)
-    for a in (LEFT, FORWARD, RIGHT):
-        env.step(a)
+    env = mid_episode(HazardGridEnv(random_start_dir_prob=0.5), 3, (LEFT, FORWARD, RIGHT))
     assert_pickle_round_trip(env, [1 / 3, 1 / 3, 1 / 3], steps=50)
 
 

@@ -28,7 +28,13 @@ from envs.lavagap import (
 )
 from envs.protocol import HilqEnv, check_env_protocol
 from envs.registry import env_entry, known_envs
-from tests.envs.helpers import assert_traces_equal, check_env_quietly, rollout
+from tests.envs.helpers import (
+    assert_traces_equal,
+    check_env_quietly,
+    mid_episode,
+    play_prefix,
+    rollout,
+)
 
 LAVAGAP_IDS = [i for i in known_envs() if "LavaGap" in i]
 SIZES = (5, 6, 7)
@@ -194,10 +200,7 @@ def test_seeded_rollout_is_deterministic():
 
 
 def test_pickle_round_trip_mid_episode():
-    env = LavaGapEnv(size=7)
-    env.reset(seed=3)
-    for a in (RIGHT, FORWARD, LEFT):
-        env.step(a)
+    env = mid_episode(LavaGapEnv(size=7), 3, (RIGHT, FORWARD, LEFT))
     clone = pickle.loads(pickle.dumps(env))
     assert clone.state() == env.state() and clone.termination is None
     np.testing.assert_array_equal(clone.grid.encode(), env.grid.encode())
@@ -219,13 +222,7 @@ def test_snapshot_restore_continues_the_episode_exactly(size):
         env = LavaGapEnv(size=size)
         env.reset(seed=seed)
         k = int(rng.integers(0, 6))
-        alive = True
-        for a in actions[:k]:
-            _, _, term, trunc, _ = env.step(a)
-            alive = not (term or trunc)
-            if not alive:
-                break
-        if not alive:
+        if not play_prefix(env, actions[:k]):
             continue
         snap = env.snapshot()
         assert isinstance(snap.state.lava, frozenset) and isinstance(snap.state.agent_pos, tuple)

@@ -20,6 +20,7 @@ from envs.oracle import (
     query,
     query_state,
 )
+from tests.envs.helpers import layered_search, mixed_policy_states
 
 
 def constructed(lava, ball, agent_dir=1) -> HazardGridEnv:
@@ -57,36 +58,13 @@ def brute_force(state, horizon: int, t_max: int = 60) -> dict[int, float]:
             elif (nx, ny) not in cells[t + 1]:
                 yield a, (nx, ny, nd)
 
-    arrival: dict[int, float] = {}
-    for first, nxt in moves(*state.agent_pos, state.agent_dir, 0):
-        if nxt == "goal":
-            arrival[first] = 1.0
-            continue
-        frontier, t = {nxt}, 1
-        while frontier and t < t_max and first not in arrival:
-            new = set()
-            for pose in frontier:
-                for _, out in moves(*pose, t):
-                    if out == "goal":
-                        arrival[first] = t + 1.0
-                    else:
-                        new.add(out)
-            frontier, t = new, t + 1
-    return arrival
+    return layered_search(moves, (*state.agent_pos, state.agent_dir), t_max)[0]
 
 
 def rollout_states(n_episodes: int, seed: int = 0):
     """States visited by a random-ish policy (70% A*, 30% random), for property checks."""
-    rng = np.random.default_rng(seed)
-    env = HazardGridEnv()
-    for ep in range(n_episodes):
-        env.reset(seed=1000 + ep)
-        while True:
-            yield env
-            a = query(env).action if rng.random() < 0.7 else int(rng.integers(3))
-            _, _, term, trunc, _ = env.step(a)
-            if term or trunc:
-                break
+    seeds = range(1000, 1000 + n_episodes)
+    return mixed_policy_states(HazardGridEnv(), seeds, lambda e: query(e).action, 0.7, seed)
 
 
 @pytest.mark.parametrize(
