@@ -11,9 +11,7 @@ HELP_FIT = FitSpec(
     "help",
     HelpStageConfig,
     run_help,
-    seeds="help_data",
     first_seed=250_000,
-    suffix=".help.npz",
     reads=("evaluation",),
     summary="the hindsight labels and network of `help_value`",
 )

@@ -11,9 +11,7 @@ RISK_FIT = FitSpec(
     "risk",
     RiskStageConfig,
     run_risk,
-    seeds="risk_data",
     first_seed=200_000,
-    suffix=".risk.npz",
     reads=("evaluation",),
     summary="the learned risk estimator (`risk*`)",
 )
