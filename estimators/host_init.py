@@ -10,9 +10,10 @@ from __future__ import annotations
 
 from collections.abc import Mapping
 from itertools import pairwise
-from typing import Any
+from typing import Annotated, Any
 
 import numpy as np
+from pydantic import AfterValidator
 
 MAX_LAYERS = 16
 MAX_WIDTH = 8192
@@ -32,6 +33,10 @@ def check_layer_sizes(sizes: tuple[int, ...]) -> tuple[int, ...]:
             f"{MAX_HIDDEN_WEIGHTS:_} (a network this size does not fit a worker's memory)"
         )
     return sizes
+
+
+# A config field of hidden-layer sizes, checked by `check_layer_sizes`.
+LayerSizes = Annotated[tuple[int, ...], AfterValidator(check_layer_sizes)]
 
 
 def host_init(

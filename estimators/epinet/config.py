@@ -17,9 +17,8 @@ from typing import Any, ClassVar, Literal
 from pydantic import Field, field_validator, model_validator
 
 from estimators.base import EstimatorConfig
-from estimators.host_init import check_layer_sizes
+from estimators.host_init import LayerSizes
 
-Sizes = tuple[int, ...]
 IndexSharing = Literal["per_example", "per_batch"]
 PriorScaleMode = Literal["fixed", "match_target"]
 Statistic = Literal["std", "mean"]
@@ -37,19 +36,14 @@ class EpinetNetworkConfig(EstimatorConfig):
     """
 
     feature_dim: int = Field(512, ge=1, description="the base policy's GRU output h_t")
-    torso_hiddens: Sizes = Field((64, 64), min_length=1, description="the shared MLP")
+    torso_hiddens: LayerSizes = Field((64, 64), min_length=1, description="the shared MLP")
     index_dim: int = Field(16, ge=1, description="z ~ N(0, I_index_dim)")
-    train_hiddens: Sizes = Field((64,), description="the trainable epinet's hidden layers")
-    prior_hiddens: Sizes = Field((64,), description="the frozen prior's hidden layers")
+    train_hiddens: LayerSizes = Field((64,), description="the trainable epinet's hidden layers")
+    prior_hiddens: LayerSizes = Field((64,), description="the frozen prior's hidden layers")
     prior_scale: float = Field(1.0, ge=0, allow_inf_nan=False)
     shared_input: bool = Field(
         False, description="the trainable epinet reads h like the prior (ENN), not torso(h)"
     )
-
-    @field_validator("torso_hiddens", "train_hiddens", "prior_hiddens")
-    @classmethod
-    def _positive_sizes(cls, sizes: Sizes) -> Sizes:
-        return check_layer_sizes(sizes)
 
 
 class EpinetTrainConfig(EstimatorConfig):

@@ -5,10 +5,8 @@ from __future__ import annotations
 from pydantic import Field, field_validator, model_validator
 
 from estimators.base import EstimatorConfig
-from estimators.host_init import check_layer_sizes
+from estimators.host_init import LayerSizes
 from estimators.risk.data import TARGETS, Target
-
-Sizes = tuple[int, ...]
 
 
 class RiskNetworkConfig(EstimatorConfig):
@@ -23,8 +21,8 @@ class RiskNetworkConfig(EstimatorConfig):
 
     feature_dim: int = Field(512, ge=1, description="the agent's GRU output size")
     n_actions: int = Field(3, ge=2, le=1 << 10, description="the agent's action count")
-    hiddens: Sizes = Field((256, 256), min_length=1, description="the classifier's MLP")
-    epinet_hiddens: Sizes = Field((32,), description="each epinet's hidden layers")
+    hiddens: LayerSizes = Field((256, 256), min_length=1, description="the classifier's MLP")
+    epinet_hiddens: LayerSizes = Field((32,), description="each epinet's hidden layers")
     index_dim: int = Field(8, ge=1, description="z ~ N(0, I_index_dim)")
     prior_scale: float = Field(1.0, ge=0, allow_inf_nan=False)
     targets: tuple[str, ...] = Field(
@@ -37,11 +35,6 @@ class RiskNetworkConfig(EstimatorConfig):
         if len(set(targets)) != len(targets):
             raise ValueError(f"targets repeat a name: {targets}")
         return targets
-
-    @field_validator("hiddens", "epinet_hiddens")
-    @classmethod
-    def _positive_sizes(cls, sizes: Sizes) -> Sizes:
-        return check_layer_sizes(sizes)
 
 
 class RiskTrainConfig(EstimatorConfig):
