@@ -2,7 +2,9 @@
 
 from __future__ import annotations
 
+import math
 from pathlib import Path
+from typing import TYPE_CHECKING
 
 import numpy as np
 import torch
@@ -10,6 +12,9 @@ import torch
 from agents import NetworkConfig, StepOut
 from envs import HazardGridEnv
 from estimators.base import StepContext
+
+if TYPE_CHECKING:  # the epinet (and JAX) only where its tests run
+    from estimators.epinet import EpinetNetworkConfig
 
 # A small PPO-GRU so that checkpoints and rollouts are quick; the default size is used where
 # the architecture matters (batched vs sequential members).
@@ -82,6 +87,17 @@ def manifold(rng: np.random.Generator, n: int, directions: np.ndarray):
     return np.tanh(u @ directions).astype(np.float32), u
 
 
+def entropy_regression(
+    rng: np.random.Generator, n: int, features: int
+) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Features h [n, features] on a 3-dimensional manifold, targets y = ln 3 * sigmoid(u_0)
+    (an entropy's range), and the manifold's directions, all drawn from `rng`."""
+    directions = rng.normal(size=(3, features))
+    h, u = manifold(rng, n, directions)
+    y = (math.log(3) / (1 + np.exp(-u[:, 0]))).astype(np.float32)
+    return h, y, directions
+
+
 def relu(x):
     return np.maximum(x, 0.0)
 
@@ -97,3 +113,22 @@ def np_indexed(p: dict, name: str, x: np.ndarray, z: np.ndarray, hiddens) -> np.
         u = relu(u) @ p[f"{name}/linear_{k}"]["w"] + p[f"{name}/linear_{k}"]["b"]
     out = relu(u) @ p[name]["w_out"] + p[name]["b_out"]
     return out @ z
+
+
+def np_forward(cfg: EpinetNetworkConfig, params, h: np.ndarray, z: np.ndarray) -> np.ndarray:
+    """Outputs [M, B] for indices z [M, D]: mean + train epinet + scale * prior, the train epinet
+    reading torso(h), or h itself under `shared_input`."""
+    p = {**params.train, **params.prior}
+    phi = h
+    for k in range(len(cfg.torso_hiddens)):
+        phi = relu(phi @ p[f"torso/~/linear_{k}"]["w"] + p[f"torso/~/linear_{k}"]["b"])
+    mean = (phi @ p["mean_head"]["w"] + p["mean_head"]["b"])[:, 0]
+    epi_in = h if cfg.shared_input else phi
+    return np.stack(
+        [
+            mean
+            + np_indexed(p, "train_epinet", epi_in, zm, cfg.train_hiddens)
+            + cfg.prior_scale * np_indexed(p, "prior_epinet", h, zm, cfg.prior_hiddens)
+            for zm in z
+        ]
+    )

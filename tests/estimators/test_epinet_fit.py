@@ -2,8 +2,6 @@
 
 from __future__ import annotations
 
-import math
-
 import numpy as np
 import pytest
 
@@ -17,7 +15,7 @@ from estimators.epinet import (
     fit,
     initial_params,
 )
-from tests.estimators.helpers import TINY_NETWORK, manifold
+from tests.estimators.helpers import TINY_NETWORK, entropy_regression, manifold
 
 FEATURES = TINY_NETWORK.gru_hidden  # 32: the tiny policy's GRU size, used throughout
 NETWORK = EpinetNetworkConfig(feature_dim=FEATURES)
@@ -29,9 +27,7 @@ TRAIN = EpinetTrainConfig(batch_size=BATCH, epochs=200, seed=0)
 def synthetic():
     """A regression from a low-dimensional manifold: y = ln 3 * sigmoid(u_0), like an entropy."""
     rng = np.random.default_rng(0)
-    directions = rng.normal(size=(3, FEATURES))
-    h, u = manifold(rng, N, directions)
-    y = (math.log(3) / (1 + np.exp(-u[:, 0]))).astype(np.float32)
+    h, y, directions = entropy_regression(rng, N, FEATURES)
     init = initial_params(NETWORK, seed=0)
     result = fit(h, y, train_config=TRAIN, init=init)
     return {"h": h, "y": y, "init": init, "result": result, "rng": rng, "dirs": directions}

@@ -27,25 +27,10 @@ from estimators.epinet import (
     predict,
 )
 from estimators.epinet.loss import mse_loss
-from tests.estimators.helpers import context, fake_step_out, np_indexed, relu
+from tests.estimators.helpers import context, fake_step_out, np_forward
 
 SMALL = EpinetNetworkConfig(feature_dim=12, torso_hiddens=(8, 8), index_dim=4)
 ODD = SMALL.replace(train_hiddens=(6, 5), prior_hiddens=(), prior_scale=2.5)
-
-
-def np_forward(cfg: EpinetNetworkConfig, params, h: np.ndarray, z: np.ndarray) -> np.ndarray:
-    """Outputs [M, B] for indices z [M, D]: mean + train epinet + scale * prior."""
-    p = {**params.train, **params.prior}
-    phi = h
-    for k in range(len(cfg.torso_hiddens)):
-        phi = relu(phi @ p[f"torso/~/linear_{k}"]["w"] + p[f"torso/~/linear_{k}"]["b"])
-    mean = (phi @ p["mean_head"]["w"] + p["mean_head"]["b"])[:, 0]
-    rows = []
-    for zm in z:
-        train = np_indexed(p, "train_epinet", phi, zm, cfg.train_hiddens)
-        prior = np_indexed(p, "prior_epinet", h, zm, cfg.prior_hiddens)
-        rows.append(mean + train + cfg.prior_scale * prior)
-    return np.stack(rows)
 
 
 @pytest.mark.parametrize("cfg", [SMALL, ODD], ids=["default-shape", "deeper-train-linear-prior"])

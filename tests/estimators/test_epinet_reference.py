@@ -33,7 +33,13 @@ from estimators.epinet import (
     make_epinet,
 )
 from estimators.epinet.loss import mse_loss
-from tests.estimators.helpers import context, fake_step_out, manifold, np_indexed, relu
+from tests.estimators.helpers import (
+    context,
+    entropy_regression,
+    fake_step_out,
+    manifold,
+    np_forward,
+)
 
 FEATURES = 32  # the tiny policy's GRU size, as in test_epinet_fit.py
 N, BATCH = 2048, 128
@@ -46,34 +52,13 @@ SMALL = EpinetNetworkConfig(feature_dim=12, torso_hiddens=(8, 8), index_dim=4)
 @pytest.fixture(scope="module")
 def reference():
     """The reference fit of y = ln 3 * sigmoid(u_0) on a manifold, and points off it."""
-    rng = np.random.default_rng(0)
-    directions = rng.normal(size=(3, FEATURES))
-    h, u = manifold(rng, N, directions)
-    y = (math.log(3) / (1 + np.exp(-u[:, 0]))).astype(np.float32)
+    h, y, directions = entropy_regression(np.random.default_rng(0), N, FEATURES)
     result = fit(h, y, REF_STAGE.network, REF_STAGE.fit_config())
     other_rng = np.random.default_rng(1)
     nearby, _ = manifold(other_rng, 256, directions)
     other, _ = manifold(other_rng, 256, other_rng.normal(size=(3, FEATURES)))
     cube = other_rng.uniform(-1, 1, size=(256, FEATURES)).astype(np.float32)
     return {"h": h, "y": y, "result": result, "nearby": nearby, "other": other, "cube": cube}
-
-
-def np_forward(cfg: EpinetNetworkConfig, params, h: np.ndarray, z: np.ndarray) -> np.ndarray:
-    """Outputs [M, B] for indices z [M, D]; the train epinet reads h under `shared_input`."""
-    p = {**params.train, **params.prior}
-    phi = h
-    for k in range(len(cfg.torso_hiddens)):
-        phi = relu(phi @ p[f"torso/~/linear_{k}"]["w"] + p[f"torso/~/linear_{k}"]["b"])
-    mean = (phi @ p["mean_head"]["w"] + p["mean_head"]["b"])[:, 0]
-    epi_in = h if cfg.shared_input else phi
-    return np.stack(
-        [
-            mean
-            + np_indexed(p, "train_epinet", epi_in, zm, cfg.train_hiddens)
-            + cfg.prior_scale * np_indexed(p, "prior_epinet", h, zm, cfg.prior_hiddens)
-            for zm in z
-        ]
-    )
 
 
 def test_reference_configs_keep_their_defaults_under_partial_overrides():
