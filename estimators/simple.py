@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+from typing import ClassVar, Self
+
 import numpy as np
 from pydantic import Field
 
@@ -15,13 +17,34 @@ from estimators.base import (
 )
 
 
+class ArtefactFreeEstimator(BaseEstimator):
+    """A method that reads no artefacts and keeps no per-env state: its config is all it needs."""
+
+    config_type: ClassVar[type[EstimatorConfig]]
+
+    def __init__(self, config: EstimatorConfig | None = None):
+        super().__init__()
+        self.config = config or self.config_type()
+
+    @classmethod
+    def from_stage_outputs(
+        cls, config: EstimatorConfig | None = None, outputs: StageOutputs | None = None
+    ) -> Self:
+        """Needs no artefacts."""
+        del outputs
+        return cls(config)
+
+    def _reset(self, batch_size: int) -> None:
+        """Stateless."""
+
+
 class RandomConfig(EstimatorConfig):
     """Seed of the uniform scores (each score is a hash of seed, episode seed and t)."""
 
     seed: int = Field(0, ge=0, lt=2**31)
 
 
-class RandomEstimator(BaseEstimator):
+class RandomEstimator(ArtefactFreeEstimator):
     """Uniform [0, 1) scores, one per (seed, episode seed, t); its threshold matches another's
     query rate.
 
@@ -31,21 +54,8 @@ class RandomEstimator(BaseEstimator):
     """
 
     name = "random"
-
-    def __init__(self, config: RandomConfig | None = None):
-        super().__init__()
-        self.config = config or RandomConfig()
-
-    @classmethod
-    def from_stage_outputs(
-        cls, config: RandomConfig | None = None, outputs: StageOutputs | None = None
-    ) -> RandomEstimator:
-        """Needs no artefacts."""
-        del outputs
-        return cls(config)
-
-    def _reset(self, batch_size: int) -> None:
-        """Stateless."""
+    config_type = RandomConfig
+    config: RandomConfig
 
     def _score(self, obs: np.ndarray, step_out: StepOut, context: StepContext) -> np.ndarray:
         """One uniform per environment, from its (episode seed, t)."""
@@ -56,7 +66,7 @@ class EntropyConfig(EstimatorConfig):
     """The entropy baseline has no settings."""
 
 
-class EntropyEstimator(BaseEstimator):
+class EntropyEstimator(ArtefactFreeEstimator):
     """The base policy's action entropy H(pi) in nats: the quantity the epinet regresses.
 
     Beyond the paper: the obvious baseline that it leaves out. It measures the policy's own
@@ -64,21 +74,8 @@ class EntropyEstimator(BaseEstimator):
     """
 
     name = "entropy"
-
-    def __init__(self, config: EntropyConfig | None = None):
-        super().__init__()
-        self.config = config or EntropyConfig()
-
-    @classmethod
-    def from_stage_outputs(
-        cls, config: EntropyConfig | None = None, outputs: StageOutputs | None = None
-    ) -> EntropyEstimator:
-        """Needs no artefacts."""
-        del outputs
-        return cls(config)
-
-    def _reset(self, batch_size: int) -> None:
-        """Stateless."""
+    config_type = EntropyConfig
+    config: EntropyConfig
 
     def _score(self, obs: np.ndarray, step_out: StepOut, context: StepContext) -> np.ndarray:
         """H(pi) per environment, float64."""
