@@ -164,7 +164,6 @@ def replicates_needed(
     gap: float,
     alpha: float,
     target: float = POWER,
-    max_replicates: int = MAX_REPLICATES,
 ) -> Need:
     """The fewest replicates for `target` power to decide a claim at distance `gap` from its
     null with a two-sided level-`alpha` test, or why none suffices."""
@@ -179,7 +178,7 @@ def replicates_needed(
         f"not reachable: the shared test episodes' error alone caps the power at {limit:.0%} "
         "for this effect, whatever R; more test episodes, not replicates, would decide it"
     )
-    return _search(lambda r: power(parts, r, gap, alpha), limit, target, max_replicates, why)
+    return _search(lambda r: power(parts, r, gap, alpha), limit, target, MAX_REPLICATES, why)
 
 
 def replicates_for_equivalence(
@@ -188,7 +187,6 @@ def replicates_for_equivalence(
     margin: float,
     alpha: float,
     target: float = POWER,
-    max_replicates: int = MAX_REPLICATES,
 ) -> Need:
     """The fewest replicates for `target` power to show equivalence within (-margin, margin)
     of a true `effect` (TOST at `alpha`), or why none suffices."""
@@ -205,7 +203,7 @@ def replicates_for_equivalence(
     def at(r: int) -> float:
         return equivalence_power(parts, r, effect, margin, alpha)
 
-    return _search(at, limit, target, max_replicates, why)
+    return _search(at, limit, target, MAX_REPLICATES, why)
 
 
 # ---------------------------------------------------------------------------------------------
