@@ -13,6 +13,10 @@ from dataclasses import dataclass
 
 import numpy as np
 
+# What the single-set metrics take: scores (and weights) and labels, as sequences or arrays.
+Floats = Sequence[float] | np.ndarray
+Bools = Sequence[bool] | np.ndarray
+
 
 def _padded_cumsum(values: np.ndarray) -> np.ndarray:
     """Row-wise cumulative sums with a leading zero column, so that sums of any slice are
@@ -105,9 +109,7 @@ def _check_ranking_input(
 
 
 def ranking_metrics(
-    scores: Sequence[float] | np.ndarray,
-    labels: Sequence[bool] | np.ndarray,
-    weights: Sequence[float] | np.ndarray | None = None,
+    scores: Floats, labels: Bools, weights: Floats | None = None
 ) -> tuple[float, float]:
     """(AUROC, AP) with each step its own unit, weighted by `weights` (default 1)."""
     s, y = np.asarray(scores, dtype=np.float64), np.asarray(labels, dtype=bool)
@@ -119,19 +121,11 @@ def ranking_metrics(
     return float(auc[0]), float(ap[0])
 
 
-def auroc(
-    scores: Sequence[float] | np.ndarray,
-    labels: Sequence[bool] | np.ndarray,
-    weights: Sequence[float] | np.ndarray | None = None,
-) -> float:
+def auroc(scores: Floats, labels: Bools, weights: Floats | None = None) -> float:
     """Mann-Whitney AUROC with average ranks for ties (optionally weighted); NaN if one class."""
     return ranking_metrics(scores, labels, weights)[0]
 
 
-def average_precision(
-    scores: Sequence[float] | np.ndarray,
-    labels: Sequence[bool] | np.ndarray,
-    weights: Sequence[float] | np.ndarray | None = None,
-) -> float:
+def average_precision(scores: Floats, labels: Bools, weights: Floats | None = None) -> float:
     """Average precision as sklearn defines it (step-wise, ties grouped); NaN if one class."""
     return ranking_metrics(scores, labels, weights)[1]
