@@ -96,6 +96,12 @@
     }
   }
 
+  // The link's banner and the answer buttons, which follow the link too.
+  function renderLink() {
+    renderConnection();
+    updateInput();
+  }
+
   function renderScore(q) {
     const tauText = q.tau_text ?? state.tau_text ?? "";
     setText("score", q.score_text ?? String(q.score));
@@ -272,8 +278,7 @@
     renderSummary();
 
     document.title = q ? "● Your turn — HILQ console" : "HILQ console";
-    renderConnection();
-    updateInput();
+    renderLink();
   }
 
   // -------------------------------------------------------------------------------------------
@@ -346,8 +351,7 @@
     } catch {
       polled = false; // the server is away; the next retry tries again
       if (!connected) {
-        renderConnection();
-        updateInput();
+        renderLink();
       }
     }
   }
@@ -375,8 +379,7 @@
       if (socket !== ws) return;
       connected = true;
       polled = false;
-      renderConnection();
-      updateInput();
+      renderLink();
     });
     ws.addEventListener("message", (ev) => {
       if (socket !== ws) return;
@@ -397,8 +400,7 @@
       if (socket !== ws) return;
       socket = null;
       connected = false;
-      renderConnection();
-      updateInput();
+      renderLink();
       scheduleRetry();
     });
   }
