@@ -13,7 +13,7 @@ from envs.registry import DEFAULT_ENV_ID, EnvEntry
 from envs.spec import EnvSpec
 from orchestrator.config import EquivalenceMargins
 from orchestrator.report.common import PAPER_TABLE1, PAPER_TABLE2, labels
-from orchestrator.report.sections.claims import NO_CLAIMS, PAPER
+from orchestrator.report.sections.claims import NO_CLAIMS, NOT_THE_PAPERS_ENV, PAPER, claims_table
 from orchestrator.report.sections.table1 import reference_rows, table1
 from orchestrator.report.sections.table2 import table2
 
@@ -56,3 +56,23 @@ def test_no_testable_claim_is_one_sentence_naming_the_methods_it_needs():
     empty = Pooled(pd.DataFrame(columns=["stat"]))
     assert claims(empty, ["random", "entropy"], PAPER, 200, EquivalenceMargins()).empty
     assert "`epinet`" in NO_CLAIMS and "`ensemble`" in NO_CLAIMS and NO_CLAIMS.count(".") == 1
+
+
+def test_the_claims_table_shows_the_papers_sizes_only_beside_the_papers_env():
+    from tests.orchestrator.test_plan import pooled_row
+
+    rows = pd.DataFrame(
+        [
+            pooled_row("epinet-ensemble:querying_accuracy", 0.15, 2.5e-3),
+            pooled_row("ensemble-random:querying_accuracy", 0.10, 1e-3),
+        ]
+    )
+    frame = claims(Pooled(rows), ["random", "ensemble", "epinet"], PAPER, 200, EquivalenceMargins())
+    assert len(frame) >= 2
+    mine = claims_table(frame, {}, paper_env=True)
+    other = claims_table(frame, {}, paper_env=False)
+    paper_cell = str(frame.iloc[0]["paper"])
+    assert paper_cell in mine and paper_cell not in other
+    assert other.count(NOT_THE_PAPERS_ENV) == 2 * len(frame)
+    assert NOT_THE_PAPERS_ENV not in mine
+    assert other.splitlines()[0] == mine.splitlines()[0]  # the same columns

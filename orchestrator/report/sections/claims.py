@@ -97,8 +97,13 @@ def rules_out(r: object) -> tuple[str, str, str]:
     return size, allowed, equivalence
 
 
-def claims_table(frame: pd.DataFrame, labels: dict[str, str]) -> str:
-    """The claims as markdown; a claim over several comparisons names the one that decided."""
+# What the paper's columns read for a study on another env: its figures are HazardGrid's.
+NOT_THE_PAPERS_ENV = "n/a (another env)"
+
+
+def claims_table(frame: pd.DataFrame, labels: dict[str, str], paper_env: bool = True) -> str:
+    """The claims as markdown; a claim over several comparisons names the one that decided.
+    The paper's effect sizes stand only beside the paper's env (`paper_env`)."""
     rows = []
     for r in frame.itertuples(index=False):
         pair, _, metric = r.stat.partition(":")
@@ -121,15 +126,18 @@ def claims_table(frame: pd.DataFrame, labels: dict[str, str]) -> str:
             at = f" (decided at {r.decided_at:.0f})" if np.isfinite(r.decided_at) else ""
         else:
             p_cell, at = f"{p_text(r.p_value)} ({p_text(r.p_holm)})", ""
+        size, allowed, equivalence = rules_out(r)
         rows.append(
             [
                 r.claim,
-                r.paper,
+                r.paper if paper_env else NOT_THE_PAPERS_ENV,
                 shown,
                 p_cell,
                 f"{r.n_replicates}{at}",
                 verdict_text(r.verdict, bool(r.provisional), r.reason),
-                *rules_out(r),
+                size if paper_env else NOT_THE_PAPERS_ENV,
+                allowed,
+                equivalence,
             ]
         )
     sequential_table = bool(
@@ -241,7 +249,7 @@ def render(data: StudyData, out: ReportWriter) -> list[str]:
         "in `claims.parquet`, `pooled.parquet`; `hilq plan` reads the first to say how many "
         "replicates each claim needs.",
         "",
-        claims_table(found.claims, labels(data.env)),
+        claims_table(found.claims, labels(data.env), data.paper_env),
         "",
         *looks_section(data, found, out),
     ]
