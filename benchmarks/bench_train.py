@@ -47,11 +47,8 @@ class TrialRunner:
     """One PPO trial of the config, built as the train stage builds it, timed per iteration."""
 
     def __init__(self, cfg: TrainConfig, trial: int, checkpoint: str | None) -> None:
-        from ray import tune
+        from orchestrator.training import build_ppo_config
 
-        from orchestrator.training import ENV_NAME, build_ppo_config, make_env
-
-        tune.register_env(ENV_NAME, make_env)
         self.algo = build_ppo_config(cfg, trial_specs(cfg)[trial]).build_algo()
         if checkpoint is not None:
             from ray.rllib.core.rl_module.rl_module import RLModule

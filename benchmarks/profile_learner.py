@@ -24,7 +24,7 @@ import torch
 
 from orchestrator.cli import load_config
 from orchestrator.ray_session import ray_session
-from orchestrator.training import ENV_NAME, build_ppo_config, make_env, trial_specs
+from orchestrator.training import build_ppo_config, trial_specs
 
 GRU_DIMS = {512, 1024, 1536, 2048}  # hidden, CNN features / 2H, 3H gates, 4H saved gates
 HEAD_DIMS = {256, 3}
@@ -48,12 +48,10 @@ def part_of(name: str, shapes: list) -> str:
 
 def profile_update(cfg, checkpoint: str | None) -> None:
     """Build the trial, sample one batch, profile one update; print the tables."""
-    from ray import tune
     from ray.rllib.core.rl_module.rl_module import RLModule
 
     from agents.policy import resolve_module_dir
 
-    tune.register_env(ENV_NAME, make_env)
     algo = build_ppo_config(cfg, trial_specs(cfg)[0]).build_algo()
     try:
         local = algo.learner_group._learner

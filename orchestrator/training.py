@@ -43,7 +43,6 @@ from orchestrator.progress import meter
 # Trials' envs are registered with RLlib under the env's own id (`register_env`); this name,
 # which every trial's env had before, stays registered so that an experiment made then resumes.
 LEGACY_ENV_NAME = "hilq_hazard_grid"
-ENV_NAME = LEGACY_ENV_NAME  # kept for the callers that register it themselves
 TRIAL_KEY = "hilq_trial"  # in env_config: which trial this is
 STEPS_KEY = "env_runners/num_env_steps_sampled_lifetime"
 

@@ -16,7 +16,6 @@ from agents.rl_module import GRU_RESET, PPOGRUModule
 from orchestrator.config import PPOSettings, TrainConfig
 from orchestrator.paths import CHECKPOINTS_FILE, CURVES_FILE
 from orchestrator.training import (
-    ENV_NAME,
     TRIAL_KEY,
     TrainingError,
     TrialSpec,
@@ -98,9 +97,6 @@ def test_trial_specs_follow_the_config():
 
 @pytest.mark.parametrize("learner", ["fast", "reference"])
 def test_the_learner_replays_exactly_the_resets_drawn_at_rollout(ray_local, learner):
-    from ray import tune
-
-    tune.register_env(ENV_NAME, make_env)
     cfg = tiny(gru_reset_prob=0.3, max_seq_len=8, learner=learner)
     algo = build_ppo_config(cfg, trial_specs(cfg)[0]).build_algo()
     try:
